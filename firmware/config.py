@@ -1,0 +1,281 @@
+"""Configuration: one TOML schema, validated at start, shared by sim, service, bench, replay.
+
+Every key has a type, a default and an allowed range (or set of choices). Loading merges,
+in order: the built-in defaults, an optional robot file (``--robot``), an optional config
+file, and ``--set section.key=value`` overrides. Every problem found is collected and
+reported together as a :class:`ConfigError` whose lines name the key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """One or more configuration problems; ``problems`` lists them, one line each."""
+
+    def __init__(self, problems: list[str]) -> None:
+        self.problems = problems
+        super().__init__("\n".join(problems))
+
+
+@dataclass(frozen=True)
+class Key:
+    """One configuration key: its type, default and allowed values."""
+
+    default: Any
+    lo: float | None = None
+    hi: float | None = None
+    choices: tuple[str, ...] | None = None
+    doc: str = ""
+    length: int | None = None  # for lists of floats
+
+    def kind(self) -> type:
+        return type(self.default)
+
+    def allowed(self) -> str:
+        if self.choices is not None:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        if isinstance(self.default, bool):
+            return "true or false"
+        if isinstance(self.default, list):
+            return f"a list of {self.length} numbers"
+        if isinstance(self.default, str):
+            return "a string"
+        lo = "-inf" if self.lo is None else f"{self.lo:g}"
+        hi = "inf" if self.hi is None else f"{self.hi:g}"
+        return f"a {'whole number' if isinstance(self.default, int) else 'number'} in [{lo}, {hi}]"
+
+
+def K(default: Any, lo: float | None = None, hi: float | None = None, doc: str = "",
+      choices: tuple[str, ...] | None = None, length: int | None = None) -> Key:
+    return Key(default, lo, hi, choices, doc, length)
+
+
+SCHEMA: dict[str, dict[str, Key]] = {
+    "robot": {
+        "m": K(16.3, 1.0, 500.0, "total mass, kg (Table 1)"),
+        "b": K(0.65, 0.1, 3.0, "track spacing, m (Table 1)"),
+        "L": K(0.681, 0.1, 5.0, "track contact length, m (Table 1)"),
+        "track_width": K(0.11, 0.01, 1.0, "track width, m (Table 1)"),
+        "r": K(0.10, 0.01, 1.0, "drive sprocket radius, m (Table 1)"),
+        "Iz": K(1.5, 0.01, 500.0, "yaw inertia, kg m^2 (assumed)"),
+        "J": K(0.05, 1e-4, 10.0, "track + sprocket + rotor inertia per side, kg m^2 (assumed)"),
+        "mu_w": K(0.05, 0.0, 10.0, "internal viscous loss, N m s/rad (assumed)"),
+        "torque_max": K(10.0, 0.1, 1000.0, "sprocket torque limit, N m (assumed)"),
+        "wheel_speed_max": K(25.0, 1.0, 500.0, "sprocket speed limit, rad/s (assumed)"),
+        "torque_lag": K(0.002, 0.0, 0.1, "drive current-loop time constant, s (assumed)"),
+        "counts_per_rev": K(8192, 4, 10_000_000, "encoder counts per sprocket rev (2048 x4)"),
+    },
+    "controller": {
+        "type": K("smc", choices=("smc", "pid"), doc="upper + lower control law"),
+        "inner_rate": K(500.0, 100.0, 5000.0, "wheel-speed (torque) loop rate, Hz"),
+        "outer_rate": K(50.0, 5.0, 1000.0, "kinematic loop rate, Hz"),
+        "lambda1": K(3.0, 0.0, 50.0, "sliding surface integral weight, 1/s (Table 2)"),
+        "k_y": K(2.0, 0.0, 50.0, "lateral error folding gain, 1/m"),
+        "alpha1": K(10.0, 0.0, 1000.0, "adaptation gain of the sqrt term (Table 2)"),
+        "alpha2": K(5.0, 0.0, 1000.0, "adaptation gain of the linear term (Table 2)"),
+        "k_a0": K(0.5, 0.0, 100.0, "initial / leakage target of the sqrt gain"),
+        "k_b0": K(2.0, 0.0, 100.0, "initial / leakage target of the linear gain"),
+        "k_a_max": K(5.0, 0.0, 1000.0, "cap of the sqrt gain"),
+        "k_b_max": K(20.0, 0.0, 1000.0, "cap of the linear gain"),
+        "dead_zone": K(0.01, 0.0, 1.0, "no adaptation while |s| is below this"),
+        "leakage": K(0.5, 0.0, 100.0, "sigma-modification rate pulling gains to k_0, 1/s"),
+        "slip_compensation": K(True, doc="divide wheel-speed references by (1 - s_hat) (eq 39)"),
+        "mu1": K(1.5, 0.0, 1000.0, "super-twisting sqrt gain (Table 2)"),
+        "mu2": K(2.0, 0.0, 1000.0, "super-twisting integral weight (Table 2)"),
+        "mu3": K(30.0, 0.0, 10000.0, "super-twisting integral rate (Table 2: 7)"),
+        "mu4": K(25.0, 0.0, 1000.0, "boundary-layer gain, N m (Table 2)"),
+        "delta_s": K(18.0, 0.01, 100.0, "boundary layer width, rad/s"),
+        "delta_i": K(0.3, 0.001, 100.0, "boundary layer of the super-twisting integral, rad/s"),
+        "kp": K(15.0, 0.0, 1000.0, "PID baseline proportional gain, rad/s per m (Table 2)"),
+        "ki": K(1.0, 0.0, 1000.0, "PID baseline integral gain (Table 2)"),
+        "inner_kp": K(2.0, 0.0, 1000.0, "PID baseline wheel-speed P gain, N m s/rad"),
+        "inner_ki": K(20.0, 0.0, 10000.0, "PID baseline wheel-speed I gain, N m/rad"),
+    },
+    "observer": {
+        "kappa": K(3.0, 0.01, 1000.0, "slip observer bandwidth, 1/s (eq 18)"),
+        "kappa_prescribed": K(100.0, 0.01, 1000.0,
+                              "kappa used with the prescribed plant (Table 2)"),
+        "hold_speed": K(0.05, 0.0, 1.0, "hold the estimate below this track speed, m/s"),
+        "s_min": K(-0.5, -1.0, 0.0, "lower clip of the slip estimate"),
+        "s_max": K(0.8, 0.0, 0.95, "upper clip of the slip estimate"),
+        "freeze_on_saturation": K(True, doc="freeze the estimate while a torque saturates"),
+    },
+    "estimator": {
+        "pos_gain": K(0.25, 0.0, 1.0, "share of a GNSS position innovation applied per fix"),
+        "speed_gain": K(0.05, 0.0, 1.0, "speed-scale correction gain per fix"),
+        "heading_gain": K(0.15, 0.0, 1.0, "share of a heading innovation applied per fix"),
+        "bias_gain": K(0.02, 0.0, 1.0, "gyro bias correction per fix, per rad of innovation"),
+        "speed_bandwidth": K(150.0, 1.0, 5000.0, "wheel-speed tracking observer bandwidth, rad/s"),
+        "gnss_latency": K(0.05, 0.0, 1.0, "GNSS fix latency assumed by the estimator, s"),
+        "min_course_speed": K(0.3, 0.0, 10.0, "use GNSS course for heading above this, m/s"),
+    },
+    "sensors": {
+        "gnss_rate": K(10.0, 0.5, 100.0, "GNSS fix rate, Hz"),
+        "gnss_noise": K(0.01, 0.0, 10.0, "GNSS horizontal noise (1 sigma), m"),
+        "gnss_latency": K(0.05, 0.0, 1.0, "GNSS fix latency, s"),
+        "gnss_vel_noise": K(0.02, 0.0, 10.0, "GNSS velocity noise (1 sigma), m/s"),
+        "gyro": K(True, doc="yaw-rate gyro fitted"),
+        "gyro_noise": K(0.005, 0.0, 1.0, "gyro white noise (1 sigma per sample), rad/s"),
+        "gyro_bias": K(0.01, -1.0, 1.0, "gyro constant bias, rad/s"),
+        "heading": K(False, doc="dual-antenna GNSS heading fitted"),
+        "heading_noise": K(0.005, 0.0, 1.0, "dual-antenna heading noise (1 sigma), rad"),
+    },
+    "sim": {
+        "plant": K("terrain", choices=("terrain", "prescribed"), doc="robot plant model"),
+        "terrain": K("lawn", doc="terrain preset name or TOML file"),
+        "sensing": K("ideal", choices=("ideal", "rtk"), doc="true state or noisy sensors"),
+        "trajectory": K("figure8", doc="figure8, circle, line or a CSV file"),
+        "duration": K(10.0 * math.pi, 0.01, 86400.0, "simulated time, s (default one lap)"),
+        "plant_rate": K(1000.0, 1000.0, 100000.0, "plant integration rate, Hz"),
+        "seed": K(1, 0, 2**31 - 1, "random seed of the sensor noise"),
+        "initial_offset": K([0.0, 0.1, 0.0], length=3,
+                            doc="initial pose offset from the reference start, body frame "
+                            "[dx m, dy m, dphi rad] (Section 4.1: 0.1 m)"),
+        "slip_left": K("0.2*cos(t)", doc="prescribed plant: left slip as a function of t"),
+        "slip_right": K("0.2*cos(t)", doc="prescribed plant: right slip as a function of t"),
+        "sigma": K(0.1, 0.005, 10.0, "shear relaxation length, m"),
+    },
+    "trajectory": {
+        "circle_radius": K(2.0, 0.2, 1000.0, "circle radius, m"),
+        "speed": K(1.0, 0.05, 5.0, "speed of circle / line / waypoint paths, m/s"),
+        "line_length": K(30.0, 0.5, 10000.0, "straight line length, m"),
+    },
+}
+
+
+def defaults() -> dict[str, dict[str, Any]]:
+    """A fresh nested dict of every default value."""
+    return {s: {k: (list(v.default) if isinstance(v.default, list) else v.default)
+                for k, v in keys.items()} for s, keys in SCHEMA.items()}
+
+
+def _coerce(section: str, key: str, spec: Key, value: Any, problems: list[str]) -> Any:
+    name = f"{section}.{key}"
+    want = spec.kind()
+    if want is bool:
+        if isinstance(value, bool):
+            return value
+        problems.append(f"{name}: got {value!r}; allowed: {spec.allowed()}")
+        return spec.default
+    if want is list:
+        ok = (isinstance(value, list) and len(value) == spec.length
+              and all(isinstance(x, int | float) and not isinstance(x, bool)
+                      and math.isfinite(x) for x in value))
+        if not ok:
+            problems.append(f"{name}: got {value!r}; allowed: {spec.allowed()}")
+            return list(spec.default)
+        return [float(x) for x in value]
+    if want is str:
+        if not isinstance(value, str):
+            problems.append(f"{name}: got {value!r}; allowed: {spec.allowed()}")
+            return spec.default
+        if spec.choices is not None and value not in spec.choices:
+            problems.append(f"{name}: got {value!r}; allowed: {spec.allowed()}")
+            return spec.default
+        return value
+    # numbers
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        problems.append(f"{name}: got {value!r}; allowed: {spec.allowed()}")
+        return spec.default
+    if want is int and isinstance(value, float):
+        if not value.is_integer():
+            problems.append(f"{name}: got {value!r}; allowed: {spec.allowed()}")
+            return spec.default
+        value = int(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        problems.append(f"{name}: got {value!r} (not a finite number); allowed: {spec.allowed()}")
+        return spec.default
+    if (spec.lo is not None and value < spec.lo) or (spec.hi is not None and value > spec.hi):
+        problems.append(f"{name}: got {value!r}; allowed: {spec.allowed()}")
+        return spec.default
+    return float(value) if want is float else int(value)
+
+
+def parse_value(text: str) -> Any:
+    """Parse the right-hand side of ``--set key=value`` as a TOML value (bare words: strings)."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def merge(cfg: dict[str, dict[str, Any]], data: Mapping[str, Any], origin: str,
+          problems: list[str], sections: Iterable[str] | None = None) -> None:
+    """Merge a parsed TOML document into ``cfg``, validating every key."""
+    allowed = set(sections) if sections is not None else set(SCHEMA)
+    for section, body in data.items():
+        if section not in SCHEMA or section not in allowed:
+            problems.append(f"{origin}: unknown section [{section}]; allowed: "
+                            + ", ".join(sorted(allowed)))
+            continue
+        if not isinstance(body, Mapping):
+            problems.append(f"{origin}: [{section}] must be a table")
+            continue
+        for key, value in body.items():
+            spec = SCHEMA[section].get(key)
+            if spec is None:
+                problems.append(f"{origin}: unknown key {section}.{key}; known keys: "
+                                + ", ".join(SCHEMA[section]))
+                continue
+            cfg[section][key] = _coerce(section, key, spec, value, problems)
+
+
+def read_toml(path: str | Path, problems: list[str]) -> dict[str, Any]:
+    """Read a TOML file; a missing or malformed file becomes a problem line."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        problems.append(f"{path}: no such file")
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        problems.append(f"{path}: cannot read TOML: {e}")
+    return {}
+
+
+def apply_set(cfg: dict[str, dict[str, Any]], assignment: str, problems: list[str]) -> None:
+    """Apply one ``section.key=value`` override."""
+    if "=" not in assignment:
+        problems.append(f"--set {assignment!r}: expected section.key=value")
+        return
+    path, text = assignment.split("=", 1)
+    if "." not in path:
+        problems.append(f"--set {assignment!r}: expected section.key=value")
+        return
+    section, key = path.strip().split(".", 1)
+    merge(cfg, {section: {key: parse_value(text.strip())}}, "--set", problems)
+
+
+def load(config_file: str | Path | None = None, robot_file: str | Path | None = None,
+         overrides: Iterable[str] = (), base: Mapping[str, Mapping[str, Any]] | None = None
+         ) -> dict[str, dict[str, Any]]:
+    """Build and validate a configuration; raise ConfigError listing every problem."""
+    problems: list[str] = []
+    cfg = defaults()
+    if base:
+        merge(cfg, base, "defaults", problems)
+    if robot_file is not None:
+        data = read_toml(robot_file, problems)
+        if data and "robot" not in data:
+            data = {"robot": data}
+        merge(cfg, data, str(robot_file), problems, sections=("robot",))
+    if config_file is not None:
+        merge(cfg, read_toml(config_file, problems), str(config_file), problems)
+    for assignment in overrides:
+        apply_set(cfg, assignment, problems)
+    c = cfg["controller"]
+    if c["outer_rate"] > c["inner_rate"]:
+        problems.append(f"controller.outer_rate: got {c['outer_rate']:g}; allowed: at most "
+                        f"controller.inner_rate ({c['inner_rate']:g})")
+    o = cfg["observer"]
+    if o["s_min"] >= o["s_max"]:
+        problems.append("observer.s_min must be below observer.s_max")
+    if problems:
+        raise ConfigError(problems)
+    return cfg

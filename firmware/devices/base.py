@@ -1,0 +1,88 @@
+"""Hardware components with a lifecycle, in the manner of ros2_control.
+
+A component is configured (resources opened), activated (starts exchanging data),
+then read() and write() are called once per control tick by the loop manager, and
+finally deactivated and cleaned up. read()/write() must never block longer than the
+component's configured I/O timeout and must never raise into the loop: a component
+reports trouble through its ``health`` attribute and its counters instead.
+
+Implementations are chosen by name from the config, as python-can chooses its
+interfaces: ``create("plc", "s7", **params)``.
+"""
+
+from __future__ import annotations
+
+import enum
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from typing import Any
+
+
+class DeviceError(RuntimeError):
+    """A device could not be configured or is unusable; the message says why."""
+
+
+class Health(enum.IntEnum):
+    """What the loop knows about a component after its last read()/write()."""
+
+    OK = 0
+    DEGRADED = 1  # data usable but stale or of lower quality
+    LOST = 2  # link down; the component is reconnecting on its own
+
+
+class HardwareComponent(ABC):
+    """One device behind the control loop (ros2_control's hardware interface)."""
+
+    name: str = "component"
+
+    def __init__(self) -> None:
+        self.health = Health.LOST
+
+    def configure(self) -> None:  # noqa: B027 - optional hook
+        """Open resources (sockets, ports). May raise DeviceError."""
+
+    def activate(self) -> None:  # noqa: B027 - optional hook
+        """Start exchanging data."""
+
+    def deactivate(self) -> None:  # noqa: B027 - optional hook
+        """Stop exchanging data; leave the device safe."""
+
+    def cleanup(self) -> None:  # noqa: B027 - optional hook
+        """Release every resource. Safe to call more than once."""
+
+    @abstractmethod
+    def read(self, now: float) -> None:
+        """Take the newest data from the device (non-blocking beyond its timeout)."""
+
+    @abstractmethod
+    def write(self, now: float) -> None:
+        """Send the newest command to the device (non-blocking beyond its timeout)."""
+
+
+_REGISTRY: dict[tuple[str, str], type] = {}
+
+
+def register(kind: str, name: str) -> Callable[[type], type]:
+    """Class decorator: make an implementation selectable as ``name`` for ``kind``."""
+
+    def deco(cls: type) -> type:
+        _REGISTRY[(kind, name)] = cls
+        return cls
+
+    return deco
+
+
+def available(kind: str) -> list[str]:
+    """Names registered for a kind of device, sorted."""
+    return sorted(n for k, n in _REGISTRY if k == kind)
+
+
+def create(kind: str, name: str, **params: Any) -> Any:
+    """Instantiate the implementation registered as ``name`` for ``kind``."""
+    try:
+        cls = _REGISTRY[(kind, name)]
+    except KeyError:
+        raise DeviceError(
+            f"unknown {kind} interface {name!r}; available: {', '.join(available(kind)) or 'none'}"
+        ) from None
+    return cls(**params)

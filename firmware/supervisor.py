@@ -1,0 +1,688 @@
+"""Safety supervisor of the robot-side control loop.
+
+The supervisor is pure logic: no threads, no I/O, no clock of its own. The control
+thread calls :meth:`Supervisor.step` once per inner tick with the time and a reused
+:class:`SupervisorInputs` record, and applies the returned :class:`SupervisorOutput`
+(mode, torque scale, PLC enable flag) before writing the torque commands. Operator
+commands (:meth:`~Supervisor.arm`, :meth:`~Supervisor.disarm`, :meth:`~Supervisor.start`,
+:meth:`~Supervisor.stop`, :meth:`~Supervisor.shutdown`) are called from the same thread
+(the control socket is polled by the loop) and take effect on the output at once.
+
+States and what the output is in each::
+
+    STARTING         ZERO_TORQUE  enable off  until the first fresh encoder data + PLC link
+    DISARMED         ZERO_TORQUE  enable off
+    ARMED            ZERO_TORQUE  enable on   drives enabled, controllers idle
+    RUNNING          RUN          enable on   controllers drive the trajectory
+    DEGRADED         RUN          enable on   GNSS below RTK float: odometry + gyro only
+    CONTROLLED_STOP  RAMP_DOWN    enable on   torque_scale ramps 1 -> 0, then ARMED/DISARMED
+    SAFE_STOP        ZERO_TORQUE  enable off  latched until arm() or disarm()
+    FAULT            ZERO_TORQUE  enable off  PLC link lost; latched until arm() (link up)
+
+Rules, checked every tick in this order of precedence:
+
+1. PLC link down -> FAULT from any state but STARTING (the PLC's own watchdog stops the
+   motors). When the link returns the state stays FAULT; arm() clears it only if the link
+   is up; disarm() moves it to DISARMED only if the link is up.
+2. In ARMED, RUNNING, DEGRADED and CONTROLLED_STOP:
+   e-stop in the PLC status -> SAFE_STOP; encoder data older than
+   ``encoder_stale_ticks`` inner ticks -> SAFE_STOP; a NaN (``any_nan`` or a NaN tracking
+   error) -> SAFE_STOP; drive not ready -> SAFE_STOP. All ZERO_TORQUE.
+   *NaN decision*: a NaN cuts the torque at once (SAFE_STOP, ZERO_TORQUE) instead of a
+   controlled stop, because the torque being ramped may itself be NaN and a ramp of NaN is
+   NaN.
+3. In RUNNING and DEGRADED: |tracking error| beyond the limit -> CONTROLLED_STOP;
+   torque saturated for longer than ``torque_saturation_limit_s`` -> CONTROLLED_STOP;
+   trajectory done -> CONTROLLED_STOP that ends in ARMED (ready for the next start).
+4. GNSS below RTK float or older than ``gnss_max_age_s``: RUNNING -> DEGRADED (still RUN);
+   recovered before ``gnss_degraded_timeout_s`` -> RUNNING; otherwise CONTROLLED_STOP.
+5. A CONTROLLED_STOP ends, when its ramp is done, in DISARMED (faults, stop(), shutdown)
+   or ARMED (trajectory done). After a fault-triggered stop the robot moves again only
+   after arm() and start().
+
+The encoder staleness threshold is ``(encoder_stale_ticks + 0.5) * inner_period_s``: data
+that missed ``encoder_stale_ticks`` ticks is still accepted, one more missed tick trips
+(the half tick absorbs float jitter). Every limit is written as ``not (x <= limit)`` so a
+NaN input trips it.
+
+Every state change appends an :class:`Event` (t, from, to, reason) to the bounded deque
+:attr:`Supervisor.events`; the loop drains it into the log. A tick without a transition
+formats no strings and creates no containers.
+
+Stop latency: each stop from a torque-producing output (RUN or RAMP_DOWN) is recorded as a
+:class:`StopRecord` once the output reaches ZERO_TORQUE: the time from the triggering
+condition to that tick. The trigger is the tick the condition was seen, the command time
+for operator commands (the last step's time unless ``t`` is given), and for stale encoders
+the time of the last fresh encoder sample (so the figure includes the detection delay).
+The loop reports it as ``safe_stop_latency_ms``.
+
+:class:`LimitFilter` and :class:`CommandLimiter` clamp wheel-speed references (value and
+rate) and torque commands with plain floats.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+__all__ = [
+    "GNSS_DGPS",
+    "GNSS_FIXED",
+    "GNSS_FLOAT",
+    "GNSS_NONE",
+    "GNSS_SINGLE",
+    "CommandLimiter",
+    "Event",
+    "LimitFilter",
+    "Mode",
+    "SafetyLimits",
+    "State",
+    "StopRecord",
+    "Supervisor",
+    "SupervisorInputs",
+    "SupervisorOutput",
+    "gnss_rank",
+]
+
+_NAN = math.nan
+
+# NMEA GGA fix quality codes.
+GNSS_NONE = 0
+GNSS_SINGLE = 1
+GNSS_DGPS = 2
+GNSS_FIXED = 4
+GNSS_FLOAT = 5
+
+# Index = GGA quality, value = rank (higher is better); 3 (PPS), 6 (dead reckoning),
+# 7 (manual), 8 (simulation) rank as no fix.
+_GNSS_RANK = (0, 1, 2, 0, 4, 3, 0, 0, 0)
+
+
+def gnss_rank(quality: int) -> int:
+    """Rank of an NMEA GGA fix quality: fixed (4) > float (5) > dgps (2) > single (1) > none.
+
+    Unknown codes (3, 6, 7, 8, anything else) rank as no fix (0).
+    """
+    if quality.__class__ is not int:
+        try:
+            quality = int(quality)
+        except (TypeError, ValueError, OverflowError):
+            return 0
+    if 0 <= quality < 9:
+        return _GNSS_RANK[quality]
+    return 0
+
+
+class State(enum.Enum):
+    """Supervisor states."""
+
+    STARTING = "STARTING"
+    DISARMED = "DISARMED"
+    ARMED = "ARMED"
+    RUNNING = "RUNNING"
+    DEGRADED = "DEGRADED"
+    SAFE_STOP = "SAFE_STOP"
+    CONTROLLED_STOP = "CONTROLLED_STOP"
+    FAULT = "FAULT"
+
+
+class Mode(enum.IntEnum):
+    """What the loop does with the torque commands."""
+
+    ZERO_TORQUE = 0  # torque zero immediately
+    RAMP_DOWN = 1  # controlled stop: scale torque / ramp the references down to zero
+    RUN = 2  # the controllers drive
+
+
+_MODE = {
+    State.STARTING: Mode.ZERO_TORQUE,
+    State.DISARMED: Mode.ZERO_TORQUE,
+    State.ARMED: Mode.ZERO_TORQUE,
+    State.RUNNING: Mode.RUN,
+    State.DEGRADED: Mode.RUN,
+    State.CONTROLLED_STOP: Mode.RAMP_DOWN,
+    State.SAFE_STOP: Mode.ZERO_TORQUE,
+    State.FAULT: Mode.ZERO_TORQUE,
+}
+_ENABLE = {
+    State.STARTING: False,
+    State.DISARMED: False,
+    State.ARMED: True,
+    State.RUNNING: True,
+    State.DEGRADED: True,
+    State.CONTROLLED_STOP: True,
+    State.SAFE_STOP: False,
+    State.FAULT: False,
+}
+_ACTIVE = frozenset({State.ARMED, State.RUNNING, State.DEGRADED, State.CONTROLLED_STOP})
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Limits the supervisor and the command limiter enforce (SI units, radians)."""
+
+    encoder_stale_ticks: int = 3  # inner ticks without fresh encoder data -> SAFE_STOP
+    gnss_degraded_timeout_s: float = 2.0  # DEGRADED this long -> CONTROLLED_STOP
+    gnss_min_quality: int = GNSS_FLOAT  # fixes ranking below this are degraded
+    gnss_max_age_s: float = 0.5  # a GNSS fix older than this counts as lost
+    tracking_error_limit_m: float = 1.0
+    torque_saturation_limit_s: float = 1.0
+    max_wheel_speed: float = 25.0  # rad/s
+    max_wheel_accel: float = 100.0  # rad/s^2
+    max_torque: float = 10.0  # N m
+    controlled_stop_decel: float = 1.0  # m/s^2, for the loop's speed-reference ramp
+    controlled_stop_ramp_s: float = 0.5  # torque_scale 1 -> 0 in this time
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.encoder_stale_ticks, int) or self.encoder_stale_ticks < 1:
+            raise ValueError(
+                f"encoder_stale_ticks must be an int >= 1, got {self.encoder_stale_ticks!r}"
+            )
+        if gnss_rank(self.gnss_min_quality) == 0:
+            raise ValueError(
+                f"gnss_min_quality must be a GGA quality with a fix (1, 2, 4, 5), "
+                f"got {self.gnss_min_quality!r}"
+            )
+        for name in (
+            "gnss_degraded_timeout_s",
+            "gnss_max_age_s",
+            "tracking_error_limit_m",
+            "torque_saturation_limit_s",
+            "max_wheel_speed",
+            "max_wheel_accel",
+            "max_torque",
+            "controlled_stop_decel",
+            "controlled_stop_ramp_s",
+        ):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ValueError(f"{name} must be a number, got {value!r}")
+            if not (value > 0.0) or math.isinf(value):
+                raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+
+
+class SupervisorInputs:
+    """Plain values the loop fills in before each :meth:`Supervisor.step` (reuse it)."""
+
+    __slots__ = (
+        "encoder_age_s",
+        "inner_period_s",
+        "gnss_quality",
+        "gnss_age_s",
+        "plc_link_up",
+        "plc_estop",
+        "plc_drive_ready",
+        "tracking_error_m",
+        "any_nan",
+        "torque_saturated",
+        "trajectory_done",
+    )
+
+    def __init__(self) -> None:
+        self.encoder_age_s = math.inf  # s since the newest encoder sample
+        self.inner_period_s = 0.002  # s, the inner loop period
+        self.gnss_quality = GNSS_NONE  # NMEA GGA quality code
+        self.gnss_age_s = math.inf  # s since the newest GNSS fix
+        self.plc_link_up = False
+        self.plc_estop = False
+        self.plc_drive_ready = False
+        self.tracking_error_m = 0.0  # m, path-tracking error
+        self.any_nan = False  # a NaN anywhere in the estimate or the commands
+        self.torque_saturated = False  # a torque command hit max_torque this tick
+        self.trajectory_done = False
+
+    def __repr__(self) -> str:
+        fields = ", ".join(f"{n}={getattr(self, n)!r}" for n in self.__slots__)
+        return f"SupervisorInputs({fields})"
+
+
+class SupervisorOutput:
+    """What the loop applies this tick."""
+
+    __slots__ = ("mode", "torque_scale", "enable", "reason")
+
+    def __init__(self) -> None:
+        self.mode = Mode.ZERO_TORQUE
+        self.torque_scale = 0.0  # 1.0 in RUN, 1.0 -> 0.0 in RAMP_DOWN, 0.0 otherwise
+        self.enable = False  # the PLC drive-enable flag
+        self.reason = "starting"  # reason of the last state change
+
+    def __repr__(self) -> str:
+        return (
+            f"SupervisorOutput(mode={self.mode.name}, torque_scale={self.torque_scale:.3f}, "
+            f"enable={self.enable}, reason={self.reason!r})"
+        )
+
+
+class Event(NamedTuple):
+    """One state change."""
+
+    t: float
+    from_state: State
+    to_state: State
+    reason: str
+
+
+class StopRecord(NamedTuple):
+    """One stop: from the triggering condition to the first ZERO_TORQUE output."""
+
+    t_trigger: float
+    t_zero: float
+    latency_s: float
+    reason: str
+
+
+class Supervisor:
+    """The state machine; see the module docstring for the rules."""
+
+    def __init__(
+        self,
+        limits: SafetyLimits | None = None,
+        *,
+        event_capacity: int = 256,
+        stop_capacity: int = 64,
+    ) -> None:
+        if event_capacity < 1 or stop_capacity < 1:
+            raise ValueError("event_capacity and stop_capacity must be >= 1")
+        self.limits = limits if limits is not None else SafetyLimits()
+        self.state = State.STARTING
+        self.output = SupervisorOutput()
+        self.events: deque[Event] = deque(maxlen=event_capacity)
+        self.stops: deque[StopRecord] = deque(maxlen=stop_capacity)
+        self.last_stop_latency_s = _NAN
+        self.ticks = 0
+        self._t = _NAN
+        self._inputs: SupervisorInputs | None = None
+        self._degraded_since = _NAN
+        self._sat_since = _NAN
+        self._ramp_start = _NAN
+        self._after_ramp = State.DISARMED
+        self._stop_trigger_t = _NAN
+        self._stop_reason = ""
+        self._shutdown = False
+        self._min_rank = gnss_rank(self.limits.gnss_min_quality)
+
+    # ------------------------------------------------------------------ per tick
+    def step(self, t: float, inputs: SupervisorInputs) -> SupervisorOutput:
+        """Evaluate the rules for this inner tick; returns (and updates) :attr:`output`."""
+        self.ticks += 1
+        self._t = t
+        self._inputs = inputs
+        lim = self.limits
+        state = self.state
+        age = inputs.encoder_age_s
+        enc_ok = age <= (lim.encoder_stale_ticks + 0.5) * inputs.inner_period_s
+
+        if state is State.STARTING:
+            if enc_ok and inputs.plc_link_up:
+                self._transition(t, State.DISARMED, "first fresh encoder data and PLC status")
+        elif not inputs.plc_link_up:
+            if state is not State.FAULT:
+                self._transition(t, State.FAULT, "PLC link lost")
+        elif state in _ACTIVE:
+            te = inputs.tracking_error_m
+            if inputs.plc_estop:
+                self._transition(t, State.SAFE_STOP, "e-stop pressed (PLC status)")
+            elif not enc_ok:
+                self._transition(
+                    t,
+                    State.SAFE_STOP,
+                    f"encoder data stale: age {age * 1e3:.1f} ms > "
+                    f"{lim.encoder_stale_ticks} ticks of {inputs.inner_period_s * 1e3:.1f} ms",
+                    trigger_t=t - age if age == age and age < math.inf else t,
+                )
+            elif inputs.any_nan or te != te:
+                self._transition(
+                    t, State.SAFE_STOP, "NaN in control data: torque cut at once (no ramp)"
+                )
+            elif not inputs.plc_drive_ready:
+                self._transition(t, State.SAFE_STOP, "drive not ready (PLC status)")
+            elif state is State.RUNNING or state is State.DEGRADED:
+                self._check_running(t, inputs, state)
+            if self.state is State.CONTROLLED_STOP:
+                self._ramp(t)
+
+        if self._stop_trigger_t == self._stop_trigger_t and self.output.mode is Mode.ZERO_TORQUE:
+            self._record_stop(t)
+        return self.output
+
+    def _check_running(self, t: float, inputs: SupervisorInputs, state: State) -> None:
+        lim = self.limits
+        te = inputs.tracking_error_m
+        if not (abs(te) <= lim.tracking_error_limit_m):
+            self._begin_controlled_stop(
+                t,
+                f"tracking error {te:.3f} m beyond limit {lim.tracking_error_limit_m:.3f} m",
+                State.DISARMED,
+            )
+            return
+        if inputs.torque_saturated:
+            since = self._sat_since
+            if since != since:
+                self._sat_since = t
+            elif not (t - since <= lim.torque_saturation_limit_s):
+                self._begin_controlled_stop(
+                    t,
+                    f"torque saturated for {t - since:.3f} s "
+                    f"(limit {lim.torque_saturation_limit_s:.3f} s)",
+                    State.DISARMED,
+                )
+                return
+        elif self._sat_since == self._sat_since:
+            self._sat_since = _NAN
+        if inputs.trajectory_done:
+            self._begin_controlled_stop(t, "trajectory done", State.ARMED)
+            return
+        gnss_ok = (
+            gnss_rank(inputs.gnss_quality) >= self._min_rank
+            and inputs.gnss_age_s <= lim.gnss_max_age_s
+        )
+        if state is State.RUNNING:
+            if not gnss_ok:
+                self._degraded_since = t
+                self._transition(
+                    t,
+                    State.DEGRADED,
+                    f"GNSS degraded (quality {inputs.gnss_quality}, age "
+                    f"{inputs.gnss_age_s:.3f} s): odometry + gyro for up to "
+                    f"{lim.gnss_degraded_timeout_s:.1f} s",
+                )
+        elif gnss_ok:
+            self._transition(
+                t,
+                State.RUNNING,
+                f"GNSS recovered (quality {inputs.gnss_quality}) after "
+                f"{t - self._degraded_since:.3f} s",
+            )
+        elif t - self._degraded_since >= lim.gnss_degraded_timeout_s - 1e-9:
+            self._begin_controlled_stop(
+                t,
+                f"GNSS degraded for {t - self._degraded_since:.3f} s "
+                f"(timeout {lim.gnss_degraded_timeout_s:.1f} s)",
+                State.DISARMED,
+            )
+
+    def _begin_controlled_stop(self, t: float, reason: str, after: State) -> None:
+        self._after_ramp = after
+        self._ramp_start = t
+        self._transition(t, State.CONTROLLED_STOP, reason)
+
+    def _ramp(self, t: float) -> None:
+        ramp_s = self.limits.controlled_stop_ramp_s
+        elapsed = t - self._ramp_start
+        if not (elapsed < ramp_s - 1e-9):  # a NaN time ends the ramp too
+            after = self._after_ramp
+            self._transition(
+                t, after, "controlled stop done" + (": shutdown" if self._shutdown else "")
+            )
+            return
+        scale = 1.0 - elapsed / ramp_s
+        self.output.torque_scale = scale if scale < 1.0 else 1.0
+
+    def _transition(
+        self, t: float, to: State, reason: str, trigger_t: float | None = None
+    ) -> None:
+        frm = self.state
+        if frm is to:
+            return
+        out = self.output
+        prev_mode = out.mode
+        mode = _MODE[to]
+        self.state = to
+        self.events.append(Event(t, frm, to, reason))
+        out.mode = mode
+        out.enable = _ENABLE[to]
+        out.torque_scale = 0.0 if mode is Mode.ZERO_TORQUE else 1.0
+        out.reason = reason
+        if (
+            mode is not Mode.RUN
+            and prev_mode is not Mode.ZERO_TORQUE
+            and self._stop_trigger_t != self._stop_trigger_t
+        ):
+            self._stop_trigger_t = t if trigger_t is None else trigger_t
+            self._stop_reason = reason
+
+    def _record_stop(self, t: float) -> None:
+        trig = self._stop_trigger_t
+        latency = t - trig
+        self.stops.append(StopRecord(trig, t, latency, self._stop_reason))
+        self.last_stop_latency_s = latency
+        self._stop_trigger_t = _NAN
+        self._stop_reason = ""
+
+    # ---------------------------------------------------------- operator commands
+    def _now(self, t: float | None) -> float:
+        return self._t if t is None else t
+
+    def _arm_blockers(self) -> list[str]:
+        inp = self._inputs
+        if inp is None:
+            return ["no inputs yet"]
+        lim = self.limits
+        why = []
+        if not inp.plc_link_up:
+            why.append("PLC link down")
+        if inp.plc_estop:
+            why.append("e-stop pressed")
+        if not inp.plc_drive_ready:
+            why.append("drive not ready")
+        if not (inp.encoder_age_s <= (lim.encoder_stale_ticks + 0.5) * inp.inner_period_s):
+            why.append(f"encoder data stale (age {inp.encoder_age_s * 1e3:.1f} ms)")
+        te = inp.tracking_error_m
+        if inp.any_nan or te != te:
+            why.append("NaN in control data")
+        return why
+
+    def arm(self, t: float | None = None) -> tuple[bool, str]:
+        """Enable the drives (DISARMED, SAFE_STOP or FAULT -> ARMED) if nothing blocks it."""
+        state = self.state
+        if self._shutdown:
+            return False, "shutting down"
+        if state is State.ARMED:
+            return True, "already armed"
+        if state is State.STARTING:
+            return False, "still starting: waiting for encoder data and PLC status"
+        if state not in (State.DISARMED, State.SAFE_STOP, State.FAULT):
+            return False, f"cannot arm while {state.name}; stop first"
+        why = self._arm_blockers()
+        if why:
+            return False, "cannot arm: " + "; ".join(why)
+        self._transition(self._now(t), State.ARMED, f"armed by operator (was {state.name})")
+        return True, "armed"
+
+    def disarm(self, t: float | None = None) -> tuple[bool, str]:
+        """Zero torque at once and disable the drives (-> DISARMED)."""
+        state = self.state
+        if state is State.DISARMED:
+            return True, "already disarmed"
+        if state is State.STARTING:
+            return True, "not armed (still starting)"
+        inp = self._inputs
+        if state is State.FAULT and (inp is None or not inp.plc_link_up):
+            return False, "PLC link down: torque is zero, stays FAULT until the link returns"
+        self._transition(self._now(t), State.DISARMED, f"disarmed by operator (was {state.name})")
+        return True, "disarmed"
+
+    def start(self, t: float | None = None) -> tuple[bool, str]:
+        """Let the controllers drive (ARMED -> RUNNING). Refused in any other state.
+
+        The caller loads the trajectory and clears ``trajectory_done`` before calling.
+        """
+        state = self.state
+        if self._shutdown:
+            return False, "shutting down"
+        if state is not State.ARMED:
+            return False, f"start refused: not armed (state {state.name})"
+        inp = self._inputs
+        if inp is None:
+            return False, "start refused: no inputs yet"
+        if not (
+            gnss_rank(inp.gnss_quality) >= self._min_rank
+            and inp.gnss_age_s <= self.limits.gnss_max_age_s
+        ):
+            return False, (
+                f"start refused: GNSS quality {inp.gnss_quality} (age {inp.gnss_age_s:.3f} s) "
+                f"below RTK float"
+            )
+        self._sat_since = _NAN
+        self._transition(self._now(t), State.RUNNING, "started by operator")
+        return True, "running"
+
+    def stop(self, t: float | None = None) -> tuple[bool, str]:
+        """Controlled stop (RUNNING/DEGRADED -> CONTROLLED_STOP -> DISARMED)."""
+        state = self.state
+        now = self._now(t)
+        if state is State.RUNNING or state is State.DEGRADED:
+            self._begin_controlled_stop(now, "stop requested by operator", State.DISARMED)
+            return True, "stopping"
+        if state is State.CONTROLLED_STOP:
+            self._after_ramp = State.DISARMED
+            return True, "already stopping"
+        if state is State.ARMED:
+            self._transition(now, State.DISARMED, "stop requested by operator (was ARMED)")
+            return True, "stopped"
+        return True, f"not running (state {state.name})"
+
+    def shutdown(self, t: float | None = None) -> tuple[bool, str]:
+        """Service shutdown (SIGTERM): ramp down, then :attr:`shutdown_done` turns True."""
+        self._shutdown = True
+        state = self.state
+        now = self._now(t)
+        if state is State.RUNNING or state is State.DEGRADED:
+            self._begin_controlled_stop(now, "shutdown requested", State.DISARMED)
+            return True, "ramping down for shutdown"
+        if state is State.CONTROLLED_STOP:
+            self._after_ramp = State.DISARMED
+            return True, "ramping down for shutdown"
+        if state is State.ARMED:
+            self._transition(now, State.DISARMED, "shutdown requested (was ARMED)")
+        return True, "torque is zero"
+
+    @property
+    def shutdown_requested(self) -> bool:
+        """True once shutdown() was called."""
+        return self._shutdown
+
+    @property
+    def shutdown_done(self) -> bool:
+        """True once shutdown() was called and the output is ZERO_TORQUE (the ramp ended)."""
+        return self._shutdown and self.output.mode is Mode.ZERO_TORQUE
+
+    # ------------------------------------------------------------------ reporting
+    def drain_events(self) -> list[Event]:
+        """Take every queued event (oldest first)."""
+        events = list(self.events)
+        self.events.clear()
+        return events
+
+    def status(self) -> dict[str, Any]:
+        """A JSON-friendly snapshot for the control socket's status command."""
+        out = self.output
+        lat = self.last_stop_latency_s
+        degraded_for = (
+            self._t - self._degraded_since if self.state is State.DEGRADED else 0.0
+        )
+        return {
+            "state": self.state.name,
+            "mode": out.mode.name,
+            "torque_scale": round(out.torque_scale, 4),
+            "enable": out.enable,
+            "reason": out.reason,
+            "degraded_for_s": round(degraded_for, 4),
+            "last_stop_latency_ms": None if lat != lat else round(lat * 1e3, 3),
+            "stops": len(self.stops),
+            "shutdown": self._shutdown,
+            "ticks": self.ticks,
+        }
+
+
+class LimitFilter:
+    """Clamp a reference to +-``max_value`` and its rate of change to +-``max_rate`` /s.
+
+    ``step(ref, dt)`` returns the limited value and remembers it. A NaN reference is
+    replaced by 0.0 (counted in ``nan_inputs``); dt <= 0 or NaN holds the previous value.
+    """
+
+    __slots__ = ("max_value", "max_rate", "value", "clamped", "rate_limited", "nan_inputs")
+
+    def __init__(self, max_value: float, max_rate: float = math.inf, initial: float = 0.0) -> None:
+        if not (max_value > 0.0) or not (max_rate > 0.0):
+            raise ValueError(
+                f"max_value and max_rate must be > 0, got {max_value!r}, {max_rate!r}"
+            )
+        self.max_value = float(max_value)
+        self.max_rate = float(max_rate)
+        self.value = float(initial)
+        self.clamped = 0
+        self.rate_limited = 0
+        self.nan_inputs = 0
+
+    def reset(self, value: float = 0.0) -> None:
+        """Set the remembered value (e.g. to the measured speed when starting)."""
+        self.value = value if value == value else 0.0
+
+    def step(self, ref: float, dt: float) -> float:
+        """Limit one reference sample taken dt seconds after the previous one."""
+        if ref != ref:
+            self.nan_inputs += 1
+            ref = 0.0
+        mv = self.max_value
+        if ref > mv:
+            ref = mv
+            self.clamped += 1
+        elif ref < -mv:
+            ref = -mv
+            self.clamped += 1
+        prev = self.value
+        if not (dt > 0.0):
+            return prev
+        max_step = self.max_rate * dt
+        delta = ref - prev
+        if delta > max_step:
+            ref = prev + max_step
+            self.rate_limited += 1
+        elif delta < -max_step:
+            ref = prev - max_step
+            self.rate_limited += 1
+        self.value = ref
+        return ref
+
+
+class CommandLimiter:
+    """Wheel-speed (value + rate) and torque limits for the left/right tracks."""
+
+    __slots__ = ("left", "right", "max_torque", "torque_clamped", "torque_nan")
+
+    def __init__(self, limits: SafetyLimits | None = None) -> None:
+        lim = limits if limits is not None else SafetyLimits()
+        self.left = LimitFilter(lim.max_wheel_speed, lim.max_wheel_accel)
+        self.right = LimitFilter(lim.max_wheel_speed, lim.max_wheel_accel)
+        self.max_torque = float(lim.max_torque)
+        self.torque_clamped = 0
+        self.torque_nan = 0
+
+    def reset(self, left: float = 0.0, right: float = 0.0) -> None:
+        """Restart both rate limiters from the given wheel speeds (rad/s)."""
+        self.left.reset(left)
+        self.right.reset(right)
+
+    def wheel_speeds(self, left: float, right: float, dt: float) -> tuple[float, float]:
+        """Limit the left/right wheel-speed references (rad/s) for a step of dt seconds."""
+        return self.left.step(left, dt), self.right.step(right, dt)
+
+    def torque(self, tau: float) -> float:
+        """Clamp a torque command (N m) to +-max_torque; NaN becomes 0.0 (counted)."""
+        if tau != tau:
+            self.torque_nan += 1
+            return 0.0
+        mt = self.max_torque
+        if tau > mt:
+            self.torque_clamped += 1
+            return mt
+        if tau < -mt:
+            self.torque_clamped += 1
+            return -mt
+        return tau

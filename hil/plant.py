@@ -1,0 +1,218 @@
+"""Simulated robot plants.
+
+``TerrainPlant``: slip emerges from Wong/Janosi shear traction with one relaxation state
+per track; rolling resistance (eq 10), turning resistance with the ICR offset (eqs 2, 8,
+12), hull dynamics (eq 9), track spin (eq 13), drive torque lag and torque limit; all as
+corrected in docs/model.md.
+
+``PrescribedSlipPlant``: the paper's Fig 7 test. The track speeds are tied to the sprocket
+speeds by a prescribed slip s_i(t) (eq 3); the hull and track dynamics are solved together
+under that constraint.
+
+Both step with a semi-implicit (symplectic) Euler scheme at the plant rate (>= 1 kHz);
+the stiff terms (shear relaxation, turning resistance) are integrated implicitly.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+
+from tmrctl.firmware.robot import G, RobotParams, icr_offset
+from tmrctl.hil.terrain import Terrain
+
+V_ROLL = 0.02  # m/s, regularisation of the rolling resistance sign
+V_TURN = 0.1  # m/s, regularisation of the turning resistance near standstill
+
+
+def janosi(j: float, K: float) -> float:
+    """Janosi-Hanamoto shear share 1 - K/j (1 - exp(-j/K)), odd in j."""
+    x = abs(j) / K
+    g = x * (0.5 - x / 6.0) if x < 1e-4 else 1.0 - (1.0 - math.exp(-x)) / x
+    return g if j >= 0.0 else -g
+
+
+def turning_resistance(w: float, v_x: float, eps: float, p: RobotParams, mu_t: float
+                       ) -> float:
+    """Eq 12 (sign fixed) with Nikitin's radius-dependent mu_t(R), as M_r = c * w; returns c.
+
+    M_r = mu_t(R) m g (L^2 - 4 eps^2) sgn(w) / (4 L), mu_t(R) = mu_t / (0.925 + 0.15 R / b),
+    R = |v_x / w|; written as c * w it is continuous through w = 0.
+    """
+    L = p.L
+    return (mu_t * p.m * G * (L * L - 4.0 * eps * eps) / (4.0 * L)
+            / (0.925 * abs(w) + 0.15 * (abs(v_x) + V_TURN) / p.b))
+
+
+class Plant(ABC):
+    """State shared by the plants; units SI, world frame ENU, body frame REP-103."""
+
+    def __init__(self, p: RobotParams, x: float = 0.0, y: float = 0.0, phi: float = 0.0
+                 ) -> None:
+        self.p = p
+        self.x, self.y, self.phi = x, y, phi
+        self.v_x = self.v_y = self.w = 0.0
+        self.w_l = self.w_r = 0.0  # sprocket speeds, rad/s
+        self.theta_l = self.theta_r = 0.0  # sprocket angles, rad
+        self.T_l = self.T_r = 0.0  # torque delivered by the drives (after lag), N m
+        self.s_l = self.s_r = 0.0  # true longitudinal slip
+        self.F_l = self.F_r = 0.0  # traction forces, N
+        self.t = 0.0
+
+    def _lag(self, dt: float, T_l: float, T_r: float) -> None:
+        tm = self.p.torque_max
+        T_l = tm if T_l > tm else (-tm if T_l < -tm else T_l)
+        T_r = tm if T_r > tm else (-tm if T_r < -tm else T_r)
+        tau = self.p.torque_lag
+        a = 1.0 - math.exp(-dt / tau) if tau > 0.0 else 1.0
+        self.T_l += a * (T_l - self.T_l)
+        self.T_r += a * (T_r - self.T_r)
+
+    def _slip(self, v_l: float, v_r: float) -> None:
+        r = self.p.r
+        ul, ur = r * self.w_l, r * self.w_r
+        self.s_l = 1.0 - v_l / ul if abs(ul) > 0.05 else 0.0
+        self.s_r = 1.0 - v_r / ur if abs(ur) > 0.05 else 0.0
+
+    def _pose(self, dt: float) -> None:
+        c, s = math.cos(self.phi), math.sin(self.phi)
+        self.x += (self.v_x * c - self.v_y * s) * dt
+        self.y += (self.v_x * s + self.v_y * c) * dt
+        ph = self.phi + self.w * dt
+        self.phi = ph - 2.0 * math.pi * math.floor((ph + math.pi) / (2.0 * math.pi))
+        self.theta_l += self.w_l * dt
+        self.theta_r += self.w_r * dt
+        self.t += dt
+
+    @abstractmethod
+    def step(self, dt: float, T_l: float, T_r: float) -> None:
+        """Advance by dt under commanded torques (N m)."""
+
+
+class TerrainPlant(Plant):
+    """Slip from shear traction: the physically honest plant."""
+
+    def __init__(self, p: RobotParams, terrain: Terrain, sigma: float = 0.1, x: float = 0.0,
+                 y: float = 0.0, phi: float = 0.0) -> None:
+        super().__init__(p, x, y, phi)
+        self.terrain = terrain
+        self.sigma = sigma
+        self.z_l = self.z_r = 0.0  # shear states, m (steady state: sigma * slip)
+
+    def step(self, dt: float, T_l: float, T_r: float) -> None:
+        """Advance by dt under commanded torques (limited and lagged by the drives)."""
+        p, ter = self.p, self.terrain
+        self._lag(dt, T_l, T_r)
+        N = 0.5 * p.m * G  # load per track (Assumption 1)
+        muN = ter.mu * N
+        jf = p.L / self.sigma
+        F_l = muN * janosi(self.z_l * jf, ter.K)
+        F_r = muN * janosi(self.z_r * jf, ter.K)
+        self.F_l, self.F_r = F_l, F_r
+        r, J = p.r, p.J
+        # eq 13 (corrected): J w' = T - r F - mu_w w
+        self.w_l += dt * (self.T_l - r * F_l - p.mu_w * self.w_l) / J
+        self.w_r += dt * (self.T_r - r * F_r - p.mu_w * self.w_r) / J
+        hb = 0.5 * p.b
+        v_l = self.v_x - hb * self.w
+        v_r = self.v_x + hb * self.w
+        rr = ter.mu_roll * N  # eq 10
+        R_l = rr * math.tanh(v_l / V_ROLL)
+        R_r = rr * math.tanh(v_r / V_ROLL)
+        # eq 9 (corrected): hull in the body frame
+        self.v_x += dt * ((F_l + F_r - R_l - R_r) / p.m + self.w * self.v_y)
+        eps = icr_offset(self.v_x, self.w, p.L, ter.mu_t)
+        c = turning_resistance(self.w, self.v_x, eps, p, ter.mu_t)
+        self.w = (self.w + dt * hb * (F_r - F_l) / p.Iz) / (1.0 + dt * c / p.Iz)
+        eps = icr_offset(self.v_x, self.w, p.L, ter.mu_t)
+        self.v_y = -self.w * eps  # eq 8, quasi-static lateral balance
+        v_l = self.v_x - hb * self.w
+        v_r = self.v_x + hb * self.w
+        # shear relaxation, implicit in its decay term
+        ul, ur = r * self.w_l, r * self.w_r
+        sg = self.sigma
+        self.z_l = (self.z_l + dt * (ul - v_l)) / (1.0 + dt * max(abs(ul), abs(v_l)) / sg)
+        self.z_r = (self.z_r + dt * (ur - v_r)) / (1.0 + dt * max(abs(ur), abs(v_r)) / sg)
+        self._slip(v_l, v_r)
+        self._pose(dt)
+
+
+SlipFunction = Callable[[float], float]
+
+
+def slip_function(expr: str) -> SlipFunction:
+    """Compile a slip expression of t (e.g. '0.2*cos(t)') using only math functions."""
+    names = {k: getattr(math, k) for k in dir(math) if not k.startswith("_")}
+    try:
+        code = compile(expr, "<slip>", "eval")
+    except SyntaxError as e:
+        raise ValueError(f"slip expression {expr!r}: {e.msg}") from None
+    for n in code.co_names:
+        if n not in names and n != "t":
+            raise ValueError(f"slip expression {expr!r}: unknown name {n!r}")
+
+    def f(t: float) -> float:
+        return float(eval(code, {"__builtins__": {}}, {**names, "t": t}))  # noqa: S307
+
+    for t in (0.0, 0.5, 1.0, 2.0):
+        try:
+            v = f(t)
+        except Exception as e:  # noqa: BLE001 - report any evaluation problem
+            raise ValueError(f"slip expression {expr!r} fails at t={t}: {e}") from None
+        if not math.isfinite(v) or not -1.0 < v < 1.0:
+            raise ValueError(f"slip expression {expr!r} gives {v} at t={t}; allowed (-1, 1)")
+    return f
+
+
+class PrescribedSlipPlant(Plant):
+    """The paper's Fig 7 test: slip imposed kinematically, s_i = f_i(t) (eq 3)."""
+
+    def __init__(self, p: RobotParams, terrain: Terrain, slip_l: SlipFunction,
+                 slip_r: SlipFunction, x: float = 0.0, y: float = 0.0, phi: float = 0.0
+                 ) -> None:
+        super().__init__(p, x, y, phi)
+        self.terrain = terrain
+        self.fl, self.fr = slip_l, slip_r
+        self.s_l, self.s_r = slip_l(0.0), slip_r(0.0)
+
+    def step(self, dt: float, T_l: float, T_r: float) -> None:
+        """Advance by dt: solve track + hull dynamics under v_i = r w_i (1 - s_i(t))."""
+        p, ter = self.p, self.terrain
+        self._lag(dt, T_l, T_r)
+        t, h = self.t, 1e-4
+        sl, sr = self.fl(t), self.fr(t)
+        dsl = (self.fl(t + h) - self.fl(t - h)) / (2 * h)
+        dsr = (self.fr(t + h) - self.fr(t - h)) / (2 * h)
+        r, J, m, Iz, hb = p.r, p.J, p.m, p.Iz, 0.5 * p.b
+        wl, wr, w = self.w_l, self.w_r, self.w
+        N = 0.5 * m * G
+        v_l, v_r = r * wl * (1 - sl), r * wr * (1 - sr)
+        R = ter.mu_roll * N * (math.tanh(v_l / V_ROLL) + math.tanh(v_r / V_ROLL))
+        eps = icr_offset(self.v_x, w, p.L, ter.mu_t)
+        Mr = turning_resistance(w, self.v_x, eps, p, ter.mu_t) * w
+        # hull: v_x' = A - Bc (wl' + wr'), w' = C - D (wr' - wl'), with F_i from eq 13
+        A = (self.T_l + self.T_r - p.mu_w * (wl + wr)) / (m * r) - R / m + w * self.v_y
+        Bc = J / (m * r)
+        C = hb * (self.T_r - self.T_l - p.mu_w * (wr - wl)) / (r * Iz) - Mr / Iz
+        D = hb * J / (r * Iz)
+        cl, cr = r * (1 - sl), r * (1 - sr)
+        a11, a12 = cl + Bc + hb * D, Bc - hb * D
+        a21, a22 = Bc - hb * D, cr + Bc + hb * D
+        b1 = A - hb * C + r * dsl * wl
+        b2 = A + hb * C + r * dsr * wr
+        det = a11 * a22 - a12 * a21
+        dwl = (b1 * a22 - a12 * b2) / det
+        dwr = (a11 * b2 - a21 * b1) / det
+        self.F_l = (self.T_l - p.mu_w * wl - J * dwl) / r
+        self.F_r = (self.T_r - p.mu_w * wr - J * dwr) / r
+        self.w_l = wl + dt * dwl
+        self.w_r = wr + dt * dwr
+        t1 = t + dt
+        sl, sr = self.fl(t1), self.fr(t1)
+        v_l, v_r = r * self.w_l * (1 - sl), r * self.w_r * (1 - sr)
+        self.v_x = 0.5 * (v_l + v_r)
+        self.w = (v_r - v_l) / p.b
+        self.v_y = -self.w * icr_offset(self.v_x, self.w, p.L, ter.mu_t)
+        self.s_l, self.s_r = sl, sr
+        self._pose(dt)

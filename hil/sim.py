@@ -1,0 +1,202 @@
+"""The closed-loop simulation: the firmware's estimator, observer and chained controller
+against a simulated plant and simulated sensors, on a simulated clock.
+
+The inner loop runs at controller.inner_rate; the plant is integrated at sim.plant_rate
+(>= 1 kHz) with as many substeps per inner tick as that needs, under a zero-order hold
+of the torque command. Everything the run produced is returned as numpy arrays.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from tmrctl.firmware import reference
+from tmrctl.firmware.controller import ChainedController, build_controller
+from tmrctl.firmware.estimator import PoseEstimator, WheelSpeedTracker
+from tmrctl.firmware.robot import RobotParams
+from tmrctl.hil import terrain as terrain_mod
+from tmrctl.hil.plant import Plant, PrescribedSlipPlant, TerrainPlant, slip_function
+from tmrctl.hil.sensors import SimSensors
+
+SIGNALS = ("t", "x", "y", "phi", "x_hat", "y_hat", "phi_hat", "x_d", "y_d", "phi_d",
+           "v_d", "w_d", "e_x", "e_y", "e_phi", "w_l", "w_r", "w_l_hat", "w_r_hat",
+           "w_l_ref", "w_r_ref", "T_l", "T_r", "s_l", "s_r", "s_l_hat", "s_r_hat", "v_x",
+           "v_y", "w", "sat")
+"""Signals recorded every inner tick (SI units, rad)."""
+
+DIVERGE_M = 5.0
+
+
+class ScenarioError(ValueError):
+    """The scenario cannot be built; the message names the problem."""
+
+
+@dataclass
+class SimResult:
+    """What a run produced: signals by name, plus facts about the run."""
+
+    signals: dict[str, np.ndarray]
+    cfg: dict[str, dict[str, Any]]
+    diverged: bool
+    sim_s: float
+    wall_s: float
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Scenario:
+    """Everything one run needs, built and validated from a config."""
+
+    cfg: dict[str, dict[str, Any]]
+    robot: RobotParams
+    trajectory: reference.Trajectory
+    plant: Plant
+    controller: ChainedController
+    sensors: SimSensors | None
+    estimator: PoseEstimator | None
+    duration: float
+
+
+def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
+    """Build a scenario; raises ScenarioError naming what is wrong."""
+    sim = cfg["sim"]
+    p = RobotParams.from_config(cfg["robot"])
+    tr = cfg["trajectory"]
+    try:
+        traj = reference.make(sim["trajectory"], tr["speed"], tr["circle_radius"],
+                              tr["line_length"])
+    except reference.TrajectoryError as e:
+        raise ScenarioError(str(e)) from None
+    try:
+        ter = terrain_mod.load(sim["terrain"])
+    except terrain_mod.TerrainError as e:
+        raise ScenarioError(str(e)) from None
+    x0, y0, phi0 = traj.sample(0.0)[:3]
+    dx, dy, dphi = sim["initial_offset"]
+    c, s = math.cos(phi0), math.sin(phi0)
+    x0, y0, phi0 = x0 + c * dx - s * dy, y0 + s * dx + c * dy, phi0 + dphi
+    kappa = None
+    if sim["plant"] == "prescribed":
+        try:
+            fl, fr = slip_function(sim["slip_left"]), slip_function(sim["slip_right"])
+        except ValueError as e:
+            raise ScenarioError(f"sim.slip_left/slip_right: {e}") from None
+        plant: Plant = PrescribedSlipPlant(p, ter, fl, fr, x0, y0, phi0)
+        kappa = cfg["observer"]["kappa_prescribed"]
+    else:
+        plant = TerrainPlant(p, ter, sim["sigma"], x0, y0, phi0)
+    ctrl = build_controller(cfg, traj, kappa)
+    sensors = estimator = None
+    if sim["sensing"] == "rtk":
+        sensors = SimSensors(cfg["sensors"], p.counts_per_rev, sim["seed"])
+        e = cfg["estimator"]
+        estimator = PoseEstimator(p.r, p.b, p.L, cfg["sensors"]["gyro"], 0.5, e["pos_gain"],
+                                  e["speed_gain"], e["heading_gain"], e["bias_gain"],
+                                  e["gnss_latency"], e["min_course_speed"])
+        estimator.reset(x0, y0, phi0)
+    duration = min(sim["duration"], traj.duration)
+    return Scenario(cfg, p, traj, plant, ctrl, sensors, estimator, duration)
+
+
+def run(sc: Scenario, progress: Callable[[float], None] | None = None) -> SimResult:
+    """Run the scenario to its end (or divergence); returns every recorded signal."""
+    cfg = sc.cfg
+    inner_rate = cfg["controller"]["inner_rate"]
+    dt = 1.0 / inner_rate
+    nsub = max(1, math.ceil(cfg["sim"]["plant_rate"] / inner_rate - 1e-9))
+    dtp = dt / nsub
+    plant, ctrl, sens, est = sc.plant, sc.controller, sc.sensors, sc.estimator
+    traj = sc.trajectory
+    obs = ctrl.observer
+    up = ctrl.upper
+    n = int(round(sc.duration * inner_rate))
+    rec: list[list[float]] = [[] for _ in SIGNALS]
+    (a_t, a_x, a_y, a_phi, a_xh, a_yh, a_ph, a_xd, a_yd, a_pd, a_vd, a_wd, a_ex, a_ey,
+     a_ep, a_wl, a_wr, a_wlh, a_wrh, a_wlr, a_wrr, a_Tl, a_Tr, a_sl, a_sr, a_slh, a_srh,
+     a_vx, a_vy, a_w, a_sat) = (r.append for r in rec)
+    trk_l = trk_r = None
+    if sens is not None:
+        bw = cfg["estimator"]["speed_bandwidth"]
+        trk_l, trk_r = WheelSpeedTracker(bw), WheelSpeedTracker(bw)
+    diverged = False
+    wall0 = time.perf_counter()
+    step = plant.step
+    every = max(1, n // 100)
+    for k in range(n):
+        t = k * dt
+        if sens is None:  # ideal sensing: the controller gets the true state
+            x, y, phi = plant.x, plant.y, plant.phi
+            wl, wr = plant.w_l, plant.w_r
+            vm, wm = plant.v_x, plant.w
+        else:
+            thl, thr = sens.encoder_angles(plant)
+            wl, wr = trk_l.update(dt, thl), trk_r.update(dt, thr)
+            gy = sens.gyro(plant)
+            est.propagate(t, dt, wl, wr, gy)
+            fix = sens.gnss(t, plant)
+            if fix is not None:
+                est.correct_gnss(fix.t_meas, fix.east, fix.north, fix.v_east, fix.v_north,
+                                 fix.heading)
+            x, y, phi = est.x, est.y, est.phi
+            vm = est.gnss_v_x if est.fixes else est.v_x
+            wm = gy - est.gyro_bias if gy is not None else est.w
+        T_l, T_r = ctrl.update(t, dt, x, y, phi, wl, wr, vm, wm)
+        xd, yd, pd, vd, wd = traj.sample(t)[:5]
+        a_t(t)
+        a_x(plant.x)
+        a_y(plant.y)
+        a_phi(plant.phi)
+        a_xh(x)
+        a_yh(y)
+        a_ph(phi)
+        a_xd(xd)
+        a_yd(yd)
+        a_pd(pd)
+        a_vd(vd)
+        a_wd(wd)
+        a_ex(up.e_x)
+        a_ey(up.e_y)
+        a_ep(up.e_phi)
+        a_wl(plant.w_l)
+        a_wr(plant.w_r)
+        a_wlh(wl)
+        a_wrh(wr)
+        a_wlr(ctrl.w_l_ref)
+        a_wrr(ctrl.w_r_ref)
+        a_Tl(T_l)
+        a_Tr(T_r)
+        a_sl(plant.s_l)
+        a_sr(plant.s_r)
+        a_slh(obs.s_l if obs is not None else math.nan)
+        a_srh(obs.s_r if obs is not None else math.nan)
+        a_vx(plant.v_x)
+        a_vy(plant.v_y)
+        a_w(plant.w)
+        a_sat(1.0 if (ctrl.lower_l.saturated or ctrl.lower_r.saturated) else 0.0)
+        for _ in range(nsub):
+            step(dtp, T_l, T_r)
+        ex, ey = plant.x - xd, plant.y - yd
+        if not (ex * ex + ey * ey < DIVERGE_M * DIVERGE_M):  # also catches NaN
+            diverged = True
+            break
+        if progress is not None and k % every == 0:
+            progress(k / n)
+    wall = time.perf_counter() - wall0
+    if progress is not None:
+        progress(1.0)
+    sig = {name: np.asarray(r, dtype=float) for name, r in zip(SIGNALS, rec, strict=True)}
+    sim_s = len(sig["t"]) * dt
+    info = {"terrain": sc.plant.terrain.name, "trajectory": traj.name,
+            "inner_rate": inner_rate, "plant_rate": inner_rate * nsub,
+            "outer_rate": inner_rate / ctrl.outer_every,
+            "torque_max": sc.robot.torque_max}
+    if est is not None:
+        info.update(gnss_fixes=est.fixes, gnss_rejected=est.rejected,
+                    gyro_bias_est=est.gyro_bias, speed_scale=est.speed_scale)
+    return SimResult(sig, cfg, diverged, sim_s, wall, info)

@@ -1,0 +1,48 @@
+"""The `tmrctl` command: one entry point for the simulator, the service and the tools."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _delegate(module: str, argv: list[str]) -> int:
+    """Run a sub-tool whose module has main(argv) -> int."""
+    import importlib
+
+    return int(importlib.import_module(module).main(argv))
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # tools with their own argument parsers
+    if argv[:2] == ["probe", "gnss"]:
+        return _delegate("tmrctl.firmware.probe_gnss", argv[2:])
+    if argv[:1] == ["ctl"]:
+        return _delegate("tmrctl.firmware.ctl_client", argv[1:])
+    if argv[:1] == ["record"]:
+        return _delegate("tmrctl.host.record", argv[1:])
+
+    from tmrctl.host import simcmd
+
+    parser = argparse.ArgumentParser(
+        prog="tmrctl", description="Control software for a slip-aware tracked mobile robot.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    p_sim = sub.add_parser("sim", help=simcmd.HELP, description=simcmd.HELP)
+    simcmd.add_arguments(p_sim)
+    sub.add_parser("probe", help="probe a device: tmrctl probe gnss --port PORT | --replay F")
+    sub.add_parser("ctl", help="talk to the running service: tmrctl ctl status|arm|...")
+    sub.add_parser("record", help="record the loop's telemetry stream to MCAP")
+    args = parser.parse_args(argv)
+    if args.command == "sim":
+        try:
+            return simcmd.main(args)
+        except KeyboardInterrupt:
+            print("tmrctl sim: interrupted", file=sys.stderr)
+            return 130
+    parser.print_help()
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

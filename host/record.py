@@ -1,0 +1,376 @@
+"""``tmrctl record``: receive the loop's telemetry stream and write it to MCAP.
+
+Runs as its own process, so that JSON encoding and chunk compression never touch the
+control loop's GIL. It binds a Unix datagram socket (``--socket PATH``, the robot's own
+loop) or a UDP address (``--udp HOST:PORT``, a stream forwarded to a laptop), decodes the
+records with ``tmrctl.firmware.telemetry`` and writes:
+
+=============== ============================== ==============================
+record          topic                          schema
+=============== ============================== ==============================
+TICK            /tick                          tmrctl.Tick
+                /pose, /reference_pose         foxglove.PoseInFrame
+                /true_pose (simulator only)    foxglove.PoseInFrame
+TIMING          /timing                        tmrctl.Timing
+EVENT           /events, /log                  tmrctl.Event, foxglove.Log
+RAW             /raw/plc, /raw/can, /raw/nmea  tmrctl.RawPlc/RawCan/RawNmea
+(at the end)    /recorder                      tmrctl.RecorderStats
+=============== ============================== ==============================
+
+Accounting: ``seq`` in each record counts the records the publisher got into the kernel,
+so a jump is a record lost in transit (``gaps``); the publisher's own drops arrive in
+each record's header (``sender_dropped``). Up to the last record received,
+received + sender_dropped + gaps + skipped_before_start == records published
+(skipped_before_start: the first record's seq, records sent before the recorder
+listened). The totals go into a final /recorder message and into the
+``tmrctl.recorder.summary`` metadata record.
+
+SIGTERM or SIGINT: finish the MCAP (summary, footer) and exit 0. SIGKILL: the file is
+readable up to its last flush (at most ``--flush-s`` old).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from tmrctl.firmware import telemetry as tm
+from tmrctl.firmware.devices.base import DeviceError
+from tmrctl.host import schemas
+from tmrctl.host.mcaplog import McapLog
+
+_SEQ_MOD = 1 << 32
+_TYPE_NAMES = {code: name.lower() for code, name in tm.RECORD_TYPES.items()}
+
+
+class Recorder:
+    """Decodes telemetry datagrams and writes them to an McapLog.
+
+    ``out``: a directory (a file ``tmrctl_<UTC time>.mcap`` is created in it) or a path
+    ending in ``.mcap``. ``socket_path`` / ``udp``: where to receive (neither: feed
+    datagrams yourself with handle()). ``metadata``: name -> {key: value} stored in every
+    segment (the run's robot / controller / terrain config).
+    """
+
+    def __init__(
+        self,
+        out: str | os.PathLike,
+        *,
+        socket_path: str | None = None,
+        udp: tuple[str, int] | None = None,
+        rotate_bytes: int | None = None,
+        metadata: dict[str, dict[str, Any]] | None = None,
+        flush_interval_s: float = 1.0,
+        frame_id: str = "world",
+    ) -> None:
+        out = Path(out)
+        if out.suffix != ".mcap":
+            out.mkdir(parents=True, exist_ok=True)
+            stem = time.strftime("tmrctl_%Y%m%d-%H%M%S", time.gmtime())
+            out, n = out / f"{stem}.mcap", 1
+            while out.exists():
+                out, n = out.with_name(f"{stem}-{n}.mcap"), n + 1
+        self.frame_id = frame_id
+        self.receiver: tm.TelemetryReceiver | None = None
+        if socket_path is not None or udp is not None:
+            self.receiver = tm.TelemetryReceiver(socket_path, udp)
+        source = socket_path if socket_path is not None else udp
+        meta = {
+            "tmrctl.recorder": {
+                "source": str(source),
+                "telemetry_version": str(tm.VERSION),
+                "schema_version": str(schemas.SCHEMA_VERSION),
+                "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "host": socket.gethostname(),
+            }
+        }
+        meta.update(metadata or {})
+        self.log = McapLog(
+            out, metadata=meta, rotate_bytes=rotate_bytes, flush_interval_s=flush_interval_s
+        )
+        self.received = 0
+        self.gaps = 0
+        self.bad = 0
+        self.restarts = 0
+        self.skipped_before_start = 0  # seq of the first record (sent before we listened)
+        self.datagrams = 0
+        self.by_type: dict[str, int] = {name: 0 for name in _TYPE_NAMES.values()}
+        self.last_error = ""
+        self._next_seq: int | None = None
+        self._sender_dropped = 0  # as reported by the current publisher session
+        self._dropped_before = 0  # drops of earlier publisher sessions (restarts)
+        self._last_t = 0.0
+        self._stop = threading.Event()
+
+    # ----------------------------------------------------------------- running
+
+    @property
+    def path(self) -> Path:
+        """The first file of the log."""
+        return self.log.paths[0]
+
+    @property
+    def sender_dropped(self) -> int:
+        """Records the publisher(s) reported as dropped."""
+        return self._dropped_before + self._sender_dropped
+
+    def run(self, duration: float | None = None, poll_s: float = 0.1) -> None:
+        """Receive and record until stop() (or ``duration`` seconds), then record what is
+        still queued and close()."""
+        if self.receiver is None:
+            raise ValueError("recorder has no socket to receive from")
+        deadline = None if duration is None else time.monotonic() + duration
+        try:
+            while not self._stop.is_set():
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                data = self.receiver.recv(timeout=poll_s)
+                if data is None:
+                    self.log.maybe_flush()
+                else:
+                    self.handle(data)
+            self._drain()
+        finally:
+            self.close()
+
+    def _drain(self, limit_s: float = 1.0) -> None:
+        """Record what is already queued on the socket (on stop), for at most limit_s."""
+        end = time.monotonic() + limit_s
+        while time.monotonic() < end:
+            data = self.receiver.recv(timeout=0.0)
+            if data is None:
+                return
+            self.handle(data)
+
+    def stop(self) -> None:
+        """Ask run() to finish (safe from a signal handler or another thread)."""
+        self._stop.set()
+
+    def handle(self, datagram: bytes) -> None:
+        """Decode one datagram (one or several records) and write its records."""
+        self.datagrams += 1
+        offset = 0
+        while offset < len(datagram):
+            try:
+                rtype, seq, fields = tm.decode(datagram, offset)
+            except tm.DecodeError as exc:
+                self.bad += 1
+                self.last_error = str(exc)
+                return  # the rest of the datagram cannot be framed
+            offset += fields["length"]
+            self._account(seq, fields["sender_dropped"])
+            self.received += 1
+            self.by_type[_TYPE_NAMES[rtype]] += 1
+            try:
+                self._write(rtype, seq, fields)
+            except (ValueError, KeyError, TypeError) as exc:
+                self.bad += 1
+                self.last_error = f"{_TYPE_NAMES[rtype]} seq {seq}: {exc}"
+
+    def stats(self) -> dict[str, Any]:
+        """The accounting so far (see the module docstring)."""
+        return {
+            "t": self._last_t,
+            "received": self.received,
+            "gaps": self.gaps,
+            "sender_dropped": self.sender_dropped,
+            "bad": self.bad,
+            "restarts": self.restarts,
+            "skipped_before_start": self.skipped_before_start,
+            "datagrams": self.datagrams,
+            "by_type": dict(self.by_type),
+        }
+
+    def close(self) -> None:
+        """Write the final /recorder stats, finish the MCAP, close the socket. Idempotent."""
+        if self.log.closed:
+            return
+        stats = self.stats()
+        try:
+            self.log.write("/recorder", "tmrctl.RecorderStats", self._last_t, stats)
+            summary = {k: v for k, v in stats.items() if k != "by_type"}
+            summary.update({f"by_type.{k}": v for k, v in stats["by_type"].items()})
+            summary["last_error"] = self.last_error
+            summary["files"] = [p.name for p in self.log.paths]
+            self.log.add_metadata("tmrctl.recorder.summary", summary)
+        finally:
+            self.log.close()
+            if self.receiver is not None:
+                self.receiver.close()
+
+    # ---------------------------------------------------------------- internals
+
+    def _account(self, seq: int, sender_dropped: int) -> None:
+        expected = self._next_seq
+        if expected is not None and seq != expected:
+            ahead = (seq - expected) % _SEQ_MOD
+            if ahead < _SEQ_MOD // 2 and sender_dropped >= self._sender_dropped:
+                self.gaps += ahead
+            else:  # the publisher restarted (or the stream went backwards)
+                self.restarts += 1
+                self._dropped_before += self._sender_dropped
+        elif expected is None:
+            self.skipped_before_start = seq  # sent before we listened: not a transit loss
+        self._next_seq = (seq + 1) % _SEQ_MOD
+        self._sender_dropped = sender_dropped
+
+    def _write(self, rtype: int, seq: int, f: dict[str, Any]) -> None:
+        t = f["t"]
+        if not (math.isfinite(t) and t >= 0.0):
+            raise ValueError(f"time {t!r} is not a finite non-negative number")
+        self._last_t = max(self._last_t, t)
+        log = self.log
+        if rtype == tm.TICK:
+            log.write("/tick", "tmrctl.Tick", t, _tick_message(seq, f))
+            if math.isfinite(f["x"]) and math.isfinite(f["y"]) and math.isfinite(f["phi"]):
+                pose = schemas.pose_in_frame(t, f["x"], f["y"], f["phi"], self.frame_id)
+                log.write("/pose", "foxglove.PoseInFrame", t, pose)
+            if math.isfinite(f["x_d"]) and math.isfinite(f["y_d"]) and math.isfinite(f["phi_d"]):
+                ref = schemas.pose_in_frame(t, f["x_d"], f["y_d"], f["phi_d"], self.frame_id)
+                log.write("/reference_pose", "foxglove.PoseInFrame", t, ref)
+            xt, yt, pt = f["x_true"], f["y_true"], f["phi_true"]
+            if math.isfinite(xt) and math.isfinite(yt) and math.isfinite(pt):
+                true = schemas.pose_in_frame(t, xt, yt, pt, self.frame_id)
+                log.write("/true_pose", "foxglove.PoseInFrame", t, true)
+        elif rtype == tm.TIMING:
+            msg = {k: _json_number(f[k]) for k in tm.TIMING_FIELDS}
+            msg["t"] = t
+            log.write("/timing", "tmrctl.Timing", t, msg)
+        elif rtype == tm.EVENT:
+            msg = {k: f[k] for k in tm.EVENT_FIELDS}
+            log.write("/events", "tmrctl.Event", t, msg)
+            text = f["kind"]
+            if f["from"] or f["to"]:
+                text += f" {f['from']} -> {f['to']}"
+            if f["reason"]:
+                text += f": {f['reason']}"
+            log.write("/log", "foxglove.Log", t, schemas.log_message(t, f["level"], text))
+        elif rtype == tm.RAW:
+            self._write_raw(t, f)
+
+    def _write_raw(self, t: float, f: dict[str, Any]) -> None:
+        direction = "tx" if f["flags"] & tm.RAW_TX else "rx"
+        channel = f["channel"]
+        data: bytes = f["data"]
+        if channel == tm.RAW_PLC:
+            msg = {"t": t, "direction": direction, "address": f["aux"], "data": data.hex(),
+                   "truncated": bool(f["flags"] & tm.RAW_TRUNCATED)}  # fmt: skip
+            self.log.write("/raw/plc", "tmrctl.RawPlc", t, msg)
+        elif channel == tm.RAW_CAN:
+            msg = {"t": t, "direction": direction, "id": f["aux"], "data": data.hex()}
+            self.log.write("/raw/can", "tmrctl.RawCan", t, msg)
+        elif channel == tm.RAW_NMEA:
+            sentence = data.decode("ascii", "replace").rstrip("\r\n")
+            msg = {"t": t, "direction": direction, "sentence": sentence}
+            self.log.write("/raw/nmea", "tmrctl.RawNmea", t, msg)
+        else:
+            raise ValueError(f"unknown raw channel {channel}")
+
+
+def _json_number(value: float) -> float | int | None:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _tick_message(seq: int, f: dict[str, Any]) -> dict[str, Any]:
+    msg: dict[str, Any] = {"seq": seq}
+    for name in tm.TICK_FIELDS:
+        value = f[name]
+        if name in tm.TICK_OPTIONAL:
+            if math.isfinite(value):
+                msg[name] = value
+        else:
+            msg[name] = _json_number(value)
+    return msg
+
+
+# ---------------------------------------------------------------------- CLI
+
+
+def _udp_address(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not port.isdigit() or int(port) > 65535:
+        raise argparse.ArgumentTypeError(f"{text!r} is not HOST:PORT")
+    return host or "127.0.0.1", int(port)
+
+
+def _load_metadata(path: str) -> dict[str, dict[str, Any]]:
+    """A JSON object of name -> object (each one MCAP metadata record); other top-level
+    values are gathered in a record named "config"."""
+    with open(path, encoding="utf-8") as f:
+        data = json.load(f)
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    records = {k: v for k, v in data.items() if isinstance(v, dict)}
+    rest = {k: v for k, v in data.items() if not isinstance(v, dict)}
+    if rest:
+        records.setdefault("config", {}).update(rest)
+    return records
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``tmrctl record`` argument parser."""
+    p = argparse.ArgumentParser(prog="tmrctl record", description=__doc__.splitlines()[0])
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--socket", metavar="PATH", help="Unix datagram socket to bind")
+    src.add_argument("--udp", metavar="HOST:PORT", type=_udp_address, help="UDP address to bind")
+    p.add_argument("--out", metavar="DIR", required=True, help="output directory (or FILE.mcap)")
+    p.add_argument("--rotate-mb", type=float, metavar="N", help="start a new file every N MiB")
+    p.add_argument("--metadata", metavar="FILE.json", help="run config to store as metadata")
+    p.add_argument("--flush-s", type=float, default=1.0, help="flush interval, s (default 1)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``tmrctl record``; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        metadata = _load_metadata(args.metadata) if args.metadata else None
+        rotate = None if args.rotate_mb is None else max(1, int(args.rotate_mb * 1024 * 1024))
+        rec = Recorder(
+            args.out,
+            socket_path=args.socket,
+            udp=args.udp,
+            rotate_bytes=rotate,
+            metadata=metadata,
+            flush_interval_s=args.flush_s,
+        )
+    except (OSError, ValueError, DeviceError) as exc:
+        print(f"tmrctl record: {exc}", file=sys.stderr)
+        return 1
+
+    def on_signal(signum: int, frame: object) -> None:
+        rec.stop()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    addr = rec.receiver.address
+    where = f"udp {addr[0]}:{addr[1]}" if isinstance(addr, tuple) else f"unix {addr}"
+    print(f"recording {where} -> {rec.path}", flush=True)
+    try:
+        rec.run(duration=args.duration)
+    except OSError as exc:  # the disk filled up or went away: the log is cut, say so
+        print(f"tmrctl record: stopped by {exc}", file=sys.stderr)
+        return 1
+    s = rec.stats()
+    print(
+        f"done: {s['received']} records, {s['sender_dropped']} dropped by sender, "
+        f"{s['gaps']} lost in transit, {s['bad']} bad -> {', '.join(map(str, rec.log.paths))}",
+        flush=True,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

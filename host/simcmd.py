@@ -1,0 +1,119 @@
+"""`tmrctl sim`: run the controller against the simulated robot and report like Table 3."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from tmrctl.firmware import config, metrics
+from tmrctl.hil import sim
+
+HELP = "run the hierarchical controller on the simulated robot (one figure-8 lap by default)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--controller", choices=("smc", "pid"), help="control law (default smc)")
+    p.add_argument("--plant", choices=("terrain", "prescribed"),
+                   help="terrain: slip from shear traction; prescribed: the paper's Fig 7 "
+                   "test, s = 0.2 cos(t) (default terrain)")
+    p.add_argument("--terrain", metavar="NAME|FILE",
+                   help="asphalt, lawn, dry_sand, wet_clay or a terrain TOML (default lawn)")
+    p.add_argument("--sensing", choices=("ideal", "rtk"),
+                   help="ideal: the true state; rtk: encoders, RTK GNSS, gyro (default ideal)")
+    p.add_argument("--trajectory", metavar="NAME|FILE.csv",
+                   help="figure8 (default), circle, line, or a CSV of t,x,y or x,y[,v]")
+    p.add_argument("--duration", type=float, metavar="S", help="seconds (default one lap)")
+    p.add_argument("--inner-rate", type=float, metavar="HZ", help="inner loop rate (500)")
+    p.add_argument("--seed", type=int, help="sensor noise seed")
+    p.add_argument("--robot", metavar="FILE.toml", help="robot parameters file")
+    p.add_argument("--config", metavar="FILE.toml", help="a full tmrctl config file")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config key, e.g. --set robot.m=19.6 (repeatable)")
+    p.add_argument("--out", metavar="DIR", help="write metrics.json, figures and the MCAP "
+                   "log here (default runs/sim-<time>)")
+    p.add_argument("--json", metavar="FILE", help="also write the metrics to FILE")
+    p.add_argument("--compare", action="store_true",
+                   help="run SMC and PID on the same scenario and print them side by side")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-log", action="store_true", help="skip the MCAP log")
+
+
+def _overrides(a: argparse.Namespace) -> list[str]:
+    sets: list[str] = []
+    for opt, key in (("controller", "controller.type"), ("plant", "sim.plant"),
+                     ("terrain", "sim.terrain"), ("sensing", "sim.sensing"),
+                     ("trajectory", "sim.trajectory"), ("duration", "sim.duration"),
+                     ("inner_rate", "controller.inner_rate"), ("seed", "sim.seed")):
+        v = getattr(a, opt)
+        if v is not None:
+            sets.append(f"{key}={json.dumps(v)}")
+    return sets + list(a.set)
+
+
+def run_one(cfg: dict[str, dict[str, Any]], label: str) -> tuple[sim.SimResult, dict[str, Any]]:
+    """Build and run one scenario; returns the result and its metrics."""
+    from tmrctl.host.progress import ProgressBar
+
+    sc = sim.build(cfg)
+    res = sim.run(sc, ProgressBar(f"sim {label}"))
+    m = metrics.compute(res.signals, sc.robot.torque_max, sc.robot.r,
+                        cfg["observer"]["hold_speed"])
+    m.update(diverged=res.diverged, sim_s=res.sim_s, wall_s=res.wall_s,
+             controller=cfg["controller"]["type"], plant=cfg["sim"]["plant"],
+             terrain=res.info["terrain"], sensing=cfg["sim"]["sensing"],
+             trajectory=res.info["trajectory"], inner_rate=res.info["inner_rate"],
+             seed=cfg["sim"]["seed"])
+    return res, m
+
+
+def main(a: argparse.Namespace) -> int:
+    from tmrctl.host import figures, simlog
+    from tmrctl.host.table import format_table
+
+    try:
+        cfg = config.load(a.config, a.robot, _overrides(a))
+        kinds = ("smc", "pid") if a.compare else (cfg["controller"]["type"],)
+        cfgs = {}
+        for kind in kinds:
+            c = json.loads(json.dumps(cfg))
+            c["controller"]["type"] = kind
+            sim.build(c)  # validate the whole scenario before running anything
+            cfgs[kind.upper()] = c
+    except (config.ConfigError, sim.ScenarioError) as e:
+        for line in str(e).splitlines():
+            print(f"tmrctl sim: error: {line}", file=sys.stderr)
+        return 2
+    out = Path(a.out) if a.out else Path("runs") / time.strftime("sim-%Y%m%d-%H%M%S")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        print(f"tmrctl sim: error: cannot create {out}: {e.strerror}", file=sys.stderr)
+        return 2
+    results, table = {}, {}
+    for name, c in cfgs.items():
+        res, m = run_one(c, name)
+        results[name], table[name] = res, m
+    print(format_table(table))
+    for name, m in table.items():
+        if m["diverged"]:
+            print(f"{name}: DIVERGED at t = {m['sim_s']:.2f} s", file=sys.stderr)
+        print(f"{name}: {m['sim_s']:.1f} s simulated in {m['wall_s']:.2f} s "
+              f"({m['sim_s'] / max(m['wall_s'], 1e-9):.0f} x real time)")
+    single = len(table) == 1
+    payload = next(iter(table.values())) if single else table
+    (out / "metrics.json").write_text(json.dumps(payload, indent=2) + "\n")
+    if a.json:
+        Path(a.json).write_text(json.dumps(payload, indent=2) + "\n")
+    if not a.no_log:
+        for name, res in results.items():
+            path = out / ("run.mcap" if single else f"run_{name.lower()}.mcap")
+            simlog.write(path, res.signals, res.cfg, res.info, table[name])
+    if not a.no_figures:
+        figures.all_figures({n: r.signals for n, r in results.items()}, out)
+    print(f"wrote {out}/: metrics.json" + ("" if a.no_log else ", MCAP log")
+          + ("" if a.no_figures else ", figures"))
+    return 1 if any(m["diverged"] for m in table.values()) else 0

@@ -1,0 +1,108 @@
+import math
+import re
+
+import pytest
+
+from tmrctl.firmware.robot import G, RobotParams
+from tmrctl.hil.plant import PrescribedSlipPlant, TerrainPlant, janosi, slip_function
+from tmrctl.hil.terrain import PRESETS, TerrainError, load
+
+P = RobotParams()
+
+
+def test_janosi_shape():
+    assert janosi(0.0, 0.03) == 0.0
+    assert janosi(1e-7, 0.03) == pytest.approx(1e-7 / 0.06, rel=1e-3)  # small-j slope 1/2K
+    assert janosi(10.0, 0.03) == pytest.approx(1 - 0.003, rel=1e-3)
+    assert janosi(-0.05, 0.03) == pytest.approx(-janosi(0.05, 0.03))
+
+
+def drive_straight(plant, torque, seconds, dt=1e-3):
+    for _ in range(int(seconds / dt)):
+        plant.step(dt, torque, torque)
+    return plant
+
+
+def test_straight_run_reaches_the_janosi_steady_slip():
+    ter = PRESETS["lawn"]
+    pl = drive_straight(TerrainPlant(P, ter), 1.2, 12.0)
+    # steady state: traction equals rolling resistance, and the slip is what the
+    # shear law needs for that force: mu N (1 - K/j (1 - e^-j/K)) = mu_roll N, j = s L
+    N = 0.5 * P.m * G
+    F_need = ter.mu_roll * N
+    assert pl.F_l == pytest.approx(F_need, rel=0.02)
+    lo, hi = 1e-6, 0.5
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ter.mu * N * janosi(mid * P.L, ter.K) < F_need else (lo, mid)
+    assert pl.s_l == pytest.approx(lo, rel=0.05)
+    assert pl.w == pytest.approx(0.0, abs=1e-9) and abs(pl.y) < 1e-9
+    # torque balance of eq 13 at steady speed
+    assert 1.2 == pytest.approx(P.r * pl.F_l + P.mu_w * pl.w_l, rel=0.02)
+
+
+def test_turning_is_resisted_and_makes_side_slip():
+    ter = PRESETS["lawn"]
+    pl = TerrainPlant(P, ter)
+    for _ in range(8000):
+        pl.step(1e-3, 0.5, 3.0)
+    assert pl.w > 0.1  # right torque larger: counter-clockwise
+    assert pl.s_r > 0.0 and pl.s_l < pl.s_r  # the outer track slips forward
+    assert pl.v_y < 0.0  # slides out of the turn (eq 8)
+
+
+def test_integration_converges_at_1khz():
+    ter = PRESETS["asphalt"]  # the stiffest preset
+
+    def run(dt):
+        pl = TerrainPlant(P, ter)
+        for k in range(int(4.0 / dt)):
+            t = k * dt
+            pl.step(dt, 2.0 + 1.5 * math.sin(3 * t), 2.0 + 1.5 * math.cos(2 * t))
+        return pl
+
+    a, b = run(1e-3), run(1e-4)
+    assert math.hypot(a.x - b.x, a.y - b.y) < 0.005
+    assert abs(a.phi - b.phi) < 0.005
+    assert abs(a.w_l - b.w_l) < 0.05
+
+
+def test_torque_limit_and_lag():
+    pl = TerrainPlant(P, PRESETS["lawn"])
+    pl.step(0.002, 100.0, -100.0)
+    # one lag time constant: 63 % of the limited torque
+    assert pl.T_l == pytest.approx(P.torque_max * (1 - math.exp(-1)), rel=1e-6)
+    assert pl.T_r == pytest.approx(-pl.T_l)
+
+
+def test_prescribed_plant_holds_the_slip_constraint():
+    f = slip_function("0.2*cos(t)")
+    pl = PrescribedSlipPlant(P, PRESETS["lawn"], f, f)
+    for _ in range(3000):
+        pl.step(1e-3, 3.0, 3.5)
+    t = pl.t
+    assert pl.s_l == pytest.approx(0.2 * math.cos(t))
+    v_l, v_r = pl.v_x - 0.5 * P.b * pl.w, pl.v_x + 0.5 * P.b * pl.w
+    assert v_l == pytest.approx(P.r * pl.w_l * (1 - pl.s_l), rel=1e-9)
+    assert v_r == pytest.approx(P.r * pl.w_r * (1 - pl.s_r), rel=1e-9)
+    assert pl.v_x > 0.5
+
+
+@pytest.mark.parametrize("expr, needle", [("0.2*cos(", "0.2*cos("), ("foo(t)", "unknown name"),
+                                          ("2.0", "allowed (-1, 1)"), ("0.1/(t-1)", "fails")])
+def test_bad_slip_expression(expr, needle):
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        slip_function(expr)
+
+
+def test_terrain_presets_and_files(tmp_path):
+    assert set(PRESETS) == {"asphalt", "lawn", "dry_sand", "wet_clay"}
+    f = tmp_path / "mud.toml"
+    f.write_text('[terrain]\nname = "mud"\nmu = 0.3\nK = 0.04\nmu_roll = 0.15\nmu_t = 0.3\n')
+    assert load(str(f)).name == "mud"
+    f.write_text("[terrain]\nmu = nan\nK = 0.04\nmu_roll = 0.15\nmu_t = 0.3\nfoo = 1\n")
+    with pytest.raises(TerrainError) as ei:
+        load(str(f))
+    assert "terrain.mu" in str(ei.value) and "foo" in str(ei.value)
+    with pytest.raises(TerrainError, match="unknown terrain 'moon'"):
+        load("moon")
