@@ -52,7 +52,8 @@ class PoseEstimator:
                  "speed_scale", "yaw_scale", "gyro_bias", "gnss_v_x", "gnss_ok", "blend_time",
                  "_pend_x", "_pend_y", "_pend_p", "_cum_x", "_cum_y", "_cum_p", "_hist_t",
                  "_hist_x", "_hist_y", "_hist_p", "_hist_v", "_hist_vy", "_hist_cx",
-                 "_hist_cy", "_hist_cp", "_hi", "_n", "fixes", "rejected")
+                 "_hist_cy", "_hist_cp", "_hi", "_n", "fixes", "rejected", "rejected_in_row",
+                 "reinit_after")
 
     HIST = 128
 
@@ -89,6 +90,8 @@ class PoseEstimator:
         self._n = 0
         self.fixes = 0
         self.rejected = 0
+        self.rejected_in_row = 0
+        self.reinit_after = 10  # consecutive rejected fixes: trust GNSS again, re-initialise
 
     def reset(self, x: float, y: float, phi: float) -> None:
         self.x, self.y, self.phi = x, y, phi
@@ -152,7 +155,8 @@ class PoseEstimator:
         """Apply one GNSS fix measured at t_fix (ENU metres; velocity in m/s; heading rad).
 
         Returns False when the fix is rejected by the innovation gate (e.g. a multipath
-        jump), True when it was applied.
+        jump), True when it was applied. After ``reinit_after`` fixes in a row are rejected,
+        GNSS is trusted again and the position re-initialised from the fix.
         """
         j = self._at(t_fix)
         # what we now believe the pose was at t_fix: the estimate then, plus every
@@ -163,9 +167,13 @@ class PoseEstimator:
         dx, dy = e - px, n - py
         if self.fixes > 10 and dx * dx + dy * dy > gate * gate:
             self.rejected += 1
-            return False
+            self.rejected_in_row += 1
+            if self.rejected_in_row < self.reinit_after:
+                return False
+        reinit = self.rejected_in_row >= self.reinit_after
+        self.rejected_in_row = 0
         self.fixes += 1
-        if self.fixes == 1:  # first fix: take it whole
+        if self.fixes == 1 or reinit:  # first fix, or GNSS consistently elsewhere: take it
             self.x += dx
             self.y += dy
             for h in range(self.HIST):

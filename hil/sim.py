@@ -17,9 +17,8 @@ from typing import Any
 import numpy as np
 
 from tmrctl.firmware import reference
-from tmrctl.firmware.controller import ChainedController, build_controller
-from tmrctl.firmware.estimator import PoseEstimator, WheelSpeedTracker
 from tmrctl.firmware.robot import RobotParams
+from tmrctl.firmware.stack import ControlStack, StepInput
 from tmrctl.hil import terrain as terrain_mod
 from tmrctl.hil.plant import Plant, PrescribedSlipPlant, TerrainPlant, slip_function
 from tmrctl.hil.sensors import SimSensors
@@ -57,10 +56,10 @@ class Scenario:
     robot: RobotParams
     trajectory: reference.Trajectory
     plant: Plant
-    controller: ChainedController
+    stack: ControlStack
     sensors: SimSensors | None
-    estimator: PoseEstimator | None
     duration: float
+    start: dict[str, Any] = field(default_factory=dict)
 
 
 def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
@@ -91,27 +90,27 @@ def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
         kappa = cfg["observer"]["kappa_prescribed"]
     else:
         plant = TerrainPlant(p, ter, sim["sigma"], x0, y0, phi0)
-    ctrl = build_controller(cfg, traj, kappa)
-    sensors = estimator = None
+    stack = ControlStack(cfg, x0, y0, phi0, traj, kappa)
+    sensors = None
     if sim["sensing"] == "rtk":
         sensors = SimSensors(cfg["sensors"], p.counts_per_rev, sim["seed"])
-        e = cfg["estimator"]
-        estimator = PoseEstimator(p.r, p.b, p.L, cfg["sensors"]["gyro"], 0.5, e["pos_gain"],
-                                  e["speed_gain"], e["heading_gain"], e["bias_gain"],
-                                  e["gnss_latency"], e["min_course_speed"])
-        estimator.reset(x0, y0, phi0)
     duration = min(sim["duration"], traj.duration)
-    return Scenario(cfg, p, traj, plant, ctrl, sensors, estimator, duration)
+    return Scenario(cfg, p, traj, plant, stack, sensors, duration,
+                    {"x0": x0, "y0": y0, "phi0": phi0, "kappa": stack.ctrl.observer.kappa
+                     if stack.ctrl.observer is not None else None})
 
 
-def run(sc: Scenario, progress: Callable[[float], None] | None = None) -> SimResult:
-    """Run the scenario to its end (or divergence); returns every recorded signal."""
+def run(sc: Scenario, progress: Callable[[float], None] | None = None,
+        record_inputs: bool = False) -> SimResult:
+    """Run the scenario to its end (or divergence); returns every recorded signal, and,
+    with record_inputs, every tick's ControlStack input (info["inputs"])."""
     cfg = sc.cfg
     inner_rate = cfg["controller"]["inner_rate"]
     dt = 1.0 / inner_rate
     nsub = max(1, math.ceil(cfg["sim"]["plant_rate"] / inner_rate - 1e-9))
     dtp = dt / nsub
-    plant, ctrl, sens, est = sc.plant, sc.controller, sc.sensors, sc.estimator
+    plant, stack, sens = sc.plant, sc.stack, sc.sensors
+    ctrl, est = stack.ctrl, stack.est
     traj = sc.trajectory
     obs = ctrl.observer
     up = ctrl.upper
@@ -120,33 +119,32 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None) -> SimRes
     (a_t, a_x, a_y, a_phi, a_xh, a_yh, a_ph, a_xd, a_yd, a_pd, a_vd, a_wd, a_ex, a_ey,
      a_ep, a_wl, a_wr, a_wlh, a_wrh, a_wlr, a_wrr, a_Tl, a_Tr, a_sl, a_sr, a_slh, a_srh,
      a_vx, a_vy, a_w, a_sat) = (r.append for r in rec)
-    trk_l = trk_r = None
-    if sens is not None:
-        bw = cfg["estimator"]["speed_bandwidth"]
-        trk_l, trk_r = WheelSpeedTracker(bw), WheelSpeedTracker(bw)
+    inp = StepInput()
+    inp.dt = dt
+    inp.ideal = sens is None
+    inputs: list[dict[str, Any]] | None = [] if record_inputs else None
     diverged = False
     wall0 = time.perf_counter()
     step = plant.step
     every = max(1, n // 100)
     for k in range(n):
         t = k * dt
+        inp.t = t
         if sens is None:  # ideal sensing: the controller gets the true state
-            x, y, phi = plant.x, plant.y, plant.phi
-            wl, wr = plant.w_l, plant.w_r
-            vm, wm = plant.v_x, plant.w
+            inp.x, inp.y, inp.phi = plant.x, plant.y, plant.phi
+            inp.w_l, inp.w_r, inp.v_x, inp.w = plant.w_l, plant.w_r, plant.v_x, plant.w
         else:
-            thl, thr = sens.encoder_angles(plant)
-            wl, wr = trk_l.update(dt, thl), trk_r.update(dt, thr)
-            gy = sens.gyro(plant)
-            est.propagate(t, dt, wl, wr, gy)
+            inp.theta_l, inp.theta_r = sens.encoder_angles(plant)
+            inp.gyro = sens.gyro(plant)
             fix = sens.gnss(t, plant)
-            if fix is not None:
-                est.correct_gnss(fix.t_meas, fix.east, fix.north, fix.v_east, fix.v_north,
-                                 fix.heading)
-            x, y, phi = est.x, est.y, est.phi
-            vm = est.gnss_v_x if est.fixes else est.v_x
-            wm = gy - est.gyro_bias if gy is not None else est.w
-        T_l, T_r = ctrl.update(t, dt, x, y, phi, wl, wr, vm, wm)
+            inp.fix = fix is not None
+            if fix is not None:  # the firmware knows when a fix arrived, not when measured
+                inp.fix_t = t
+                _, _, inp.fix_e, inp.fix_n, inp.fix_ve, inp.fix_vn, inp.fix_heading = fix
+        if inputs is not None:
+            inputs.append(inp.as_dict())
+        T_l, T_r = stack.step(inp)
+        x, y, phi, wl, wr = stack.x, stack.y, stack.phi, stack.w_l, stack.w_r
         xd, yd, pd, vd, wd = traj.sample(t)[:5]
         a_t(t)
         a_x(plant.x)
@@ -192,11 +190,13 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None) -> SimRes
         progress(1.0)
     sig = {name: np.asarray(r, dtype=float) for name, r in zip(SIGNALS, rec, strict=True)}
     sim_s = len(sig["t"]) * dt
-    info = {"terrain": sc.plant.terrain.name, "trajectory": traj.name,
+    info: dict[str, Any] = {**sc.start, "terrain": sc.plant.terrain.name, "trajectory": traj.name,
             "inner_rate": inner_rate, "plant_rate": inner_rate * nsub,
             "outer_rate": inner_rate / ctrl.outer_every,
             "torque_max": sc.robot.torque_max}
-    if est is not None:
+    if sens is not None:
         info.update(gnss_fixes=est.fixes, gnss_rejected=est.rejected,
                     gyro_bias_est=est.gyro_bias, speed_scale=est.speed_scale)
+    if inputs is not None:
+        info["inputs"] = inputs
     return SimResult(sig, cfg, diverged, sim_s, wall, info)

@@ -20,8 +20,12 @@ def main(argv: list[str] | None = None) -> int:
         return _delegate("tmrctl.firmware.probe_gnss", argv[2:])
     if argv[:1] == ["ctl"]:
         return _delegate("tmrctl.firmware.ctl_client", argv[1:])
-    if argv[:1] == ["record"]:
-        return _delegate("tmrctl.host.record", argv[1:])
+    delegated = {"record": "tmrctl.host.record", "replay": "tmrctl.host.replay",
+                 "report": "tmrctl.host.report", "run": "tmrctl.firmware.service",
+                 "config": "tmrctl.firmware.config_check", "hil": "tmrctl.hil.bench",
+                 "demo": "tmrctl.host.demo"}
+    if argv[:1] and argv[0] in delegated:
+        return _delegate(delegated[argv[0]], argv[1:])
 
     from tmrctl.host import simcmd
 
@@ -33,6 +37,12 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("probe", help="probe a device: tmrctl probe gnss --port PORT | --replay F")
     sub.add_parser("ctl", help="talk to the running service: tmrctl ctl status|arm|...")
     sub.add_parser("record", help="record the loop's telemetry stream to MCAP")
+    sub.add_parser("replay", help="summary, metrics, figures and re-run of an MCAP log")
+    sub.add_parser("report", help="compare several runs (logs or metrics.json)")
+    sub.add_parser("run", help="the robot-side loop service: tmrctl run --config FILE")
+    sub.add_parser("config", help="tmrctl config check FILE: validate a config")
+    sub.add_parser("hil", help="the hardware-in-the-loop bench: tmrctl hil --config FILE")
+    sub.add_parser("demo", help="bench + service on the built-in simulated robot")
     args = parser.parse_args(argv)
     if args.command == "sim":
         try:

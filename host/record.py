@@ -27,6 +27,12 @@ listened). The totals go into a final /recorder message and into the
 
 SIGTERM or SIGINT: finish the MCAP (summary, footer) and exit 0. SIGKILL: the file is
 readable up to its last flush (at most ``--flush-s`` old).
+
+Live view (``--live [PORT]``): everything written to the MCAP is also served to Foxglove
+over its WebSocket protocol on 127.0.0.1:PORT (default 8765; 0 picks a free port), with
+the same topics and JSON schemas, using foxglove-sdk (``LiveView``). Open Foxglove, "Open
+connection", ``ws://127.0.0.1:PORT``, and load ``docs/foxglove/tmrctl_layout.json``.
+A message is only serialised for the live view while a client subscribes to its topic.
 """
 
 from __future__ import annotations
@@ -52,13 +58,92 @@ _SEQ_MOD = 1 << 32
 _TYPE_NAMES = {code: name.lower() for code, name in tm.RECORD_TYPES.items()}
 
 
+LIVE_PORT = 8765  # Foxglove's default WebSocket port
+
+
+class LiveView:
+    """Serves messages to Foxglove over its WebSocket protocol (foxglove-sdk), on
+    ``host:port`` (port 0: a free one; read ``port``). Raises ValueError if foxglove-sdk
+    is not installed, OSError if the port cannot be bound."""
+
+    def __init__(self, port: int = LIVE_PORT, host: str = "127.0.0.1",
+                 name: str = "tmrctl record") -> None:
+        try:
+            import foxglove
+        except ImportError:
+            raise ValueError("--live needs foxglove-sdk (pip install foxglove-sdk)") from None
+        self._fox = foxglove
+        self._ctx = foxglove.Context()
+        try:
+            self._server = foxglove.start_server(name=name, host=host, port=port,
+                                                 context=self._ctx)
+        except Exception as exc:  # noqa: BLE001 - the SDK raises its own error types
+            raise OSError(f"live view: cannot serve on {host}:{port}: {exc}") from None
+        self.host = host
+        self.port = int(self._server.port)
+        self._channels: dict[str, Any] = {}
+        self.published = 0
+        self.errors = 0
+
+    @property
+    def url(self) -> str:
+        """Where Foxglove connects."""
+        return f"ws://{self.host}:{self.port}"
+
+    def publish(self, topic: str, schema: str, t: float, msg: dict) -> None:
+        """Offer one message (skipped cheaply while no client subscribes to ``topic``)."""
+        ch = self._channels.get(topic)
+        if ch is None:
+            sch = self._fox.Schema(name=schema, encoding=schemas.SCHEMA_ENCODING,
+                                   data=schemas.schema_bytes(schema))
+            ch = self._channels[topic] = self._fox.Channel(
+                topic, schema=sch, message_encoding=schemas.MESSAGE_ENCODING,
+                context=self._ctx)
+        if not ch.has_sinks():
+            return
+        try:
+            ch.log(msg, log_time=round(t * 1e9))
+            self.published += 1
+        except Exception:  # noqa: BLE001 - the live view never stops the recording
+            self.errors += 1
+
+    def close(self) -> None:
+        """Stop serving. Idempotent."""
+        if self._server is not None:
+            self._server.stop()
+            self._server = None
+
+
+class _TeeLog:
+    """An McapLog whose writes also go to a LiveView (everything else is the log's)."""
+
+    def __init__(self, log: McapLog, live: LiveView) -> None:
+        self._log = log
+        self._live = live
+
+    def write(self, topic: str, schema: str, t: float, msg: dict,
+              publish_t: float | None = None) -> None:
+        self._log.write(topic, schema, t, msg, publish_t)
+        self._live.publish(topic, schema, t, msg)
+
+    def close(self) -> None:
+        try:
+            self._log.close()
+        finally:
+            self._live.close()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._log, name)
+
+
 class Recorder:
     """Decodes telemetry datagrams and writes them to an McapLog.
 
     ``out``: a directory (a file ``tmrctl_<UTC time>.mcap`` is created in it) or a path
     ending in ``.mcap``. ``socket_path`` / ``udp``: where to receive (neither: feed
     datagrams yourself with handle()). ``metadata``: name -> {key: value} stored in every
-    segment (the run's robot / controller / terrain config).
+    segment (the run's robot / controller / terrain config). ``live``: a LiveView that
+    also serves every message written (closed with the recorder).
     """
 
     def __init__(
@@ -71,6 +156,7 @@ class Recorder:
         metadata: dict[str, dict[str, Any]] | None = None,
         flush_interval_s: float = 1.0,
         frame_id: str = "world",
+        live: LiveView | None = None,
     ) -> None:
         out = Path(out)
         if out.suffix != ".mcap":
@@ -97,6 +183,9 @@ class Recorder:
         self.log = McapLog(
             out, metadata=meta, rotate_bytes=rotate_bytes, flush_interval_s=flush_interval_s
         )
+        self.live = live
+        if live is not None:
+            self.log = _TeeLog(self.log, live)
         self.received = 0
         self.gaps = 0
         self.bad = 0
@@ -329,6 +418,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--metadata", metavar="FILE.json", help="run config to store as metadata")
     p.add_argument("--flush-s", type=float, default=1.0, help="flush interval, s (default 1)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--live", type=int, nargs="?", const=LIVE_PORT, metavar="PORT",
+                   help="also serve the stream to Foxglove on ws://127.0.0.1:PORT "
+                   f"(default {LIVE_PORT}; 0: a free port); needs foxglove-sdk")
     return p
 
 
@@ -338,6 +430,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         metadata = _load_metadata(args.metadata) if args.metadata else None
         rotate = None if args.rotate_mb is None else max(1, int(args.rotate_mb * 1024 * 1024))
+        live = LiveView(args.live) if args.live is not None else None
         rec = Recorder(
             args.out,
             socket_path=args.socket,
@@ -345,8 +438,11 @@ def main(argv: list[str] | None = None) -> int:
             rotate_bytes=rotate,
             metadata=metadata,
             flush_interval_s=args.flush_s,
+            live=live,
         )
     except (OSError, ValueError, DeviceError) as exc:
+        if "live" in locals() and live is not None:
+            live.close()
         print(f"tmrctl record: {exc}", file=sys.stderr)
         return 1
 
@@ -358,6 +454,9 @@ def main(argv: list[str] | None = None) -> int:
     addr = rec.receiver.address
     where = f"udp {addr[0]}:{addr[1]}" if isinstance(addr, tuple) else f"unix {addr}"
     print(f"recording {where} -> {rec.path}", flush=True)
+    if rec.live is not None:
+        print(f"live: {rec.live.url} (Foxglove: Open connection, Foxglove WebSocket)",
+              flush=True)
     try:
         rec.run(duration=args.duration)
     except OSError as exc:  # the disk filled up or went away: the log is cut, say so

@@ -227,10 +227,24 @@ LOG = _obj(
     },
 )
 
+_NUM_NULL_ANY = {"type": ["number", "null"]}
+STEP_INPUT = _obj(
+    "tmrctl.StepInput",
+    "Everything one firmware control step (tmrctl.firmware.stack.ControlStack.step) read, "
+    "so that a run can be recomputed exactly: time and dt (s), sprocket angles (rad), gyro "
+    "(rad/s or null), the GNSS fix delivered this tick (fix true: fix_t s, ENU m, m/s, "
+    "heading rad or null), and in ideal-sensing simulation the true state used instead.",
+    {name: ({"type": "boolean"} if name in ("fix", "ideal") else _NUM_NULL_ANY)
+     for name in ("t", "dt", "theta_l", "theta_r", "gyro", "fix", "fix_t", "fix_e", "fix_n",
+                  "fix_ve", "fix_vn", "fix_heading", "ideal", "x", "y", "phi", "w_l", "w_r",
+                  "v_x", "w")},
+    ["t", "dt", "theta_l", "theta_r", "fix", "ideal"],
+)
+
 SCHEMAS: dict[str, dict] = {
     s["title"]: s
     for s in (
-        TICK, TIMING, EVENT, RAW_PLC, RAW_CAN, RAW_NMEA, RECORDER_STATS,
+        TICK, TIMING, EVENT, RAW_PLC, RAW_CAN, RAW_NMEA, RECORDER_STATS, STEP_INPUT,
         POSE_IN_FRAME, FRAME_TRANSFORM, LOCATION_FIX, LOG,
     )
 }  # fmt: skip

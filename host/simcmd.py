@@ -54,12 +54,13 @@ def _overrides(a: argparse.Namespace) -> list[str]:
     return sets + list(a.set)
 
 
-def run_one(cfg: dict[str, dict[str, Any]], label: str) -> tuple[sim.SimResult, dict[str, Any]]:
+def run_one(cfg: dict[str, dict[str, Any]], label: str, record_inputs: bool = False
+            ) -> tuple[sim.SimResult, dict[str, Any]]:
     """Build and run one scenario; returns the result and its metrics."""
     from tmrctl.host.progress import ProgressBar
 
     sc = sim.build(cfg)
-    res = sim.run(sc, ProgressBar(f"sim {label}"))
+    res = sim.run(sc, ProgressBar(f"sim {label}"), record_inputs=record_inputs)
     m = metrics.compute(res.signals, sc.robot.torque_max, sc.robot.r,
                         cfg["observer"]["hold_speed"])
     m.update(diverged=res.diverged, sim_s=res.sim_s, wall_s=res.wall_s,
@@ -95,7 +96,7 @@ def main(a: argparse.Namespace) -> int:
         return 2
     results, table = {}, {}
     for name, c in cfgs.items():
-        res, m = run_one(c, name)
+        res, m = run_one(c, name, record_inputs=not a.no_log)
         results[name], table[name] = res, m
     print(format_table(table))
     for name, m in table.items():

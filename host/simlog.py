@@ -24,7 +24,8 @@ def write(path: Path, sig: dict[str, np.ndarray], cfg: dict[str, Any], info: dic
     """Write one run; returns the path written."""
     meta = {f"config.{sec}": {k: json.dumps(v) for k, v in body.items()}
             for sec, body in cfg.items()}
-    meta["run"] = {k: json.dumps(v) for k, v in info.items()}
+    inputs = info.get("inputs")
+    meta["run"] = {k: json.dumps(v) for k, v in info.items() if k != "inputs"}
     meta["metrics"] = {k: json.dumps(v) for k, v in metrics.items()}
     t = sig["t"]
     n = len(t)
@@ -46,6 +47,8 @@ def write(path: Path, sig: dict[str, np.ndarray], cfg: dict[str, Any], info: dic
             msg["x_true"], msg["y_true"], msg["phi_true"] = (
                 cols["x"][i], cols["y"][i], cols["phi"][i])
             log.write("/tick", "tmrctl.Tick", ti, msg)
+            if inputs is not None:
+                log.write("/input", "tmrctl.StepInput", ti, inputs[i])
             if i % pose_every == 0:
                 log.write("/pose", "foxglove.PoseInFrame", ti, schemas.pose_in_frame(
                     ti, cols["x_hat"][i], cols["y_hat"][i], cols["phi_hat"][i]))

@@ -13,6 +13,7 @@ interfaces: ``create("plc", "s7", **params)``.
 from __future__ import annotations
 
 import enum
+import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from typing import Any
@@ -61,6 +62,14 @@ class HardwareComponent(ABC):
 
 _REGISTRY: dict[tuple[str, str], type] = {}
 
+# Built-in implementations, imported on first use (as python-can loads its interfaces)
+BUILTIN: dict[tuple[str, str], str] = {
+    ("plc", "s7"): "tmrctl.firmware.devices.plc_s7",
+    ("plc", "modbus"): "tmrctl.firmware.devices.plc_modbus",
+    ("encoder", "can_card"): "tmrctl.firmware.devices.encoder_can",
+    ("gnss", "nmea_serial"): "tmrctl.firmware.devices.gnss",
+}
+
 
 def register(kind: str, name: str) -> Callable[[type], type]:
     """Class decorator: make an implementation selectable as ``name`` for ``kind``."""
@@ -73,12 +82,14 @@ def register(kind: str, name: str) -> Callable[[type], type]:
 
 
 def available(kind: str) -> list[str]:
-    """Names registered for a kind of device, sorted."""
-    return sorted(n for k, n in _REGISTRY if k == kind)
+    """Names registered (or built in) for a kind of device, sorted."""
+    return sorted({n for k, n in _REGISTRY if k == kind} | {n for k, n in BUILTIN if k == kind})
 
 
 def create(kind: str, name: str, **params: Any) -> Any:
     """Instantiate the implementation registered as ``name`` for ``kind``."""
+    if (kind, name) not in _REGISTRY and (kind, name) in BUILTIN:
+        importlib.import_module(BUILTIN[(kind, name)])
     try:
         cls = _REGISTRY[(kind, name)]
     except KeyError:

@@ -1,0 +1,34 @@
+"""`tmrctl config check FILE`: validate a configuration; exit 0 when valid, else list every
+problem (naming the key and the allowed range) and exit 2."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from tmrctl.firmware import config
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="tmrctl config", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    chk = sub.add_parser("check", help="validate a config file")
+    chk.add_argument("file")
+    chk.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    sub.add_parser("keys", help="list every key with its default and allowed range")
+    a = ap.parse_args(argv)
+    if a.cmd == "keys":
+        for section, keys in config.SCHEMA.items():
+            print(f"[{section}]")
+            for name, spec in keys.items():
+                print(f"  {name} = {spec.default!r:28}  # {spec.allowed()}; {spec.doc}")
+        return 0
+    try:
+        config.load(a.file, overrides=a.set)
+    except config.ConfigError as e:
+        for line in e.problems:
+            print(f"{line}", file=sys.stderr)
+        print(f"{a.file}: {len(e.problems)} problem(s)", file=sys.stderr)
+        return 2
+    print(f"{a.file}: valid")
+    return 0

@@ -1,0 +1,492 @@
+"""`tmrctl run`: the robot-side loop service.
+
+One fixed-rate control thread (this process's main thread) runs, every inner tick, as
+ros2_control's controller manager does:
+
+    read   encoder card (CAN), PLC status block (S7 or Modbus), newest GNSS fix
+    update estimator -> supervisor -> observer + chained controller (when running)
+    write  PLC command block (enable, torques, life counter, sequence)
+
+then publishes the tick's telemetry (a few microseconds, never blocking), polls the
+operator control socket and pings the systemd watchdog while healthy. The MCAP recorder
+is a separate process (``tmrctl record``) started as a companion; serialising logs in
+this process would cost the loop milliseconds through the GIL.
+
+Real-time set-up (SCHED_FIFO for this thread only, mlockall, timer slack, gc.freeze) is
+tried and reported at start; the service runs without it. Device threads (GNSS reader,
+PLC reconnector) are started before SCHED_FIFO is set, so they do not inherit it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+from tmrctl.firmware import config as config_mod
+from tmrctl.firmware import reference
+from tmrctl.firmware.ctlsock import ControlSocketServer
+from tmrctl.firmware.devices.base import DeviceError, Health, create
+from tmrctl.firmware.rt import freeze_gc, setup_realtime
+from tmrctl.firmware.sdnotify import SdNotifier
+from tmrctl.firmware.stack import ControlStack, StepInput
+from tmrctl.firmware.supervisor import (
+    Mode,
+    SafetyLimits,
+    State,
+    Supervisor,
+    SupervisorInputs,
+)
+from tmrctl.firmware.telemetry import TelemetryPublisher
+from tmrctl.firmware.timing import FixedRateClock, LoopClock, TimingStats
+
+log = logging.getLogger("tmrctl.run")
+
+# GnssFix.quality (ordinal) -> NMEA GGA quality code, as the supervisor ranks them
+GGA_CODE = (0, 1, 2, 5, 4)
+STATE_CODE = {s: i for i, s in enumerate(State)}
+"""Supervisor state -> the integer carried by telemetry (documented in docs/telemetry.md)."""
+
+FLAG_SATURATED = 1
+FLAG_RUNNING = 2
+FLAG_GNSS_FIX = 4
+
+
+def _die_with_parent() -> None:
+    """In the recorder child: get SIGTERM when the service dies, so that it finishes the
+    log instead of lingering (PR_SET_PDEATHSIG)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def build_devices(cfg: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The hardware components named by the config (DeviceError on a bad one)."""
+    p, e, g = cfg["plc"], cfg["encoder"], cfg["gnss"]
+    if p["interface"] == "s7":
+        plc = create("plc", "s7", host=p["host"], port=p["port"], rack=p["rack"],
+                     slot=p["slot"], db_command=p["db_command"], db_status=p["db_status"],
+                     timeout_s=p["timeout"])
+    else:
+        plc = create("plc", "modbus", host=p["host"], port=p["port"], device_id=p["unit"],
+                     timeout_s=p["timeout"])
+    bus_kwargs: dict[str, Any] = {}
+    if e["interface"] == "udp_multicast":
+        bus_kwargs = {"port": e["port"]}
+    enc = create("encoder", "can_card", interface=e["interface"], channel=e["channel"],
+                 counts_per_rev=cfg["robot"]["counts_per_rev"], bus_kwargs=bus_kwargs,
+                 stale_after_s=e["stale_after"])
+    devices = {"plc": plc, "encoder": enc}
+    if g["enabled"]:
+        devices["gnss"] = create("gnss", "nmea_serial", port=g["port"], baudrate=g["baudrate"],
+                                 origin=(g["origin_lat"], g["origin_lon"], g["origin_h"]),
+                                 min_quality=g["min_quality"])
+    return devices
+
+
+def safety_limits(cfg: dict[str, dict[str, Any]]) -> SafetyLimits:
+    s, r = cfg["safety"], cfg["robot"]
+    return SafetyLimits(encoder_stale_ticks=s["encoder_stale_ticks"],
+                        gnss_degraded_timeout_s=max(1e-3, s["gnss_degraded_timeout"]),
+                        tracking_error_limit_m=s["tracking_error_limit"],
+                        torque_saturation_limit_s=s["torque_saturation_limit"],
+                        max_wheel_speed=r["wheel_speed_max"],
+                        max_wheel_accel=s["max_wheel_accel"], max_torque=r["torque_max"],
+                        controlled_stop_ramp_s=s["stop_ramp"])
+
+
+class Service:
+    """The loop service: devices, supervisor, control stack, telemetry, operator socket."""
+
+    def __init__(self, cfg: dict[str, dict[str, Any]], clock: LoopClock | None = None,
+                 devices: dict[str, Any] | None = None) -> None:
+        self.cfg = cfg
+        c = cfg["controller"]
+        self.period = 1.0 / c["inner_rate"]
+        self.clock = clock or FixedRateClock(self.period)
+        self.devices = devices if devices is not None else build_devices(cfg)
+        self.plc = self.devices["plc"]
+        self.enc = self.devices["encoder"]
+        self.gnss = self.devices.get("gnss")
+        self.limits = safety_limits(cfg)
+        self.sup = Supervisor(self.limits)
+        self.sin = SupervisorInputs()
+        self.sin.inner_period_s = self.period
+        self.stack = ControlStack(cfg, 0.0, 0.0, 0.0)
+        self.inp = StepInput()
+        self.stats = TimingStats(self.period)
+        svc = cfg["service"]
+        udp = None
+        if svc["telemetry_udp"]:
+            host, _, port = svc["telemetry_udp"].rpartition(":")
+            udp = (host, int(port))
+        self._telemetry_args = (svc["telemetry_socket"] or None, udp)
+        self.telemetry = TelemetryPublisher(None)  # replaced once the recorder listens
+        self.ctl: ControlSocketServer | None = None
+        self.notifier = SdNotifier()
+        self.recorder: subprocess.Popen[bytes] | None = None
+        self.trajectory: reference.Trajectory | None = None
+        self.t_start = 0.0
+        self.t0_clock: float | None = None
+        self.t = 0.0
+        self.stop_requested = False
+        self.gnss_seq = -1
+        self.exit_code = 0
+        self._status_every = max(1, int(svc["status_period"] / self.period))
+        self.link_grace = cfg["plc"]["link_grace"]
+        self._plc_up_t = -math.inf
+        self._reset_until = -math.inf
+        self.rt_report = ""
+
+    # ------------------------------------------------------------------ start-up
+    def start_devices(self) -> None:
+        for name, dev in self.devices.items():
+            try:
+                dev.configure()
+                dev.activate()
+            except DeviceError as e:
+                raise DeviceError(f"{name}: {e}") from None
+
+    def start_recorder(self) -> None:
+        svc = self.cfg["service"]
+        if not svc["record"] or not svc["telemetry_socket"]:
+            return
+        os.makedirs(svc["log_dir"], exist_ok=True)
+        meta = tempfile.NamedTemporaryFile("w", suffix=".json", delete=False)
+        json.dump({f"config.{k}": {kk: json.dumps(vv) for kk, vv in v.items()}
+                   for k, v in self.cfg.items()}, meta)
+        meta.close()
+        env = {k: v for k, v in os.environ.items()
+               if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
+        self.recorder = subprocess.Popen(
+            [sys.executable, "-m", "tmrctl.host.record", "--socket", svc["telemetry_socket"],
+             "--out", svc["log_dir"], "--rotate-mb", str(svc["rotate_mb"]),
+             "--metadata", meta.name], env=env, stdin=subprocess.DEVNULL,
+            preexec_fn=_die_with_parent)
+        log.info("recorder started (pid %d) -> %s", self.recorder.pid, svc["log_dir"])
+        deadline = time.monotonic() + 5.0  # let it bind before the loop publishes
+        while not os.path.exists(svc["telemetry_socket"]) and time.monotonic() < deadline:
+            if self.recorder.poll() is not None:
+                log.error("recorder exited with %s; running without a log",
+                          self.recorder.returncode)
+                break
+            time.sleep(0.02)
+
+    def start_control_socket(self) -> None:
+        path = self.cfg["service"]["control_socket"]
+        if path:
+            os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+            self.ctl = ControlSocketServer(path, handler=self.handle_request)
+
+    # ------------------------------------------------------------------ operator
+    def handle_request(self, cmd: str, args: dict[str, Any]) -> dict[str, Any]:
+        """The control socket's handler (runs in the loop thread, between ticks)."""
+        t = self.t
+        if cmd == "status":
+            return {"ok": True, "status": self.status()}
+        if cmd == "arm":
+            # the PLC latches its watchdog (it is tripped at power-up and after a lost
+            # link): a reset pulse while arming clears it
+            self._reset_until = time.monotonic() + 0.1
+            ok, msg = self.sup.arm(t)
+        elif cmd == "disarm":
+            ok, msg = self.sup.disarm(t)
+            self.stack.stop()
+        elif cmd == "stop":
+            ok, msg = self.sup.stop(t)
+        elif cmd == "start":
+            ok, msg = self.start_trajectory(str(args.get("trajectory", "figure8")))
+        else:
+            return {"ok": False, "error": f"unknown command {cmd!r}"}
+        if ok:
+            self.telemetry.publish_event(t, "operator", f"{cmd}: {msg}")
+        return {"ok": ok, "message": msg} if ok else {"ok": False, "error": msg}
+
+    def start_trajectory(self, name: str) -> tuple[bool, str]:
+        if self.sup.state is not State.ARMED:
+            return False, f"not armed (state {self.sup.state.value})"
+        tr = self.cfg["trajectory"]
+        try:
+            traj = reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"])
+        except reference.TrajectoryError as e:
+            return False, str(e)
+        x0, y0 = traj.sample(0.0)[:2]
+        d = math.hypot(self.stack.x - x0, self.stack.y - y0)
+        limit = self.cfg["safety"]["start_distance"]
+        if d > limit:
+            return False, (f"robot is {d:.2f} m from the start of {traj.name} "
+                           f"(allowed {limit:.2f} m)")
+        ok, msg = self.sup.start(self.t)
+        if ok:
+            self.trajectory = traj
+            self.t_start = self.t
+            self.stack.start(traj, self.t)
+            self.sin.trajectory_done = False
+            log.info("started %s at t=%.3f", traj.name, self.t)
+        return ok, msg
+
+    def status(self) -> dict[str, Any]:
+        st = self.sup.status()
+        snap = self.stats.snapshot()
+        return {
+            "supervisor": st, "t": self.t, "pose": [self.stack.x, self.stack.y, self.stack.phi],
+            "trajectory": self.trajectory.name if self.trajectory else None,
+            "devices": {n: Health(d.health).name for n, d in self.devices.items()},
+            "timing": {"ticks": snap["ticks"], "overruns": snap["overruns"],
+                       "overrun_share": snap["overrun_share"],
+                       "lateness_p50_us": snap["lateness"]["p50_us"],
+                       "lateness_p99_us": snap["lateness"]["p99_us"]},
+            "telemetry_dropped": self.telemetry.dropped, "realtime": self.rt_report,
+        }
+
+    # ------------------------------------------------------------------ the tick
+    def tick(self, now: float, dt: float) -> None:
+        """One inner tick: read -> update -> write (+ telemetry)."""
+        pc = time.perf_counter
+        c0 = pc()
+        plc, enc, gnss = self.plc, self.enc, self.gnss
+        enc.read(now)
+        plc.read(now)
+        inp, sin, stack = self.inp, self.sin, self.stack
+        t = self.t
+        inp.t, inp.dt = t, dt
+        inp.theta_l, inp.theta_r = enc.theta_l, enc.theta_r
+        inp.gyro = enc.yaw_rate if enc.gyro_fresh(now) else None
+        inp.fix = False
+        if gnss is not None:
+            gnss.read(now)
+            fix = gnss.latest
+            if fix is not None:
+                sin.gnss_quality = GGA_CODE[fix.quality]
+                sin.gnss_age_s = now - fix.t_arrival
+                if gnss.new_fix and gnss.usable:
+                    inp.fix = True
+                    inp.fix_t = fix.t_arrival - self.t0_clock
+                    inp.fix_e, inp.fix_n = fix.east, fix.north
+                    inp.fix_ve, inp.fix_vn = fix.v_east, fix.v_north
+                    inp.fix_heading = fix.heading_rad
+        else:
+            sin.gnss_quality, sin.gnss_age_s = 4, 0.0  # no GNSS fitted: odometry only
+        c1 = pc()
+        stack.estimate(inp)
+        st = plc.status
+        sin.encoder_age_s = enc.age(now)
+        # the link counts as lost when no exchange worked for link_grace (a reconnect
+        # after one slow reply is not a loss), or when the PLC's own watchdog cut the
+        # drives while we were driving (outside the reset pulse that arming sends)
+        if plc.link_up:
+            self._plc_up_t = now
+        resetting = now < self._reset_until
+        tripped = (st.watchdog_tripped and not resetting
+                   and self.sup.state in (State.ARMED, State.RUNNING, State.DEGRADED,
+                                          State.CONTROLLED_STOP))
+        sin.plc_link_up = now - self._plc_up_t <= self.link_grace and not tripped
+        sin.plc_estop = st.estop_active
+        sin.plc_drive_ready = st.drive_ready
+        ctrl = stack.ctrl
+        if ctrl is not None:
+            up = ctrl.upper
+            sin.tracking_error_m = math.hypot(up.e_x, up.e_y)
+            sin.torque_saturated = ctrl.lower_l.saturated or ctrl.lower_r.saturated
+            if self.trajectory is not None and t - self.t_start > self.trajectory.duration:
+                sin.trajectory_done = True
+        else:
+            sin.tracking_error_m = 0.0
+            sin.torque_saturated = False
+        out = self.sup.step(t, sin)
+        T_l = T_r = 0.0
+        if out.mode != Mode.ZERO_TORQUE and ctrl is not None:
+            T_l, T_r = stack.control(inp)
+            k = out.torque_scale
+            T_l *= k
+            T_r *= k
+        elif ctrl is not None and self.sup.state in (State.DISARMED, State.ARMED,
+                                                     State.SAFE_STOP, State.FAULT):
+            stack.stop()
+            self.trajectory = None
+        bad = not (T_l == T_l and T_r == T_r and stack.x == stack.x and stack.phi == stack.phi)
+        sin.any_nan = bad
+        if bad:
+            T_l = T_r = 0.0
+        tm = self.limits.max_torque
+        T_l = tm if T_l > tm else (-tm if T_l < -tm else T_l)
+        T_r = tm if T_r > tm else (-tm if T_r < -tm else T_r)
+        c2 = pc()
+        cmd = plc.command
+        cmd.enable = out.enable
+        cmd.brake_release = out.enable
+        cmd.reset_faults = resetting
+        cmd.torque_l, cmd.torque_r = T_l, T_r
+        plc.write(now)
+        c3 = pc()
+        self._publish(t, T_l, T_r, ctrl, inp.fix)
+        self._last_costs = (c1 - c0, c2 - c1, c3 - c2)
+
+    def _publish(self, t: float, T_l: float, T_r: float, ctrl: Any, fix: bool) -> None:
+        s = self.stack
+        tel = self.telemetry
+        nan = math.nan
+        if ctrl is not None:
+            up, ref = ctrl.upper, ctrl.ref
+            obs = ctrl.observer
+            sl, sr = (obs.s_l, obs.s_r) if obs is not None else (nan, nan)
+            flags = FLAG_RUNNING | (FLAG_SATURATED if ctrl.lower_l.saturated
+                                    or ctrl.lower_r.saturated else 0)
+            tel.publish_tick(t, s.x, s.y, s.phi, ref[0], ref[1], ref[2], ref[3], ref[4],
+                             up.e_x, up.e_y, up.e_phi, s.w_l, s.w_r, ctrl.w_l_ref,
+                             ctrl.w_r_ref, T_l, T_r, sl, sr,
+                             supervisor=STATE_CODE[self.sup.state],
+                             flags=flags | (FLAG_GNSS_FIX if fix else 0))
+        else:
+            tel.publish_tick(t, s.x, s.y, s.phi, nan, nan, nan, nan, nan, nan, nan, nan,
+                             s.w_l, s.w_r, nan, nan, T_l, T_r, nan, nan,
+                             supervisor=STATE_CODE[self.sup.state],
+                             flags=FLAG_GNSS_FIX if fix else 0)
+
+    def _drain_events(self) -> None:
+        for ev in self.sup.drain_events():
+            reason = ev.reason
+            self.telemetry.publish_event(ev.t, "state", reason, ev.from_state.value,
+                                         ev.to_state.value)
+            log.warning("t=%.3f %s -> %s: %s", ev.t, ev.from_state.value, ev.to_state.value,
+                        reason)
+
+    def _publish_timing(self) -> None:
+        snap = self.stats.snapshot()
+        lat, stg = snap["lateness"], snap["stages"]
+        self.telemetry.publish_timing(
+            self.t, snap["period_s"], snap["ticks"], snap["overruns"], lat["p50_us"],
+            lat["p99_us"], lat["max_us"], stg["read"]["p50_us"], stg["update"]["p50_us"],
+            math.nan, stg["write"]["p50_us"], math.nan, stg["work"]["p50_us"],
+            stg["work"]["p99_us"])
+        self.notifier.status(f"{self.sup.state.value}; overruns {snap['overruns']}; "
+                             f"lateness p50 {lat['p50_us']:.0f} us")
+
+    # ------------------------------------------------------------------ main loop
+    def run(self, max_ticks: int | None = None) -> int:
+        """Run until SIGTERM/SIGINT (or max_ticks); returns the exit code."""
+        self.start_devices()
+        self.start_recorder()
+        path, udp = self._telemetry_args
+        self.telemetry = TelemetryPublisher(path, udp=udp)
+        self.start_control_socket()
+        prev = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+        svc = self.cfg["service"]
+        try:
+            if svc["realtime"]:
+                rep = setup_realtime(priority=svc["rt_priority"])
+                self.rt_report = rep.describe()
+            else:
+                self.rt_report = "real-time set-up disabled in config"
+            log.info("real-time: %s", self.rt_report)
+            freeze_gc()
+            self.notifier.ready(f"running at {1 / self.period:.0f} Hz, "
+                                f"{self.sup.state.value}")
+            self._loop(max_ticks)
+        finally:
+            self._shutdown()
+            for s, h in prev.items():
+                signal.signal(s, h)
+        return self.exit_code
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        self.stop_requested = True
+
+    def _loop(self, max_ticks: int | None) -> None:
+        clock, stats = self.clock, self.stats
+        n = 0
+        shutting = False
+        self._last_costs = (0.0, 0.0, 0.0)
+        while True:
+            tk = clock.wait()
+            if tk is None:  # lockstep clock closed
+                break
+            now = tk.now
+            if self.t0_clock is None:
+                self.t0_clock = now
+            self.t = now - self.t0_clock
+            self.tick(now, tk.clamped_dt)
+            r, u, w = self._last_costs
+            stats.record(tk.lateness, r, u, w, tk.skipped)
+            n += 1
+            if self.sup.events:
+                self._drain_events()
+            if self.ctl is not None and n % 5 == 0:
+                self.ctl.poll()
+            if n % self._status_every == 0:
+                self._publish_timing()
+            if self.sup.state not in (State.FAULT, State.SAFE_STOP) and not shutting:
+                self.notifier.watchdog()
+            if self.stop_requested and not shutting:
+                shutting = True
+                self.sup.shutdown(self.t)
+                self.notifier.stopping("ramping torque to zero")
+                log.info("stop requested: ramping torque to zero")
+            if shutting and self.sup.shutdown_done:
+                break
+            if max_ticks is not None and n >= max_ticks:
+                break
+
+    def _shutdown(self) -> None:
+        self.notifier.stopping()
+        try:
+            self.plc.command.make_safe()
+            for _ in range(3):
+                self.plc.write(time.monotonic())
+        except Exception as e:  # noqa: BLE001 - shutting down: report, keep going
+            log.error("final safe command failed: %s", e)
+        self._drain_events()
+        self._publish_timing()
+        self.telemetry.flush()
+        for dev in self.devices.values():
+            try:
+                dev.deactivate()
+                dev.cleanup()
+            except Exception as e:  # noqa: BLE001
+                log.error("device shutdown: %s", e)
+        if self.ctl is not None:
+            self.ctl.close()
+        self.telemetry.close()
+        if self.recorder is not None:
+            self.recorder.send_signal(signal.SIGTERM)
+            try:
+                self.recorder.wait(10)
+            except subprocess.TimeoutExpired:
+                self.recorder.kill()
+        self.clock.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="tmrctl run", description="the robot-side loop service")
+    ap.add_argument("--config", required=True, metavar="FILE.toml")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--duration", type=float, help="stop after this many seconds")
+    a = ap.parse_args(argv)
+    try:
+        cfg = config_mod.load(a.config, overrides=a.set)
+    except config_mod.ConfigError as e:
+        for line in e.problems:
+            print(f"tmrctl run: config error: {line}", file=sys.stderr)
+        return 2
+    logging.basicConfig(level=cfg["service"]["log_level"].upper(), stream=sys.stderr,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        svc = Service(cfg)
+        max_ticks = None
+        if a.duration is not None:
+            max_ticks = int(a.duration * cfg["controller"]["inner_rate"])
+        return svc.run(max_ticks)
+    except DeviceError as e:
+        print(f"tmrctl run: device error: {e}", file=sys.stderr)
+        return 2

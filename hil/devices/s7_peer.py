@@ -1,0 +1,285 @@
+"""An S7 PLC emulator: a real snap7 Server running :class:`PlcProgram` cyclically.
+
+The server holds the COMMAND and STATUS DBs as bytearrays (snap7 keeps them by
+reference). A cycle thread scans every ``cycle_s``: copy the COMMAND DB under the
+area lock, run the program, write the STATUS DB under the area lock.
+
+Fault hooks:
+
+* ``slow_s``: every DB read/write request is answered ``slow_s`` late (a sleep in
+  the server's event callback, which snap7 calls in the connection's handler
+  thread after the data access and before the reply is sent);
+* ``estop``: the e-stop input of the program;
+* ``frozen``: the cycle stops (PLC in STOP / hung) while the server keeps answering.
+
+snap7's ``Server.stop()`` only closes the listener (handler threads keep serving),
+so a PLC restart is emulated by running the peer as a process
+(``python -m tmrctl.hil.devices.s7_peer --port 0 --portfile F``) and killing it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable
+from types import TracebackType
+
+import snap7
+from snap7.server import EVC_DATA_READ, EVC_DATA_WRITE
+from snap7.type import SrvArea
+
+from tmrctl.firmware.devices.plc_blocks import (
+    COMMAND_SIZE,
+    DB_COMMAND_DEFAULT,
+    DB_STATUS_DEFAULT,
+    STATUS_SIZE,
+    PlcCommand,
+    pack_status_into,
+    unpack_command_into,
+)
+from tmrctl.hil.devices.plc_logic import PlcProgram
+
+DriveModel = Callable[[PlcProgram, float], None]
+
+
+def ideal_drive(program: PlcProgram, t: float) -> None:
+    """Default drive model: the measured torques are the previous scan's outputs."""
+    program.meas_torque_l = program.torque_out_l
+    program.meas_torque_r = program.torque_out_r
+
+
+class PlcCycle:
+    """The PLC scan thread shared by the S7 and Modbus peers.
+
+    ``io_in(buf)`` must fill ``buf`` with the COMMAND block; ``io_out(buf)`` must
+    publish the STATUS block. ``drive(program, t)`` runs before each scan.
+    """
+
+    def __init__(self, program: PlcProgram, cycle_s: float, drive: DriveModel | None,
+                 io_in: Callable[[bytearray], None], io_out: Callable[[bytearray], None],
+                 name: str) -> None:
+        self.program = program
+        self.cycle_s = cycle_s
+        self.drive = drive
+        self.frozen = False
+        self.estop = False
+        self.overruns = 0
+        self._io_in = io_in
+        self._io_out = io_out
+        self._cmd = PlcCommand()
+        self._cmd_buf = bytearray(COMMAND_SIZE)
+        self._st_buf = bytearray(STATUS_SIZE)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> None:
+        """Start scanning."""
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop scanning and wait for the thread."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)
+
+    def scan_once(self, t: float) -> None:
+        """One cycle: inputs, drive model, program scan, outputs."""
+        self._io_in(self._cmd_buf)
+        unpack_command_into(self._cmd_buf, self._cmd)
+        prog = self.program
+        prog.estop = self.estop
+        if self.drive is not None:
+            self.drive(prog, t)
+        st = prog.scan(t, self._cmd)
+        pack_status_into(self._st_buf, st)
+        self._io_out(self._st_buf)
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if not self.frozen:
+                self.scan_once(now)
+            next_t += self.cycle_s
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                self.overruns += 1
+                next_t = time.monotonic()
+
+
+class S7Peer:
+    """A PLC on 127.0.0.1 speaking S7, running ``program`` every ``cycle_s``.
+
+    Args:
+        program: the PLC program (a default PlcProgram() if None).
+        host, port: where to listen (port 0: ephemeral; read ``.port`` after start()).
+        db_command, db_status: DB numbers.
+        cycle_s: scan period (s).
+        drive: drive model called before each scan (default: ideal_drive).
+    """
+
+    def __init__(self, program: PlcProgram | None = None, host: str = "127.0.0.1",
+                 port: int = 0, db_command: int = DB_COMMAND_DEFAULT,
+                 db_status: int = DB_STATUS_DEFAULT, cycle_s: float = 0.001,
+                 drive: DriveModel | None = ideal_drive) -> None:
+        self.program = program if program is not None else PlcProgram()
+        self.host = host
+        self.port = port
+        self.db_command = db_command
+        self.db_status = db_status
+        self.slow_s = 0.0
+        self.requests = 0
+        self.command_db = bytearray(COMMAND_SIZE)
+        self.status_db = bytearray(STATUS_SIZE)
+        self._server: snap7.Server | None = None
+        self._cycle = PlcCycle(self.program, cycle_s, drive, self._io_in, self._io_out,
+                               "s7peer-cycle")
+
+    # ----------------------------------------------------------------- hooks
+    @property
+    def estop(self) -> bool:
+        """The e-stop input."""
+        return self._cycle.estop
+
+    @estop.setter
+    def estop(self, value: bool) -> None:
+        self._cycle.estop = bool(value)
+
+    @property
+    def frozen(self) -> bool:
+        """True: the PLC cycle is halted (the server still answers)."""
+        return self._cycle.frozen
+
+    @frozen.setter
+    def frozen(self, value: bool) -> None:
+        self._cycle.frozen = bool(value)
+
+    # ----------------------------------------------------------------- lifecycle
+    def start(self) -> S7Peer:
+        """Start the server and the cycle; ``.port`` is the real port afterwards."""
+        srv = snap7.Server(log=False)
+        srv.register_area(SrvArea.DB, self.db_command, self.command_db)
+        srv.register_area(SrvArea.DB, self.db_status, self.status_db)
+        srv.set_events_callback(self._on_event)
+        srv.start_to(self.host, self.port)
+        if srv.server_socket is None:
+            raise RuntimeError("snap7 server did not open a socket")
+        self.port = srv.server_socket.getsockname()[1]
+        self._server = srv
+        self._cycle.scan_once(time.monotonic())  # a valid STATUS before the first client
+        self._cycle.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the cycle and the listener (open connections may linger; see module)."""
+        self._cycle.stop()
+        if self._server is not None:
+            self._server.stop()
+            self._server = None
+
+    def __enter__(self) -> S7Peer:
+        return self.start()
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.stop()
+
+    # ----------------------------------------------------------------- internals
+    def _on_event(self, event: object) -> None:
+        code = getattr(event, "EvtCode", 0)
+        if code == EVC_DATA_READ or code == EVC_DATA_WRITE:
+            self.requests += 1
+            if self.slow_s > 0:
+                time.sleep(self.slow_s)
+
+    def _io_in(self, buf: bytearray) -> None:
+        srv = self._server
+        if srv is None:
+            buf[:] = self.command_db
+            return
+        srv.lock_area(SrvArea.DB, self.db_command)
+        try:
+            buf[:] = self.command_db
+        finally:
+            srv.unlock_area(SrvArea.DB, self.db_command)
+
+    def _io_out(self, buf: bytearray) -> None:
+        srv = self._server
+        if srv is None:
+            self.status_db[:] = buf
+            return
+        srv.lock_area(SrvArea.DB, self.db_status)
+        try:
+            self.status_db[:] = buf
+        finally:
+            srv.unlock_area(SrvArea.DB, self.db_status)
+
+
+def write_portfile(path: str, port: int) -> None:
+    """Write ``port`` to ``path`` atomically (a reader never sees a partial file)."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w", encoding="ascii") as f:
+        f.write(f"{port}\n")
+    os.replace(tmp, path)
+
+
+def serve_until_signal(peer_start: Callable[[], int], peer_stop: Callable[[], None],
+                       portfile: str | None) -> None:
+    """Start a peer, publish its port (stdout and portfile), run until SIGTERM/SIGINT."""
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    signal.signal(signal.SIGINT, lambda *_: done.set())
+    port = peer_start()
+    print(f"PORT {port}", flush=True)
+    if portfile:
+        write_portfile(portfile, port)
+    try:
+        while not done.wait(0.2):
+            pass
+    finally:
+        peer_stop()
+
+
+def run_s7_peer_process(port: int = 0, portfile: str | None = None, host: str = "127.0.0.1",
+                        watchdog_s: float = 0.05, torque_limit_nm: float = 10.0,
+                        cycle_s: float = 0.001, dc_bus_v: float = 48.0) -> None:
+    """Process entry: run an S7Peer until SIGTERM (or until killed)."""
+    prog = PlcProgram(watchdog_s=watchdog_s, torque_limit_nm=torque_limit_nm)
+    prog.dc_bus_v = dc_bus_v
+    peer = S7Peer(prog, host=host, port=port, cycle_s=cycle_s)
+
+    def start() -> int:
+        peer.start()
+        return peer.port
+
+    serve_until_signal(start, peer.stop, portfile)
+
+
+def peer_arg_parser(description: str) -> argparse.ArgumentParser:
+    """Command-line options shared by the peer processes."""
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--port", type=int, default=0, help="0: ephemeral")
+    ap.add_argument("--portfile", default=None, help="write the bound port here")
+    ap.add_argument("--watchdog-s", type=float, default=0.05)
+    ap.add_argument("--torque-limit", type=float, default=10.0)
+    ap.add_argument("--cycle-s", type=float, default=0.001)
+    ap.add_argument("--dc-bus-v", type=float, default=48.0)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m tmrctl.hil.devices.s7_peer --port 0 --portfile F``."""
+    a = peer_arg_parser("S7 PLC emulator running the tmrctl PLC program").parse_args(argv)
+    run_s7_peer_process(port=a.port, portfile=a.portfile, host=a.host,
+                        watchdog_s=a.watchdog_s, torque_limit_nm=a.torque_limit,
+                        cycle_s=a.cycle_s, dc_bus_v=a.dc_bus_v)
+
+
+if __name__ == "__main__":
+    main()

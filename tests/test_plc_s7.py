@@ -1,0 +1,337 @@
+"""S7Plc against a real snap7 server running the PLC program (S7Peer)."""
+
+import math
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tmrctl.firmware.devices.base import DeviceError, Health, create
+from tmrctl.firmware.devices.plc_blocks import PlcFault
+from tmrctl.firmware.devices.plc_s7 import S7Plc
+from tmrctl.hil.devices.plc_logic import PlcProgram
+from tmrctl.hil.devices.s7_peer import S7Peer
+
+PERIOD = 0.002  # 500 Hz inner loop
+
+
+def tick(plc, n=1, durations=None):
+    """n loop ticks of read(); write() at PERIOD; optionally record call durations."""
+    next_t = time.monotonic()
+    for _ in range(n):
+        now = time.monotonic()
+        t0 = time.perf_counter()
+        plc.read(now)
+        t1 = time.perf_counter()
+        plc.write(now)
+        t2 = time.perf_counter()
+        if durations is not None:
+            durations.extend((t1 - t0, t2 - t1))
+        next_t += PERIOD
+        d = next_t - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+        else:
+            next_t = time.monotonic()
+
+
+def tick_until(plc, cond, timeout=3.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        tick(plc)
+        if cond():
+            return True
+    return False
+
+
+def reset(plc):
+    """Hold reset until the PLC reports no latched fault, then release it."""
+    plc.command.reset_faults = True
+    ok = tick_until(plc, lambda: plc.link_up and not plc.status.watchdog_tripped
+                    and plc.status.fault_code == PlcFault.NONE, 2.0)
+    plc.command.reset_faults = False
+    assert ok, (plc.status, plc.last_error)
+
+
+def arm(plc, torque_l=0.0, torque_r=0.0):
+    """Link up, then enable + brake release with a reset."""
+    assert tick_until(plc, lambda: plc.link_up and plc.reads > 0), plc.last_error
+    c = plc.command
+    c.enable, c.brake_release = True, True
+    c.torque_l, c.torque_r = torque_l, torque_r
+    reset(plc)
+    assert tick_until(plc, lambda: plc.status.enabled, 1.0), plc.status
+
+
+def speed_drive(prog, t):
+    """Drive model for tests: measured torque = output, speed = 0.5 x torque."""
+    prog.meas_torque_l = prog.torque_out_l
+    prog.meas_torque_r = prog.torque_out_r
+    prog.meas_speed_l = 0.5 * prog.torque_out_l
+    prog.meas_speed_r = 0.5 * prog.torque_out_r
+
+
+@pytest.fixture
+def peer():
+    prog = PlcProgram(watchdog_s=0.05, torque_limit_nm=10.0)
+    prog.dc_bus_v = 48.0
+    with S7Peer(prog, drive=speed_drive) as p:
+        yield p
+
+
+@pytest.fixture
+def plc(peer):
+    a = S7Plc("127.0.0.1", port=peer.port)
+    a.configure()
+    a.activate()
+    yield a
+    a.cleanup()
+
+
+def free_port():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+# ------------------------------------------------------------------ config
+
+
+def test_registry_and_bad_config():
+    a = create("plc", "s7", host="127.0.0.1", port=1102)
+    assert isinstance(a, S7Plc) and a.health == Health.LOST
+    for kw, word in [({"port": 0}, "port"), ({"host": ""}, "host"),
+                     ({"timeout_s": -1}, "timeout_s"), ({"timeout_s": math.nan}, "timeout_s"),
+                     ({"rack": 9}, "rack"), ({"db_status": 100}, "DB100"),
+                     ({"backoff_initial_s": 3.0}, "backoff"), ({"max_seq_lag": -1}, "lag")]:
+        args = {"host": "127.0.0.1", "port": 1102} | kw
+        with pytest.raises(DeviceError, match=word):
+            S7Plc(**args)
+
+
+def test_no_peer_never_blocks_and_never_raises():
+    a = S7Plc("127.0.0.1", port=free_port())
+    a.configure()
+    a.activate()
+    durations = []
+    try:
+        tick(a, 150, durations)
+        assert a.health == Health.LOST and not a.link_up
+        assert a.connect_failures >= 2  # backoff: 0.05, 0.1 ...
+        assert a.connect_failures <= 8
+        assert statistics.median(durations) < 0.0002
+        assert "connect" in a.last_error
+    finally:
+        a.cleanup()
+
+
+def test_wrong_db_number_never_links_and_says_why(peer):
+    a = S7Plc("127.0.0.1", port=peer.port, db_command=200)
+    a.configure()
+    a.activate()
+    try:
+        tick(a, 100)
+        assert not a.link_up and a.health == Health.LOST and a.connects == 0
+        assert a.connect_failures >= 1 and "connect s7://" in a.last_error
+    finally:
+        a.cleanup()
+
+
+# ------------------------------------------------------------------ exchange
+
+
+def test_torques_arrive_status_reads_back_and_p50(plc, peer):
+    arm(plc, torque_l=4.0, torque_r=-3.5)
+    rtts = []
+    for _ in range(300):
+        tick(plc)
+        rtts.append(plc.rtt_s)
+    # a VM stall > watchdog_s may legitimately trip the PLC under heavy load: re-arm
+    arm(plc, torque_l=4.0, torque_r=-3.5)
+    tick(plc, 10)
+    assert tick_until(plc, lambda: plc.health == Health.OK, 1.0)
+    prog = peer.program
+    assert prog.torque_out_l == 4.0 and prog.torque_out_r == -3.5
+    assert not prog.brake_engaged and prog.drive_enable
+    st = plc.status
+    assert st.enabled and st.drive_ready and not st.brake_engaged and not st.fault
+    assert st.fault_code == PlcFault.NONE
+    assert (st.torque_l, st.torque_r) == (4.0, -3.5)
+    assert (st.speed_l, st.speed_r) == (2.0, -1.75)
+    assert st.dc_bus_v == 48.0
+    assert plc.health == Health.OK and plc.plc_alive
+    assert plc.seq_lag <= plc.max_seq_lag
+    # a 4 ms timeout can fire on a loaded VM: allow a rare drop, nothing more
+    assert plc.errors <= 0.05 * plc.writes and plc.reconnects <= plc.errors
+    assert plc.writes >= 250 and plc.reads >= 250
+    end = time.monotonic() + 0.1
+    while prog.command.seq != plc.command.seq and time.monotonic() < end:
+        time.sleep(0.001)
+    assert prog.command.seq == plc.command.seq  # the last write reaches the program
+    assert plc.status_age(time.monotonic()) < 0.05
+    p50 = statistics.median(rtts)
+    print(f"\nS7 write+read exchange p50 {p50 * 1e6:.0f} us, "
+          f"p90 {statistics.quantiles(rtts, n=10)[-1] * 1e6:.0f} us")
+    assert p50 < plc.timeout_s
+
+
+def test_clamp_and_out_of_range_values(plc, peer):
+    arm(plc, torque_l=25.0, torque_r=1e39)  # 1e39 is not a REAL: sent as +inf
+    tick(plc, 10)
+    assert peer.program.torque_out_l == 10.0 and peer.program.torque_out_r == 10.0
+    assert plc.status.torque_limited
+    plc.command.torque_l = "bad"
+    n = plc.command_errors
+    tick(plc, 3)  # never raises
+    assert plc.command_errors > n
+
+
+def test_watchdog_trips_in_peer_when_writes_stop(plc, peer):
+    wd = peer.program.watchdog_s
+    arm(plc, torque_l=2.0)
+    elapsed = []
+    for _ in range(10):
+        if len(elapsed) >= 5:
+            break
+        tick(plc, 20)
+        assert tick_until(plc, lambda: peer.program.torque_out_l == 2.0, 1.0)
+        n = plc.writes
+        plc.write(time.monotonic())
+        t_last = time.monotonic()
+        valid = plc.writes == n + 1  # a loaded VM may time out this very write
+        # keep reading only, as a loop whose write path died would
+        end = t_last + 3 * wd
+        while time.monotonic() < end:
+            plc.read(time.monotonic())
+            time.sleep(PERIOD)
+        assert peer.program.torque_out_l == 0.0 and peer.program.brake_engaged
+        if valid:
+            elapsed.append(peer.program.trip_t - t_last)
+        assert plc.status.watchdog_tripped and plc.status.fault_code == PlcFault.WATCHDOG
+        assert not plc.status.enabled and plc.status.brake_engaged
+        # recover: moving counter + reset edge
+        reset(plc)
+        assert tick_until(plc, lambda: plc.status.enabled, 1.0)
+    print(f"\nS7 watchdog: last write -> zero torque {[round(e * 1e3, 1) for e in elapsed]} ms "
+          f"(watchdog {wd * 1e3:.0f} ms)")
+    assert len(elapsed) >= 3
+    assert min(elapsed) >= wd - 0.003
+    assert statistics.median(elapsed) <= wd + 2 * 0.001 + 0.005
+
+
+def test_estop_seen_by_adapter(plc, peer):
+    arm(plc, torque_l=3.0)
+    peer.estop = True
+    assert tick_until(plc, lambda: plc.status.estop_active, 1.0)
+    tick(plc, 3)
+    st = plc.status
+    assert not st.enabled and st.brake_engaged and st.fault and st.fault_code == PlcFault.ESTOP
+    assert peer.program.torque_out_l == 0.0
+    peer.estop = False
+    tick(plc, 10)
+    assert plc.status.fault_code == PlcFault.ESTOP and not plc.status.estop_active
+    reset(plc)
+    assert tick_until(plc, lambda: plc.status.enabled, 1.0)
+    assert peer.program.torque_out_l == 3.0
+
+
+def test_stale_plc_life_counter_degrades(plc, peer):
+    arm(plc)
+    assert tick_until(plc, lambda: plc.health == Health.OK, 1.0)
+    peer.frozen = True
+    assert tick_until(plc, lambda: plc.health == Health.DEGRADED, 1.0)
+    assert plc.seq_lag > plc.max_seq_lag  # the seq echo stops first (10 writes)
+    # then the life counter (link up, data stale: DEGRADED, not LOST)
+    assert tick_until(plc, lambda: not plc.plc_alive and plc.health == Health.DEGRADED, 1.0)
+    peer.frozen = False
+    assert tick_until(plc, lambda: plc.health == Health.OK, 1.0)
+
+
+def test_slow_peer_times_out_within_timeout_and_recovers(plc, peer):
+    arm(plc)
+    peer.slow_s = 0.03
+    durations = []
+    healths = []
+    for _ in range(100):
+        tick(plc, 1, durations)
+        healths.append(plc.health)
+    assert plc.errors >= 1 and Health.LOST in healths
+    assert "Timeout" in plc.last_error or "timeout" in plc.last_error
+    # every call returns in about the timeout or at once (no link)
+    assert statistics.median(durations) < 2 * plc.timeout_s
+    over = sum(d > 0.02 for d in durations) / len(durations)
+    assert over < 0.05
+    peer.slow_s = 0.0
+    assert tick_until(plc, lambda: plc.health == Health.OK, 4.0), plc.last_error
+    assert plc.reconnects >= 1
+
+
+def test_deactivate_leaves_plc_safe(plc, peer):
+    arm(plc, torque_l=3.0)
+    tick(plc, 5)
+    plc.deactivate()
+    end = time.monotonic() + 0.2
+    while peer.program.command.enable and time.monotonic() < end:
+        time.sleep(0.001)
+    assert not peer.program.command.enable  # only the safe command clears it
+    time.sleep(0.005)
+    assert peer.program.torque_out_l == 0.0 and peer.program.brake_engaged
+    assert not plc.link_up and plc.health == Health.LOST
+
+
+# ------------------------------------------------------------------ PLC restart
+
+
+def start_peer_process(tmp_path, port):
+    pf = tmp_path / f"port{time.monotonic_ns()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tmrctl.hil.devices.s7_peer", "--port", str(port),
+         "--portfile", str(pf)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=os.environ.copy())
+    end = time.monotonic() + 10
+    while not pf.exists():
+        assert proc.poll() is None, "peer process died"
+        assert time.monotonic() < end, "peer process did not start"
+        time.sleep(0.02)
+    return proc, int(pf.read_text())
+
+
+def test_plc_process_killed_then_restarted_on_same_port(tmp_path):
+    proc, port = start_peer_process(tmp_path, 0)
+    a = S7Plc("127.0.0.1", port=port)
+    a.configure()
+    a.activate()
+    try:
+        arm(a, torque_l=1.0)
+        tick(a, 50)
+        assert a.health == Health.OK
+        proc.kill()
+        proc.wait()
+        tick(a)  # the next tick sees it
+        assert a.health == Health.LOST and not a.link_up and a.errors >= 1
+        durations = []
+        tick(a, 150, durations)
+        assert a.health == Health.LOST
+        assert statistics.median(durations) < 0.001
+        assert sum(d > 0.02 for d in durations) / len(durations) < 0.05
+        proc, port2 = start_peer_process(tmp_path, port)
+        assert port2 == port
+        t0 = time.monotonic()
+        assert tick_until(a, lambda: a.link_up and a.reads > 0, 5.0), a.last_error
+        print(f"\nS7 reconnect {time.monotonic() - t0:.2f} s after the restart")
+        assert a.reconnects >= 1
+        # the restarted PLC is in its power-up state: watchdog tripped until a reset
+        tick(a, 5)
+        assert a.status.watchdog_tripped
+        arm(a, torque_l=1.0)
+        assert tick_until(a, lambda: a.health == Health.OK, 1.0)
+    finally:
+        a.cleanup()
+        proc.kill()
+        proc.wait()

@@ -1,0 +1,183 @@
+"""The loop service (`tmrctl run`) against real protocol peers on loopback."""
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tmrctl.host.mcaplog import iter_messages
+
+from .service_rig import Rig
+
+
+@pytest.fixture
+def rig(tmp_path):
+    r = Rig(tmp_path)
+    yield r
+    r.close()
+
+
+def test_comes_up_disarmed_arms_and_refuses_bad_starts(rig):
+    rig.start_service()
+    st = rig.wait_state("DISARMED")
+    assert st["devices"]["plc"] == "OK" and st["devices"]["encoder"] == "OK"
+    r = rig.request("start", trajectory="figure8")
+    assert not r["ok"] and "not armed" in r["error"]
+    assert rig.request("arm")["ok"]
+    rig.wait_state("ARMED")
+    assert rig.plc_command().enable  # armed: drive enabled, torque zero
+    rig.gnss_pos = (4.0, 3.0)  # far from the figure-8's start at the origin
+    time.sleep(1.5)
+    r = rig.request("start", trajectory="figure8")
+    assert not r["ok"] and "from the start of figure8" in r["error"]
+    r = rig.request("start", trajectory="/nonexistent.csv")
+    assert not r["ok"] and "nonexistent.csv" in r["error"]
+    rig.gnss_pos = (0.0, 0.0)
+    time.sleep(1.5)
+    r = rig.request("start", trajectory="figure8")
+    assert r["ok"], r
+    st = rig.wait_state("RUNNING")
+    assert st["trajectory"] == "figure8"
+    assert rig.request("stop")["ok"]
+    rc, _, err = rig.stop_service()
+    assert rc == 0, err
+
+
+def test_stale_encoders_stop_the_robot(rig):
+    rig.start_service()
+    rig.wait_state("DISARMED")
+    assert rig.request("arm")["ok"]
+    rig.wait_state("ARMED")
+    rig.enc_silent = True
+    st = rig.wait_state("SAFE_STOP", timeout=3)
+    assert "encoder" in st["supervisor"]["reason"]
+    cmd = rig.plc_command()
+    assert not cmd.enable and cmd.torque_l == 0.0 and cmd.torque_r == 0.0
+    rig.enc_silent = False
+    time.sleep(0.3)
+    assert rig.request("status")["status"]["supervisor"]["state"] == "SAFE_STOP"  # latched
+    assert rig.stop_service()[0] == 0
+
+
+def test_estop_from_the_plc_is_a_safe_stop(rig):
+    rig.start_service()
+    rig.wait_state("DISARMED")
+    assert rig.request("arm")["ok"]
+    rig.wait_state("ARMED")
+    rig.peer.estop = True
+    st = rig.wait_state("SAFE_STOP", timeout=3)
+    assert "stop" in st["supervisor"]["reason"].lower()
+    assert not rig.plc_command().enable
+    assert rig.stop_service()[0] == 0
+
+
+def test_sigterm_closes_the_log_and_exits_0(rig):
+    rig.start_service()
+    rig.wait_state("DISARMED")
+    rig.request("arm")
+    rig.wait_state("ARMED")
+    time.sleep(1.5)
+    rc, _, err = rig.stop_service(signal.SIGTERM)
+    assert rc == 0, err
+    logs = list((rig.tmp / "logs").glob("*.mcap"))
+    assert len(logs) == 1
+    topics: dict[str, int] = {}
+    states = []
+    for topic, _schema, _t, msg in iter_messages(logs[0]):
+        topics[topic] = topics.get(topic, 0) + 1
+        if topic == "/events":
+            states.append(msg.get("to"))
+    assert topics["/tick"] > 500  # over a second at 500 Hz
+    assert topics.get("/timing", 0) >= 3
+    assert "DISARMED" in states and "ARMED" in states
+    assert rig.plc_command().enable is False  # left safe
+
+
+def test_garbage_on_the_control_socket_does_not_hurt(rig):
+    rig.start_service()
+    rig.wait_state("DISARMED")
+    for payload in (b"{not json\n", b"\x00\xff" * 3000 + b"\n", b'{"cmd": "fly"}\n', b"[]\n"):
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(2)
+            s.connect(rig.ctl)
+            s.sendall(payload)
+            try:
+                reply = s.recv(4096)
+            except (ConnectionResetError, TimeoutError):
+                reply = b""
+            assert b'"ok": false' in reply or b'"ok":false' in reply or reply == b""
+    st = rig.request("status")["status"]
+    assert st["supervisor"]["state"] == "DISARMED"
+    assert rig.stop_service()[0] == 0
+
+
+def test_sd_notify_ready_watchdog_stopping(rig, tmp_path):
+    path = str(tmp_path / "notify.sock")
+    rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    rx.bind(path)
+    rx.settimeout(10)
+    rig.start_service(env={"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "400000"})
+    got = []
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and not any(b"WATCHDOG=1" in g for g in got):
+        got.append(rx.recv(4096))
+    assert any(b"READY=1" in g for g in got)
+    assert any(b"WATCHDOG=1" in g for g in got)
+    rig.stop_service()
+    rx.settimeout(0.5)
+    try:
+        while True:
+            got.append(rx.recv(4096))
+    except TimeoutError:
+        pass
+    assert any(b"STOPPING=1" in g for g in got)
+    rx.close()
+
+
+def test_plc_killed_fault_then_reconnect_stays_disarmed(tmp_path):
+    r = Rig(tmp_path, plc_process=True)
+    try:
+        r.start_service()
+        r.wait_state("DISARMED", timeout=15)
+        assert r.request("arm")["ok"]
+        r.wait_state("ARMED")
+        r.kill_plc()
+        st = r.wait_state("FAULT", timeout=3)
+        assert "PLC" in st["supervisor"]["reason"]
+        r.start_plc_process()  # the PLC comes back on the same port
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            st = r.request("status")["status"]
+            if st["devices"]["plc"] == "OK":
+                break
+            time.sleep(0.1)
+        assert st["devices"]["plc"] == "OK"
+        assert st["supervisor"]["state"] == "FAULT"  # still stopped: needs a re-arm
+        assert r.request("arm")["ok"]
+        r.wait_state("ARMED")
+        assert r.stop_service()[0] == 0
+    finally:
+        r.close()
+
+
+def test_bad_config_is_refused_with_every_problem(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text('[plc]\ninterface = "profinet"\nport = 0\n[robot]\nm = nan\n')
+    for cmd in (["run", "--config", str(f)], ["config", "check", str(f)]):
+        p = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", *cmd],
+                           capture_output=True, text=True, timeout=30)
+        assert p.returncode == 2
+        assert "plc.interface" in p.stderr and "plc.port" in p.stderr and "robot.m" in p.stderr
+        assert "Traceback" not in p.stderr
+    good = tmp_path / "good.toml"
+    good.write_text("[controller]\ninner_rate = 1000.0\n")
+    p = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "config", "check", str(good)],
+                       capture_output=True, text=True, timeout=30)
+    assert p.returncode == 0 and "valid" in p.stdout
+    keys = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "config", "keys"],
+                          capture_output=True, text=True, timeout=30)
+    assert "[safety]" in keys.stdout and json is not None
