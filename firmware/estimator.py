@@ -53,7 +53,7 @@ class PoseEstimator:
                  "_pend_x", "_pend_y", "_pend_p", "_cum_x", "_cum_y", "_cum_p", "_hist_t",
                  "_hist_x", "_hist_y", "_hist_p", "_hist_v", "_hist_vy", "_hist_cx",
                  "_hist_cy", "_hist_cp", "_hi", "_n", "fixes", "rejected", "rejected_in_row",
-                 "reinit_after")
+                 "reinit_after", "heading_known")
 
     HIST = 128
 
@@ -92,10 +92,13 @@ class PoseEstimator:
         self.rejected = 0
         self.rejected_in_row = 0
         self.reinit_after = 10  # consecutive rejected fixes: trust GNSS again, re-initialise
+        self.heading_known = False  # a heading or course measurement has been applied
 
-    def reset(self, x: float, y: float, phi: float) -> None:
+    def reset(self, x: float, y: float, phi: float, heading_known: bool = True) -> None:
+        """Start from a known pose (the simulator knows it; the robot does not)."""
         self.x, self.y, self.phi = x, y, phi
         self._n = 0
+        self.heading_known = heading_known
 
     def propagate(self, t: float, dt: float, w_l: float, w_r: float,
                   gyro: float | None = None) -> None:
@@ -137,6 +140,14 @@ class PoseEstimator:
         self._hi = (i + 1) % self.HIST
         if self._n < self.HIST:
             self._n += 1
+
+    def set_heading(self, phi: float) -> None:
+        """Set the heading (and the history with it), e.g. from an operator's placement."""
+        d = wrap_angle(phi - self.phi)
+        self.phi = wrap_angle(phi)
+        hp = self._hist_p
+        for j in range(self.HIST):
+            hp[j] = wrap_angle(hp[j] + d)
 
     def _at(self, t: float) -> int:
         """Index of the history entry nearest to (not after) time t."""
@@ -202,6 +213,10 @@ class PoseEstimator:
                 ratio = vbx / venc
                 if 0.2 < ratio < 1.5:
                     self.speed_scale += self.speed_gain * (ratio - self.speed_scale)
+        if dphi != 0.0 and not self.heading_known:  # the first heading: take it whole
+            self.heading_known = True
+            self.set_heading(wrap_angle(self.phi + dphi))
+            dphi = 0.0
         if dphi != 0.0:
             kh = self.heading_gain if self.has_gyro else min(1.0, 2.0 * self.heading_gain)
             self._pend_p += kh * dphi

@@ -35,6 +35,7 @@ from tmrctl.firmware import config as config_mod
 from tmrctl.firmware import reference
 from tmrctl.firmware.ctlsock import ControlSocketServer
 from tmrctl.firmware.devices.base import DeviceError, Health, create
+from tmrctl.firmware.lockstep import SocketLockstepClock
 from tmrctl.firmware.rt import freeze_gc, setup_realtime
 from tmrctl.firmware.sdnotify import SdNotifier
 from tmrctl.firmware.stack import ControlStack, StepInput
@@ -71,7 +72,8 @@ def _die_with_parent() -> None:
         pass
 
 
-def build_devices(cfg: dict[str, dict[str, Any]]) -> dict[str, Any]:
+def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic
+                  ) -> dict[str, Any]:
     """The hardware components named by the config (DeviceError on a bad one)."""
     p, e, g = cfg["plc"], cfg["encoder"], cfg["gnss"]
     if p["interface"] == "s7":
@@ -91,7 +93,7 @@ def build_devices(cfg: dict[str, dict[str, Any]]) -> dict[str, Any]:
     if g["enabled"]:
         devices["gnss"] = create("gnss", "nmea_serial", port=g["port"], baudrate=g["baudrate"],
                                  origin=(g["origin_lat"], g["origin_lon"], g["origin_h"]),
-                                 min_quality=g["min_quality"])
+                                 min_quality=g["min_quality"], clock=clock)
     return devices
 
 
@@ -114,8 +116,14 @@ class Service:
         self.cfg = cfg
         c = cfg["controller"]
         self.period = 1.0 / c["inner_rate"]
-        self.clock = clock or FixedRateClock(self.period)
-        self.devices = devices if devices is not None else build_devices(cfg)
+        svc = cfg["service"]
+        self.lockstep = clock is None and bool(svc["lockstep_socket"])
+        if clock is None and not self.lockstep:
+            clock = FixedRateClock(self.period)
+        self.clock: Any = clock  # lockstep: bound in run(), once the devices listen
+        self.now = 0.0  # the loop's clock: monotonic, or simulated time in lockstep
+        self.devices = (devices if devices is not None
+                        else build_devices(cfg, self._now if self.lockstep else time.monotonic))
         self.plc = self.devices["plc"]
         self.enc = self.devices["encoder"]
         self.gnss = self.devices.get("gnss")
@@ -123,10 +131,9 @@ class Service:
         self.sup = Supervisor(self.limits)
         self.sin = SupervisorInputs()
         self.sin.inner_period_s = self.period
-        self.stack = ControlStack(cfg, 0.0, 0.0, 0.0)
+        self.stack = ControlStack(cfg, 0.0, 0.0, 0.0, pose_known=False)
         self.inp = StepInput()
         self.stats = TimingStats(self.period)
-        svc = cfg["service"]
         udp = None
         if svc["telemetry_udp"]:
             host, _, port = svc["telemetry_udp"].rpartition(":")
@@ -137,6 +144,7 @@ class Service:
         self.notifier = SdNotifier()
         self.recorder: subprocess.Popen[bytes] | None = None
         self.trajectory: reference.Trajectory | None = None
+        self.run_length = math.inf  # a run ends after min(path duration, sim.duration)
         self.t_start = 0.0
         self.t0_clock: float | None = None
         self.t = 0.0
@@ -145,9 +153,20 @@ class Service:
         self.exit_code = 0
         self._status_every = max(1, int(svc["status_period"] / self.period))
         self.link_grace = cfg["plc"]["link_grace"]
+        self.min_quality = ("single", "dgps", "float", "fixed").index(
+            cfg["gnss"]["min_quality"]) + 1
+        self._fix_t = -math.inf
+        self.barrier_waits = 0
+        self.barrier_timeouts = 0
+        self.autostart = svc["autostart"]
+        self._all_events: list[Any] = []
+        self._autostart_next = 0.0
         self._plc_up_t = -math.inf
         self._reset_until = -math.inf
         self.rt_report = ""
+
+    def _now(self) -> float:
+        return self.now
 
     # ------------------------------------------------------------------ start-up
     def start_devices(self) -> None:
@@ -198,7 +217,7 @@ class Service:
         if cmd == "arm":
             # the PLC latches its watchdog (it is tripped at power-up and after a lost
             # link): a reset pulse while arming clears it
-            self._reset_until = time.monotonic() + 0.1
+            self._reset_until = self.now + 0.1
             ok, msg = self.sup.arm(t)
         elif cmd == "disarm":
             ok, msg = self.sup.disarm(t)
@@ -229,7 +248,13 @@ class Service:
                            f"(allowed {limit:.2f} m)")
         ok, msg = self.sup.start(self.t)
         if ok:
+            if not self.stack.est.heading_known:
+                # no heading source yet (no dual antenna, not moved): the robot stands at
+                # the start facing along the path, as the operator placed it
+                self.stack.est.set_heading(traj.sample(0.0)[2])
+                log.info("heading not observed yet: assuming the path's start heading")
             self.trajectory = traj
+            self.run_length = min(traj.duration, self.cfg["sim"]["duration"])
             self.t_start = self.t
             self.stack.start(traj, self.t)
             self.sin.trajectory_done = False
@@ -258,6 +283,8 @@ class Service:
         plc, enc, gnss = self.plc, self.enc, self.gnss
         enc.read(now)
         plc.read(now)
+        if self.lockstep:
+            self._barrier(now)
         inp, sin, stack = self.inp, self.sin, self.stack
         t = self.t
         inp.t, inp.dt = t, dt
@@ -269,13 +296,16 @@ class Service:
             fix = gnss.latest
             if fix is not None:
                 sin.gnss_quality = GGA_CODE[fix.quality]
-                sin.gnss_age_s = now - fix.t_arrival
-                if gnss.new_fix and gnss.usable:
-                    inp.fix = True
-                    inp.fix_t = fix.t_arrival - self.t0_clock
-                    inp.fix_e, inp.fix_n = fix.east, fix.north
-                    inp.fix_ve, inp.fix_vn = fix.v_east, fix.v_north
-                    inp.fix_heading = fix.heading_rad
+                if gnss.new_fix:
+                    # arrival in loop time (in lockstep: this tick, deterministically)
+                    self._fix_t = t if self.lockstep else min(t, fix.t_arrival - self.t0_clock)
+                    if fix.quality >= self.min_quality:
+                        inp.fix = True
+                        inp.fix_t = self._fix_t
+                        inp.fix_e, inp.fix_n = fix.east, fix.north
+                        inp.fix_ve, inp.fix_vn = fix.v_east, fix.v_north
+                        inp.fix_heading = fix.heading_rad
+                sin.gnss_age_s = t - self._fix_t
         else:
             sin.gnss_quality, sin.gnss_age_s = 4, 0.0  # no GNSS fitted: odometry only
         c1 = pc()
@@ -299,12 +329,14 @@ class Service:
             up = ctrl.upper
             sin.tracking_error_m = math.hypot(up.e_x, up.e_y)
             sin.torque_saturated = ctrl.lower_l.saturated or ctrl.lower_r.saturated
-            if self.trajectory is not None and t - self.t_start > self.trajectory.duration:
+            if self.trajectory is not None and t - self.t_start > self.run_length:
                 sin.trajectory_done = True
         else:
             sin.tracking_error_m = 0.0
             sin.torque_saturated = False
         out = self.sup.step(t, sin)
+        if self.autostart and t >= self._autostart_next:
+            self._autostart_step(t)
         T_l = T_r = 0.0
         if out.mode != Mode.ZERO_TORQUE and ctrl is not None:
             T_l, T_r = stack.control(inp)
@@ -315,6 +347,8 @@ class Service:
                                                      State.SAFE_STOP, State.FAULT):
             stack.stop()
             self.trajectory = None
+        if not plc.link_up:  # nothing reaches the drives: command zero at once
+            T_l = T_r = 0.0
         bad = not (T_l == T_l and T_r == T_r and stack.x == stack.x and stack.phi == stack.phi)
         sin.any_nan = bad
         if bad:
@@ -332,6 +366,33 @@ class Service:
         c3 = pc()
         self._publish(t, T_l, T_r, ctrl, inp.fix)
         self._last_costs = (c1 - c0, c2 - c1, c3 - c2)
+
+    def _autostart_step(self, t: float) -> None:
+        """Arm, then start ``service.autostart`` once the robot can (HIL demo, tests)."""
+        state = self.sup.state
+        if state is State.DISARMED and (self.gnss is None or self._fix_t > -math.inf):
+            self.handle_request("arm", {})
+            self._autostart_next = t + 0.2  # let the PLC's reset pulse clear its latches
+        elif state is State.ARMED and not self.plc.status.watchdog_tripped:
+            ok, msg = self.start_trajectory(self.autostart)
+            if ok:
+                self.autostart = ""
+            else:
+                log.warning("autostart %s: %s", self.autostart, msg)
+                self._autostart_next = t + 0.5
+
+    def _barrier(self, now: float) -> None:
+        """Lockstep: wait until the adapters hold the data the bench sent for this tick."""
+        clk, enc, gnss = self.clock, self.enc, self.gnss
+        want_e, want_g = clk.enc_samples, clk.gnss_epochs
+        deadline = time.monotonic() + 0.5
+        while (enc.samples < want_e or (gnss is not None and gnss.parser.seq < want_g)) \
+                and time.monotonic() < deadline:
+            time.sleep(0.0001)
+            enc.read(now)
+            self.barrier_waits += 1
+        if time.monotonic() >= deadline:
+            self.barrier_timeouts += 1
 
     def _publish(self, t: float, T_l: float, T_r: float, ctrl: Any, fix: bool) -> None:
         s = self.stack
@@ -356,6 +417,7 @@ class Service:
 
     def _drain_events(self) -> None:
         for ev in self.sup.drain_events():
+            self._all_events.append(ev)
             reason = ev.reason
             self.telemetry.publish_event(ev.t, "state", reason, ev.from_state.value,
                                          ev.to_state.value)
@@ -378,6 +440,9 @@ class Service:
         """Run until SIGTERM/SIGINT (or max_ticks); returns the exit code."""
         self.start_devices()
         self.start_recorder()
+        if self.clock is None:  # bind only now: the bench starts stepping when we exist
+            self.clock = SocketLockstepClock(self.cfg["service"]["lockstep_socket"],
+                                             self.period)
         path, udp = self._telemetry_args
         self.telemetry = TelemetryPublisher(path, udp=udp)
         self.start_control_socket()
@@ -413,8 +478,9 @@ class Service:
             if tk is None:  # lockstep clock closed
                 break
             now = tk.now
+            self.now = now
             if self.t0_clock is None:
-                self.t0_clock = now
+                self.t0_clock = 0.0 if self.lockstep else now
             self.t = now - self.t0_clock
             self.tick(now, tk.clamped_dt)
             r, u, w = self._last_costs
@@ -438,6 +504,18 @@ class Service:
             if max_ticks is not None and n >= max_ticks:
                 break
 
+    def summary(self) -> dict[str, Any]:
+        """What the run's report needs: timing, stops, events, drops, clocks."""
+        snap = self.stats.snapshot()
+        return {"t": self.t, "t0_clock": self.t0_clock, "lockstep": self.lockstep,
+                "timing": snap, "t_start": self.t_start,
+                "stops": [s._asdict() for s in self.sup.stops],
+                "events": [{"t": e.t, "from": e.from_state.value, "to": e.to_state.value,
+                            "reason": e.reason} for e in self._all_events],
+                "telemetry": {"records": self.telemetry.records, "dropped": self.telemetry.dropped},
+                "barrier_waits": self.barrier_waits,
+                "barrier_timeouts": self.barrier_timeouts, "realtime": self.rt_report}
+
     def _shutdown(self) -> None:
         self.notifier.stopping()
         try:
@@ -449,6 +527,13 @@ class Service:
         self._drain_events()
         self._publish_timing()
         self.telemetry.flush()
+        path = self.cfg["service"]["summary_file"]
+        if path:
+            try:
+                with open(path, "w") as f:
+                    json.dump(self.summary(), f, indent=1, default=str)
+            except OSError as e:
+                log.error("cannot write %s: %s", path, e)
         for dev in self.devices.values():
             try:
                 dev.deactivate()
@@ -464,7 +549,8 @@ class Service:
                 self.recorder.wait(10)
             except subprocess.TimeoutExpired:
                 self.recorder.kill()
-        self.clock.close()
+        if self.clock is not None:
+            self.clock.close()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -55,14 +55,15 @@ class ControlStack:
                  "w_r", "v_meas", "w_meas", "T_l", "T_r")
 
     def __init__(self, cfg: dict[str, dict[str, Any]], x0: float, y0: float, phi0: float,
-                 trajectory: Trajectory | None = None, kappa: float | None = None) -> None:
+                 trajectory: Trajectory | None = None, kappa: float | None = None,
+                 pose_known: bool = True) -> None:
         self.cfg = cfg
         self.p = p = RobotParams.from_config(cfg["robot"])
         e = cfg["estimator"]
         self.est = PoseEstimator(p.r, p.b, p.L, cfg["sensors"]["gyro"], 0.5, e["pos_gain"],
                                  e["speed_gain"], e["heading_gain"], e["bias_gain"],
                                  e["gnss_latency"], e["min_course_speed"])
-        self.est.reset(x0, y0, phi0)
+        self.est.reset(x0, y0, phi0, heading_known=pose_known)
         self.trk_l = WheelSpeedTracker(e["speed_bandwidth"])
         self.trk_r = WheelSpeedTracker(e["speed_bandwidth"])
         self.x, self.y, self.phi = x0, y0, phi0

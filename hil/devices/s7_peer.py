@@ -45,6 +45,30 @@ from tmrctl.hil.devices.plc_logic import PlcProgram
 DriveModel = Callable[[PlcProgram, float], None]
 
 
+class _TrackingServer(snap7.Server):
+    """snap7's Server, remembering its client sockets so that a PLC crash can be emulated
+    in-process by closing them (Server.stop() alone leaves the connections serving)."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)
+        self.client_sockets: list[object] = []
+
+    def _handle_client(self, client_socket, address):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+        self.client_sockets.append(client_socket)
+        return super()._handle_client(client_socket, address)
+
+    def drop_clients(self) -> None:
+        import socket as _socket
+
+        for sk in self.client_sockets:
+            try:
+                sk.shutdown(_socket.SHUT_RDWR)  # type: ignore[attr-defined]
+                sk.close()  # type: ignore[attr-defined]
+            except OSError:
+                pass
+        self.client_sockets.clear()
+
+
 def ideal_drive(program: PlcProgram, t: float) -> None:
     """Default drive model: the measured torques are the previous scan's outputs."""
     program.meas_torque_l = program.torque_out_l
@@ -162,7 +186,7 @@ class S7Peer:
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> S7Peer:
         """Start the server and the cycle; ``.port`` is the real port afterwards."""
-        srv = snap7.Server(log=False)
+        srv = _TrackingServer(log=False)
         srv.register_area(SrvArea.DB, self.db_command, self.command_db)
         srv.register_area(SrvArea.DB, self.db_status, self.status_db)
         srv.set_events_callback(self._on_event)
@@ -174,6 +198,36 @@ class S7Peer:
         self._cycle.scan_once(time.monotonic())  # a valid STATUS before the first client
         self._cycle.start()
         return self
+
+    def scan(self, t: float) -> None:
+        """One PLC scan at time t (lockstep benches freeze the cycle and call this)."""
+        self._cycle.scan_once(t)
+
+    def kill(self) -> None:
+        """Emulate a PLC crash: the scan stops, the listener closes, clients are cut."""
+        self._cycle.frozen = True
+        srv = self._server
+        self._server = None
+        if srv is not None:
+            srv.stop()
+            srv.drop_clients()
+
+    def restart(self) -> None:
+        """Power the PLC up again on the same port (program state reset: watchdog tripped)."""
+        if self._server is not None:
+            return
+        prog = self.program
+        fresh = PlcProgram(watchdog_s=prog.watchdog_s, torque_limit_nm=prog.torque_limit_nm)
+        fresh.dc_bus_v = prog.dc_bus_v
+        self.program = fresh
+        self._cycle.program = fresh
+        srv = _TrackingServer(log=False)
+        srv.register_area(SrvArea.DB, self.db_command, self.command_db)
+        srv.register_area(SrvArea.DB, self.db_status, self.status_db)
+        srv.set_events_callback(self._on_event)
+        srv.start_to(self.host, self.port)
+        self._server = srv
+        self._cycle.frozen = False
 
     def stop(self) -> None:
         """Stop the cycle and the listener (open connections may linger; see module)."""

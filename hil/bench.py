@@ -1,0 +1,391 @@
+"""`tmrctl hil`: the hardware-in-the-loop bench.
+
+The simulated robot (terrain or prescribed-slip plant, stepped at sim.plant_rate >= 1 kHz)
+sits behind emulated devices that speak the robot's real protocols on loopback:
+
+- the PLC (S7 via a real snap7 server, or Modbus TCP), running the PLC program of
+  docs/plc/tmrctl_plc.scl (life-counter watchdog, enable, e-stop, clamp); its torque
+  outputs drive the plant, whose drives add their own lag and limit;
+- the encoder counter card on a CAN bus (python-can udp_multicast): counts computed from
+  the plant's sprocket angles (8192 counts/rev, 32-bit wrap, card timestamp), and the gyro;
+- the u-blox receiver on a pty: NMEA GGA/RMC/VTG/GST (and HDT with dual-antenna heading)
+  at the GNSS rate, with the simulator's RTK noise and latency, around the configured
+  origin.
+
+Time is real by default: the bench runs on its own fixed-rate clock. In lockstep the
+bench drives the service tick by tick over a Unix socket (tmrctl.firmware.lockstep).
+
+The bench prints where each device listens and writes it to a JSON file that the
+service's config points at (``service.endpoints``). It binds 127.0.0.1 only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import socket
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from tmrctl.firmware import config as config_mod
+from tmrctl.firmware.devices.gnss import Quality
+from tmrctl.firmware.geodesy import LocalTangentPlane
+from tmrctl.firmware.lockstep import BenchLockstep
+from tmrctl.firmware.timing import FixedRateClock
+from tmrctl.hil import sim
+from tmrctl.hil.devices import nmea_emitter
+from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
+from tmrctl.hil.devices.gnss_pty import PtyGnss
+from tmrctl.hil.devices.plc_logic import PlcProgram
+from tmrctl.hil.sensors import GnssFixSim, SimSensors
+
+FAULTS = ("gnss-silence", "gnss-garbage", "gnss-float", "gnss-single", "gnss-jump",
+          "plc-kill", "plc-slow", "can-silence", "encoder-loss", "encoder-dup",
+          "counter-wrap", "estop")
+CAN_GROUP = "239.74.163.1"
+
+
+class BenchError(ValueError):
+    """The bench cannot start; the message names the problem."""
+
+
+@dataclass
+class Fault:
+    """One injected fault: NAME@T[:DURATION] (seconds of bench time)."""
+
+    name: str
+    t: float
+    duration: float
+
+    @classmethod
+    def parse(cls, text: str) -> Fault:
+        name, _, when = text.partition("@")
+        if name not in FAULTS:
+            raise BenchError(f"--fault {text!r}: unknown fault {name!r}; known: "
+                             + ", ".join(FAULTS))
+        t_text, _, d_text = when.partition(":")
+        try:
+            t = float(t_text)
+            d = float(d_text) if d_text else 1.0
+        except ValueError:
+            raise BenchError(f"--fault {text!r}: expected NAME@T[:DURATION] in seconds") from None
+        if not (math.isfinite(t) and t >= 0 and math.isfinite(d) and d > 0):
+            raise BenchError(f"--fault {text!r}: T must be >= 0 and DURATION > 0")
+        return cls(name, t, d)
+
+    def active(self, t: float) -> bool:
+        return self.t <= t < self.t + self.duration
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Bench:
+    """The simulated robot behind its emulated devices."""
+
+    def __init__(self, cfg: dict[str, dict[str, Any]], faults: list[Fault] | None = None,
+                 lockstep: bool = False, workdir: str | None = None) -> None:
+        self.cfg = cfg
+        self.faults = faults or []
+        self.lockstep = lockstep
+        self.workdir = Path(workdir or tempfile.mkdtemp(prefix="tmrctl-hil-"))
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        try:
+            self.scenario = sim.build(cfg)
+        except sim.ScenarioError as e:
+            raise BenchError(str(e)) from None
+        self.plant = self.scenario.plant
+        s = dict(cfg["sensors"])
+        self.sensors = SimSensors(s, cfg["robot"]["counts_per_rev"], cfg["sim"]["seed"])
+        g = cfg["gnss"]
+        self.ltp = LocalTangentPlane(g["origin_lat"], g["origin_lon"], g["origin_h"])
+        self.inner_dt = 1.0 / cfg["controller"]["inner_rate"]
+        self.nsub = max(1, math.ceil(cfg["sim"]["plant_rate"] * self.inner_dt - 1e-9))
+        self.plc_kind = cfg["plc"]["interface"]
+        self.peer: Any = None
+        self.bus: can.BusABC | None = None
+        self.emu: EncoderCardEmulator | None = None
+        self.pty: PtyGnss | None = None
+        self.can_port = 0
+        self.enc_samples = 0
+        self.gnss_epochs = 0
+        self.t = 0.0
+        self.running = False
+        self.plc_dead = False
+        self.truth: dict[str, list[float]] = {k: [] for k in (
+            "t", "x", "y", "phi", "w_l", "w_r", "s_l", "s_r", "T_l", "T_r")}
+        self.stopped_by = ""
+        self._utc0 = 36000.0  # 10:00:00 UTC at bench t = 0
+
+    # ----------------------------------------------------------------- devices
+    def start(self) -> dict[str, Any]:
+        """Open every device; returns the endpoints (also written to endpoints.json)."""
+        prog = PlcProgram(watchdog_s=self.cfg["plc"]["watchdog"],
+                          torque_limit_nm=self.cfg["robot"]["torque_max"])
+        prog.dc_bus_v = 48.0
+        if self.plc_kind == "s7":
+            from tmrctl.hil.devices.s7_peer import S7Peer
+
+            self.peer = S7Peer(prog, drive=self._drive).start()
+        else:
+            from tmrctl.hil.devices.modbus_peer import ModbusPeer
+
+            self.peer = ModbusPeer(prog, drive=self._drive).start()
+        if self.lockstep:
+            self.peer.frozen = True
+        self.can_port = free_udp_port()
+        self.bus = can.Bus(interface="udp_multicast", channel=CAN_GROUP, port=self.can_port,
+                           fd=False, hop_limit=0)
+        wrap = any(f.name == "counter-wrap" for f in self.faults)
+        self.emu = EncoderCardEmulator(self.bus, counts_offset=(2**31 - 2000) if wrap else 0)
+        self.pty = PtyGnss()
+        ep = self.endpoints()
+        (self.workdir / "endpoints.json").write_text(json.dumps(ep, indent=2) + "\n")
+        return ep
+
+    def endpoints(self) -> dict[str, Any]:
+        return {"plc": {"interface": self.plc_kind, "host": "127.0.0.1",
+                        "port": self.peer.port},
+                "encoder": {"interface": "udp_multicast", "channel": CAN_GROUP,
+                            "port": self.can_port},
+                "gnss": {"port": self.pty.port if self.pty else ""},
+                "lockstep": str(self.workdir / "bench.sock") if self.lockstep else ""}
+
+    def close(self) -> None:
+        """Release every device; safe on every exit path."""
+        self.running = False
+        for closer in (lambda: self.peer and self.peer.stop(),
+                       lambda: self.bus and self.bus.shutdown(),
+                       lambda: self.pty and self.pty.close()):
+            try:
+                closer()
+            except Exception:  # noqa: BLE001 - close the rest whatever happens
+                pass
+        self.peer = self.bus = self.pty = None
+
+    # ----------------------------------------------------------------- physics
+    def _drive(self, program: PlcProgram, t: float) -> None:
+        """Drive model seen by the PLC: measured torques and speeds from the plant."""
+        p = self.plant
+        program.meas_torque_l, program.meas_torque_r = p.T_l, p.T_r
+        program.meas_speed_l, program.meas_speed_r = p.w_l, p.w_r
+
+    def _torques(self) -> tuple[float, float]:
+        prog = self.peer.program
+        if self.plc_dead or prog.brake_engaged or not prog.drive_enable:
+            return 0.0, 0.0
+        return prog.torque_out_l, prog.torque_out_r
+
+    def _faulty(self, name: str) -> bool:
+        t = self.t
+        return any(f.name == name and f.active(t) for f in self.faults)
+
+    def _apply_faults(self) -> None:
+        peer = self.peer
+        peer.estop = self._faulty("estop")
+        peer.slow_s = 0.03 if self._faulty("plc-slow") else 0.0
+        kill = self._faulty("plc-kill")
+        if kill and not self.plc_dead and hasattr(peer, "kill"):
+            peer.kill()
+            self.plc_dead = True
+        elif not kill and self.plc_dead:
+            peer.restart()
+            if self.lockstep:
+                peer.frozen = True
+            self.plc_dead = False
+        self.emu.silence = self._faulty("can-silence")
+
+    def publish_sensors(self) -> None:
+        """Encoder (and gyro) frames now; a GNSS epoch when one is delivered."""
+        p, emu = self.plant, self.emu
+        lost = self._faulty("encoder-loss") and (self.enc_samples % 2 == 0)
+        if lost:
+            emu.drop_next(1)
+        if self._faulty("encoder-dup"):
+            emu.duplicate_next(1)
+        gyro = self.sensors.gyro(p)
+        if not emu.silence:
+            emu.publish(self.t, p.theta_l, p.theta_r, gyro)
+            if not lost:
+                self.enc_samples += 1
+        fix = self.sensors.gnss(self.t, p)
+        if fix is not None:
+            self._send_fix(fix)
+
+    def _send_fix(self, fix: GnssFixSim) -> None:
+        if self._faulty("gnss-silence"):
+            return
+        e, n = fix.east, fix.north
+        if self._faulty("gnss-jump"):
+            e += 1.0
+        q = Quality.FIXED
+        if self._faulty("gnss-float"):
+            q = Quality.FLOAT
+        if self._faulty("gnss-single"):
+            q = Quality.SINGLE
+        lat, lon, h = self.ltp.to_geodetic(e, n, 0.0)
+        speed = math.hypot(fix.v_east, fix.v_north)
+        noise = self.cfg["sensors"]["gnss_noise"]
+        sf = nmea_emitter.SimFix(
+            t_utc=self._utc0 + fix.t_meas, lat_deg=lat, lon_deg=lon, height=h, quality=q,
+            std_east=noise, std_north=noise, std_up=2 * noise, speed_mps=speed,
+            course_rad=math.atan2(fix.v_north, fix.v_east) if speed > 0.05 else None,
+            heading_rad=fix.heading)
+        lines = nmea_emitter.epoch_sentences(sf)
+        if self._faulty("gnss-garbage"):
+            lines = [nmea_emitter.corrupt_checksum(ln) for ln in lines]
+            self.pty.send_bytes(nmea_emitter.garbage(64, int(self.t * 1000)))
+            self.pty.send_lines(lines)
+            return
+        self.pty.send_lines(lines)
+        self.gnss_epochs += 1
+
+    def step_plant(self, dt: float) -> None:
+        T_l, T_r = self._torques()
+        sub = dt / self.nsub
+        for _ in range(self.nsub):
+            self.plant.step(sub, T_l, T_r)
+
+    def record_truth(self) -> None:
+        p, tr = self.plant, self.truth
+        for k, v in (("t", self.t), ("x", p.x), ("y", p.y), ("phi", p.phi), ("w_l", p.w_l),
+                     ("w_r", p.w_r), ("s_l", p.s_l), ("s_r", p.s_r), ("T_l", p.T_l),
+                     ("T_r", p.T_r)):
+            tr[k].append(v)
+
+    # ----------------------------------------------------------------- running
+    def run_lockstep(self, duration: float, service_sock: str) -> None:
+        """Drive the service tick by tick until duration, STOP, or the service is gone."""
+        ls = BenchLockstep(service_sock, str(self.workdir / "bench.sock"))
+        try:
+            if not ls.wait_for_service():
+                self.stopped_by = "service never opened its lockstep socket"
+                return
+            self.running = True
+            n = int(round(duration / self.inner_dt))
+            for k in range(n):
+                if not self.running:
+                    break
+                self.t = k * self.inner_dt
+                self._apply_faults()
+                self.publish_sensors()
+                self.record_truth()
+                if not ls.step(k, self.t, self.enc_samples, self.gnss_epochs):
+                    self.stopped_by = f"service stopped answering at t={self.t:.3f}"
+                    break
+                if not self.plc_dead:
+                    self.peer.scan(self.t)
+                self.step_plant(self.inner_dt)
+            else:
+                self.stopped_by = "duration"
+            ls.stop()
+        finally:
+            ls.close()
+
+    def run_realtime(self, duration: float) -> None:
+        """Run on the bench's own clock at the plant rate until duration or a signal."""
+        dt_p = self.inner_dt / self.nsub
+        clock = FixedRateClock(dt_p)
+        enc_every = self.nsub  # encoder frames at the inner rate
+        self.running = True
+        k = 0
+        t0 = None
+        try:
+            while self.running:
+                tk = clock.wait()
+                if tk is None:
+                    break
+                if t0 is None:
+                    t0 = tk.now
+                    self.t0_monotonic = t0
+                self.t = tk.now - t0
+                if self.t >= duration:
+                    self.stopped_by = "duration"
+                    break
+                if k % enc_every == 0:
+                    self._apply_faults()
+                    self.publish_sensors()
+                    self.record_truth()
+                T_l, T_r = self._torques()
+                self.plant.step(tk.clamped_dt, T_l, T_r)
+                k += 1
+        finally:
+            clock.close()
+
+    def save_truth(self, path: Path) -> None:
+        np.savez(path, **{k: np.asarray(v) for k, v in self.truth.items()},
+                 t0_monotonic=getattr(self, "t0_monotonic", math.nan))
+
+
+def service_overrides(ep: dict[str, Any]) -> list[str]:
+    """--set lines that point a service config at a bench's endpoints."""
+    sets = [f'plc.interface="{ep["plc"]["interface"]}"', f'plc.host="{ep["plc"]["host"]}"',
+            f'plc.port={ep["plc"]["port"]}', 'encoder.interface="udp_multicast"',
+            f'encoder.channel="{ep["encoder"]["channel"]}"',
+            f'encoder.port={ep["encoder"]["port"]}',
+            f'gnss.port="{ep["gnss"]["port"]}"']
+    if ep.get("lockstep"):
+        sets.append(f'service.lockstep_socket="{Path(ep["lockstep"]).with_name("svc.sock")}"')
+    return sets
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="tmrctl hil", description="the HIL bench")
+    ap.add_argument("--config", metavar="FILE.toml", help="bench + service config")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--duration", type=float, default=None, help="seconds (default one lap "
+                    "plus 5 s)")
+    ap.add_argument("--lockstep", action="store_true", help="drive the service tick by tick")
+    ap.add_argument("--fault", action="append", default=[], metavar="NAME@T[:DURATION]")
+    ap.add_argument("--workdir", metavar="DIR", help="where endpoints.json and sockets go")
+    ap.add_argument("--truth", metavar="FILE.npz", help="save the true plant state here")
+    a = ap.parse_args(argv)
+    try:
+        cfg = config_mod.load(a.config, overrides=a.set)
+        faults = [Fault.parse(f) for f in a.fault]
+        bench = Bench(cfg, faults, a.lockstep, a.workdir)
+    except (config_mod.ConfigError, BenchError) as e:
+        for line in str(e).splitlines():
+            print(f"tmrctl hil: error: {line}", file=sys.stderr)
+        return 2
+    duration = a.duration if a.duration is not None else bench.scenario.duration + 5.0
+
+    def on_signal(signum: int, frame: Any) -> None:
+        bench.running = False
+        bench.stopped_by = signal.Signals(signum).name
+
+    prev = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        ep = bench.start()
+        print(json.dumps({"endpoints": ep, "file": str(bench.workdir / "endpoints.json")}),
+              flush=True)
+        if a.lockstep:
+            svc_sock = str(Path(ep["lockstep"]).with_name("svc.sock"))
+            bench.run_lockstep(duration, svc_sock)
+        else:
+            bench.run_realtime(duration)
+        if a.truth:
+            bench.save_truth(Path(a.truth))
+        print(json.dumps({"stopped": bench.stopped_by or "signal", "t": bench.t}), flush=True)
+    finally:
+        bench.close()
+        for s, h in prev.items():
+            signal.signal(s, h)
+        for f in ("endpoints.json", "bench.sock"):
+            try:
+                os.unlink(bench.workdir / f)
+            except OSError:
+                pass
+    return 0

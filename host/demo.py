@@ -1,0 +1,253 @@
+"""`tmrctl demo`: the main job on the built-in simulated robot.
+
+Starts the HIL bench (`tmrctl hil`) and the unchanged loop service (`tmrctl run`) as two
+processes speaking the real protocols on loopback, runs one lap (figure-8 on lawn by
+default), stops both cleanly and reports: the Table-3-style metrics (against the bench's
+true plant state), the loop's timing, the supervisor's faults and stops, and where the
+MCAP log and the figures are.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tmrctl.firmware import config, metrics
+from tmrctl.hil.bench import FAULTS, BenchError, Fault, service_overrides
+from tmrctl.host.mcaplog import iter_messages
+
+FAULT_STATES = ("DEGRADED", "SAFE_STOP", "CONTROLLED_STOP", "FAULT")
+NORMAL_ENDS = ("shutdown", "trajectory done", "stop requested by operator")
+FLAG_SATURATED = 1
+FLAG_RUNNING = 2
+
+
+def _tmrctl(*args: str) -> list[str]:
+    return [sys.executable, "-m", "tmrctl.host.cli", *args]
+
+
+def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: list[str],
+             sets: list[str], quiet: bool = False) -> dict[str, Any]:
+    """Run bench + service; returns the metrics (raises BenchError on a failed start)."""
+    out = out.resolve()
+    work = out / "hil"
+    logs = out / "logs"
+    for d in (work, logs):
+        d.mkdir(parents=True, exist_ok=True)
+    for old in logs.glob("*.mcap"):
+        old.unlink()
+    lap = cfg["sim"]["duration"]
+    bench_s = lap + 3.0 if lockstep else lap + 60.0  # real time: stopped by us before
+    truth = work / "truth.npz"
+    summary = work / "service_summary.json"
+    truth.unlink(missing_ok=True)
+    summary.unlink(missing_ok=True)
+    (work / "cfg.json").write_text(json.dumps(cfg))
+    base_sets = [*sets]
+    bench_cmd = _tmrctl("hil", "--workdir", str(work), "--truth", str(truth), "--duration",
+                        str(bench_s), *sum((["--set", s] for s in base_sets), []),
+                        *sum((["--fault", f] for f in faults), []))
+    if lockstep:
+        bench_cmd.append("--lockstep")
+    bench = subprocess.Popen(bench_cmd, stdout=subprocess.PIPE, text=True,
+                             start_new_session=True)
+    svc: subprocess.Popen[str] | None = None
+    try:
+        line = bench.stdout.readline() if bench.stdout else ""
+        if not line:
+            raise BenchError(f"the bench did not start (exit {bench.wait()})")
+        ep = json.loads(line)["endpoints"]
+        svc_sets = [*base_sets, *service_overrides(ep),
+                    f'service.control_socket="{work / "ctl.sock"}"',
+                    f'service.telemetry_socket="{work / "tel.sock"}"',
+                    f'service.log_dir="{logs}"', f'service.summary_file="{summary}"',
+                    f'service.autostart="{cfg["sim"]["trajectory"]}"',
+                    "service.status_period=0.5"]
+        svc = subprocess.Popen(_tmrctl("run", "--config", os.devnull, *sum(
+            (["--set", s] for s in svc_sets), [])), stderr=subprocess.PIPE, text=True,
+            start_new_session=True)
+        if lockstep:
+            bench.wait(timeout=bench_s * 20 + 120)
+            _, err = svc.communicate(timeout=60)
+        else:
+            _wait_for_lap(work / "ctl.sock", lap, svc)
+            svc.send_signal(signal.SIGTERM)  # the service first: it ramps down, logs, exits
+            _, err = svc.communicate(timeout=30)
+            bench.send_signal(signal.SIGTERM)
+            bench.wait(timeout=30)
+        if svc.returncode != 0:
+            raise BenchError(f"the service exited {svc.returncode}: {err[-2000:]}")
+    finally:
+        for p in (svc, bench):
+            if p is not None and p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGTERM)
+                    p.wait(10)
+                except (ProcessLookupError, subprocess.TimeoutExpired):
+                    os.killpg(p.pid, signal.SIGKILL)
+    return evaluate(cfg, out, truth, summary)
+
+
+def _wait_for_lap(ctl: Path, lap: float, svc: subprocess.Popen[str]) -> None:
+    """Real time: wait until the service has driven the lap (or it is overdue)."""
+    from tmrctl.firmware import ctl_client
+
+    deadline = time.monotonic() + lap + 30.0
+    started = None
+    while time.monotonic() < deadline and svc.poll() is None:
+        time.sleep(0.1)
+        try:
+            st = ctl_client.request(str(ctl), "status", timeout=1.0)["status"]
+        except (ctl_client.ControlConnectionError, ctl_client.ControlProtocolError, KeyError):
+            continue
+        if st["trajectory"] is not None and started is None:
+            started = time.monotonic()
+        if started is not None and (st["trajectory"] is None
+                                    or time.monotonic() - started > lap + 0.5):
+            return
+    return
+
+
+def evaluate(cfg: dict[str, dict[str, Any]], out: Path, truth_path: Path,
+             summary_path: Path) -> dict[str, Any]:
+    """Metrics of a bench run: the service's log against the bench's true plant state."""
+    summ = json.loads(summary_path.read_text())
+    tr = np.load(truth_path)
+    mcaps = sorted((out / "logs").glob("*.mcap"))
+    rows: dict[str, list[float]] = {k: [] for k in (
+        "t", "x_d", "y_d", "T_l", "T_r", "s_l_hat", "s_r_hat", "w_l_ref", "w_r_ref", "flags",
+        "x_hat", "y_hat")}
+    events, recorder = [], {}
+    for topic, _schema, _t, msg in iter_messages(mcaps, topics=["/tick", "/events",
+                                                                   "/recorder"]):
+        if topic == "/tick":
+            if not msg["flags"] & FLAG_RUNNING:
+                continue
+            for k in rows:
+                src = {"x_hat": "x", "y_hat": "y"}.get(k, k)
+                v = msg.get(src)
+                rows[k].append(float("nan") if v is None else float(v))
+        elif topic == "/events":
+            events.append(msg)
+        else:
+            recorder = msg
+    sig = {k: np.asarray(v) for k, v in rows.items()}
+    t_svc = sig["t"]
+    # the bench's truth on the service's clock
+    if summ["lockstep"]:
+        t_truth = tr["t"]
+    else:
+        t_truth = tr["t"] + float(tr["t0_monotonic"]) - float(summ["t0_clock"])
+    for name in ("x", "y", "s_l", "s_r", "w_l", "w_r"):
+        sig[name] = np.interp(t_svc, t_truth, tr[name]) if len(t_svc) else np.array([])
+    sig["sat"] = ((sig["flags"].astype(int) & FLAG_SATURATED) > 0).astype(float)
+    sig["t"] = t_svc - (t_svc[0] if len(t_svc) else 0.0)
+    m: dict[str, Any] = metrics.compute(sig, cfg["robot"]["torque_max"], cfg["robot"]["r"],
+                                        cfg["observer"]["hold_speed"])
+    timing = summ["timing"]
+    stops = summ["stops"]
+    m.update(
+        diverged=bool(len(t_svc) and m["e_max"] is not None and m["e_max"] > 5.0),
+        sim_s=float(sig["t"][-1]) if len(t_svc) else 0.0,
+        lap_ticks=len(t_svc),
+        overrun_frac=timing["overrun_share"],
+        lateness_p50_us=timing["lateness"]["p50_us"],
+        lateness_p99_us=timing["lateness"]["p99_us"],
+        events=[{"t": e["t"], "from": e["from"], "to": e["to"], "reason": e["reason"]}
+                for e in summ["events"]],
+        faults=[{"t": e["t"], "state": e["to"], "reason": e["reason"]} for e in summ["events"]
+                if e["to"] in FAULT_STATES
+                and not any(w in e["reason"] for w in NORMAL_ENDS)],
+        safe_stop_latency_ms=[1000.0 * s["latency_s"] for s in stops],
+        log_dropped=int(summ["telemetry"]["dropped"]) + int(recorder.get("gaps", 0) or 0),
+        log_files=[str(p) for p in mcaps], lockstep=summ["lockstep"],
+        realtime=summ["realtime"])
+    m["_signals"] = sig
+    return m
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--controller", choices=("smc", "pid"))
+    p.add_argument("--terrain", metavar="NAME|FILE")
+    p.add_argument("--trajectory", metavar="NAME|FILE.csv")
+    p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--inner-rate", type=float, metavar="HZ")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--lockstep", action="store_true",
+                   help="bench and service advance tick by tick (fast, reproducible)")
+    p.add_argument("--fault", action="append", default=[], metavar="NAME@T[:DURATION]",
+                   help="inject a fault at T s for DURATION s: " + ", ".join(FAULTS))
+    p.add_argument("--config", metavar="FILE.toml")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--out", metavar="DIR", help="default runs/demo-<time>")
+    p.add_argument("--json", metavar="FILE")
+    p.add_argument("--no-figures", action="store_true")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from tmrctl.host import figures
+    from tmrctl.host.table import format_table
+
+    ap = argparse.ArgumentParser(prog="tmrctl demo", description=__doc__.splitlines()[0])
+    add_arguments(ap)
+    a = ap.parse_args(argv)
+    sets = []
+    for opt, key in (("controller", "controller.type"), ("terrain", "sim.terrain"),
+                     ("trajectory", "sim.trajectory"), ("duration", "sim.duration"),
+                     ("inner_rate", "controller.inner_rate"), ("seed", "sim.seed")):
+        v = getattr(a, opt)
+        if v is not None:
+            sets.append(f"{key}={json.dumps(v)}")
+    sets += a.set
+    try:
+        cfg = config.load(a.config, overrides=sets)
+        for f in a.fault:
+            Fault.parse(f)
+    except (config.ConfigError, BenchError) as e:
+        for line in str(e).splitlines():
+            print(f"tmrctl demo: error: {line}", file=sys.stderr)
+        return 2
+    if a.config:
+        sets = [f"{sec}.{k}={json.dumps(v)}" for sec, body in cfg.items()
+                for k, v in body.items() if sec not in ("service",)]
+    out = Path(a.out) if a.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    mode = "lockstep" if a.lockstep else "real time"
+    print(f"tmrctl demo: bench + service, {cfg['sim']['trajectory']} on "
+          f"{cfg['sim']['terrain']}, {cfg['controller']['type'].upper()}, {mode}"
+          + (f", faults {', '.join(a.fault)}" if a.fault else ""), flush=True)
+    t0 = time.perf_counter()
+    try:
+        m = run_demo(cfg, out, a.lockstep, a.fault, sets)
+    except (BenchError, subprocess.TimeoutExpired, FileNotFoundError, OSError) as e:
+        print(f"tmrctl demo: error: {e}", file=sys.stderr)
+        return 1
+    wall = time.perf_counter() - t0
+    sig = m.pop("_signals")
+    m["wall_s"] = wall
+    print(format_table({cfg["controller"]["type"].upper(): m}))
+    print(f"loop: overruns {100 * m['overrun_frac']:.2f} % of ticks, lateness p50 "
+          f"{m['lateness_p50_us']:.0f} us, p99 {m['lateness_p99_us']:.0f} us ({m['realtime']})")
+    for f in m["events"]:
+        print(f"  t={f['t']:7.3f} s  {f['from']} -> {f['to']}: {f['reason']}")
+    if m["safe_stop_latency_ms"]:
+        print("stops, latency to zero torque (ms): "
+              + ", ".join(f"{x:.1f}" for x in m["safe_stop_latency_ms"]))
+    print(f"lap: {m['sim_s']:.1f} s in {wall:.1f} s wall; log dropped {m['log_dropped']} "
+          f"records")
+    (out / "metrics.json").write_text(json.dumps(m, indent=2, default=str) + "\n")
+    if a.json:
+        Path(a.json).write_text(json.dumps(m, indent=2, default=str) + "\n")
+    if not a.no_figures and len(sig["t"]):
+        figures.all_figures({"HIL " + cfg["controller"]["type"].upper(): sig}, out)
+    print(f"wrote {out}/: metrics.json, MCAP log in logs/"
+          + ("" if a.no_figures else ", figures"))
+    return 0
