@@ -195,6 +195,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "status_period": K(1.0, 0.05, 60.0, "timing snapshot / sd_notify STATUS period, s"),
         "lockstep_socket": K("", doc="HIL lockstep: take ticks from this socket"),
         "autostart": K("", doc="arm and start this trajectory by itself (HIL demo)"),
+        "log_raw": K(True, doc="log the raw device traffic (PLC blocks, CAN, NMEA)"),
         "summary_file": K("", doc="write timing, stops and events here as JSON at exit"),
         "log_level": K("info", choices=("debug", "info", "warning", "error"),
                        doc="stderr (journald) log level"),

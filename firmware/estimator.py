@@ -91,7 +91,11 @@ class PoseEstimator:
         self.fixes = 0
         self.rejected = 0
         self.rejected_in_row = 0
-        self.reinit_after = 10  # consecutive rejected fixes: trust GNSS again, re-initialise
+        # consecutive rejected fixes: trust GNSS again, re-initialise. Longer than the
+        # supervisor lets the robot run on rejected GNSS (gnss_max_age_s 0.5 s + degraded
+        # timeout 2 s = 25 fixes at 10 Hz), so a multipath outlier of a second is ridden
+        # out and a re-initialisation (a step in the estimate) happens only when stopped
+        self.reinit_after = 30
         self.heading_known = False  # a heading or course measurement has been applied
 
     def reset(self, x: float, y: float, phi: float, heading_known: bool = True) -> None:

@@ -20,6 +20,7 @@ PLC reconnector) are started before SCHED_FIFO is set, so they do not inherit it
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import logging
 import math
@@ -35,6 +36,7 @@ from tmrctl.firmware import config as config_mod
 from tmrctl.firmware import reference
 from tmrctl.firmware.ctlsock import ControlSocketServer
 from tmrctl.firmware.devices.base import DeviceError, Health, create
+from tmrctl.firmware.devices.plc_blocks import pack_command, pack_status
 from tmrctl.firmware.lockstep import SocketLockstepClock
 from tmrctl.firmware.rt import freeze_gc, setup_realtime
 from tmrctl.firmware.sdnotify import SdNotifier
@@ -46,7 +48,7 @@ from tmrctl.firmware.supervisor import (
     Supervisor,
     SupervisorInputs,
 )
-from tmrctl.firmware.telemetry import TelemetryPublisher
+from tmrctl.firmware.telemetry import RAW_CAN, RAW_NMEA, RAW_PLC, TelemetryPublisher
 from tmrctl.firmware.timing import FixedRateClock, LoopClock, TimingStats
 
 log = logging.getLogger("tmrctl.run")
@@ -72,10 +74,15 @@ def _die_with_parent() -> None:
         pass
 
 
-def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic
-                  ) -> dict[str, Any]:
-    """The hardware components named by the config (DeviceError on a bad one)."""
-    p, e, g = cfg["plc"], cfg["encoder"], cfg["gnss"]
+def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
+                  lockstep: bool = False) -> dict[str, Any]:
+    """The hardware components named by the config (DeviceError on a bad one).
+
+    In lockstep the wall-clock I/O timeout of the PLC exchange means nothing (simulated
+    time stands still while the machine is busy), so it is raised to 0.5 s there."""
+    p, e, g = dict(cfg["plc"]), cfg["encoder"], cfg["gnss"]
+    if lockstep:
+        p["timeout"] = max(p["timeout"], 0.5)
     if p["interface"] == "s7":
         plc = create("plc", "s7", host=p["host"], port=p["port"], rack=p["rack"],
                      slot=p["slot"], db_command=p["db_command"], db_status=p["db_status"],
@@ -123,7 +130,8 @@ class Service:
         self.clock: Any = clock  # lockstep: bound in run(), once the devices listen
         self.now = 0.0  # the loop's clock: monotonic, or simulated time in lockstep
         self.devices = (devices if devices is not None
-                        else build_devices(cfg, self._now if self.lockstep else time.monotonic))
+                        else build_devices(cfg, self._now if self.lockstep else time.monotonic,
+                                           self.lockstep))
         self.plc = self.devices["plc"]
         self.enc = self.devices["encoder"]
         self.gnss = self.devices.get("gnss")
@@ -158,6 +166,14 @@ class Service:
         self._fix_t = -math.inf
         self.barrier_waits = 0
         self.barrier_timeouts = 0
+        self.log_raw = svc["log_raw"]
+        self._can_raw: list[tuple[int, bytes]] = []
+        self._nmea_raw: collections.deque[bytes] = collections.deque(maxlen=256)
+        self._nmea_buf = bytearray()
+        if self.log_raw:
+            self.enc.raw_tap = self._can_raw
+            if self.gnss is not None:
+                self.gnss.raw_tap = self._nmea_raw
         self.autostart = svc["autostart"]
         self._all_events: list[Any] = []
         self._autostart_next = 0.0
@@ -179,7 +195,7 @@ class Service:
 
     def start_recorder(self) -> None:
         svc = self.cfg["service"]
-        if not svc["record"] or not svc["telemetry_socket"]:
+        if not svc["record"] or not svc["telemetry_socket"] or svc["telemetry_udp"]:
             return
         os.makedirs(svc["log_dir"], exist_ok=True)
         meta = tempfile.NamedTemporaryFile("w", suffix=".json", delete=False)
@@ -291,6 +307,7 @@ class Service:
         inp.theta_l, inp.theta_r = enc.theta_l, enc.theta_r
         inp.gyro = enc.yaw_rate if enc.gyro_fresh(now) else None
         inp.fix = False
+        fix_t_before = self._fix_t
         if gnss is not None:
             gnss.read(now)
             fix = gnss.latest
@@ -310,6 +327,12 @@ class Service:
             sin.gnss_quality, sin.gnss_age_s = 4, 0.0  # no GNSS fitted: odometry only
         c1 = pc()
         stack.estimate(inp)
+        if inp.fix and stack.est.rejected_in_row:
+            # the estimator's innovation gate refused this fix (a multipath outlier): it
+            # gives no position, so it does not refresh the GNSS age; a run of outliers
+            # degrades like a silent receiver (DEGRADED, then a controlled stop)
+            self._fix_t = fix_t_before
+            sin.gnss_age_s = t - fix_t_before
         st = plc.status
         sin.encoder_age_s = enc.age(now)
         # the link counts as lost when no exchange worked for link_grace (a reconnect
@@ -365,6 +388,8 @@ class Service:
         plc.write(now)
         c3 = pc()
         self._publish(t, T_l, T_r, ctrl, inp.fix)
+        if self.log_raw:
+            self._publish_raw(t)
         self._last_costs = (c1 - c0, c2 - c1, c3 - c2)
 
     def _autostart_step(self, t: float) -> None:
@@ -415,6 +440,26 @@ class Service:
                              supervisor=STATE_CODE[self.sup.state],
                              flags=FLAG_GNSS_FIX if fix else 0)
 
+    def _publish_raw(self, t: float) -> None:
+        """This tick's device traffic: PLC blocks, CAN frames, complete NMEA sentences."""
+        tel, plc = self.telemetry, self.plc
+        tel.publish_raw(t, RAW_PLC, pack_command(plc.command), tx=True)
+        tel.publish_raw(t, RAW_PLC, pack_status(plc.status))
+        can_raw = self._can_raw
+        for fid, data in can_raw:
+            tel.publish_raw(t, RAW_CAN, data, aux=fid)
+        can_raw.clear()
+        q = self._nmea_raw
+        if q:
+            buf = self._nmea_buf
+            while q:
+                buf += q.popleft()
+            *lines, rest = bytes(buf).split(b"\n")
+            self._nmea_buf = bytearray(rest[-512:])
+            for line in lines:
+                if line.strip():
+                    tel.publish_raw(t, RAW_NMEA, line)
+
     def _drain_events(self) -> None:
         for ev in self.sup.drain_events():
             self._all_events.append(ev)
@@ -444,7 +489,12 @@ class Service:
             self.clock = SocketLockstepClock(self.cfg["service"]["lockstep_socket"],
                                              self.period)
         path, udp = self._telemetry_args
-        self.telemetry = TelemetryPublisher(path, udp=udp)
+        # large batches, sent at least every 0.1 s: the kernel queues only ~11 datagrams
+        # per Unix socket, so this gives the recorder about a second of slack
+        if udp is not None:  # forwarded to a recorder elsewhere (a laptop) instead
+            self.telemetry = TelemetryPublisher(None, udp=udp, max_delay_s=0.1)
+        else:
+            self.telemetry = TelemetryPublisher(path, batch_bytes=60000, max_delay_s=0.1)
         self.start_control_socket()
         prev = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         svc = self.cfg["service"]
@@ -514,7 +564,25 @@ class Service:
                             "reason": e.reason} for e in self._all_events],
                 "telemetry": {"records": self.telemetry.records, "dropped": self.telemetry.dropped},
                 "barrier_waits": self.barrier_waits,
-                "barrier_timeouts": self.barrier_timeouts, "realtime": self.rt_report}
+                "barrier_timeouts": self.barrier_timeouts, "realtime": self.rt_report,
+                "devices": self.device_counters()}
+
+    def device_counters(self) -> dict[str, dict[str, Any]]:
+        """The adapters' and the estimator's counters (copies; for reports, not per tick)."""
+        def pick(dev: Any, names: tuple[str, ...]) -> dict[str, Any]:
+            return {n: getattr(dev, n) for n in names if hasattr(dev, n)}
+
+        est = self.stack.est
+        out = {"plc": pick(self.plc, ("writes", "reads", "errors", "command_errors",
+                                      "connects", "connect_failures", "last_error")),
+               "encoder": pick(self.enc, ("frames", "samples", "lost", "duplicates",
+                                          "unpaired", "bad_frames", "card_resets",
+                                          "bus_errors")),
+               "estimator": {"fixes": est.fixes, "rejected": est.rejected}}
+        counters = getattr(self.gnss, "counters", None)
+        if isinstance(counters, dict):
+            out["gnss"] = dict(counters)
+        return out
 
     def _shutdown(self) -> None:
         self.notifier.stopping()

@@ -120,12 +120,14 @@ class Bench:
         self.pty: PtyGnss | None = None
         self.can_port = 0
         self.enc_samples = 0
+        self._enc_cycles = 0
         self.gnss_epochs = 0
         self.t = 0.0
         self.running = False
         self.plc_dead = False
         self.truth: dict[str, list[float]] = {k: [] for k in (
-            "t", "x", "y", "phi", "w_l", "w_r", "s_l", "s_r", "T_l", "T_r")}
+            "t", "x", "y", "phi", "w_l", "w_r", "s_l", "s_r", "T_l", "T_r", "theta_l",
+            "theta_r")}
         self.stopped_by = ""
         self._utc0 = 36000.0  # 10:00:00 UTC at bench t = 0
 
@@ -210,7 +212,10 @@ class Bench:
     def publish_sensors(self) -> None:
         """Encoder (and gyro) frames now; a GNSS epoch when one is delivered."""
         p, emu = self.plant, self.emu
-        lost = self._faulty("encoder-loss") and (self.enc_samples % 2 == 0)
+        # encoder-loss: every other cycle is lost on the wire (by cycle number: counting
+        # delivered samples instead would stop advancing and lose every cycle)
+        self._enc_cycles += 1
+        lost = self._faulty("encoder-loss") and (self._enc_cycles % 2 == 0)
         if lost:
             emu.drop_next(1)
         if self._faulty("encoder-dup"):
@@ -262,7 +267,7 @@ class Bench:
         p, tr = self.plant, self.truth
         for k, v in (("t", self.t), ("x", p.x), ("y", p.y), ("phi", p.phi), ("w_l", p.w_l),
                      ("w_r", p.w_r), ("s_l", p.s_l), ("s_r", p.s_r), ("T_l", p.T_l),
-                     ("T_r", p.T_r)):
+                     ("T_r", p.T_r), ("theta_l", p.theta_l), ("theta_r", p.theta_r)):
             tr[k].append(v)
 
     # ----------------------------------------------------------------- running
@@ -297,6 +302,9 @@ class Bench:
     def run_realtime(self, duration: float) -> None:
         """Run on the bench's own clock at the plant rate until duration or a signal."""
         dt_p = self.inner_dt / self.nsub
+        from tmrctl.firmware.rt import setup_realtime
+
+        self.rt_report = setup_realtime(priority=70).describe()  # fewer late frames
         clock = FixedRateClock(dt_p)
         enc_every = self.nsub  # encoder frames at the inner rate
         self.running = True

@@ -72,6 +72,10 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
                     f'service.log_dir="{logs}"', f'service.summary_file="{summary}"',
                     f'service.autostart="{cfg["sim"]["trajectory"]}"',
                     "service.status_period=0.5"]
+        if not lockstep:
+            # the bench is a Python process on a shared VM: a frame can be 10 ms late
+            # without the robot's encoders being at fault; 20 ms is still 10 ticks
+            svc_sets.append("safety.encoder_stale_ticks=10")
         svc = subprocess.Popen(_tmrctl("run", "--config", os.devnull, *sum(
             (["--set", s] for s in svc_sets), [])), stderr=subprocess.PIPE, text=True,
             start_new_session=True)
@@ -84,6 +88,7 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
             _, err = svc.communicate(timeout=30)
             bench.send_signal(signal.SIGTERM)
             bench.wait(timeout=30)
+        (work / "service_stderr.log").write_text(err or "")
         if svc.returncode != 0:
             raise BenchError(f"the service exited {svc.returncode}: {err[-2000:]}")
     finally:
@@ -111,8 +116,12 @@ def _wait_for_lap(ctl: Path, lap: float, svc: subprocess.Popen[str]) -> None:
             continue
         if st["trajectory"] is not None and started is None:
             started = time.monotonic()
-        if started is not None and (st["trajectory"] is None
-                                    or time.monotonic() - started > lap + 0.5):
+        if started is None:
+            continue
+        elapsed = time.monotonic() - started
+        # a run stopped early (a fault) still lasts the lap's time, as in lockstep, so
+        # that what follows the stop (reconnects, latches, zero torque) is seen and logged
+        if elapsed > lap + 0.5 or (st["trajectory"] is None and elapsed >= lap):
             return
     return
 
@@ -230,6 +239,9 @@ def main(argv: list[str] | None = None) -> int:
     except (BenchError, subprocess.TimeoutExpired, FileNotFoundError, OSError) as e:
         print(f"tmrctl demo: error: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("tmrctl demo: interrupted; bench and service stopped", file=sys.stderr)
+        return 130
     wall = time.perf_counter() - t0
     sig = m.pop("_signals")
     m["wall_s"] = wall

@@ -185,6 +185,7 @@ class EncoderCard(HardwareComponent):
         self._retry_at: float | None = None  # set while the bus is in error
         self._backoff = self.reopen_backoff_s
         self.last_error = ""
+        self.raw_tap: list[tuple[int, bytes]] | None = None
         self._reset_state()
 
     # ----------------------------------------------------------------- lifecycle
@@ -367,6 +368,9 @@ class EncoderCard(HardwareComponent):
         return True
 
     def _on_frame(self, msg: can.Message, now: float) -> None:
+        tap = self.raw_tap
+        if tap is not None:  # raw traffic for the log (the loop drains it)
+            tap.append((msg.arbitration_id, bytes(msg.data)))
         if msg.is_error_frame:
             self.error_frames += 1
             return

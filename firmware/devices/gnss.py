@@ -33,7 +33,7 @@ import re
 import threading
 import time
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import serial
 from pynmeagps import VALCKSUM, NMEAMessage, NMEAReader
@@ -492,6 +492,7 @@ class GnssReceiver(HardwareComponent):
         self.usable = False
         # Thread side; the loop only reads these references.
         self.parser = NmeaParser(self.ltp.origin, self._on_fix)
+        self.raw_tap: Any = None  # a collections.deque the loop drains, when logging raw
         self.link: dict[str, int] = {
             "port_lost": 0,
             "reopen_attempts": 0,
@@ -594,6 +595,9 @@ class GnssReceiver(HardwareComponent):
             if data:
                 now = self.clock()
                 self._last_rx = now
+                tap = self.raw_tap
+                if tap is not None:  # raw bytes for the log (deque: thread-safe append)
+                    tap.append(data)
                 try:
                     self.parser.feed(data, now)
                 except Exception:  # a parser bug must not kill the reader thread
