@@ -370,7 +370,9 @@ def test_bad_interface_and_parameters_give_clear_errors():
 
 
 def test_periodic_publisher_follows_time(channel, card, emu):
-    pub = emu.run_periodic(500.0, lambda t: (1.5 * t, -0.5 * t, 0.2))
+    t0 = time.monotonic()  # card time starts near 0: the 32-bit us counter wraps at 71.6 min
+    pub = emu.run_periodic(500.0, lambda t: (1.5 * t, -0.5 * t, 0.2),
+                           clock=lambda: time.monotonic() - t0)
     try:
         deadline = time.monotonic() + 5.0
         while card.samples < 100 and time.monotonic() < deadline:

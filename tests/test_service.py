@@ -21,6 +21,18 @@ def rig(tmp_path):
     r.close()
 
 
+def wait_pose(rig, x, y, timeout=8.0):
+    """Until the service's estimate is near (x, y): a jump is first rejected, then, when
+    GNSS keeps saying so for a second, taken."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        px, py, _ = rig.request("status")["status"]["pose"]
+        if abs(px - x) < 0.1 and abs(py - y) < 0.1:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"pose never reached ({x}, {y})")
+
+
 def test_comes_up_disarmed_arms_and_refuses_bad_starts(rig):
     rig.start_service()
     st = rig.wait_state("DISARMED")
@@ -31,13 +43,13 @@ def test_comes_up_disarmed_arms_and_refuses_bad_starts(rig):
     rig.wait_state("ARMED")
     assert rig.plc_command().enable  # armed: drive enabled, torque zero
     rig.gnss_pos = (4.0, 3.0)  # far from the figure-8's start at the origin
-    time.sleep(1.5)
+    wait_pose(rig, 4.0, 3.0)
     r = rig.request("start", trajectory="figure8")
     assert not r["ok"] and "from the start of figure8" in r["error"]
     r = rig.request("start", trajectory="/nonexistent.csv")
     assert not r["ok"] and "nonexistent.csv" in r["error"]
     rig.gnss_pos = (0.0, 0.0)
-    time.sleep(1.5)
+    wait_pose(rig, 0.0, 0.0)
     r = rig.request("start", trajectory="figure8")
     assert r["ok"], r
     st = rig.wait_state("RUNNING")
