@@ -164,8 +164,10 @@ class Service:
         self.min_quality = ("single", "dgps", "float", "fixed").index(
             cfg["gnss"]["min_quality"]) + 1
         self._fix_t = -math.inf
+        self._pending_start: reference.Trajectory | None = None
         self.barrier_waits = 0
         self.barrier_timeouts = 0
+        self._t_ctl = (0.0, 0.0)
         self.log_raw = svc["log_raw"]
         self._can_raw: list[tuple[int, bytes]] = []
         self._nmea_raw: collections.deque[bytes] = collections.deque(maxlen=256)
@@ -264,16 +266,14 @@ class Service:
                            f"(allowed {limit:.2f} m)")
         ok, msg = self.sup.start(self.t)
         if ok:
-            if not self.stack.est.heading_known:
-                # no heading source yet (no dual antenna, not moved): the robot stands at
-                # the start facing along the path, as the operator placed it
-                self.stack.est.set_heading(traj.sample(0.0)[2])
-                log.info("heading not observed yet: assuming the path's start heading")
+            # the controller is attached at the start of the next tick (the "start" input
+            # of that tick), so that a recorded run can be recomputed exactly
+            self._pending_start = traj
             self.trajectory = traj
             self.run_length = min(traj.duration, self.cfg["sim"]["duration"])
             self.t_start = self.t
-            self.stack.start(traj, self.t)
             self.sin.trajectory_done = False
+            self.telemetry.publish_event(self.t, "start", name)
             log.info("started %s at t=%.3f", traj.name, self.t)
         return ok, msg
 
@@ -326,6 +326,16 @@ class Service:
         else:
             sin.gnss_quality, sin.gnss_age_s = 4, 0.0  # no GNSS fitted: odometry only
         c1 = pc()
+        started = self._pending_start
+        heading0 = math.nan
+        if started is not None:
+            self._pending_start = None
+            if not stack.est.heading_known:
+                # no heading source yet (no dual antenna, not moved): the robot stands at
+                # the start facing along the path, as the operator placed it
+                heading0 = started.sample(0.0)[2]
+                stack.est.set_heading(heading0)
+            stack.start(started, t)
         stack.estimate(inp)
         if inp.fix and stack.est.rejected_in_row:
             # the estimator's innovation gate refused this fix (a multipath outlier): it
@@ -361,8 +371,10 @@ class Service:
         if self.autostart and t >= self._autostart_next:
             self._autostart_step(t)
         T_l = T_r = 0.0
-        if out.mode != Mode.ZERO_TORQUE and ctrl is not None:
+        ran = out.mode != Mode.ZERO_TORQUE and ctrl is not None
+        if ran:
             T_l, T_r = stack.control(inp)
+            self._t_ctl = (T_l, T_r)
             k = out.torque_scale
             T_l *= k
             T_r *= k
@@ -388,6 +400,14 @@ class Service:
         plc.write(now)
         c3 = pc()
         self._publish(t, T_l, T_r, ctrl, inp.fix)
+        nan = math.nan
+        gy, hd, ve, vn = inp.gyro, inp.fix_heading, inp.fix_ve, inp.fix_vn
+        tl, tr = self._t_ctl if ran else (nan, nan)
+        self.telemetry.publish_input(
+            t, inp.dt, inp.theta_l, inp.theta_r, nan if gy is None else gy, inp.fix,
+            inp.fix_t, inp.fix_e, inp.fix_n, nan if ve is None else ve,
+            nan if vn is None else vn, nan if hd is None else hd, ran,
+            started is not None, heading0, tl, tr)
         if self.log_raw:
             self._publish_raw(t)
         self._last_costs = (c1 - c0, c2 - c1, c3 - c2)

@@ -48,7 +48,8 @@ TICK = 1
 TIMING = 2
 EVENT = 3
 RAW = 4
-RECORD_TYPES = {TICK: "TICK", TIMING: "TIMING", EVENT: "EVENT", RAW: "RAW"}
+INPUT = 5
+RECORD_TYPES = {TICK: "TICK", TIMING: "TIMING", EVENT: "EVENT", RAW: "RAW", INPUT: "INPUT"}
 
 # RAW channels (which device's traffic a RAW record carries).
 RAW_PLC = 1
@@ -150,6 +151,21 @@ TICK_STRUCT = _struct(TICK_LAYOUT)
 TIMING_STRUCT = _struct(TIMING_LAYOUT)
 EVENT_STRUCT = _struct(EVENT_LAYOUT)
 RAW_STRUCT = _struct(RAW_LAYOUT)
+
+# INPUT: everything one firmware control step read (tmrctl.firmware.stack.StepInput),
+# what it did with its controller, and the controller's own torque output, so that the
+# replay tool can recompute the step exactly. None values travel as NaN.
+INPUT_LAYOUT: tuple[tuple[str, str], ...] = (
+    ("t", "d"), ("dt", "d"), ("theta_l", "d"), ("theta_r", "d"), ("gyro", "d"),
+    ("fix", "B"), ("fix_t", "d"), ("fix_e", "d"), ("fix_n", "d"), ("fix_ve", "d"),
+    ("fix_vn", "d"), ("fix_heading", "d"),
+    ("running", "B"),  # the controller was stepped this tick
+    ("start", "B"),  # a trajectory was started at this tick (name: the "start" event)
+    ("heading0", "d"),  # heading set at the start (NaN: the estimate was kept)
+    ("T_ctl_l", "d"), ("T_ctl_r", "d"),  # the controller's torques, before the supervisor
+)  # fmt: skip
+INPUT_FIELDS: tuple[str, ...] = tuple(name for name, _ in INPUT_LAYOUT)
+INPUT_STRUCT = _struct(INPUT_LAYOUT)
 MAX_RECORD = max(RAW_STRUCT.size + RAW_MAX, EVENT_STRUCT.size + EVENT_TEXT_MAX)
 
 _DISCONNECT_ERRNOS = frozenset(
@@ -267,6 +283,20 @@ class TelemetryPublisher:
                 s_l, s_r, x_true, y_true, phi_true, supervisor, flags,
             )  # fmt: skip
             self._commit(TICK_STRUCT.size)
+        except Exception:  # noqa: BLE001 - never raise into the loop
+            self.dropped += 1
+            self.errors += 1
+
+    def publish_input(self, *values: float) -> None:
+        """Publish one INPUT record: the numbers of INPUT_FIELDS, in that order."""
+        self.records += 1
+        try:
+            off = self._reserve(INPUT_STRUCT.size)
+            INPUT_STRUCT.pack_into(
+                self._buf, off, MAGIC, VERSION, INPUT, INPUT_STRUCT.size,
+                self._seq + self._pending, self.dropped, *values,
+            )  # fmt: skip
+            self._commit(INPUT_STRUCT.size)
         except Exception:  # noqa: BLE001 - never raise into the loop
             self.dropped += 1
             self.errors += 1
@@ -448,6 +478,9 @@ def decode(data: bytes | bytearray | memoryview, offset: int = 0) -> tuple[int, 
         if rtype == TICK:
             _check_length(length, TICK_STRUCT.size)
             fields = _unpack(TICK_STRUCT, TICK_FIELDS, data, offset)
+        elif rtype == INPUT:
+            _check_length(length, INPUT_STRUCT.size)
+            fields = _unpack(INPUT_STRUCT, INPUT_FIELDS, data, offset)
         elif rtype == TIMING:
             _check_length(length, TIMING_STRUCT.size)
             fields = _unpack(TIMING_STRUCT, TIMING_FIELDS, data, offset)

@@ -330,6 +330,14 @@ class Recorder:
             if math.isfinite(xt) and math.isfinite(yt) and math.isfinite(pt):
                 true = schemas.pose_in_frame(t, xt, yt, pt, self.frame_id)
                 log.write("/true_pose", "foxglove.PoseInFrame", t, true)
+        elif rtype == tm.INPUT:
+            msg = {k: _json_number(f[k]) for k in tm.INPUT_FIELDS}
+            for k in ("fix", "running", "start"):
+                msg[k] = bool(f[k])
+            msg["ideal"] = False
+            for k in ("x", "y", "phi", "w_l", "w_r", "v_x", "w"):
+                msg[k] = 0.0
+            log.write("/input", "tmrctl.StepInput", t, msg)
         elif rtype == tm.TIMING:
             msg = {k: _json_number(f[k]) for k in tm.TIMING_FIELDS}
             msg["t"] = t

@@ -137,6 +137,8 @@ def rerun(run: LogRun, overrides: Iterable[str] = ()) -> RerunResult:
         raise RerunError(f"{run.path}: no {INPUT_TOPIC} ({INPUT_SCHEMA}) messages: the log "
                          "does not record the firmware's step inputs, so it cannot be re-run "
                          "(tmrctl sim records them)")
+    if not _is_sim_log(run):
+        return _rerun_service(run, overrides)
     stack, _ = build_stack(run, overrides)
     t0_ns = round(run.t0 * 1e9)
     start, end = run.window
@@ -225,6 +227,83 @@ def rerun(run: LogRun, overrides: Iterable[str] = ()) -> RerunResult:
     if res.unmatched:
         res.notes.append(f"{res.unmatched} inputs or ticks had no partner at the same log "
                          "time (lost telemetry?)")
+    return res
+
+
+def _is_sim_log(run: LogRun) -> bool:
+    """A simulator log records its initial pose; a robot (service) log does not."""
+    return "x0" in run.metadata.get("run", {})
+
+
+def _rerun_service(run: LogRun, overrides: list[str]) -> RerunResult:
+    """Re-run a log of the robot service: its estimator starts unknown at the origin, a
+    controller is attached at each recorded "start" (with the heading the service set),
+    and the controller's own torques (before the supervisor) are compared."""
+    if not run.config_base():
+        raise RerunError(f"{run.path}: the log records no config (metadata config.<section>)")
+    try:
+        cfg = run.config(overrides)
+    except fw_config.ConfigError as e:
+        raise RerunError("config: " + "; ".join(e.problems)) from None
+    names = [msg.get("reason", "") for topic, _s, _t, msg in
+             logscan.scan(run.paths, ("/events",), None, None)
+             if isinstance(msg, dict) and msg.get("kind") == "start"]
+    stack = ControlStack(cfg, 0.0, 0.0, 0.0, pose_known=False)
+    t0_ns = round(run.t0 * 1e9)
+    start, end = run.window
+    lo = t0_ns + round(start * 1e9) if start is not None else -1
+    hi = t0_ns + round(end * 1e9) if end is not None else None
+    res = RerunResult(overrides)
+    inp = StepInput()
+    ts, rl, rr, nl, nr = (array("d") for _ in range(5))
+    first = None
+    wall0 = time.perf_counter()
+    tr = cfg["trajectory"]
+    for _topic, _schema, t_ns, msg in logscan.scan(run.paths, (INPUT_TOPIC,), None, hi):
+        if not isinstance(msg, dict) or "running" not in msg:
+            raise RerunError(f"{run.path}: {INPUT_TOPIC} records lack the service's "
+                             "controller fields; cannot re-run")
+        inp.load(msg)
+        if msg["start"]:
+            if not names:
+                raise RerunError(f"{run.path}: a start at t={inp.t:.3f} s has no 'start' "
+                                 "event naming its trajectory")
+            name = names.pop(0)
+            try:
+                traj = reference.make(name, tr["speed"], tr["circle_radius"],
+                                      tr["line_length"])
+            except reference.TrajectoryError as e:
+                raise RerunError(f"trajectory: {e}") from None
+            if isinstance(msg.get("heading0"), float):
+                stack.est.set_heading(msg["heading0"])
+            stack.start(traj, inp.t)
+        stack.estimate(inp)
+        if not msg["running"]:
+            continue
+        new = stack.control(inp)
+        res.steps += 1
+        if t_ns < lo:
+            continue
+        a, b = _f(msg.get("T_ctl_l")), _f(msg.get("T_ctl_r"))
+        ts.append((t_ns - t0_ns) / 1e9)
+        rl.append(a)
+        rr.append(b)
+        nl.append(new[0])
+        nr.append(new[1])
+        if first is None and not overrides and not (_same(a, new[0]) and _same(b, new[1])):
+            first = {"t": (t_ns - t0_ns) / 1e9, "recorded": [a, b], "recomputed": list(new)}
+    res.wall_s = time.perf_counter() - wall0
+    res.t = np.frombuffer(ts, dtype=float).copy() if len(ts) else np.empty(0)
+    res.recorded = (np.asarray(rl, dtype=float), np.asarray(rr, dtype=float))
+    res.recomputed = (np.asarray(nl, dtype=float), np.asarray(nr, dtype=float))
+    res.compared = len(ts)
+    if res.compared:
+        dl = np.abs(res.recomputed[0] - res.recorded[0])
+        dr = np.abs(res.recomputed[1] - res.recorded[1])
+        res.max_abs = (float(np.max(dl)), float(np.max(dr)))
+        res.rms = (float(np.sqrt(np.mean(dl ** 2))), float(np.sqrt(np.mean(dr ** 2))))
+    res.first_mismatch = first
+    res.notes.append("robot log: the controller's torques before the supervisor compared")
     return res
 
 

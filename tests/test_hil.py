@@ -125,3 +125,17 @@ def test_lockstep_at_1khz_inner_rate(tmp_path, rate):
     assert not m["diverged"] and m["faults"] == []
     assert m["ss_rms"] <= 0.02
     assert np.isfinite(m["e_mean"])
+
+
+def test_robot_log_reruns_exactly(tmp_path):
+    demo(tmp_path, "r", True, "sim.duration=6")
+    log = sorted((tmp_path / "r" / "logs").glob("*.mcap"))[0]
+    p = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "replay", str(log), "--rerun"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "MATCH" in p.stdout and "ticks compared" in p.stdout
+    p = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "replay", str(log), "--rerun",
+                        "--set", "controller.lambda1=1.0"], capture_output=True, text=True,
+                       timeout=120)
+    assert "MATCH" not in p.stdout.split("re-run:")[-1] or "differ" in p.stdout
+    assert "max 0 N m" not in p.stdout
