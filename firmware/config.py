@@ -152,9 +152,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "db_command": K(100, 1, 65535, "S7 DB of the command block"),
         "db_status": K(101, 1, 65535, "S7 DB of the status block"),
         "unit": K(1, 0, 247, "Modbus unit id"),
-        "timeout": K(0.005, 0.0005, 1.0, "I/O timeout of one exchange, s"),
+        "timeout": K(0.01, 0.0005, 1.0, "I/O timeout of one exchange, s"),
         "watchdog": K(0.05, 0.005, 5.0, "PLC life-counter watchdog (PLC side), s"),
-        "link_grace": K(0.03, 0.0, 1.0, "no good exchange for this long: link lost, s"),
+        "link_grace": K(0.04, 0.0, 1.0, "no good exchange for this long: link lost, s "
+                                               "(below the PLC watchdog)"),
     },
     "encoder": {
         "interface": K("socketcan", choices=("socketcan", "udp_multicast", "virtual"),

@@ -206,21 +206,7 @@ def rerun(run: LogRun, overrides: Iterable[str] = ()) -> RerunResult:
                              "not compared")
     res.unmatched = sum(1 for t in pending_tick if t >= lo) + sum(1 for t in pending_cmd
                                                                     if t >= lo)
-    res.t = np.frombuffer(ts, dtype=float).copy() if len(ts) else np.empty(0)
-    res.recorded = (np.asarray(rl, dtype=float), np.asarray(rr, dtype=float))
-    res.recomputed = (np.asarray(nl, dtype=float), np.asarray(nr, dtype=float))
-    res.compared = len(ts)
-    if res.compared:
-        dl = np.abs(res.recomputed[0] - res.recorded[0])
-        dr = np.abs(res.recomputed[1] - res.recorded[1])
-        both_nan_l = ~np.isfinite(res.recomputed[0]) & ~np.isfinite(res.recorded[0])
-        both_nan_r = ~np.isfinite(res.recomputed[1]) & ~np.isfinite(res.recorded[1])
-        dl[both_nan_l] = 0.0
-        dr[both_nan_r] = 0.0
-        res.max_abs = (float(np.max(np.nan_to_num(dl, nan=math.inf))),
-                       float(np.max(np.nan_to_num(dr, nan=math.inf))))
-        res.rms = (float(np.sqrt(np.mean(np.nan_to_num(dl, nan=0.0) ** 2))),
-                   float(np.sqrt(np.mean(np.nan_to_num(dr, nan=0.0) ** 2))))
+    _fill(res, ts, rl, rr, nl, nr)
     res.first_mismatch = first
     if run.truncated:
         res.notes.append("the log is cut off: re-run up to its last complete chunk")
@@ -228,6 +214,23 @@ def rerun(run: LogRun, overrides: Iterable[str] = ()) -> RerunResult:
         res.notes.append(f"{res.unmatched} inputs or ticks had no partner at the same log "
                          "time (lost telemetry?)")
     return res
+
+
+def _fill(res: RerunResult, ts: array, rl: array, rr: array, nl: array, nr: array) -> None:
+    """The compared series and their differences (NaN on both sides counts as equal)."""
+    res.t = np.frombuffer(ts, dtype=float).copy() if len(ts) else np.empty(0)
+    res.recorded = (np.asarray(rl, dtype=float), np.asarray(rr, dtype=float))
+    res.recomputed = (np.asarray(nl, dtype=float), np.asarray(nr, dtype=float))
+    res.compared = len(ts)
+    if res.compared:
+        dl = np.abs(res.recomputed[0] - res.recorded[0])
+        dr = np.abs(res.recomputed[1] - res.recorded[1])
+        dl[~np.isfinite(res.recomputed[0]) & ~np.isfinite(res.recorded[0])] = 0.0
+        dr[~np.isfinite(res.recomputed[1]) & ~np.isfinite(res.recorded[1])] = 0.0
+        res.max_abs = (float(np.max(np.nan_to_num(dl, nan=math.inf))),
+                       float(np.max(np.nan_to_num(dr, nan=math.inf))))
+        res.rms = (float(np.sqrt(np.mean(np.nan_to_num(dl, nan=0.0) ** 2))),
+                   float(np.sqrt(np.mean(np.nan_to_num(dr, nan=0.0) ** 2))))
 
 
 def _is_sim_log(run: LogRun) -> bool:
@@ -293,15 +296,7 @@ def _rerun_service(run: LogRun, overrides: list[str]) -> RerunResult:
         if first is None and not overrides and not (_same(a, new[0]) and _same(b, new[1])):
             first = {"t": (t_ns - t0_ns) / 1e9, "recorded": [a, b], "recomputed": list(new)}
     res.wall_s = time.perf_counter() - wall0
-    res.t = np.frombuffer(ts, dtype=float).copy() if len(ts) else np.empty(0)
-    res.recorded = (np.asarray(rl, dtype=float), np.asarray(rr, dtype=float))
-    res.recomputed = (np.asarray(nl, dtype=float), np.asarray(nr, dtype=float))
-    res.compared = len(ts)
-    if res.compared:
-        dl = np.abs(res.recomputed[0] - res.recorded[0])
-        dr = np.abs(res.recomputed[1] - res.recorded[1])
-        res.max_abs = (float(np.max(dl)), float(np.max(dr)))
-        res.rms = (float(np.sqrt(np.mean(dl ** 2))), float(np.sqrt(np.mean(dr ** 2))))
+    _fill(res, ts, rl, rr, nl, nr)
     res.first_mismatch = first
     res.notes.append("robot log: the controller's torques before the supervisor compared")
     return res

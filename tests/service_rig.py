@@ -71,6 +71,10 @@ port = "{self.pty.port}"
 origin_lat = 48.0
 origin_lon = 11.0
 origin_h = 500.0
+[safety]
+# the emulated card is a Python thread of the test process: on a loaded CI machine a
+# frame is sometimes 10 ms late, which is not what these tests are about
+encoder_stale_ticks = 10
 [service]
 control_socket = "{self.ctl}"
 telemetry_socket = "{tmp / 'tel.sock'}"

@@ -31,7 +31,10 @@ from tmrctl.hil.devices.nmea_emitter import (
 
 ORIGIN = (48.137154, 11.576124, 520.0)
 LTP = LocalTangentPlane(*ORIGIN)
-TESTDATA = Path("/work/shared/testdata/gnss")
+# captures from real receivers: shared/ lies beside the checkout (CI copies it there)
+TESTDATA = next((p for p in (Path(__file__).resolve().parents[2] / "shared/testdata/gnss",
+                             Path("/work/shared/testdata/gnss")) if p.is_dir()),
+                Path(__file__).resolve().parents[2] / "shared/testdata/gnss")
 
 
 def sim_fix(t, east=0.0, north=0.0, up=0.0, **kw):

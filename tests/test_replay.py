@@ -89,7 +89,10 @@ def test_window_metrics_are_the_window_of_the_run(logs, capsys, tmp_path):
     want = metrics.compute({k: v[sel] for k, v in res.signals.items()}, 10.0, 0.1, 0.05)
     assert js["metrics"]["ticks"] == int(sel.sum()) == 750
     for key, v in want.items():
-        assert js["metrics"][key] == pytest.approx(v, rel=1e-12, abs=1e-15), key
+        if v is None:  # e.g. the steady-state metrics of a window before t = 5 s
+            assert js["metrics"][key] is None, key
+        else:
+            assert js["metrics"][key] == pytest.approx(v, rel=1e-12, abs=1e-15), key
     assert js["summary"]["first_s"] == pytest.approx(1.0)
     assert js["summary"]["topics"]["/pose"]["count"] == 75
     assert "wall_s" not in js["metrics"]  # the recorded computation time is the whole run's
