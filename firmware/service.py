@@ -514,7 +514,8 @@ class Service:
         if udp is not None:  # forwarded to a recorder elsewhere (a laptop) instead
             self.telemetry = TelemetryPublisher(None, udp=udp, max_delay_s=0.1)
         else:
-            self.telemetry = TelemetryPublisher(path, batch_bytes=60000, max_delay_s=0.1)
+            self.telemetry = TelemetryPublisher(path, batch_bytes=60000, max_delay_s=0.1,
+                                                block_s=1.0 if self.lockstep else 0.0)
         self.start_control_socket()
         prev = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         svc = self.cfg["service"]

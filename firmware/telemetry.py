@@ -200,6 +200,7 @@ class TelemetryPublisher:
         batch_bytes: int | None = None,
         max_delay_s: float = 0.02,
         reconnect_s: float = 0.5,
+        block_s: float = 0.0,
     ) -> None:
         if path is not None and udp is not None:
             raise DeviceError("telemetry: give either a socket path or a UDP address, not both")
@@ -212,6 +213,7 @@ class TelemetryPublisher:
         self.batch_bytes = batch_bytes
         self.max_delay_s = float(max_delay_s)
         self.reconnect_s = float(reconnect_s)
+        self.block_s = float(block_s)  # > 0 only in lockstep: wait this long for space
         self.records = 0
         self.sent = 0
         self.dropped = 0
@@ -421,7 +423,14 @@ class TelemetryPublisher:
             self._drop_batch()
             return
         try:
-            sock.send(self._view[: self._fill])
+            try:
+                sock.send(self._view[: self._fill])
+            except BlockingIOError:
+                # lockstep (simulated time): waiting for the recorder costs no deadline,
+                # so wait a bounded time for queue space instead of dropping
+                if self.block_s <= 0.0 or not select.select([], [sock], [], self.block_s)[1]:
+                    raise
+                sock.send(self._view[: self._fill])
         except OSError as exc:
             if self.path is not None and exc.errno in _DISCONNECT_ERRNOS:
                 self._connected = False

@@ -60,7 +60,15 @@ class BenchError(ValueError):
 
 @dataclass
 class Fault:
-    """One injected fault: NAME@T[:DURATION] (seconds of bench time)."""
+    """One injected fault: NAME@T[:DURATION] (seconds of bench time; DURATION default 1).
+
+    While active: ``encoder-loss`` loses every other encoder cycle on the wire,
+    ``encoder-dup`` sends each cycle twice, ``can-silence`` sends nothing, ``plc-slow``
+    answers each S7 request 30 ms late, ``plc-kill`` kills the PLC (outputs off, listener
+    and connections closed) and restarts it, in its power-up state, at the end.
+    ``counter-wrap`` ignores T and DURATION: the card's counters start 2000 counts below
+    the signed 32-bit wrap, which both tracks cross in the first metres of a run.
+    """
 
     name: str
     t: float

@@ -324,10 +324,11 @@ def test_plc_killed_zero_torque_fault_reconnect_still_disarmed(bench, lockstep):
 
 
 def test_plc_answering_slowly_real_time_faults_and_the_watchdog_cuts_torque(bench):
-    """30 ms answers against a 5 ms I/O timeout: no exchange works, so after link_grace the
-    link counts as lost -> FAULT; the PLC's own watchdog zeroes the drives since no
-    command with a new life counter gets through. FAULT stays latched afterwards."""
+    """30 ms answers against the I/O timeout (plc.timeout, 10 ms): no exchange works, so
+    after link_grace the link counts as lost -> FAULT; the PLC's own watchdog zeroes the
+    drives since no command with a new life counter gets through. FAULT stays latched."""
     run = bench(f"plc-slow@{T_FAULT}:1", lockstep=False)
+    assert CFG["plc"]["timeout"] < 0.03  # else slow answers are merely slow
     first = next(e for e in run.events if e["to"] in ("SAFE_STOP", "CONTROLLED_STOP", "FAULT"))
     assert first["to"] == "FAULT" and "PLC link lost" in first["reason"]
     t_f = run.bench_t(first["t"])
