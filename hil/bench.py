@@ -148,7 +148,9 @@ class Bench:
         if self.plc_kind == "s7":
             from tmrctl.hil.devices.s7_peer import S7Peer
 
-            self.peer = S7Peer(prog, drive=self._drive).start()
+            self.peer = S7Peer(prog, drive=self._drive)
+            self.peer.rt_priority = 0 if self.lockstep else 75
+            self.peer.start()
         else:
             from tmrctl.hil.devices.modbus_peer import ModbusPeer
 

@@ -53,8 +53,15 @@ class _TrackingServer(snap7.Server):
         super().__init__(*args, **kwargs)
         self.client_sockets: list[object] = []
 
+    rt_priority = 0  # > 0: answer clients from a SCHED_FIFO thread (the HIL bench)
+
     def _handle_client(self, client_socket, address):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
         self.client_sockets.append(client_socket)
+        if self.rt_priority > 0:  # a PLC answers promptly; do not queue behind the plant
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
+            except (OSError, AttributeError):
+                pass
         return super()._handle_client(client_socket, address)
 
     def drop_clients(self) -> None:
@@ -157,6 +164,7 @@ class S7Peer:
         self.db_command = db_command
         self.db_status = db_status
         self.slow_s = 0.0
+        self.rt_priority = 0
         self.requests = 0
         self.command_db = bytearray(COMMAND_SIZE)
         self.status_db = bytearray(STATUS_SIZE)
@@ -187,6 +195,7 @@ class S7Peer:
     def start(self) -> S7Peer:
         """Start the server and the cycle; ``.port`` is the real port afterwards."""
         srv = _TrackingServer(log=False)
+        srv.rt_priority = self.rt_priority
         srv.register_area(SrvArea.DB, self.db_command, self.command_db)
         srv.register_area(SrvArea.DB, self.db_status, self.status_db)
         srv.set_events_callback(self._on_event)
@@ -222,6 +231,7 @@ class S7Peer:
         self.program = fresh
         self._cycle.program = fresh
         srv = _TrackingServer(log=False)
+        srv.rt_priority = self.rt_priority
         srv.register_area(SrvArea.DB, self.db_command, self.command_db)
         srv.register_area(SrvArea.DB, self.db_status, self.status_db)
         srv.set_events_callback(self._on_event)
