@@ -24,6 +24,7 @@ import math
 import struct
 import threading
 import time
+from abc import abstractmethod
 from dataclasses import dataclass
 from typing import Any
 
@@ -414,21 +415,21 @@ class PlcAdapterBase(HardwareComponent):
         self._thread: threading.Thread | None = None
 
     # ----------------------------------------------------------------- hooks
-    def _open(self) -> Any:  # pragma: no cover - abstract
+    @abstractmethod
+    def _open(self) -> Any:
         """Connector thread: return a connected client with short I/O timeouts."""
-        raise NotImplementedError
 
-    def _close(self, client: Any) -> None:  # pragma: no cover - abstract
+    @abstractmethod
+    def _close(self, client: Any) -> None:
         """Connector thread: close a client; must not raise."""
-        raise NotImplementedError
 
-    def _send_command(self, client: Any, buf: bytearray) -> None:  # pragma: no cover
+    @abstractmethod
+    def _send_command(self, client: Any, buf: bytearray) -> None:
         """Loop thread: write the COMMAND block; raise on any failure."""
-        raise NotImplementedError
 
-    def _fetch_status(self, client: Any) -> bytes | bytearray:  # pragma: no cover
+    @abstractmethod
+    def _fetch_status(self, client: Any) -> bytes | bytearray:
         """Loop thread: return the STATUS block bytes; raise on any failure."""
-        raise NotImplementedError
 
     def _describe(self) -> str:  # pragma: no cover - overridden
         return self.protocol

@@ -194,12 +194,7 @@ class S7Peer:
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> S7Peer:
         """Start the server and the cycle; ``.port`` is the real port afterwards."""
-        srv = _TrackingServer(log=False)
-        srv.rt_priority = self.rt_priority
-        srv.register_area(SrvArea.DB, self.db_command, self.command_db)
-        srv.register_area(SrvArea.DB, self.db_status, self.status_db)
-        srv.set_events_callback(self._on_event)
-        srv.start_to(self.host, self.port)
+        srv = self._serve()
         if srv.server_socket is None:
             raise RuntimeError("snap7 server did not open a socket")
         self.port = srv.server_socket.getsockname()[1]
@@ -207,6 +202,16 @@ class S7Peer:
         self._cycle.scan_once(time.monotonic())  # a valid STATUS before the first client
         self._cycle.start()
         return self
+
+    def _serve(self) -> _TrackingServer:
+        """A snap7 server on host:port holding the two DBs (by reference)."""
+        srv = _TrackingServer(log=False)
+        srv.rt_priority = self.rt_priority
+        srv.register_area(SrvArea.DB, self.db_command, self.command_db)
+        srv.register_area(SrvArea.DB, self.db_status, self.status_db)
+        srv.set_events_callback(self._on_event)
+        srv.start_to(self.host, self.port)
+        return srv
 
     def scan(self, t: float) -> None:
         """One PLC scan at time t (lockstep benches freeze the cycle and call this)."""
@@ -230,13 +235,7 @@ class S7Peer:
         fresh.dc_bus_v = prog.dc_bus_v
         self.program = fresh
         self._cycle.program = fresh
-        srv = _TrackingServer(log=False)
-        srv.rt_priority = self.rt_priority
-        srv.register_area(SrvArea.DB, self.db_command, self.command_db)
-        srv.register_area(SrvArea.DB, self.db_status, self.status_db)
-        srv.set_events_callback(self._on_event)
-        srv.start_to(self.host, self.port)
-        self._server = srv
+        self._server = self._serve()
         self._cycle.frozen = False
 
     def stop(self) -> None:
