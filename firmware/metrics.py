@@ -50,7 +50,10 @@ def observer(t: np.ndarray, s_true: list[np.ndarray], s_hat: list[np.ndarray],
 
 
 def high_pass(x: np.ndarray, dt: float, cutoff_hz: float) -> np.ndarray:
-    """x minus its Gaussian low-pass (-3 dB at cutoff_hz), edges reflected: no leakage."""
+    """x minus its Gaussian low-pass, edges reflected (no leakage from the window's ends).
+
+    The low-pass gain is 1/2 (-6 dB in amplitude) at cutoff_hz, where low-pass and
+    high-pass cross."""
     sigma = math.sqrt(math.log(2.0)) / (math.sqrt(2.0) * math.pi * cutoff_hz)  # seconds
     half = max(1, int(4.0 * sigma / dt))
     k = np.exp(-0.5 * (np.arange(-half, half + 1) * dt / sigma) ** 2)
