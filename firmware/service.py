@@ -36,7 +36,6 @@ from tmrctl.firmware import config as config_mod
 from tmrctl.firmware import reference
 from tmrctl.firmware.ctlsock import ControlSocketServer
 from tmrctl.firmware.devices.base import DeviceError, Health, create
-from tmrctl.firmware.devices.plc_blocks import pack_command, pack_status
 from tmrctl.firmware.lockstep import SocketLockstepClock
 from tmrctl.firmware.rt import freeze_gc, setup_realtime
 from tmrctl.firmware.sdnotify import SdNotifier
@@ -463,8 +462,8 @@ class Service:
     def _publish_raw(self, t: float) -> None:
         """This tick's device traffic: PLC blocks, CAN frames, complete NMEA sentences."""
         tel, plc = self.telemetry, self.plc
-        tel.publish_raw(t, RAW_PLC, pack_command(plc.command), tx=True)
-        tel.publish_raw(t, RAW_PLC, pack_status(plc.status))
+        tel.publish_raw(t, RAW_PLC, plc.command_raw, tx=True)
+        tel.publish_raw(t, RAW_PLC, plc.status_raw)
         can_raw = self._can_raw
         for fid, data in can_raw:
             tel.publish_raw(t, RAW_CAN, data, aux=fid)

@@ -101,17 +101,31 @@ def _trajectory(cfg: dict[str, dict[str, Any]], log_dir: Path) -> reference.Traj
         raise RerunError(f"trajectory: {e}") from None
 
 
+def _config(run: LogRun, overrides: list[str]) -> dict[str, dict[str, Any]]:
+    """The log's recorded config with ``overrides`` applied. Raises RerunError."""
+    if not run.config_base():
+        raise RerunError(f"{run.path}: the log records no config (metadata config.<section>)")
+    try:
+        return run.config(overrides)
+    except fw_config.ConfigError as e:
+        raise RerunError("config: " + "; ".join(e.problems)) from None
+
+
+def _window_ns(run: LogRun) -> tuple[int, int, int | None]:
+    """(first log time, window start, window end or None), nanoseconds."""
+    t0_ns = round(run.t0 * 1e9)
+    start, end = run.window
+    lo = t0_ns + round(start * 1e9) if start is not None else -1
+    hi = t0_ns + round(end * 1e9) if end is not None else None
+    return t0_ns, lo, hi
+
+
 def build_stack(run: LogRun, overrides: Iterable[str] = ()
                 ) -> tuple[ControlStack, dict[str, dict[str, Any]]]:
     """A fresh ControlStack set up as the recorded one was (its config with ``overrides``,
     initial pose, trajectory, observer bandwidth). Raises RerunError."""
     overrides = list(overrides)
-    if not run.config_base():
-        raise RerunError(f"{run.path}: the log records no config (metadata config.<section>)")
-    try:
-        cfg = run.config(overrides)
-    except fw_config.ConfigError as e:
-        raise RerunError("config: " + "; ".join(e.problems)) from None
+    cfg = _config(run, overrides)
     rec = run.metadata.get("run", {})
     missing = [k for k in ("x0", "y0", "phi0") if not isinstance(rec.get(k), int | float)]
     if missing:
@@ -140,10 +154,7 @@ def rerun(run: LogRun, overrides: Iterable[str] = ()) -> RerunResult:
     if not _is_sim_log(run):
         return _rerun_service(run, overrides)
     stack, _ = build_stack(run, overrides)
-    t0_ns = round(run.t0 * 1e9)
-    start, end = run.window
-    lo = t0_ns + round(start * 1e9) if start is not None else -1
-    hi = t0_ns + round(end * 1e9) if end is not None else None
+    t0_ns, lo, hi = _window_ns(run)
     res = RerunResult(overrides)
     inp = StepInput()
     step = stack.step
@@ -242,20 +253,12 @@ def _rerun_service(run: LogRun, overrides: list[str]) -> RerunResult:
     """Re-run a log of the robot service: its estimator starts unknown at the origin, a
     controller is attached at each recorded "start" (with the heading the service set),
     and the controller's own torques (before the supervisor) are compared."""
-    if not run.config_base():
-        raise RerunError(f"{run.path}: the log records no config (metadata config.<section>)")
-    try:
-        cfg = run.config(overrides)
-    except fw_config.ConfigError as e:
-        raise RerunError("config: " + "; ".join(e.problems)) from None
+    cfg = _config(run, overrides)
     names = [msg.get("reason", "") for topic, _s, _t, msg in
              logscan.scan(run.paths, ("/events",), None, None)
              if isinstance(msg, dict) and msg.get("kind") == "start"]
     stack = ControlStack(cfg, 0.0, 0.0, 0.0, pose_known=False)
-    t0_ns = round(run.t0 * 1e9)
-    start, end = run.window
-    lo = t0_ns + round(start * 1e9) if start is not None else -1
-    hi = t0_ns + round(end * 1e9) if end is not None else None
+    t0_ns, lo, hi = _window_ns(run)
     res = RerunResult(overrides)
     inp = StepInput()
     ts, rl, rr, nl, nr = (array("d") for _ in range(5))

@@ -143,5 +143,15 @@ def test_robot_log_reruns_exactly(tmp_path):
     p = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "replay", str(log), "--rerun",
                         "--set", "controller.lambda1=1.0"], capture_output=True, text=True,
                        timeout=120)
-    assert "MATCH" not in p.stdout.split("re-run:")[-1] or "differ" in p.stdout
-    assert "max 0 N m" not in p.stdout
+    assert p.returncode == 0, p.stdout + p.stderr
+    rerun = p.stdout.split("re-run with controller.lambda1=1.0:")[1].splitlines()
+    assert "MATCH" not in "\n".join(rerun[:4])
+    diff_l = float(rerun[1].split("max")[1].split("N m")[0])
+    assert diff_l > 0.01  # a changed gain changes the commands
+
+
+def test_lockstep_over_modbus(tmp_path):
+    """The same bench and service with the PLC over Modbus TCP instead of S7."""
+    m = demo(tmp_path, "mb", True, "plc.interface=modbus", "plc.port=502", "sim.duration=6")
+    assert m["faults"] == [] and not m["diverged"]
+    assert m["ss_rms"] <= 0.02 and m["lap_ticks"] >= 3000

@@ -1,6 +1,5 @@
 """The loop service (`tmrctl run`) against real protocol peers on loopback."""
 
-import json
 import signal
 import socket
 import subprocess
@@ -192,4 +191,5 @@ def test_bad_config_is_refused_with_every_problem(tmp_path):
     assert p.returncode == 0 and "valid" in p.stdout
     keys = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "config", "keys"],
                           capture_output=True, text=True, timeout=30)
-    assert "[safety]" in keys.stdout and json is not None
+    assert keys.returncode == 0 and "[safety]" in keys.stdout
+    assert "encoder_stale_ticks = 3" in keys.stdout

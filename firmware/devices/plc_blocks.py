@@ -404,6 +404,7 @@ class PlcAdapterBase(HardwareComponent):
         self._plc_life_seen = -1
         self._plc_life_t = -math.inf
         self._cmd_buf = bytearray(COMMAND_SIZE)
+        self.status_raw: bytes | bytearray = b""  # the last STATUS block as received
 
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -435,6 +436,11 @@ class PlcAdapterBase(HardwareComponent):
         return self.protocol
 
     # ----------------------------------------------------------------- public state
+    @property
+    def command_raw(self) -> bytearray:
+        """The last COMMAND block as written (reused buffer: copy to keep it)."""
+        return self._cmd_buf
+
     @property
     def link_up(self) -> bool:
         """True while the loop holds a working connection."""
@@ -546,6 +552,7 @@ class PlcAdapterBase(HardwareComponent):
             self._drop(exc)
             return
         self.rtt_read_s = time.perf_counter() - t0
+        self.status_raw = data
         st = unpack_status_into(data, self.status)
         self.reads += 1
         self._status_t = now

@@ -35,6 +35,7 @@ from tmrctl.firmware.devices.plc_blocks import (
 from tmrctl.hil.devices.plc_logic import PlcProgram
 from tmrctl.hil.devices.s7_peer import (
     DriveModel,
+    PeerHooks,
     PlcCycle,
     ideal_drive,
     peer_arg_parser,
@@ -45,7 +46,7 @@ FC_READ_HOLDING = 3
 FC_WRITE_MULTIPLE = 16
 
 
-class ModbusPeer:
+class ModbusPeer(PeerHooks):
     """A PLC on 127.0.0.1 speaking Modbus TCP, running ``program`` every ``cycle_s``.
 
     Args:
@@ -82,25 +83,6 @@ class ModbusPeer:
         self._server: ModbusTcpServer | None = None
         self._task: asyncio.Task | None = None
 
-    # ----------------------------------------------------------------- hooks
-    @property
-    def estop(self) -> bool:
-        """The e-stop input."""
-        return self._cycle.estop
-
-    @estop.setter
-    def estop(self, value: bool) -> None:
-        self._cycle.estop = bool(value)
-
-    @property
-    def frozen(self) -> bool:
-        """True: the PLC cycle is halted (the server still answers)."""
-        return self._cycle.frozen
-
-    @frozen.setter
-    def frozen(self, value: bool) -> None:
-        self._cycle.frozen = bool(value)
-
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> ModbusPeer:
         """Start the loop thread, the server and the cycle; ``.port`` is then real."""
@@ -131,6 +113,12 @@ class ModbusPeer:
         loop.close()
         self._loop = None
         self._thread = None
+
+    def scan(self, t: float) -> None:
+        """One PLC scan at time t, run in the server's loop (its datastore lives there)."""
+        if self._loop is None:
+            return
+        asyncio.run_coroutine_threadsafe(self._scan(t), self._loop).result(timeout=5.0)
 
     def __enter__(self) -> ModbusPeer:
         return self.start()

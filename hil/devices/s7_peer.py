@@ -143,7 +143,35 @@ class PlcCycle:
                 next_t = time.monotonic()
 
 
-class S7Peer:
+class PeerHooks:
+    """The fault hooks and the lockstep scan shared by the S7 and Modbus peers."""
+
+    _cycle: PlcCycle
+
+    @property
+    def estop(self) -> bool:
+        """The e-stop input."""
+        return self._cycle.estop
+
+    @estop.setter
+    def estop(self, value: bool) -> None:
+        self._cycle.estop = bool(value)
+
+    @property
+    def frozen(self) -> bool:
+        """True: the PLC cycle is halted (the server still answers)."""
+        return self._cycle.frozen
+
+    @frozen.setter
+    def frozen(self, value: bool) -> None:
+        self._cycle.frozen = bool(value)
+
+    def scan(self, t: float) -> None:
+        """One PLC scan at time t (lockstep benches freeze the cycle and call this)."""
+        self._cycle.scan_once(t)
+
+
+class S7Peer(PeerHooks):
     """A PLC on 127.0.0.1 speaking S7, running ``program`` every ``cycle_s``.
 
     Args:
@@ -172,25 +200,6 @@ class S7Peer:
         self._cycle = PlcCycle(self.program, cycle_s, drive, self._io_in, self._io_out,
                                "s7peer-cycle")
 
-    # ----------------------------------------------------------------- hooks
-    @property
-    def estop(self) -> bool:
-        """The e-stop input."""
-        return self._cycle.estop
-
-    @estop.setter
-    def estop(self, value: bool) -> None:
-        self._cycle.estop = bool(value)
-
-    @property
-    def frozen(self) -> bool:
-        """True: the PLC cycle is halted (the server still answers)."""
-        return self._cycle.frozen
-
-    @frozen.setter
-    def frozen(self, value: bool) -> None:
-        self._cycle.frozen = bool(value)
-
     # ----------------------------------------------------------------- lifecycle
     def start(self) -> S7Peer:
         """Start the server and the cycle; ``.port`` is the real port afterwards."""
@@ -212,10 +221,6 @@ class S7Peer:
         srv.set_events_callback(self._on_event)
         srv.start_to(self.host, self.port)
         return srv
-
-    def scan(self, t: float) -> None:
-        """One PLC scan at time t (lockstep benches freeze the cycle and call this)."""
-        self._cycle.scan_once(t)
 
     def kill(self) -> None:
         """Emulate a PLC crash: the scan stops, the listener closes, clients are cut."""
