@@ -156,6 +156,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "watchdog": K(0.05, 0.005, 5.0, "PLC life-counter watchdog (PLC side), s"),
         "link_grace": K(0.04, 0.0, 1.0, "no good exchange for this long: link lost, s "
                                                "(below the PLC watchdog)"),
+        "one_exchange": K(False, doc="one round trip a tick: the status is read back with "
+                          "the command (S7: both jobs pipelined; Modbus: FC23); needs a PLC "
+                          "that allows it"),
     },
     "encoder": {
         "interface": K("socketcan", choices=("socketcan", "udp_multicast", "virtual"),
@@ -193,6 +196,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "rotate_mb": K(512.0, 1.0, 100000.0, "rotate MCAP logs at this size, MiB"),
         "realtime": K(True, doc="try SCHED_FIFO + mlockall for the control thread"),
         "rt_priority": K(80, 1, 99, "SCHED_FIFO priority of the control thread"),
+        "cpu": K(-1, -1, 1023, "pin the service process to this CPU (-1: no pinning)"),
+        "recorder_cpu": K(-1, -1, 1023,
+                          "pin the companion recorder to this CPU (-1: no pinning)"),
         "status_period": K(1.0, 0.05, 60.0, "timing snapshot / sd_notify STATUS period, s"),
         "lockstep_socket": K("", doc="HIL lockstep: take ticks from this socket"),
         "autostart": K("", doc="arm and start this trajectory by itself (HIL demo)"),

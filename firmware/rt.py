@@ -23,6 +23,10 @@ Scope of each setting (Linux):
   sleep-based 1 kHz loop on the reference VM. Recent kernels (6.x) give SCHED_FIFO
   threads no slack at all, so a FIFO thread reads back 0 ns: that is expected.
 
+- CPU affinity (:func:`pin_to_cpu`) is per thread too, and inherited by the threads
+  and processes started afterwards: pin first thing in a process, before any thread
+  starts.
+
 Call :func:`freeze_gc` once start-up is done, so the collector never walks the
 start-up objects again (a full collection costs 3 ms at 31k objects).
 """
@@ -37,7 +41,7 @@ import resource
 import threading
 from dataclasses import dataclass, field
 
-__all__ = ["RtReport", "setup_realtime", "freeze_gc"]
+__all__ = ["RtReport", "setup_realtime", "freeze_gc", "pin_to_cpu"]
 
 MCL_CURRENT = 1
 MCL_FUTURE = 2
@@ -251,3 +255,28 @@ def freeze_gc() -> int:
     gc.collect()
     gc.freeze()
     return gc.get_freeze_count()
+
+
+def pin_to_cpu(cpu: int, pid: int = 0, allowed: set[int] | None = None) -> str:
+    """Pin ``pid`` (0: the calling thread, and what it starts later) to one CPU.
+
+    ``cpu < 0`` leaves the affinity alone. ``allowed``: the CPUs it may use (default:
+    its current affinity; a child of a pinned process passes its parent's original
+    set). Never raises: returns one line for the start-up log saying what was done or
+    why not (a CPU this machine does not have, or a refused call).
+    """
+    if cpu < 0:
+        return "CPU affinity unchanged"
+    try:
+        if allowed is None:
+            allowed = os.sched_getaffinity(pid)
+    except (OSError, AttributeError) as e:
+        return f"CPU affinity unchanged: cannot read it ({e})"
+    if cpu not in allowed:
+        return (f"CPU affinity unchanged: CPU {cpu} is not one of the CPUs allowed here "
+                f"({', '.join(str(c) for c in sorted(allowed))})")
+    try:
+        os.sched_setaffinity(pid, {cpu})
+    except OSError as e:
+        return f"CPU affinity unchanged: pinning to CPU {cpu} refused ({_errname(e.errno or 0)})"
+    return f"pinned to CPU {cpu}"

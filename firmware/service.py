@@ -37,7 +37,7 @@ from tmrctl.firmware import reference
 from tmrctl.firmware.ctlsock import ControlSocketServer
 from tmrctl.firmware.devices.base import DeviceError, Health, create
 from tmrctl.firmware.lockstep import SocketLockstepClock
-from tmrctl.firmware.rt import freeze_gc, setup_realtime
+from tmrctl.firmware.rt import freeze_gc, pin_to_cpu, setup_realtime
 from tmrctl.firmware.sdnotify import SdNotifier
 from tmrctl.firmware.stack import ControlStack, StepInput
 from tmrctl.firmware.supervisor import (
@@ -85,10 +85,10 @@ def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
     if p["interface"] == "s7":
         plc = create("plc", "s7", host=p["host"], port=p["port"], rack=p["rack"],
                      slot=p["slot"], db_command=p["db_command"], db_status=p["db_status"],
-                     timeout_s=p["timeout"])
+                     timeout_s=p["timeout"], pipeline=p["one_exchange"])
     else:
         plc = create("plc", "modbus", host=p["host"], port=p["port"], device_id=p["unit"],
-                     timeout_s=p["timeout"])
+                     timeout_s=p["timeout"], fc23=p["one_exchange"])
     bus_kwargs: dict[str, Any] = {}
     if e["interface"] == "udp_multicast":
         bus_kwargs = {"port": e["port"]}
@@ -210,7 +210,9 @@ class Service:
              "--out", svc["log_dir"], "--rotate-mb", str(svc["rotate_mb"]),
              "--metadata", meta.name], env=env, stdin=subprocess.DEVNULL,
             preexec_fn=_die_with_parent)
-        log.info("recorder started (pid %d) -> %s", self.recorder.pid, svc["log_dir"])
+        log.info("recorder started (pid %d) -> %s; %s", self.recorder.pid, svc["log_dir"],
+                 pin_to_cpu(svc["recorder_cpu"], self.recorder.pid,
+                            getattr(self, "_cpus", None)))
         deadline = time.monotonic() + 5.0  # let it bind before the loop publishes
         while not os.path.exists(svc["telemetry_socket"]) and time.monotonic() < deadline:
             if self.recorder.poll() is not None:
@@ -502,6 +504,10 @@ class Service:
     # ------------------------------------------------------------------ main loop
     def run(self, max_ticks: int | None = None) -> int:
         """Run until SIGTERM/SIGINT (or max_ticks); returns the exit code."""
+        # before any thread starts, so that they all inherit it
+        self._cpus = os.sched_getaffinity(0)  # before pinning: the recorder's choice
+        self.cpu_report = pin_to_cpu(self.cfg["service"]["cpu"])
+        log.info("service: %s", self.cpu_report)
         self.start_devices()
         self.start_recorder()
         if self.clock is None:  # bind only now: the bench starts stepping when we exist

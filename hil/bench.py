@@ -369,7 +369,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fault", action="append", default=[], metavar="NAME@T[:DURATION]")
     ap.add_argument("--workdir", metavar="DIR", help="where endpoints.json and sockets go")
     ap.add_argument("--truth", metavar="FILE.npz", help="save the true plant state here")
+    ap.add_argument("--cpu", type=int, default=-1, metavar="N",
+                    help="pin the bench to CPU N (default: no pinning)")
     a = ap.parse_args(argv)
+    if a.cpu >= 0:
+        from tmrctl.firmware.rt import pin_to_cpu
+
+        print(f"tmrctl hil: {pin_to_cpu(a.cpu)}", file=sys.stderr)
     try:
         cfg = config_mod.load(a.config, overrides=a.set)
         faults = [Fault.parse(f) for f in a.fault]

@@ -56,8 +56,16 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
     bench_cmd = _tmrctl("hil", "--workdir", str(work), "--truth", str(truth), "--duration",
                         str(bench_s), *sum((["--set", s] for s in base_sets), []),
                         *sum((["--fault", f] for f in faults), []))
+    pin: list[str] = []
     if lockstep:
         bench_cmd.append("--lockstep")
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) >= 2:
+            # bench and service take turns (one waits while the other works): on one CPU
+            # each hand-over is a plain context switch, across two it is a wake-up of
+            # an idle vCPU (about 50 us a hop on this VM); the recorder gets the other
+            bench_cmd += ["--cpu", str(cpus[0])]
+            pin = [f"service.cpu={cpus[0]}", f"service.recorder_cpu={cpus[1]}"]
     bench = subprocess.Popen(bench_cmd, stdout=subprocess.PIPE, text=True,
                              start_new_session=True)
     svc: subprocess.Popen[str] | None = None
@@ -71,7 +79,7 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
                     f'service.telemetry_socket="{work / "tel.sock"}"',
                     f'service.log_dir="{logs}"', f'service.summary_file="{summary}"',
                     f'service.autostart="{cfg["sim"]["trajectory"]}"',
-                    "service.status_period=0.5"]
+                    "service.status_period=0.5", *pin]
         if not lockstep:
             # the bench is a Python process on a shared VM: a frame can be 10 ms late
             # without the robot's encoders being at fault; 20 ms is still 10 ticks

@@ -83,9 +83,9 @@ def peer():
         yield p
 
 
-@pytest.fixture
-def plc(peer):
-    a = S7Plc("127.0.0.1", port=peer.port)
+@pytest.fixture(params=[False, True], ids=["two-jobs", "pipelined"])
+def plc(peer, request):
+    a = S7Plc("127.0.0.1", port=peer.port, pipeline=request.param)
     a.configure()
     a.activate()
     yield a
@@ -335,3 +335,130 @@ def test_plc_process_killed_then_restarted_on_same_port(tmp_path):
         a.cleanup()
         proc.kill()
         proc.wait()
+
+
+# ------------------------------------------------------------------ the per-tick jobs
+
+
+@pytest.fixture
+def jobs(peer):
+    import snap7
+
+    from tmrctl.firmware.devices.plc_s7 import S7Jobs
+
+    c = snap7.Client()
+    c.connect("127.0.0.1", 0, 1, peer.port)
+    c.connection.socket.settimeout(0.5)
+    yield lambda db_c=100, db_s=101: S7Jobs(c, db_c, db_s), c
+    c.disconnect()
+
+
+def test_jobs_move_the_same_bytes_as_snap7(jobs, peer):
+    make, client = jobs
+    j = make()
+    data = bytearray(range(16))
+    j.write_command(data)
+    assert client.db_read(100, 0, 16) == data
+    st = bytes(j.read_status())
+    assert st == bytes(client.db_read(101, 0, 32)) and len(st) == 32
+    r0 = j.ref
+    j.write_command(data)
+    j.read_status()
+    assert j.ref == (r0 + 2) & 0xFFFF
+
+
+def test_jobs_missing_db_is_an_item_error(jobs):
+    make, _ = jobs
+    with pytest.raises(DeviceError, match="S7 (item )?error"):
+        make(db_s=77).read_status()
+
+
+@pytest.mark.parametrize("reply, match", [
+    (b"", "closed"),
+    (b"HTTP/1.1 400 Bad\r\n\r\n", "TPKT"),
+    (b"\x03\x00\x00\x05\x00", "bytes"),
+    ("ref", "PDU"),
+    ("class", "error class"),
+    ("rc", "item error 0x05"),
+])
+def test_jobs_refuse_a_bad_reply(jobs, reply, match):
+    """Replies that are not the answer to this job raise (the adapter drops the link)."""
+    make, _ = jobs
+    j = make()
+    ours, theirs = socket.socketpair()
+    ours.settimeout(0.5)
+    j.sock = ours
+    ref = (j.ref + 1) & 0xFFFF
+    good = bytearray.fromhex("0300001602f0803203000000000002000100000501ff")
+    good[11:13] = ref.to_bytes(2, "big")
+    if reply == "ref":
+        reply = bytes(good[:11]) + ((ref + 5) & 0xFFFF).to_bytes(2, "big") + bytes(good[13:])
+    elif reply == "class":
+        reply = bytes(good[:17]) + b"\x81\x04" + bytes(good[19:])
+    elif reply == "rc":
+        reply = bytes(good[:-1]) + b"\x05"
+    theirs.sendall(reply)
+    if not reply:
+        theirs.shutdown(socket.SHUT_WR)  # the PLC closes its side
+    try:
+        with pytest.raises((DeviceError, ConnectionError), match=match):
+            j.write_command(bytes(16))
+        assert len(theirs.recv(100)) == 51  # the request went out whole
+    finally:
+        ours.close()
+        theirs.close()
+
+
+def test_jobs_time_out(jobs):
+    make, _ = jobs
+    j = make()
+    ours, theirs = socket.socketpair()
+    ours.settimeout(0.01)
+    j.sock = ours
+    t0 = time.perf_counter()
+    with pytest.raises(TimeoutError):
+        j.read_status()
+    assert time.perf_counter() - t0 < 0.2
+    ours.close()
+    theirs.close()
+
+
+def test_pipelined_write_carries_the_status(peer):
+    """pipeline=True: write() sends both jobs at once; the next read() asks nothing."""
+    a = S7Plc("127.0.0.1", port=peer.port, pipeline=True)
+    a.configure()
+    a.activate()
+    try:
+        assert tick_until(a, lambda: a.link_up and a.reads > 3), a.last_error
+        peer.program.dc_bus_v = 47.5
+        time.sleep(0.01)  # a scan publishes it
+        n = peer.requests
+        a.write(time.monotonic())
+        assert peer.requests == n + 2  # COMMAND write + STATUS read
+        a.read(time.monotonic())
+        assert peer.requests == n + 2 and a.rtt_read_s == 0.0
+        assert a.status.dc_bus_v == 47.5 and a.health == Health.OK
+        a.read(time.monotonic())  # no write in between: a read job of its own
+        assert peer.requests == n + 3
+    finally:
+        a.cleanup()
+
+
+def test_jobs_pipelined_exchange_is_one_send(jobs, peer):
+    make, client = jobs
+    j = make()
+    st = bytes(j.exchange(bytes(range(16))))  # against the real server, checked by snap7
+    ours, theirs = socket.socketpair()
+    ours.settimeout(0.5)
+    theirs.settimeout(0.5)
+    try:
+        assert client.db_read(100, 0, 16) == bytes(range(16))
+        assert st == bytes(client.db_read(101, 0, 32))
+        j.sock = ours
+        with pytest.raises(TimeoutError):  # nobody answers: both requests went out at once
+            j.exchange(bytes(16))
+        sent = theirs.recv(200)
+        assert len(sent) == 51 + 31 and sent[:1] == sent[51:52] == b"\x03"
+    finally:
+        ours.close()
+        theirs.close()

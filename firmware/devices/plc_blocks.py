@@ -404,7 +404,8 @@ class PlcAdapterBase(HardwareComponent):
         self._plc_life_seen = -1
         self._plc_life_t = -math.inf
         self._cmd_buf = bytearray(COMMAND_SIZE)
-        self.status_raw: bytes | bytearray = b""  # the last STATUS block as received
+        self.status_raw: bytes | bytearray | memoryview = b""  # last STATUS as received
+        self._status_next: Any = None  # STATUS read back by the last write, not yet used
 
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -425,8 +426,9 @@ class PlcAdapterBase(HardwareComponent):
         """Connector thread: close a client; must not raise."""
 
     @abstractmethod
-    def _send_command(self, client: Any, buf: bytearray) -> None:
-        """Loop thread: write the COMMAND block; raise on any failure."""
+    def _send_command(self, client: Any, buf: bytearray) -> bytes | memoryview | None:
+        """Loop thread: write the COMMAND block; raise on any failure. Returns the STATUS
+        block when the same exchange read it back (one round trip per tick), else None."""
 
     @abstractmethod
     def _fetch_status(self, client: Any) -> bytes | bytearray:
@@ -528,8 +530,9 @@ class PlcAdapterBase(HardwareComponent):
             self.last_error = f"command not encodable: {exc!r}"
             return
         t0 = time.perf_counter()
+        self._status_next = None
         try:
-            self._send_command(client, self._cmd_buf)
+            self._status_next = self._send_command(client, self._cmd_buf)
         except Exception as exc:  # noqa: BLE001 - any failure drops the link
             self._drop(exc)
             return
@@ -538,20 +541,26 @@ class PlcAdapterBase(HardwareComponent):
         self._link_worked = True
 
     def read(self, now: float) -> None:
-        """Read the STATUS block; update health and checks. Never raises."""
+        """Read the STATUS block (or take the one the last write read back, without a
+        request); update health and checks. Never raises."""
         client = self._client if self._client is not None else self._adopt()
         if client is None:
             self.health = Health.LOST
             return
-        t0 = time.perf_counter()
+        data = self._status_next
+        self._status_next = None
         try:
-            data = self._fetch_status(client)
+            if data is None:
+                t0 = time.perf_counter()
+                data = self._fetch_status(client)
+                self.rtt_read_s = time.perf_counter() - t0
+            else:  # no request now: the write's round trip carried it
+                self.rtt_read_s = 0.0
             if len(data) != STATUS_SIZE:
                 raise DeviceError(f"status block of {len(data)} bytes, want {STATUS_SIZE}")
         except Exception as exc:  # noqa: BLE001 - any failure drops the link
             self._drop(exc)
             return
-        self.rtt_read_s = time.perf_counter() - t0
         self.status_raw = data
         st = unpack_status_into(data, self.status)
         self.reads += 1
@@ -588,6 +597,7 @@ class PlcAdapterBase(HardwareComponent):
         self.last_error = f"{type(exc).__name__}: {exc}"
         self.health = Health.LOST
         self.plc_alive = False
+        self._status_next = None
         with self._lock:
             if self._client is not None:
                 self._graveyard.append(self._client)

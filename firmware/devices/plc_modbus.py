@@ -82,7 +82,6 @@ class ModbusPlc(PlcAdapterBase):
         self.hr_status = hr_status
         self.fc23 = fc23
         self._status_raw = bytearray(STATUS_SIZE)
-        self._fc23_pending = False  # a status reply from the last FC23 is unread
 
     def _describe(self) -> str:
         return f"modbus://{self.host}:{self.port}"
@@ -117,24 +116,20 @@ class ModbusPlc(PlcAdapterBase):
         if n is not None and len(rr.registers) != n:
             raise ModbusReplyError(f"{len(rr.registers)} registers in reply, want {n}")
 
-    def _send_command(self, client: Any, buf: bytearray) -> None:
+    def _send_command(self, client: Any, buf: bytearray) -> bytearray | None:
         regs = COMMAND_REGS_STRUCT.unpack(buf)
         if self.fc23:
-            self._fc23_pending = False
             rr = client.readwrite_registers(
                 read_address=self.hr_status, read_count=STATUS_REGISTERS,
                 write_address=self.hr_command, values=regs, device_id=self.device_id)
             self._check(rr, STATUS_REGISTERS)
             STATUS_REGS_STRUCT.pack_into(self._status_raw, 0, *rr.registers)
-            self._fc23_pending = True
-        else:
-            rr = client.write_registers(self.hr_command, regs, device_id=self.device_id)
-            self._check(rr, None)
+            return self._status_raw
+        rr = client.write_registers(self.hr_command, regs, device_id=self.device_id)
+        self._check(rr, None)
+        return None
 
     def _fetch_status(self, client: Any) -> bytes | bytearray:
-        if self._fc23_pending:
-            self._fc23_pending = False
-            return self._status_raw
         rr = client.read_holding_registers(self.hr_status, count=STATUS_REGISTERS,
                                            device_id=self.device_id)
         self._check(rr, STATUS_REGISTERS)

@@ -193,8 +193,11 @@ class ModbusPeer(PeerHooks):
     async def _run_cycle(self) -> None:
         next_t = time.monotonic()
         while self._running:
-            if not self._cycle.frozen:
-                await self._scan(time.monotonic())
+            if self._cycle.frozen:  # look again in 20 ms: no 1 kHz polling while frozen
+                await asyncio.sleep(0.02)
+                next_t = time.monotonic()
+                continue
+            await self._scan(time.monotonic())
             next_t += self.cycle_s
             delay = next_t - time.monotonic()
             if delay > 0:

@@ -95,7 +95,8 @@ class PlcCycle:
         self.program = program
         self.cycle_s = cycle_s
         self.drive = drive
-        self.frozen = False
+        self._running = threading.Event()  # cleared while frozen: the thread then sleeps
+        self._running.set()
         self.estop = False
         self.overruns = 0
         self._io_in = io_in
@@ -106,6 +107,18 @@ class PlcCycle:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
 
+    @property
+    def frozen(self) -> bool:
+        """True: no scans (a PLC in STOP, or a lockstep bench that calls scan_once)."""
+        return not self._running.is_set()
+
+    @frozen.setter
+    def frozen(self, value: bool) -> None:
+        if value:
+            self._running.clear()
+        else:
+            self._running.set()
+
     def start(self) -> None:
         """Start scanning."""
         self._thread.start()
@@ -113,6 +126,7 @@ class PlcCycle:
     def stop(self) -> None:
         """Stop scanning and wait for the thread."""
         self._stop.set()
+        self._running.set()
         if self._thread.is_alive():
             self._thread.join(timeout=1.0)
 
@@ -131,9 +145,11 @@ class PlcCycle:
     def _run(self) -> None:
         next_t = time.monotonic()
         while not self._stop.is_set():
-            now = time.monotonic()
-            if not self.frozen:
-                self.scan_once(now)
+            if not self._running.is_set():  # frozen: sleep until thawed, no polling
+                self._running.wait()
+                next_t = time.monotonic()
+                continue
+            self.scan_once(time.monotonic())
             next_t += self.cycle_s
             delay = next_t - time.monotonic()
             if delay > 0:
