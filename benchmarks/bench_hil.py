@@ -25,9 +25,11 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=10 * 3.14159265)
     ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override for the bench and the service (repeatable)")
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-hil-"))
-    sets = [f"sim.duration={a.duration}"]
+    sets = [f"sim.duration={a.duration}", *a.set]
     cfg = config.load(overrides=[*sets, "sim.sensing=rtk"])
     res = sim.run(sim.build(cfg))
     base = res.sim_s / res.wall_s
@@ -37,10 +39,11 @@ def main() -> None:
     m = run_demo(cfg, tmp / "lockstep", True, [], sets)
     wall = time.perf_counter() - t0
     bench_sim_s = a.duration + 3.0
-    print(f"lockstep lap: {bench_sim_s:.1f} s simulated (lap + 3 s) in {wall:.1f} s wall "
-          f"(incl. start-up) = {bench_sim_s / wall:.2f} x real time (target >= 5); "
-          f"{base / (bench_sim_s / wall):.0f} x slower than the one-process sim; "
-          f"ss_rms {100 * m['ss_rms']:.2f} cm")
+    speed = m["lockstep_speed"]
+    print(f"lockstep lap: {bench_sim_s:.1f} s simulated (lap + 3 s); the lockstep loop ran "
+          f"{speed:.2f} x real time (target >= 5), {base / speed:.0f} x slower than the "
+          f"one-process sim; with start-up and evaluation {wall:.1f} s wall = "
+          f"{bench_sim_s / wall:.2f} x; ss_rms {100 * m['ss_rms']:.2f} cm")
     if a.skip_realtime:
         return
     for rate in (500, 1000):

@@ -29,6 +29,7 @@ import signal
 import socket
 import sys
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -137,6 +138,8 @@ class Bench:
             "t", "x", "y", "phi", "w_l", "w_r", "s_l", "s_r", "T_l", "T_r", "theta_l",
             "theta_r")}
         self.stopped_by = ""
+        self.ticks = 0  # lockstep ticks the service completed
+        self.loop_wall_s = math.nan  # wall time of the lockstep loop
         self._utc0 = 36000.0  # 10:00:00 UTC at bench t = 0
 
     # ----------------------------------------------------------------- devices
@@ -149,7 +152,11 @@ class Bench:
             from tmrctl.hil.devices.s7_peer import S7Peer
 
             self.peer = S7Peer(prog, drive=self._drive)
-            self.peer.rt_priority = 0 if self.lockstep else 75
+            # real time: answer promptly, below the service's control thread. Lockstep:
+            # above it, so that pipelined jobs (plc.one_exchange) are both answered
+            # before the service runs again: one hand-over each way instead of two
+            svc_prio = self.cfg["service"]["rt_priority"]
+            self.peer.rt_priority = min(99, svc_prio + 5) if self.lockstep else 75
             self.peer.start()
         else:
             from tmrctl.hil.devices.modbus_peer import ModbusPeer
@@ -201,6 +208,8 @@ class Bench:
         return prog.torque_out_l, prog.torque_out_r
 
     def _faulty(self, name: str) -> bool:
+        if not self.faults:
+            return False
         t = self.t
         return any(f.name == name and f.active(t) for f in self.faults)
 
@@ -290,6 +299,7 @@ class Bench:
                 return
             self.running = True
             n = int(round(duration / self.inner_dt))
+            w0 = time.perf_counter()
             for k in range(n):
                 if not self.running:
                     break
@@ -303,8 +313,10 @@ class Bench:
                 if not self.plc_dead:
                     self.peer.scan(self.t)
                 self.step_plant(self.inner_dt)
+                self.ticks += 1
             else:
                 self.stopped_by = "duration"
+            self.loop_wall_s = time.perf_counter() - w0
             ls.stop()
         finally:
             ls.close()
@@ -402,7 +414,8 @@ def main(argv: list[str] | None = None) -> int:
             bench.run_realtime(duration)
         if a.truth:
             bench.save_truth(Path(a.truth))
-        print(json.dumps({"stopped": bench.stopped_by or "signal", "t": bench.t}), flush=True)
+        print(json.dumps({"stopped": bench.stopped_by or "signal", "t": bench.t,
+                          "ticks": bench.ticks, "loop_wall_s": bench.loop_wall_s}), flush=True)
     finally:
         bench.close()
         for s, h in prev.items():

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import subprocess
@@ -66,9 +67,12 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
             # an idle vCPU (about 50 us a hop on this VM); the recorder gets the other
             bench_cmd += ["--cpu", str(cpus[0])]
             pin = [f"service.cpu={cpus[0]}", f"service.recorder_cpu={cpus[1]}"]
+        # the bench's PLC takes the COMMAND write and the STATUS read in one go
+        pin.append("plc.one_exchange=true")
     bench = subprocess.Popen(bench_cmd, stdout=subprocess.PIPE, text=True,
                              start_new_session=True)
     svc: subprocess.Popen[str] | None = None
+    bench_out = ""
     try:
         line = bench.stdout.readline() if bench.stdout else ""
         if not line:
@@ -88,7 +92,7 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
             (["--set", s] for s in svc_sets), [])), stderr=subprocess.PIPE, text=True,
             start_new_session=True)
         if lockstep:
-            bench.wait(timeout=bench_s * 20 + 120)
+            bench_out, _ = bench.communicate(timeout=bench_s * 20 + 120)
             _, err = svc.communicate(timeout=60)
         else:
             _wait_for_lap(work / "ctl.sock", lap, svc)
@@ -107,7 +111,25 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
                     p.wait(10)
                 except (ProcessLookupError, subprocess.TimeoutExpired):
                     os.killpg(p.pid, signal.SIGKILL)
-    return evaluate(cfg, out, truth, summary)
+    m = evaluate(cfg, out, truth, summary)
+    if lockstep:
+        end = _last_json(bench_out)
+        wall, ticks = end.get("loop_wall_s", math.nan), end.get("ticks", 0)
+        # simulated seconds per wall second of the lockstep loop (start-up excluded)
+        m["lockstep_speed"] = ticks / cfg["controller"]["inner_rate"] / wall if wall else 0.0
+    return m
+
+
+def _last_json(text: str) -> dict[str, Any]:
+    """The last JSON object line the bench printed (its end report), {} if none."""
+    for line in reversed(text.splitlines()):
+        try:
+            obj = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(obj, dict):
+            return obj
+    return {}
 
 
 def _wait_for_lap(ctl: Path, lap: float, svc: subprocess.Popen[str]) -> None:
@@ -256,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table({cfg["controller"]["type"].upper(): m}))
     print(f"loop: overruns {100 * m['overrun_frac']:.2f} % of ticks, lateness p50 "
           f"{m['lateness_p50_us']:.0f} us, p99 {m['lateness_p99_us']:.0f} us ({m['realtime']})")
+    if "lockstep_speed" in m:
+        print(f"lockstep: the loop ran {m['lockstep_speed']:.1f} x real time; "
+              f"{wall:.1f} s wall in all, start-up and evaluation included")
     for f in m["events"]:
         print(f"  t={f['t']:7.3f} s  {f['from']} -> {f['to']}: {f['reason']}")
     if m["safe_stop_latency_ms"]:
