@@ -41,6 +41,12 @@ def test_lockstep_lap_meets_the_rtk_targets_and_repeats_exactly(tmp_path):
         assert a[key] == b[key], key
     ta, tb = ticks_of(tmp_path / "a"), ticks_of(tmp_path / "b")
     assert len(ta) == len(tb) > 15000 and ta == tb  # every torque command identical
+    assert a["lockstep_speed"] > 1.0  # the loop's own figure (benchmarks/bench_hil.py)
+    log = (tmp_path / "a" / "hil" / "service_stderr.log").read_text()
+    if len(os.sched_getaffinity(0)) >= 2:  # bench + service share a CPU, recorder apart
+        cpus = sorted(os.sched_getaffinity(0))
+        assert f"service: pinned to CPU {cpus[0]}" in log
+        assert f"pinned to CPU {cpus[1]}" in log.split("recorder started", 1)[1]
 
 
 def test_real_time_lap(tmp_path):

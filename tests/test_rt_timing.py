@@ -436,3 +436,38 @@ def test_freeze_gc():
         assert frozen > 1000 and gc.get_freeze_count() == frozen
     finally:
         gc.unfreeze()
+
+
+# ------------------------------------------------------------------ CPU pinning
+
+
+def test_pin_to_cpu_pins_another_process_and_reports_what_it_cannot():
+    from tmrctl.firmware.rt import pin_to_cpu
+
+    cpus = sorted(os.sched_getaffinity(0))
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        assert pin_to_cpu(-1, child.pid) == "CPU affinity unchanged"
+        assert os.sched_getaffinity(child.pid) == set(cpus)
+        assert pin_to_cpu(cpus[-1], child.pid) == f"pinned to CPU {cpus[-1]}"
+        assert os.sched_getaffinity(child.pid) == {cpus[-1]}
+        # a CPU the machine does not offer: said, not raised, affinity kept
+        msg = pin_to_cpu(1023, child.pid)
+        assert "not one of the CPUs" in msg and os.sched_getaffinity(child.pid) == {
+            cpus[-1]}
+        # a child of a pinned process may go where its parent could (allowed=)
+        assert pin_to_cpu(cpus[0], child.pid, allowed=set(cpus)) == f"pinned to CPU {cpus[0]}"
+        assert os.sched_getaffinity(child.pid) == {cpus[0]}
+        assert "cannot read" in pin_to_cpu(0, 2**22 + 12345)  # no such process
+    finally:
+        child.kill()
+        child.wait()
+
+
+def test_cpu_config_keys_validated():
+    from tmrctl.firmware import config
+
+    cfg = config.load(overrides=["service.cpu=0", "service.recorder_cpu=1"])
+    assert cfg["service"]["cpu"] == 0 and cfg["service"]["recorder_cpu"] == 1
+    with pytest.raises(config.ConfigError, match=r"service\.cpu.*\[-1, 1023\]"):
+        config.load(overrides=["service.cpu=-2"])
