@@ -181,6 +181,8 @@ class Service:
         self._plc_up_t = -math.inf
         self._reset_until = -math.inf
         self.rt_report = ""
+        self.cpu_report = ""  # CPU affinity as set at start (service.cpu)
+        self._cpus: set[int] | None = None  # CPUs allowed before pinning (the recorder's)
 
     def _now(self) -> float:
         return self.now
@@ -211,8 +213,7 @@ class Service:
              "--metadata", meta.name], env=env, stdin=subprocess.DEVNULL,
             preexec_fn=_die_with_parent)
         log.info("recorder started (pid %d) -> %s; %s", self.recorder.pid, svc["log_dir"],
-                 pin_to_cpu(svc["recorder_cpu"], self.recorder.pid,
-                            getattr(self, "_cpus", None)))
+                 pin_to_cpu(svc["recorder_cpu"], self.recorder.pid, self._cpus))
         deadline = time.monotonic() + 5.0  # let it bind before the loop publishes
         while not os.path.exists(svc["telemetry_socket"]) and time.monotonic() < deadline:
             if self.recorder.poll() is not None:
@@ -591,7 +592,7 @@ class Service:
                 "telemetry": {"records": self.telemetry.records, "dropped": self.telemetry.dropped},
                 "barrier_waits": self.barrier_waits,
                 "barrier_timeouts": self.barrier_timeouts, "realtime": self.rt_report,
-                "devices": self.device_counters()}
+                "cpu": self.cpu_report, "devices": self.device_counters()}
 
     def device_counters(self) -> dict[str, dict[str, Any]]:
         """The adapters' and the estimator's counters (copies; for reports, not per tick)."""

@@ -116,7 +116,7 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
         end = _last_json(bench_out)
         wall, ticks = end.get("loop_wall_s", math.nan), end.get("ticks", 0)
         # simulated seconds per wall second of the lockstep loop (start-up excluded)
-        m["lockstep_speed"] = ticks / cfg["controller"]["inner_rate"] / wall if wall else 0.0
+        m["lockstep_speed"] = ticks / cfg["controller"]["inner_rate"] / wall if wall > 0 else 0.0
     return m
 
 
