@@ -586,6 +586,7 @@ class PlcAdapterBase(HardwareComponent):
             return None
         self._client = client
         self._link_worked = False
+        self._status_next = None  # nothing read back on an older link counts
         self._plc_life_seen = -1
         self.connects += 1
         self.health = Health.DEGRADED
