@@ -329,10 +329,17 @@ def test_plc_answering_slowly_real_time_faults_and_the_watchdog_cuts_torque(benc
     drives since no command with a new life counter gets through. FAULT stays latched."""
     run = bench(f"plc-slow@{T_FAULT}:1", lockstep=False)
     assert CFG["plc"]["timeout"] < 0.03  # else slow answers are merely slow
-    first = next(e for e in run.events if e["to"] in ("SAFE_STOP", "CONTROLLED_STOP", "FAULT"))
-    assert first["to"] == "FAULT" and "PLC link lost" in first["reason"]
+    stops = [e for e in run.events if e["to"] in ("SAFE_STOP", "CONTROLLED_STOP", "FAULT")]
+    first = next(e for e in stops if e["to"] == "FAULT")
+    assert "PLC link lost" in first["reason"]
     t_f = run.bench_t(first["t"])
     assert T_FAULT <= t_f <= T_FAULT + LINK_GRACE + RT_MARGIN_S
+    # each timed-out request holds the loop for plc.timeout (10 ms); with a VM stall on
+    # top the encoder data can go stale first (seen once in a CI run): a safe stop for
+    # stale encoders just before, inside the fault, is the only other reaction allowed
+    for e in stops[:stops.index(first)]:
+        assert e["to"] == "SAFE_STOP" and "encoder data stale" in e["reason"], e
+        assert T_FAULT <= run.bench_t(e["t"]) <= t_f
     t_b, torque = run.truth_torque()
     assert torque[(t_b > T_FAULT - 0.1) & (t_b < T_FAULT)].max() > 0.1
     assert torque[t_b >= T_FAULT + WATCHDOG + RT_MARGIN_S].max() < 1e-3

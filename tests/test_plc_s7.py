@@ -346,6 +346,7 @@ def jobs(peer):
 
     from tmrctl.firmware.devices.plc_s7 import S7Jobs
 
+    peer.frozen = True  # no scans: the STATUS block holds still while we compare
     c = snap7.Client()
     c.connect("127.0.0.1", 0, 1, peer.port)
     c.connection.socket.settimeout(0.5)
