@@ -21,33 +21,14 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import subprocess
-import sys
-import tempfile
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import snap7
 
 from tmrctl.firmware.devices.plc_blocks import COMMAND_SIZE, STATUS_SIZE
 from tmrctl.firmware.devices.plc_s7 import S7Plc
-
-
-def peer_process(tmp: Path, cpu: int | None) -> tuple[subprocess.Popen[bytes], int]:
-    portfile = tmp / "plc.port"
-    portfile.unlink(missing_ok=True)
-    cmd = [sys.executable, "-m", "tmrctl.hil.devices.s7_peer", "--port", "0",
-           "--portfile", str(portfile)]
-    if cpu is not None:
-        cmd = ["taskset", "-c", str(cpu), *cmd]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
-    deadline = time.monotonic() + 15
-    while not portfile.exists() or not portfile.read_text().strip():
-        if time.monotonic() > deadline or proc.poll() is not None:
-            raise RuntimeError("the S7 peer process did not come up")
-        time.sleep(0.02)
-    return proc, int(portfile.read_text())
+from tmrctl.hil.devices.s7_peer import PeerProcess
 
 
 def run(exchange: Callable[[], None], ticks: int) -> tuple[float, float, float]:
@@ -76,7 +57,6 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--ticks", type=int, default=3000)
     a = ap.parse_args()
-    tmp = Path(tempfile.mkdtemp(prefix="bench-plc-"))
     cpus = sorted(os.sched_getaffinity(0))
     print(f"bench_plc: {len(cpus)} CPUs, {a.ticks} ticks at 500 Hz per case, the S7 peer "
           "in its own process")
@@ -85,7 +65,8 @@ def main() -> None:
         mask = os.sched_getaffinity(0)
         if pinned:
             os.sched_setaffinity(0, {cpus[0]})
-        proc, port = peer_process(tmp, cpu)
+        peer = PeerProcess(cpu=cpu)
+        port = peer.port
         try:
             client = snap7.Client()
             client.connect("127.0.0.1", 0, 1, port)
@@ -134,8 +115,7 @@ def main() -> None:
                 p.cleanup()
             client.disconnect()
         finally:
-            proc.kill()
-            proc.wait()
+            peer.kill()
             os.sched_setaffinity(0, mask)
 
 

@@ -68,6 +68,8 @@ from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
 from tmrctl.hil.devices.gnss_pty import PtyGnss
 from tmrctl.hil.devices.nmea_emitter import SimFix
 from tmrctl.hil.devices.plc_logic import PlcProgram
+from tmrctl.hil.devices.s7_peer import PeerProcess
+from tmrctl.hil.fakeclock import FakeClockService, WheelPlant
 
 CAN_GROUP = "239.74.163.21"
 ORIGIN = (48.0, 11.0, 500.0)
@@ -101,37 +103,6 @@ def can_port() -> int:
     return 21000 + (os.getpid() * 13 + int(time.time() * 1000)) % 20000
 
 
-class PlcPeerProcess:
-    """``python -m tmrctl.hil.devices.s7_peer`` on an ephemeral port, as its own process."""
-
-    def __init__(self, tmp: Path, name: str = "plc") -> None:
-        self.portfile = tmp / f"{name}.port"
-        self.portfile.unlink(missing_ok=True)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "tmrctl.hil.devices.s7_peer", "--port", "0",
-             "--portfile", str(self.portfile)],
-            stdout=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
-        deadline = time.monotonic() + 15
-        while not self.portfile.exists():
-            if time.monotonic() > deadline or self.proc.poll() is not None:
-                raise RuntimeError("the S7 peer process did not come up")
-            time.sleep(0.02)
-        self.port = int(self.portfile.read_text())
-
-    def pause(self) -> None:
-        """SIGSTOP: a hung PLC (the kernel keeps the connection, nothing answers)."""
-        self.proc.send_signal(signal.SIGSTOP)
-
-    def resume(self) -> None:
-        self.proc.send_signal(signal.SIGCONT)
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGCONT)
-            self.proc.kill()
-        self.proc.wait()
-
-
 class NominalCircle:
     """A perfect robot on the circle: wheel angles and pose as functions of time (s).
 
@@ -154,39 +125,6 @@ class NominalCircle:
             return 0.0, 0.0, 0.0, 0.0
         th = self.w * t
         return self.R * math.sin(th), self.R * (1.0 - math.cos(th)), th, self.v
-
-
-class WheelPlant:
-    """Both track sides as inertias driven by the command torques (closes the loop).
-
-    ``J_eff = J + m r^2 / 2`` per side, viscous ``mu_w`` and a small Coulomb drag; the
-    pose is integrated from the sprocket speeds without slip.
-    """
-
-    def __init__(self, robot: dict, phi0: float = 0.0) -> None:
-        self.r, self.b = robot["r"], robot["b"]
-        self.J = robot["J"] + robot["m"] * self.r ** 2 / 2.0
-        self.mu = robot["mu_w"]
-        self.theta = [0.0, 0.0]
-        self.w = [0.0, 0.0]
-        self.x = self.y = 0.0
-        self.phi = phi0
-
-    def step(self, T_l: float, T_r: float, dt: float) -> None:
-        for i, T in enumerate((T_l, T_r)):
-            w = self.w[i]
-            w += (T - self.mu * w - 0.3 * math.tanh(10.0 * w)) / self.J * dt
-            self.w[i] = w
-            self.theta[i] += w * dt
-        v = self.r * (self.w[0] + self.w[1]) / 2.0
-        om = self.r * (self.w[1] - self.w[0]) / self.b
-        self.x += v * math.cos(self.phi) * dt
-        self.y += v * math.sin(self.phi) * dt
-        self.phi += om * dt
-
-    @property
-    def speed(self) -> float:
-        return self.r * (self.w[0] + self.w[1]) / 2.0
 
 
 def gnss_fix(ltp: LocalTangentPlane, t_utc: float, x: float, y: float, heading: float,
@@ -231,7 +169,7 @@ class TimingPeers:
         self.tmp = tmp
         self.robot = robot
         self.radius = radius
-        self.plc = PlcPeerProcess(tmp)
+        self.plc = PeerProcess()
         self.can_port = can_port()
         self.path = NominalCircle(radius, SPEED, robot["b"], robot["r"])
         self._mp = mp.get_context("spawn")
@@ -466,7 +404,7 @@ def bench_timing(tmp: Path, seconds: float, rates: list[float], repeat: int,
 # ------------------------------------------------------------ 2. tick cost, in-process
 def bench_tick_cost(tmp: Path, seconds: float, idle_seconds: float = 3.0) -> dict:
     """Own work of Service.tick with real adapters, paced at 500 Hz in this process."""
-    plc_peer = PlcPeerProcess(tmp, "plc_tick")
+    plc_peer = PeerProcess()
     pty = PtyGnss()
     port = can_port() + 1
     cfg = config_mod.load(base={
@@ -571,97 +509,14 @@ def bench_tick_cost(tmp: Path, seconds: float, idle_seconds: float = 3.0) -> dic
 
 
 # ------------------------------------------------------------- 3. reaction, fake clock
-class ManualService:
-    """Service.tick driven by a fake clock ``now = t0 + k * period`` with real adapters:
-    S7 against ``plc_port``, the CAN card on a virtual bus fed by an emulator in this
-    process (frames arrive at once: exact), no GNSS (odometry only)."""
-
-    def __init__(self, plc_port: int) -> None:
-        cfg = config_mod.load(base={
-            "plc": {"port": plc_port}, "gnss": {"enabled": False},
-            "service": {"control_socket": "", "telemetry_socket": "", "record": False}})
-        ch = f"bench-react-{os.getpid()}-{random.randrange(1 << 30)}"
-        enc = create("encoder", "can_card", interface="virtual", channel=ch,
-                     counts_per_rev=cfg["robot"]["counts_per_rev"],
-                     stale_after_s=cfg["encoder"]["stale_after"])
-        plc = create("plc", "s7", host="127.0.0.1", port=plc_port,
-                     timeout_s=cfg["plc"]["timeout"])
-        self.emu = EncoderCardEmulator(interface="virtual", channel=ch)
-        self.svc = Service(cfg, devices={"plc": plc, "encoder": enc})
-        self.plant = WheelPlant(cfg["robot"])
-        self.period = self.svc.period
-        self.t0 = time.monotonic()  # the real loop's time base (device threads use it)
-        self.k = 0
-        self.frames_on = True
-        self.svc.start_devices()
-
-    def tick(self) -> PlcCommand:
-        svc, p = self.svc, self.period
-        now = self.t0 + self.k * p
-        if self.frames_on:
-            self.emu.publish(now - self.t0, self.plant.theta[0], self.plant.theta[1], None)
-        svc.t0_clock = self.t0
-        svc.now = now
-        svc.t = now - self.t0
-        svc.tick(now, p)
-        if svc.sup.events:
-            svc.sup.drain_events()
-        cmd = svc.plc.command
-        self.plant.step(cmd.torque_l, cmd.torque_r, p)
-        self.k += 1
-        return cmd
-
-    def bring_up_running(self, run_ticks: int) -> None:
-        """Tick until DISARMED (the connector needs real time), arm, start the circle."""
-        deadline = time.monotonic() + 15
-        while self.svc.sup.state.name != "DISARMED":
-            self.tick()
-            time.sleep(0.001)
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"not DISARMED: {self.svc.status()}")
-        for _ in range(20):
-            self.tick()
-        if not self.svc.handle_request("arm", {})["ok"]:
-            raise RuntimeError("arm refused")
-        for _ in range(60):
-            self.tick()
-        rep = self.svc.handle_request("start", {"trajectory": "circle"})
-        if not rep["ok"]:
-            raise RuntimeError(f"start refused: {rep}")
-        for _ in range(run_ticks):
-            cmd = self.tick()
-        if self.svc.sup.state.name != "RUNNING" or (cmd.torque_l == 0 and cmd.torque_r == 0):
-            raise RuntimeError(f"not driving: {self.svc.sup.state.name}, {cmd.torque_l}")
-
-    def ticks_to_zero(self, limit: int = 100) -> tuple[int, int]:
-        """Ticks until the command torque is zero (1 = the first tick after the event), and
-        until the supervisor left RUNNING."""
-        zero = left = -1
-        for i in range(1, limit + 1):
-            cmd = self.tick()
-            if zero < 0 and cmd.torque_l == 0.0 and cmd.torque_r == 0.0:
-                zero = i
-            if left < 0 and self.svc.sup.state.name != "RUNNING":
-                left = i
-            if zero > 0 and left > 0:
-                break
-        return zero, left
-
-    def close(self) -> None:
-        for dev in self.svc.devices.values():
-            dev.deactivate()
-            dev.cleanup()
-        self.emu.bus.shutdown()
-
-
 def bench_reaction(tmp: Path, trials: int) -> dict:
     res: dict[str, list] = {"enc_zero": [], "enc_stop_state": [], "plc_kill_zero": [],
                             "plc_kill_fault": [], "plc_hang_zero": [], "plc_hang_fault": []}
     rnd = random.Random(1)
-    peer = PlcPeerProcess(tmp, "plc_react")
+    peer = PeerProcess()
     try:
         for _ in range(trials):
-            m = ManualService(peer.port)
+            m = FakeClockService(peer.port)
             try:
                 m.bring_up_running(200 + rnd.randrange(100))
                 m.frames_on = False  # the last fresh frame went out with the previous tick
@@ -673,10 +528,10 @@ def bench_reaction(tmp: Path, trials: int) -> dict:
     finally:
         peer.kill()
     for _ in range(trials):
-        peer = PlcPeerProcess(tmp, "plc_react")
+        peer = PeerProcess()
         try:
             for how in ("hang", "kill"):
-                m = ManualService(peer.port)
+                m = FakeClockService(peer.port)
                 try:
                     m.bring_up_running(200 + rnd.randrange(100))
                     if how == "hang":
@@ -721,7 +576,7 @@ def plc_watchdog_exact(watchdog_s: float = 0.05, cycle_s: float = 0.001,
 
 def plc_watchdog_real(tmp: Path, trials: int = 5) -> dict:
     """The S7 peer process: stop writing the command -> status shows the drives cut (s)."""
-    peer = PlcPeerProcess(tmp, "plc_wd")
+    peer = PeerProcess()
     plc = create("plc", "s7", host="127.0.0.1", port=peer.port, timeout_s=0.02)
     cut, torque0 = [], []
     try:

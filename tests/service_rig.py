@@ -4,7 +4,6 @@ separate process, the operator socket to drive it."""
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -18,12 +17,7 @@ from tmrctl.firmware.devices.plc_blocks import PlcCommand, unpack_command_into
 from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
 from tmrctl.hil.devices.gnss_pty import PtyGnss
 from tmrctl.hil.devices.nmea_emitter import SimFix
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from tmrctl.hil.devices.s7_peer import PeerProcess
 
 
 class Rig:
@@ -34,10 +28,10 @@ class Rig:
                  gnss: bool = True) -> None:
         self.tmp = tmp
         self.can_port = 20000 + (os.getpid() * 7 + int(time.time() * 1000)) % 20000
-        self.plc_proc: subprocess.Popen[bytes] | None = None
+        self.plc_proc: PeerProcess | None = None
         self.peer = None
         if plc_process:
-            self.plc_port = free_port()
+            self.plc_port = 0
             self.start_plc_process()
         else:
             from tmrctl.hil.devices.s7_peer import S7Peer
@@ -87,18 +81,13 @@ status_period = 0.2
         self.svc: subprocess.Popen[str] | None = None
 
     def start_plc_process(self) -> None:
-        self.plc_proc = subprocess.Popen(
-            [sys.executable, "-m", "tmrctl.hil.devices.s7_peer", "--port", str(self.plc_port),
-             "--portfile", str(self.tmp / "plc.port")])
-        deadline = time.monotonic() + 10
-        while not (self.tmp / "plc.port").exists() and time.monotonic() < deadline:
-            time.sleep(0.02)
+        """The S7 peer as a process; again on the same port after kill_plc()."""
+        self.plc_proc = PeerProcess("s7", self.plc_port)
+        self.plc_port = self.plc_proc.port
 
     def kill_plc(self) -> None:
         assert self.plc_proc is not None
         self.plc_proc.kill()
-        self.plc_proc.wait()
-        (self.tmp / "plc.port").unlink(missing_ok=True)
 
     def _encoders(self) -> None:
         t0 = time.monotonic()
@@ -168,8 +157,7 @@ status_period = 0.2
             self.svc.communicate(timeout=10)
         if self.peer is not None:
             self.peer.stop()
-        if self.plc_proc is not None and self.plc_proc.poll() is None:
+        if self.plc_proc is not None:
             self.plc_proc.kill()
-            self.plc_proc.wait()
         self.bus.shutdown()
         self.pty.close()

@@ -1,11 +1,8 @@
 """S7Plc against a real snap7 server running the PLC program (S7Peer)."""
 
 import math
-import os
 import socket
 import statistics
-import subprocess
-import sys
 import time
 
 import pytest
@@ -14,65 +11,9 @@ from tmrctl.firmware.devices.base import DeviceError, Health, create
 from tmrctl.firmware.devices.plc_blocks import PlcFault
 from tmrctl.firmware.devices.plc_s7 import S7Plc
 from tmrctl.hil.devices.plc_logic import PlcProgram
-from tmrctl.hil.devices.s7_peer import S7Peer
+from tmrctl.hil.devices.s7_peer import PeerProcess, S7Peer
 
-PERIOD = 0.002  # 500 Hz inner loop
-
-
-def tick(plc, n=1, durations=None):
-    """n loop ticks of read(); write() at PERIOD; optionally record call durations."""
-    next_t = time.monotonic()
-    for _ in range(n):
-        now = time.monotonic()
-        t0 = time.perf_counter()
-        plc.read(now)
-        t1 = time.perf_counter()
-        plc.write(now)
-        t2 = time.perf_counter()
-        if durations is not None:
-            durations.extend((t1 - t0, t2 - t1))
-        next_t += PERIOD
-        d = next_t - time.monotonic()
-        if d > 0:
-            time.sleep(d)
-        else:
-            next_t = time.monotonic()
-
-
-def tick_until(plc, cond, timeout=3.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        tick(plc)
-        if cond():
-            return True
-    return False
-
-
-def reset(plc):
-    """Hold reset until the PLC reports no latched fault, then release it."""
-    plc.command.reset_faults = True
-    ok = tick_until(plc, lambda: plc.link_up and not plc.status.watchdog_tripped
-                    and plc.status.fault_code == PlcFault.NONE, 2.0)
-    plc.command.reset_faults = False
-    assert ok, (plc.status, plc.last_error)
-
-
-def arm(plc, torque_l=0.0, torque_r=0.0):
-    """Link up, then enable + brake release with a reset."""
-    assert tick_until(plc, lambda: plc.link_up and plc.reads > 0), plc.last_error
-    c = plc.command
-    c.enable, c.brake_release = True, True
-    c.torque_l, c.torque_r = torque_l, torque_r
-    reset(plc)
-    assert tick_until(plc, lambda: plc.status.enabled, 1.0), plc.status
-
-
-def speed_drive(prog, t):
-    """Drive model for tests: measured torque = output, speed = 0.5 x torque."""
-    prog.meas_torque_l = prog.torque_out_l
-    prog.meas_torque_r = prog.torque_out_r
-    prog.meas_speed_l = 0.5 * prog.torque_out_l
-    prog.meas_speed_r = 0.5 * prog.torque_out_r
+from .plc_rig import PERIOD, arm, reset, speed_drive, tick, tick_until
 
 
 @pytest.fixture
@@ -288,22 +229,9 @@ def test_deactivate_leaves_plc_safe(plc, peer):
 # ------------------------------------------------------------------ PLC restart
 
 
-def start_peer_process(tmp_path, port):
-    pf = tmp_path / f"port{time.monotonic_ns()}"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "tmrctl.hil.devices.s7_peer", "--port", str(port),
-         "--portfile", str(pf)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=os.environ.copy())
-    end = time.monotonic() + 10
-    while not pf.exists():
-        assert proc.poll() is None, "peer process died"
-        assert time.monotonic() < end, "peer process did not start"
-        time.sleep(0.02)
-    return proc, int(pf.read_text())
-
-
-def test_plc_process_killed_then_restarted_on_same_port(tmp_path):
-    proc, port = start_peer_process(tmp_path, 0)
+def test_plc_process_killed_then_restarted_on_same_port():
+    peer = PeerProcess("s7")
+    port = peer.port
     a = S7Plc("127.0.0.1", port=port)
     a.configure()
     a.activate()
@@ -311,8 +239,7 @@ def test_plc_process_killed_then_restarted_on_same_port(tmp_path):
         arm(a, torque_l=1.0)
         tick(a, 50)
         assert a.health == Health.OK
-        proc.kill()
-        proc.wait()
+        peer.kill()
         tick(a)  # the next tick sees it
         assert a.health == Health.LOST and not a.link_up and a.errors >= 1
         durations = []
@@ -320,8 +247,8 @@ def test_plc_process_killed_then_restarted_on_same_port(tmp_path):
         assert a.health == Health.LOST
         assert statistics.median(durations) < 0.001
         assert sum(d > 0.02 for d in durations) / len(durations) < 0.05
-        proc, port2 = start_peer_process(tmp_path, port)
-        assert port2 == port
+        peer = PeerProcess("s7", port)
+        assert peer.port == port
         t0 = time.monotonic()
         assert tick_until(a, lambda: a.link_up and a.reads > 0, 5.0), a.last_error
         print(f"\nS7 reconnect {time.monotonic() - t0:.2f} s after the restart")
@@ -333,8 +260,7 @@ def test_plc_process_killed_then_restarted_on_same_port(tmp_path):
         assert tick_until(a, lambda: a.health == Health.OK, 1.0)
     finally:
         a.cleanup()
-        proc.kill()
-        proc.wait()
+        peer.kill()
 
 
 # ------------------------------------------------------------------ the per-tick jobs

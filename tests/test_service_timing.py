@@ -13,21 +13,12 @@
 from __future__ import annotations
 
 import math
-import os
-import signal
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
 
-from tmrctl.firmware import config as config_mod
-from tmrctl.firmware.devices.base import create
-from tmrctl.firmware.devices.plc_blocks import PlcCommand
-from tmrctl.firmware.service import Service
-from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
-from tmrctl.hil.devices.s7_peer import S7Peer
+from tmrctl.hil.devices.s7_peer import PeerProcess, S7Peer
+from tmrctl.hil.fakeclock import FakeClockService
 
 from .service_rig import Rig
 
@@ -56,95 +47,6 @@ def test_real_time_run_stays_within_the_deadline_miss_budget(tmp_path):
 
 
 # ------------------------------------------------------------ exact, fake clock
-
-
-class Wheels:
-    """Both track sides as inertias driven by the command torques (closes the loop)."""
-
-    def __init__(self, robot: dict) -> None:
-        self.J = robot["J"] + robot["m"] * robot["r"] ** 2 / 2.0
-        self.mu = robot["mu_w"]
-        self.theta = [0.0, 0.0]
-        self.w = [0.0, 0.0]
-
-    def step(self, T_l: float, T_r: float, dt: float) -> None:
-        for i, T in enumerate((T_l, T_r)):
-            self.w[i] += (T - self.mu * self.w[i]) / self.J * dt
-            self.theta[i] += self.w[i] * dt
-
-
-class FakeClockService:
-    """Service.tick with ``now = t0 + k * period``; real S7 and CAN card adapters.
-
-    ``t0`` is taken from time.monotonic(), so the fake clock runs in the real loop's time
-    base (the adapters' background threads use it). The CAN card emulator publishes one
-    cycle right before each tick while ``frames_on``; on the virtual bus the frames are
-    there at once, so the tick count is exact.
-    """
-
-    def __init__(self, plc_port: int, **safety: object) -> None:
-        cfg = config_mod.load(base={
-            "plc": {"port": plc_port}, "gnss": {"enabled": False}, "safety": safety,
-            "service": {"control_socket": "", "telemetry_socket": "", "record": False}})
-        channel = f"timing-test-{os.getpid()}-{id(self)}"
-        enc = create("encoder", "can_card", interface="virtual", channel=channel,
-                     counts_per_rev=cfg["robot"]["counts_per_rev"],
-                     stale_after_s=cfg["encoder"]["stale_after"])
-        plc = create("plc", "s7", host="127.0.0.1", port=plc_port,
-                     timeout_s=cfg["plc"]["timeout"])
-        self.emu = EncoderCardEmulator(interface="virtual", channel=channel)
-        self.svc = Service(cfg, devices={"plc": plc, "encoder": enc})
-        self.wheels = Wheels(cfg["robot"])
-        self.period = self.svc.period
-        self.t0 = time.monotonic()
-        self.k = 0
-        self.frames_on = True
-        self.svc.start_devices()
-
-    def tick(self) -> PlcCommand:
-        svc, p = self.svc, self.period
-        now = self.t0 + self.k * p
-        if self.frames_on:
-            self.emu.publish(now - self.t0, self.wheels.theta[0], self.wheels.theta[1])
-        svc.t0_clock = self.t0
-        svc.now = now
-        svc.t = now - self.t0
-        svc.tick(now, p)
-        svc.sup.drain_events()
-        cmd = svc.plc.command
-        self.wheels.step(cmd.torque_l, cmd.torque_r, p)
-        self.k += 1
-        return cmd
-
-    def state(self) -> str:
-        return self.svc.sup.state.name
-
-    def bring_up_running(self) -> PlcCommand:
-        """DISARMED (the PLC connector needs real time) -> arm -> run the circle."""
-        deadline = time.monotonic() + 10
-        while self.state() != "DISARMED":
-            assert time.monotonic() < deadline, self.svc.status()
-            self.tick()
-            time.sleep(0.001)
-        for _ in range(20):
-            self.tick()
-        assert self.svc.handle_request("arm", {})["ok"]
-        for _ in range(60):
-            self.tick()
-        assert self.state() == "ARMED"
-        rep = self.svc.handle_request("start", {"trajectory": "circle"})
-        assert rep["ok"], rep
-        for _ in range(200):
-            cmd = self.tick()
-        assert self.state() == "RUNNING"
-        assert cmd.enable and (cmd.torque_l != 0.0 or cmd.torque_r != 0.0)
-        return cmd
-
-    def close(self) -> None:
-        for dev in self.svc.devices.values():
-            dev.deactivate()
-            dev.cleanup()
-        self.emu.bus.shutdown()
 
 
 @pytest.fixture
@@ -179,29 +81,17 @@ def test_stale_encoders_zero_the_torque_within_the_stale_ticks(s7_peer, stale_ti
         m.close()
 
 
-def start_peer_process(tmp: Path) -> tuple[subprocess.Popen[bytes], int]:
-    portfile = tmp / "plc.port"
-    proc = subprocess.Popen([sys.executable, "-m", "tmrctl.hil.devices.s7_peer", "--port",
-                             "0", "--portfile", str(portfile)], stdout=subprocess.DEVNULL)
-    deadline = time.monotonic() + 15
-    while not portfile.exists():
-        assert proc.poll() is None and time.monotonic() < deadline, "S7 peer did not start"
-        time.sleep(0.02)
-    return proc, int(portfile.read_text())
-
-
 @pytest.mark.parametrize("loss", ["killed", "hung"])
-def test_plc_link_loss_zeroes_the_torque_within_3_ticks(tmp_path, loss):
-    proc, port = start_peer_process(tmp_path)
+def test_plc_link_loss_zeroes_the_torque_within_3_ticks(loss):
+    peer = PeerProcess()
     m = None
     try:
-        m = FakeClockService(port)
+        m = FakeClockService(peer.port)
         m.bring_up_running()
         if loss == "killed":
-            proc.kill()
-            proc.wait()
+            peer.kill()
         else:
-            proc.send_signal(signal.SIGSTOP)  # connection kept, no answers: I/O timeout
+            peer.pause()  # connection kept, no answers: I/O timeout
         cmds = []
         for _ in range(3):
             cmd = m.tick()
@@ -217,7 +107,4 @@ def test_plc_link_loss_zeroes_the_torque_within_3_ticks(tmp_path, loss):
     finally:
         if m is not None:
             m.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGCONT)
-            proc.kill()
-        proc.wait()
+        peer.kill()

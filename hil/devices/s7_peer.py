@@ -21,7 +21,10 @@ from __future__ import annotations
 
 import argparse
 import os
+import selectors
 import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -327,6 +330,51 @@ def serve_until_signal(peer_start: Callable[[], int], peer_stop: Callable[[], No
             pass
     finally:
         peer_stop()
+
+
+class PeerProcess:
+    """A PLC peer as its own process (``python -m tmrctl.hil.devices.<kind>_peer``), so
+    that a PLC crash (kill), a hung PLC (SIGSTOP) and a restart on the same port can be
+    emulated. ``port`` is the bound port once the constructor returns (it reads the
+    ``PORT n`` line the process prints); ``cpu`` pins the process to one CPU.
+    """
+
+    MODULES = {"s7": "tmrctl.hil.devices.s7_peer", "modbus": "tmrctl.hil.devices.modbus_peer"}
+
+    def __init__(self, kind: str = "s7", port: int = 0, cpu: int | None = None,
+                 timeout_s: float = 15.0) -> None:
+        cmd = [sys.executable, "-m", self.MODULES[kind], "--port", str(port)]
+        pin = None if cpu is None else (lambda: os.sched_setaffinity(0, {cpu}))
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                                     text=True, preexec_fn=pin)
+        assert self.proc.stdout is not None
+        with selectors.DefaultSelector() as sel:
+            sel.register(self.proc.stdout, selectors.EVENT_READ)
+            ready = sel.select(timeout_s)
+        line = self.proc.stdout.readline() if ready else ""
+        if not line.startswith("PORT "):
+            self.kill()
+            raise RuntimeError(f"the {kind} peer process did not come up ({line!r})")
+        self.port = int(line.split()[1])
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def pause(self) -> None:
+        """SIGSTOP: a hung PLC (the kernel keeps the connection, nothing answers)."""
+        self.proc.send_signal(signal.SIGSTOP)
+
+    def resume(self) -> None:
+        self.proc.send_signal(signal.SIGCONT)
+
+    def kill(self) -> None:
+        """A PLC crash (SIGKILL; a paused process is killed too). Safe to call twice."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGCONT)
+            self.proc.kill()
+        self.proc.wait()
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
 
 
 def run_s7_peer_process(port: int = 0, portfile: str | None = None, host: str = "127.0.0.1",
