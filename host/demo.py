@@ -57,7 +57,7 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
     bench_cmd = _tmrctl("hil", "--workdir", str(work), "--truth", str(truth), "--duration",
                         str(bench_s), *sum((["--set", s] for s in base_sets), []),
                         *sum((["--fault", f] for f in faults), []))
-    pin: list[str] = []
+    lockstep_sets: list[str] = []
     if lockstep:
         bench_cmd.append("--lockstep")
         cpus = sorted(os.sched_getaffinity(0))
@@ -66,9 +66,9 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
             # each hand-over is a plain context switch, across two it is a wake-up of
             # an idle vCPU (about 50 us a hop on this VM); the recorder gets the other
             bench_cmd += ["--cpu", str(cpus[0])]
-            pin = [f"service.cpu={cpus[0]}", f"service.recorder_cpu={cpus[1]}"]
+            lockstep_sets = [f"service.cpu={cpus[0]}", f"service.recorder_cpu={cpus[1]}"]
         # the bench's PLC takes the COMMAND write and the STATUS read in one go
-        pin.append("plc.one_exchange=true")
+        lockstep_sets.append("plc.one_exchange=true")
     bench = subprocess.Popen(bench_cmd, stdout=subprocess.PIPE, text=True,
                              start_new_session=True)
     svc: subprocess.Popen[str] | None = None
@@ -83,7 +83,7 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
                     f'service.telemetry_socket="{work / "tel.sock"}"',
                     f'service.log_dir="{logs}"', f'service.summary_file="{summary}"',
                     f'service.autostart="{cfg["sim"]["trajectory"]}"',
-                    "service.status_period=0.5", *pin]
+                    "service.status_period=0.5", *lockstep_sets]
         if not lockstep:
             # the bench is a Python process on a shared VM: a frame can be 10 ms late
             # without the robot's encoders being at fault; 20 ms is still 10 ticks

@@ -16,11 +16,11 @@ import argparse
 import json
 import math
 import sys
-import warnings
 from pathlib import Path
 from typing import Any
 
-from tmrctl.host.logload import LogError, LogRun
+from tmrctl.host.logload import LogRun
+from tmrctl.host.toolrun import ToolError, run_tool
 
 PROG = "tmrctl replay"
 
@@ -50,12 +50,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-class _Fail(Exception):
-    def __init__(self, msg: str, code: int = 2) -> None:
-        super().__init__(msg)
-        self.code = code
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``tmrctl replay``; returns the exit code."""
     try:
@@ -65,24 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.set and not (args.rerun or args.resim):
         print(f"{PROG}: error: --set needs --rerun or --resim", file=sys.stderr)
         return 2
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            code = _replay(args)
-        except (LogError, _Fail) as e:
-            for line in str(e).splitlines():
-                print(f"{PROG}: error: {line}", file=sys.stderr)
-            code = e.code if isinstance(e, _Fail) else 2
-        except KeyboardInterrupt:
-            print(f"{PROG}: interrupted", file=sys.stderr)
-            code = 130
-    shown = set()
-    for w in caught:  # anything not already reported (the truncation warnings are)
-        text = str(w.message)
-        if text not in shown and "cut off" not in text:
-            shown.add(text)
-            print(f"{PROG}: warning: {text}", file=sys.stderr)
-    return code
+    # the truncation warnings are reported by _load already
+    return run_tool(PROG, _replay, args, already_said="cut off")
 
 
 def _replay(args: argparse.Namespace) -> int:
@@ -94,7 +72,7 @@ def _replay(args: argparse.Namespace) -> int:
     if args.csv:
         topics = [t.strip() for t in args.csv.split(",") if t.strip()]
         if not topics:
-            raise _Fail("--csv needs a topic list, e.g. /tick,/events, or 'all'")
+            raise ToolError("--csv needs a topic list, e.g. /tick,/events, or 'all'")
         csv_dir = Path(args.out) if args.out else Path(f"{Path(args.log).stem}_csv")
         export = CsvExport(csv_dir, topics)
     run = _load(args, export)
@@ -119,7 +97,7 @@ def _replay(args: argparse.Namespace) -> int:
         try:
             res = rerun.rerun(run, args.set)
         except rerun.RerunError as e:
-            raise _Fail(f"--rerun: {e}") from None
+            raise ToolError(f"--rerun: {e}") from None
         payload["rerun"] = res.as_dict()
         print(format_rerun(res))
         if args.set:
@@ -133,7 +111,7 @@ def _replay(args: argparse.Namespace) -> int:
         try:
             sim_m, _, notes = rerun.resim(run, args.set)
         except rerun.RerunError as e:
-            raise _Fail(f"--resim: {e}") from None
+            raise ToolError(f"--resim: {e}") from None
         name = "resim " + (" ".join(args.set) if args.set else "(unchanged)")
         print(format_table({f"recorded {label}": m, name: sim_m}))
         for note in notes:
@@ -158,7 +136,7 @@ def _replay(args: argparse.Namespace) -> int:
         try:
             Path(args.json).write_text(json.dumps(_jsonable(payload), indent=2) + "\n")
         except OSError as e:
-            raise _Fail(f"cannot write {args.json}: {e.strerror or e}") from None
+            raise ToolError(f"cannot write {args.json}: {e.strerror or e}") from None
     return code
 
 
@@ -181,7 +159,7 @@ def _figures(run: LogRun, res: Any, out: Path) -> list[Path]:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise _Fail(f"cannot create {out}: {e.strerror or e}") from None
+        raise ToolError(f"cannot create {out}: {e.strerror or e}") from None
     paths: list[Path] = []
     if run.n_ticks:
         paths += logfigures.run_figures(run.label(), run.signals(), out, run.has_true_pose)

@@ -20,16 +20,14 @@ import base64
 import html
 import json
 import re
-import sys
 import tempfile
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from tmrctl.host.logload import LogError
+from tmrctl.host.toolrun import ToolError, run_tool
 
 PROG = "tmrctl report"
 
@@ -63,30 +61,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-class _Fail(Exception):
-    pass
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``tmrctl report``; returns the exit code."""
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as e:
         return int(e.code or 0)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            code = _report(args)
-        except (LogError, _Fail) as e:
-            for line in str(e).splitlines():
-                print(f"{PROG}: error: {line}", file=sys.stderr)
-            code = 2
-        except KeyboardInterrupt:
-            print(f"{PROG}: interrupted", file=sys.stderr)
-            code = 130
-    for text in dict.fromkeys(str(w.message) for w in caught):
-        print(f"{PROG}: warning: {text}", file=sys.stderr)
-    return code
+    return run_tool(PROG, _report, args)
 
 
 def _report(args: argparse.Namespace) -> int:
@@ -98,7 +79,7 @@ def _report(args: argparse.Namespace) -> int:
     if args.names:
         names = [n.strip() for n in args.names.split(",")]
         if len(names) != len(runs):
-            raise _Fail(f"--names gives {len(names)} names for {len(runs)} runs "
+            raise ToolError(f"--names gives {len(names)} names for {len(runs)} runs "
                         f"({', '.join(r.name for r in runs)})")
         for r, n in zip(runs, names, strict=True):
             r.name = n
@@ -129,20 +110,20 @@ def _write(path: str, text: str) -> None:
     try:
         Path(path).write_text(text)
     except OSError as e:
-        raise _Fail(f"cannot write {path}: {e.strerror or e}") from None
+        raise ToolError(f"cannot write {path}: {e.strerror or e}") from None
 
 
 def collect(path: Path, start: float | None = None, end: float | None = None) -> list[Run]:
-    """The runs one RUN argument names. Raises LogError / _Fail naming the problem."""
+    """The runs one RUN argument names. Raises LogError / ToolError naming the problem."""
     if not path.exists():
-        raise _Fail(f"{path}: no such file or directory")
+        raise ToolError(f"{path}: no such file or directory")
     if path.is_dir():
         logs = sorted(p for p in path.glob("*.mcap") if not re.search(r"_\d{3,}\.mcap$", p.name))
         if logs:
             return [from_log(p, start, end) for p in logs]
         if (path / "metrics.json").exists():
             return from_metrics(path / "metrics.json")
-        raise _Fail(f"{path}: holds neither *.mcap logs nor a metrics.json")
+        raise ToolError(f"{path}: holds neither *.mcap logs nor a metrics.json")
     if path.suffix == ".json":
         return from_metrics(path)
     return [from_log(path, start, end)]
@@ -155,7 +136,7 @@ def from_log(path: Path, start: float | None, end: float | None) -> Run:
     log = logload.load(path, start, end)
     notes = list(log.notes) + list(log.truncated)
     if log.n_ticks == 0:
-        raise _Fail(f"{path}: no ticks in the window: nothing to compare")
+        raise ToolError(f"{path}: no ticks in the window: nothing to compare")
     return Run(name=log.label(), source=path, metrics=log.metrics(), signals=log.signals(),
                true_pose=log.has_true_pose, config=log.config_base(), notes=notes)
 
@@ -165,18 +146,18 @@ def from_metrics(path: Path) -> list[Run]:
     try:
         data = json.loads(path.read_text())
     except OSError as e:
-        raise _Fail(f"{path}: cannot read: {e.strerror or e}") from None
+        raise ToolError(f"{path}: cannot read: {e.strerror or e}") from None
     except ValueError as e:
-        raise _Fail(f"{path}: not valid JSON: {e}") from None
+        raise ToolError(f"{path}: not valid JSON: {e}") from None
     if not isinstance(data, dict):
-        raise _Fail(f"{path}: expected a JSON object of metrics")
+        raise ToolError(f"{path}: expected a JSON object of metrics")
     if "e_max" in data:
         name = str(data.get("controller", path.parent.name or path.stem)).upper()
         return [Run(name=name, source=path, metrics=data)]
     runs = [Run(name=str(k), source=path, metrics=v) for k, v in data.items()
             if isinstance(v, dict) and "e_max" in v]
     if not runs:
-        raise _Fail(f"{path}: no metrics in it (expected the metrics.json of tmrctl sim)")
+        raise ToolError(f"{path}: no metrics in it (expected the metrics.json of tmrctl sim)")
     return runs
 
 

@@ -405,7 +405,9 @@ class PlcAdapterBase(HardwareComponent):
         self._plc_life_t = -math.inf
         self._cmd_buf = bytearray(COMMAND_SIZE)
         self.status_raw: bytes | bytearray | memoryview = b""  # last STATUS as received
-        self._status_next: Any = None  # STATUS read back by the last write, not yet used
+        # STATUS read back by the last write, not yet used; reset when a link is adopted
+        # (read() uses it only while that link is up)
+        self._status_next: Any = None
 
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -530,7 +532,6 @@ class PlcAdapterBase(HardwareComponent):
             self.last_error = f"command not encodable: {exc!r}"
             return
         t0 = time.perf_counter()
-        self._status_next = None
         try:
             self._status_next = self._send_command(client, self._cmd_buf)
         except Exception as exc:  # noqa: BLE001 - any failure drops the link
@@ -598,7 +599,6 @@ class PlcAdapterBase(HardwareComponent):
         self.last_error = f"{type(exc).__name__}: {exc}"
         self.health = Health.LOST
         self.plc_alive = False
-        self._status_next = None
         with self._lock:
             if self._client is not None:
                 self._graveyard.append(self._client)
