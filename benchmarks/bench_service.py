@@ -21,8 +21,9 @@ with its target and a ratio against a baseline measured in the same invocation:
    paced by a FixedRateClock at 500 Hz; a wheel-dynamics plant closes the loop (the
    PLC command torques drive the emulated wheels, the GNSS follows the integrated
    pose). Own work = read + update + write stage costs minus the PLC adapter's
-   ``rtt_write_s`` + ``rtt_read_s`` of that tick. Baseline: the same ticks while ARMED
-   (no controller).
+   ``rtt_write_s`` + ``rtt_read_s`` of that tick. Baselines: the same ticks while ARMED
+   (no controller), and a second run whose encoder card reads frames through python-can's
+   ``recv`` instead of its socket (``encoder.direct_socket = false``).
 3. Reaction times, exact, with ``Service.tick`` driven by a fake clock (now = t0 + k *
    period): encoder frames stop (virtual CAN bus) -> first tick commanding zero torque;
    the PLC peer process killed or SIGSTOPped (hung) -> first tick commanding zero torque.
@@ -402,14 +403,19 @@ def bench_timing(tmp: Path, seconds: float, rates: list[float], repeat: int,
 
 
 # ------------------------------------------------------------ 2. tick cost, in-process
-def bench_tick_cost(tmp: Path, seconds: float, idle_seconds: float = 3.0) -> dict:
-    """Own work of Service.tick with real adapters, paced at 500 Hz in this process."""
+def bench_tick_cost(tmp: Path, seconds: float, idle_seconds: float = 3.0,
+                    direct: bool = True) -> dict:
+    """Own work of Service.tick with real adapters, paced at 500 Hz in this process.
+
+    ``direct``: the encoder card reads python-can's socket (encoder.direct_socket), else
+    python-can's recv (the baseline)."""
     plc_peer = PeerProcess()
     pty = PtyGnss()
     port = can_port() + 1
     cfg = config_mod.load(base={
         "plc": {"port": plc_peer.port},
-        "encoder": {"interface": "udp_multicast", "channel": CAN_GROUP, "port": port},
+        "encoder": {"interface": "udp_multicast", "channel": CAN_GROUP, "port": port,
+                    "direct_socket": direct},
         "gnss": {"port": pty.port, "origin_lat": ORIGIN[0], "origin_lon": ORIGIN[1],
                  "origin_h": ORIGIN[2]},
         "trajectory": {"circle_radius": max(2.0, SPEED * (seconds + 5) / (2 * math.pi))},
@@ -432,20 +438,20 @@ def bench_tick_cost(tmp: Path, seconds: float, idle_seconds: float = 3.0) -> dic
     phase = "STARTING"
     phase_end = math.inf
     n = 0
-    can_recv = [0.0]  # perf_counter time spent inside python-can's recv, this tick
+    can_recv = [0.0]  # perf_counter time spent receiving CAN frames, this tick
     try:
         svc.start_devices()
-        bus = svc.enc.bus
-        bus_recv = bus.recv
+        reader = svc.enc.reader
+        reader_recv = reader.recv
         pc = time.perf_counter
 
-        def timed_recv(timeout: float | None = None) -> object:
+        def timed_recv() -> object:
             a = pc()
-            msg = bus_recv(timeout)
+            frame = reader_recv()
             can_recv[0] += pc() - a
-            return msg
+            return frame
 
-        bus.recv = timed_recv  # instance attribute: the adapter calls bus.recv(0.0)
+        reader.recv = timed_recv  # instance attribute: the adapter calls reader.recv()
         freeze_gc()
         while True:
             tk = clock.wait()
@@ -500,7 +506,7 @@ def bench_tick_cost(tmp: Path, seconds: float, idle_seconds: float = 3.0) -> dic
         pty.close()
         plc_peer.kill()
     running = phases["RUNNING"]
-    res = {"final_state": final_state, "tracking_error_m": track_err,
+    res = {"final_state": final_state, "tracking_error_m": track_err, "reader": reader.kind,
            "own_raw": list(running["own"]), "can_raw": list(running["can_recv"])}
     for p, ph in phases.items():
         res[p] = {k: {"n": len(v), "p50": median(list(v)), "p90": pctl(v, 90),
@@ -671,14 +677,19 @@ def report_timing(timing: dict[float, dict[str, list[dict]]]) -> None:
                   f" us; /tick messages {on[-1].get('log_ticks')} for {on[-1]['ticks']} ticks")
 
 
-def report_tick(tick: dict) -> None:
+def report_tick(tick: dict, base: dict) -> None:
     print("\nOne inner tick's own work, in-process at 500 Hz (S7 wire time subtracted)")
     run, idle = tick["RUNNING"], tick["ARMED"]
     row("tick own work p50, circle RUNNING", run["own"]["p50"], "us",
         TARGETS["tick_work_us"], True, idle["own"]["p50"], "ARMED idle tick")
+    print(f"    frames read by: {tick['reader']}; baseline run with {base['reader']}: own "
+          f"work p50 {base['RUNNING']['own']['p50']:.1f} us (x "
+          f"{run['own']['p50'] / base['RUNNING']['own']['p50']:.2f}), CAN receive p50 "
+          f"{base['RUNNING']['can_recv']['p50']:.1f} us")
     own_firmware = [o - c for o, c in zip(tick["own_raw"], tick["can_raw"], strict=True)]
-    print(f"    own work minus python-can's udp_multicast recv (the socketcan stand-in): p50 "
-          f"{median(own_firmware):.1f} us; recv itself p50 {run['can_recv']['p50']:.1f} us")
+    print(f"    own work minus the CAN receive: p50 {median(own_firmware):.1f} us; the "
+          f"receive itself p50 {run['can_recv']['p50']:.1f} us (udp_multicast, the "
+          "socketcan stand-in)")
     for k in ("read", "update", "write"):
         print(f"    {k:7} p50 {run[k]['p50']:6.1f} us  p90 {run[k]['p90']:6.1f}  p99 "
               f"{run[k]['p99']:6.1f}   (idle p50 {idle[k]['p50']:.1f})")
@@ -746,6 +757,7 @@ def main() -> int:
         if "tick" in parts:
             print("tick cost run ...", flush=True)
             tick = bench_tick_cost(tmp, a.tick_seconds)
+            tick_base = bench_tick_cost(tmp, a.tick_seconds, direct=False)
         if "reaction" in parts:
             print("reaction trials ...", flush=True)
             rx = bench_reaction(tmp, a.trials)
@@ -754,7 +766,7 @@ def main() -> int:
         if timing:
             report_timing(timing)
         if tick:
-            report_tick(tick)
+            report_tick(tick, tick_base)
         if rx:
             report_reaction(rx, exact, real, cfg["safety"]["encoder_stale_ticks"])
         print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")

@@ -166,6 +166,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "channel": K("can0", doc="CAN channel (udp_multicast: a group address)"),
         "port": K(43113, 1024, 65535, "udp_multicast port"),
         "stale_after": K(0.01, 0.001, 1.0, "no frame for this long: stale, s"),
+        "direct_socket": K(True, doc="read socketcan/udp_multicast frames from python-can's "
+                           "socket directly (false: python-can's recv, one can.Message a "
+                           "frame)"),
     },
     "gnss": {
         "enabled": K(True, doc="GNSS receiver fitted"),

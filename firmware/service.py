@@ -94,7 +94,7 @@ def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
         bus_kwargs = {"port": e["port"]}
     enc = create("encoder", "can_card", interface=e["interface"], channel=e["channel"],
                  counts_per_rev=cfg["robot"]["counts_per_rev"], bus_kwargs=bus_kwargs,
-                 stale_after_s=e["stale_after"])
+                 stale_after_s=e["stale_after"], direct_socket=e["direct_socket"])
     devices = {"plc": plc, "encoder": enc}
     if g["enabled"]:
         devices["gnss"] = create("gnss", "nmea_serial", port=g["port"], baudrate=g["baudrate"],

@@ -15,7 +15,9 @@ reader pairs a STATUS with the COUNTS received just before it and accepts the pa
 when the CRC matches. Counters are absolute, so a duplicated frame can never add motion;
 duplicated cycles (same Seq and Timestamp) are counted and ignored.
 
-Everything on the per-tick path (``read``) is plain ints/floats and ``struct``.
+Everything on the per-tick path (``read``) is plain ints/floats and ``struct``; the
+frames come from a ``FrameReader`` (``can_frames.py``), which for socketcan and
+udp_multicast reads python-can's socket directly instead of building ``can.Message``s.
 """
 
 from __future__ import annotations
@@ -30,6 +32,15 @@ from typing import Any
 import can
 
 from tmrctl.firmware.devices.base import DeviceError, HardwareComponent, Health, register
+from tmrctl.firmware.devices.can_frames import (
+    BAD_FRAME,
+    CAN_EFF_FLAG,
+    CAN_EFF_MASK,
+    CAN_ERR_FLAG,
+    CAN_RTR_FLAG,
+    FrameReader,
+    frame_reader,
+)
 
 DBC_PATH = Path(__file__).resolve().parent.parent / "data" / "tmr_can.dbc"
 
@@ -133,6 +144,7 @@ class EncoderCard(HardwareComponent):
         reopen_backoff_s: float = 0.05,
         reopen_backoff_max_s: float = 2.0,
         bus: can.BusABC | None = None,
+        direct_socket: bool = True,
     ) -> None:
         super().__init__()
         if not isinstance(counts_per_rev, int) or isinstance(counts_per_rev, bool):
@@ -182,6 +194,8 @@ class EncoderCard(HardwareComponent):
         self._id_gyro = merged["gyro"]
         self._bus: can.BusABC | None = bus
         self._owns_bus = bus is None
+        self.direct_socket = bool(direct_socket)
+        self._reader: FrameReader | None = None
         self._retry_at: float | None = None  # set while the bus is in error
         self._backoff = self.reopen_backoff_s
         self.last_error = ""
@@ -258,11 +272,33 @@ class EncoderCard(HardwareComponent):
                 f"{self.channel!r}: {type(exc).__name__}: {exc}"
             ) from exc
 
+    @property
+    def reader(self) -> FrameReader | None:
+        """Where the frames come from (None while closed)."""
+        return self._reader
+
+    @property
+    def reader_kind(self) -> str:
+        """How frames are read: python-can's recv or its socket directly."""
+        return self._reader.kind if self._reader is not None else "closed"
+
+    def _attach(self, bus: can.BusABC) -> None:
+        self._close_reader()
+        self._bus = bus
+        self._reader = frame_reader(bus, self.direct_socket)
+
+    def _close_reader(self) -> None:
+        reader, self._reader = self._reader, None
+        if reader is not None:
+            reader.close()
+
     def configure(self) -> None:
         """Open the CAN bus (unless one was given). Raises DeviceError naming the bus."""
         if self._bus is None:
-            self._bus = self._open_bus()
+            self._attach(self._open_bus())
             self._owns_bus = True
+        else:
+            self._attach(self._bus)
         self._retry_at = None
         self._backoff = self.reopen_backoff_s
 
@@ -276,6 +312,7 @@ class EncoderCard(HardwareComponent):
 
     def cleanup(self) -> None:
         """Shut down the bus if this reader opened it. Safe to call more than once."""
+        self._close_reader()
         bus, self._bus = self._bus, None
         if bus is not None and self._owns_bus:
             try:
@@ -311,16 +348,17 @@ class EncoderCard(HardwareComponent):
             if now < self._retry_at or not self._recover(now):
                 self.health = Health.LOST
                 return
-        bus = self._bus
-        if bus is None:
+        reader = self._reader
+        if reader is None:
             self.health = Health.LOST
             return
+        recv = reader.recv
         try:
             for _ in range(self.max_frames_per_read):
-                msg = bus.recv(0.0)
-                if msg is None:
+                frame = recv()
+                if frame is None:
                     break
-                self._on_frame(msg, now)
+                self._on_frame(frame[0], frame[1], now)
             else:
                 self.drain_limited += 1
         except Exception as exc:  # noqa: BLE001 - never raise into the loop
@@ -341,6 +379,7 @@ class EncoderCard(HardwareComponent):
     def _on_bus_error(self, exc: Exception, now: float) -> None:
         self.bus_errors += 1
         self.last_error = f"{type(exc).__name__}: {exc}"
+        self._close_reader()
         if self._owns_bus and self._bus is not None:
             try:
                 self._bus.shutdown()
@@ -355,7 +394,7 @@ class EncoderCard(HardwareComponent):
         """Reopen an owned bus (or retry a given one); False if it is still down."""
         if self._owns_bus:
             try:
-                self._bus = self._open_bus()
+                bus = self._open_bus()
             except DeviceError as exc:
                 self.reopen_failures += 1
                 self.last_error = str(exc)
@@ -363,21 +402,34 @@ class EncoderCard(HardwareComponent):
                 self._backoff = min(self._backoff * 2.0, self.reopen_backoff_max_s)
                 return False
             self.reopens += 1
+        elif self._bus is None:
+            return False
+        else:
+            bus = self._bus
+        try:
+            self._attach(bus)
+        except OSError as exc:
+            self._on_bus_error(exc, now)
+            return False
         self._retry_at = None
         self._backoff = self.reopen_backoff_s
         return True
 
-    def _on_frame(self, msg: can.Message, now: float) -> None:
+    def _on_frame(self, can_id: int, data: bytes, now: float) -> None:
+        """One frame: ``can_id`` in SocketCAN form (id | EFF/RTR/ERR flags)."""
         tap = self.raw_tap
         if tap is not None:  # raw traffic for the log (the loop drains it)
-            tap.append((msg.arbitration_id, bytes(msg.data)))
-        if msg.is_error_frame:
+            tap.append((can_id & CAN_EFF_MASK, data))
+        if can_id == BAD_FRAME:
+            self.bad_frames += 1
+            return
+        if can_id & CAN_ERR_FLAG:
             self.error_frames += 1
             return
-        fid = msg.arbitration_id
-        if msg.is_extended_id or msg.is_remote_frame:
+        if can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG):
             self.foreign_frames += 1
             return
+        fid = can_id
         if fid == self._id_counts:
             kind = 0
         elif fid == self._id_status:
@@ -387,13 +439,12 @@ class EncoderCard(HardwareComponent):
         else:
             self.foreign_frames += 1
             return
-        data = msg.data
         if len(data) != 8:
             self.bad_frames += 1
             return
         self.frames += 1
         if kind == 0:
-            self._on_counts(bytes(data))
+            self._on_counts(data)
         elif kind == 1:
             self._on_status(data, now)
         else:
@@ -408,7 +459,7 @@ class EncoderCard(HardwareComponent):
                 self.unpaired += 1  # the STATUS of the previous COUNTS never came
         self._pending = payload
 
-    def _on_status(self, data: bytearray, now: float) -> None:
+    def _on_status(self, data: bytes, now: float) -> None:
         ts, seq, status, crc, temp = STATUS_FRAME.unpack(data)
         if self._have_status:
             gap = (seq - self.seq) & 0xFF
@@ -457,7 +508,7 @@ class EncoderCard(HardwareComponent):
         self.arrival = now
         self.samples += 1
 
-    def _on_gyro(self, data: bytearray, now: float) -> None:
+    def _on_gyro(self, data: bytes, now: float) -> None:
         rate, word = GYRO_FRAME.unpack(data)
         seq = word >> 24
         lo = word & _M24

@@ -7,14 +7,19 @@ area lock, run the program, write the STATUS DB under the area lock.
 Fault hooks:
 
 * ``slow_s``: every DB read/write request is answered ``slow_s`` late (a sleep in
-  the server's event callback, which snap7 calls in the connection's handler
-  thread after the data access and before the reply is sent);
+  the connection's handler thread after the data access and before the reply is sent);
 * ``estop``: the e-stop input of the program;
 * ``frozen``: the cycle stops (PLC in STOP / hung) while the server keeps answering.
 
 snap7's ``Server.stop()`` only closes the listener (handler threads keep serving),
 so a PLC restart is emulated by running the peer as a process
 (``python -m tmrctl.hil.devices.s7_peer --port 0 --portfile F``) and killing it.
+
+The jobs a PLC link sends every tick (one read-var or write-var item of bytes in a
+registered DB, in range) are answered by ``_TrackingServer.answer_db_job`` with the
+bytes snap7's own handlers produce (a test compares them), without snap7's dict-based
+parser, its debug logging and its event records; every other request (and every
+malformed or out-of-range one) goes to snap7's ``_process_request`` unchanged.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import argparse
 import os
 import selectors
 import signal
+import struct
 import subprocess
 import sys
 import threading
@@ -31,6 +37,7 @@ from collections.abc import Callable
 from types import TracebackType
 
 import snap7
+from snap7.datatypes import S7Area
 from snap7.server import EVC_DATA_READ, EVC_DATA_WRITE
 from snap7.type import SrvArea
 
@@ -46,6 +53,13 @@ from tmrctl.firmware.devices.plc_blocks import (
 from tmrctl.hil.devices.plc_logic import PlcProgram
 
 DriveModel = Callable[[PlcProgram, float], None]
+
+
+# JOB header from the PDU ref on, then the one item's address (12 bytes).
+_JOB_ITEM = struct.Struct(">HHHxx3sBHHBBH")
+_SPEC_BYTES = b"\x12\x0a\x10"  # variable spec, 10 bytes follow, S7-Any syntax
+_READ_ACK = struct.Struct(">BBHHHHBBBBBBH")
+_WRITE_ACK = struct.Struct(">BBHHHHBBBBB")
 
 
 class _TrackingServer(snap7.Server):
@@ -66,6 +80,51 @@ class _TrackingServer(snap7.Server):
             except (OSError, AttributeError):
                 pass
         return super()._handle_client(client_socket, address)
+
+    data_job_hook: Callable[[], None] | None = None  # called for each DB read/write job
+
+    def _process_request(self, request_data, client_address):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+        reply = self.answer_db_job(request_data)
+        if reply is not None:
+            return reply
+        return super()._process_request(request_data, client_address)
+
+    def answer_db_job(self, pdu: bytes) -> bytes | None:
+        """The reply to a single-item byte read/write of a registered DB, in range (what
+        snap7 answers, byte for byte); None for anything else (snap7 handles it)."""
+        if len(pdu) < 24 or pdu[0] != 0x32 or pdu[1] != 0x01 or pdu[11] != 1:
+            return None
+        func = pdu[10]
+        (ref, plen, dlen, spec, word_len, count, db, area, a_hi,
+         a_lo) = _JOB_ITEM.unpack_from(pdu, 4)
+        if (plen != 14 or spec != _SPEC_BYTES or word_len != 0x02 or area != 0x84
+                or count == 0):
+            return None
+        key = (S7Area.DB, db)
+        mem = self.memory_areas.get(key)
+        start = ((a_hi << 16) | a_lo) >> 3
+        if mem is None or start + count > len(mem):
+            return None
+        if func == 0x04:
+            if dlen != 0 or len(pdu) != 24:
+                return None
+            with self.area_locks[key]:
+                data = bytes(mem[start:start + count])
+            reply = _READ_ACK.pack(0x32, 3, 0, ref, 2, 4 + count, 0, 0, 0x04, 1, 0xFF, 0x04,
+                                   8 * count) + data
+        elif func == 0x05:
+            if (dlen != 4 + count or len(pdu) != 28 + count or pdu[24] != 0
+                    or pdu[25] != 0x04 or ((pdu[26] << 8) | pdu[27]) != 8 * count):
+                return None
+            with self.area_locks[key]:
+                mem[start:start + count] = pdu[28:]
+            reply = _WRITE_ACK.pack(0x32, 3, 0, ref, 2, 1, 0, 0, 0x05, 1, 0xFF)
+        else:
+            return None
+        hook = self.data_job_hook
+        if hook is not None:
+            hook()
+        return reply
 
     def drop_clients(self) -> None:
         import socket as _socket
@@ -238,6 +297,7 @@ class S7Peer(PeerHooks):
         srv.register_area(SrvArea.DB, self.db_command, self.command_db)
         srv.register_area(SrvArea.DB, self.db_status, self.status_db)
         srv.set_events_callback(self._on_event)
+        srv.data_job_hook = self._data_job
         srv.start_to(self.host, self.port)
         return srv
 
@@ -278,11 +338,16 @@ class S7Peer(PeerHooks):
 
     # ----------------------------------------------------------------- internals
     def _on_event(self, event: object) -> None:
+        """snap7's event callback (the jobs snap7 itself answered)."""
         code = getattr(event, "EvtCode", 0)
         if code == EVC_DATA_READ or code == EVC_DATA_WRITE:
-            self.requests += 1
-            if self.slow_s > 0:
-                time.sleep(self.slow_s)
+            self._data_job()
+
+    def _data_job(self) -> None:
+        """Each DB read/write job, after the data access and before the reply."""
+        self.requests += 1
+        if self.slow_s > 0:
+            time.sleep(self.slow_s)
 
     def _io_in(self, buf: bytearray) -> None:
         srv = self._server

@@ -1,0 +1,170 @@
+"""Receiving CAN frames on the per-tick path without building ``can.Message`` objects.
+
+python-can opens the bus (the interface is chosen by name from the config, as always);
+this module only reads the frames it delivers. ``bus.recv(0)`` costs a ``select``, a
+``recvmsg`` with ancillary timestamp, a decode and a ``can.Message`` per frame: on this
+machine about 25 us a frame inside the loop, which is half of a tick's budget. For the
+two transports the service uses, a ``FrameReader`` reads the socket that python-can
+opened directly, with one non-blocking ``recv_into`` a frame:
+
+* **socketcan** (the robot): the kernel's ``struct can_frame`` (16 bytes: ``can_id`` u32
+  with the EFF/RTR/ERR flag bits, ``len`` u8, 3 bytes padding, 8 data bytes), or a
+  72-byte ``canfd_frame`` where the socket delivers FD frames;
+* **udp_multicast** (tests and the HIL bench): python-can's datagram, a msgpack map with
+  the fields of ``can.Message`` (``can.interfaces.udp_multicast.utils.pack_message``).
+  As python-can does on a bus opened with ``fd=False``, FD frames are skipped.
+
+Any other interface, or a bus with software receive filters, uses ``BusFrameReader``
+(``bus.recv(0)``). Every reader returns the same thing: ``None`` when no frame is
+pending, else ``(can_id, data)`` with ``can_id`` in SocketCAN form (11/29-bit id plus
+``CAN_EFF_FLAG``, ``CAN_RTR_FLAG``, ``CAN_ERR_FLAG``) and ``data`` as bytes. A datagram
+that does not decode as a frame is returned as ``(BAD_FRAME, raw)`` so that the caller
+counts it; a broken socket raises ``OSError`` (the caller reopens the bus).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import struct
+from typing import Any
+
+import can
+
+CAN_EFF_FLAG = 0x80000000
+CAN_RTR_FLAG = 0x40000000
+CAN_ERR_FLAG = 0x20000000
+CAN_EFF_MASK = 0x1FFFFFFF
+BAD_FRAME = -1  # can_id of a datagram that is not a frame
+
+CAN_MTU = 16
+CANFD_MTU = 72
+_CAN_HEADER = struct.Struct("=IB")  # can_id, len (then 3 bytes, then data at offset 8)
+
+Frame = tuple[int, bytes]
+
+
+def socketcan_id(arbitration_id: int, extended: bool, remote: bool, error: bool) -> int:
+    """The SocketCAN ``can_id`` word of a frame with these python-can attributes."""
+    return (arbitration_id | (CAN_EFF_FLAG if extended else 0)
+            | (CAN_RTR_FLAG if remote else 0) | (CAN_ERR_FLAG if error else 0))
+
+
+class FrameReader:
+    """One small interface: ``recv()`` -> ``(can_id, data)`` or None, never blocking."""
+
+    kind = "abstract"
+
+    def recv(self) -> Frame | None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release what the reader holds (not the bus: python-can owns that)."""
+
+
+class BusFrameReader(FrameReader):
+    """Any python-can bus, through ``bus.recv(0)``."""
+
+    kind = "python-can recv"
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self._recv = bus.recv
+
+    def recv(self) -> Frame | None:
+        msg = self._recv(0.0)
+        if msg is None:
+            return None
+        return (socketcan_id(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame,
+                             msg.is_error_frame), bytes(msg.data))
+
+
+class _SocketFrameReader(FrameReader):
+    """Reads a duplicate of python-can's socket with MSG_DONTWAIT.
+
+    The duplicate has Python's default (blocking) mode, so ``recv_into`` never waits
+    first, whatever timeout python-can set on its own socket object; both share the
+    kernel socket, so no frame is seen twice."""
+
+    def __init__(self, sock: socket.socket, size: int) -> None:
+        self._sock = socket.socket(fileno=os.dup(sock.fileno()))
+        self._buf = bytearray(size)
+        self._view = memoryview(self._buf)
+        self._size = size
+
+    def _read(self) -> int:
+        try:
+            return self._sock.recv_into(self._buf, self._size, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return -1
+
+    def close(self) -> None:
+        self._view.release()
+        self._sock.close()
+
+
+class SocketcanFrameReader(_SocketFrameReader):
+    """python-can's socketcan bus: kernel ``can_frame`` / ``canfd_frame`` records."""
+
+    kind = "socketcan raw socket"
+
+    def __init__(self, sock: socket.socket) -> None:
+        super().__init__(sock, CANFD_MTU)
+
+    def recv(self) -> Frame | None:
+        n = self._read()
+        if n < 0:
+            return None
+        if n != CAN_MTU and n != CANFD_MTU:
+            return (BAD_FRAME, bytes(self._view[:n]))
+        can_id, length = _CAN_HEADER.unpack_from(self._buf)
+        if length > n - 8:
+            return (BAD_FRAME, bytes(self._view[:n]))
+        return (can_id, bytes(self._view[8:8 + length]))
+
+
+class UdpMulticastFrameReader(_SocketFrameReader):
+    """python-can's udp_multicast bus: one msgpack map a datagram."""
+
+    kind = "udp_multicast socket"
+
+    def __init__(self, sock: socket.socket, max_buffer: int = 4096, fd: bool = False) -> None:
+        import msgpack  # python-can's own dependency for this interface
+
+        super().__init__(sock, max_buffer)
+        self._unpackb = msgpack.unpackb
+        self._fd = fd
+
+    def recv(self) -> Frame | None:
+        while True:
+            n = self._read()
+            if n < 0:
+                return None
+            try:
+                d = self._unpackb(self._view[:n])
+                if not self._fd and d.get("is_fd"):
+                    continue  # what python-can does on a bus without FD
+                aid, ext, data = d["arbitration_id"], d["is_extended_id"], d["data"]
+                if not 0 <= aid <= (CAN_EFF_MASK if ext else 0x7FF):
+                    return (BAD_FRAME, bytes(self._view[:n]))  # python-can's check refuses it
+                return (socketcan_id(aid, ext, d["is_remote_frame"], d["is_error_frame"]),
+                        data if type(data) is bytes else bytes(data))
+            except Exception:  # noqa: BLE001 - any undecodable datagram is one bad frame
+                return (BAD_FRAME, bytes(self._view[:n]))
+
+
+def frame_reader(bus: can.BusABC, direct: bool = True) -> FrameReader:
+    """The fastest reader for this bus; ``BusFrameReader`` unless ``direct`` applies."""
+    if direct and not getattr(bus, "filters", None):
+        name = type(bus).__name__
+        sock: Any = None
+        if name == "SocketcanBus":
+            sock = getattr(bus, "socket", None)
+            if isinstance(sock, socket.socket):
+                return SocketcanFrameReader(sock)
+        elif name == "UdpMulticastBus":
+            mc = getattr(bus, "_multicast", None)  # python-can 4.x internals
+            sock = getattr(mc, "_socket", None)
+            if isinstance(sock, socket.socket):
+                fd = getattr(bus, "protocol", None) is can.CanProtocol.CAN_FD
+                return UdpMulticastFrameReader(sock, getattr(mc, "max_buffer", 4096), fd)
+    return BusFrameReader(bus)

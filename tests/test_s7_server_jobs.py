@@ -1,0 +1,83 @@
+"""The bench's S7 server answers the per-tick DB jobs exactly as snap7's handlers do."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+from snap7.datatypes import S7Area, S7WordLen
+from snap7.s7protocol import S7Protocol
+from snap7.type import SrvArea
+
+from tmrctl.hil.devices.s7_peer import S7Peer, _TrackingServer
+
+ADDR = ("127.0.0.1", 5555)
+
+
+def server() -> _TrackingServer:
+    srv = _TrackingServer(log=False)
+    srv.register_area(SrvArea.DB, 100, bytearray(range(40)))
+    srv.register_area(SrvArea.DB, 101, bytearray(b"\xa5" * 64))
+    return srv
+
+
+def requests() -> list[bytes]:
+    """Reads and writes in range, at the edges, out of range, of a missing DB, of other
+    word lengths and areas, and a few malformed ones."""
+    p = S7Protocol()
+    out = []
+    for db, start, n in itertools.product((100, 101, 7), (0, 3, 38, 63), (1, 2, 24, 40)):
+        out.append(p.build_read_request(S7Area.DB, db, start, S7WordLen.BYTE, n))
+        out.append(p.build_write_request(S7Area.DB, db, start, S7WordLen.BYTE,
+                                         bytes((start + i) & 0xFF for i in range(n))))
+    out.append(p.build_read_request(S7Area.DB, 100, 0, S7WordLen.WORD, 2))
+    out.append(p.build_read_request(S7Area.MK, 100, 0, S7WordLen.BYTE, 4))
+    out.append(p.build_write_request(S7Area.DB, 100, 0, S7WordLen.WORD, b"\x00\x01"))
+    good = p.build_write_request(S7Area.DB, 100, 0, S7WordLen.BYTE, b"\x01\x02\x03\x04")
+    out += [good[:-1], good + b"\x00", good[:11] + b"\x02" + good[12:], good[:20]]
+    return out
+
+
+def test_fast_answers_are_snap7s_byte_for_byte():
+    fast, ref = server(), server()
+    ref.answer_db_job = lambda pdu: None  # snap7's own handlers for every request
+    handled = 0
+    for req in requests():
+        got = fast._process_request(req, ADDR)
+        want = ref._process_request(req, ADDR)
+        handled += fast.answer_db_job(req) is not None
+        assert got == want, req.hex()
+        for key in ref.memory_areas:
+            assert fast.memory_areas[key] == ref.memory_areas[key]
+    # the in-range byte jobs went the fast way (the answer repeats the same access)
+    assert handled >= 40
+
+
+def test_fast_jobs_count_as_requests_and_honour_slow_s():
+    import time
+
+    peer = S7Peer()
+    peer.start()
+    try:
+        srv = peer._server
+        req = S7Protocol().build_read_request(S7Area.DB, peer.db_status, 0, S7WordLen.BYTE, 8)
+        n0 = peer.requests
+        assert srv.answer_db_job(req) is not None
+        peer.slow_s = 0.02
+        t = time.perf_counter()
+        srv._process_request(req, ADDR)
+        assert time.perf_counter() - t >= 0.02
+        assert peer.requests == n0 + 2
+    finally:
+        peer.stop()
+
+
+@pytest.mark.parametrize("db", [100, 101])
+def test_fast_write_then_read_round_trips(db):
+    srv = server()
+    p = S7Protocol()
+    srv._process_request(p.build_write_request(S7Area.DB, db, 5, S7WordLen.BYTE,
+                                               b"\xde\xad\xbe\xef"), ADDR)
+    rep = srv._process_request(p.build_read_request(S7Area.DB, db, 4, S7WordLen.BYTE, 6), ADDR)
+    assert rep[-6:] == bytes([srv.memory_areas[(S7Area.DB, db)][4]]) + b"\xde\xad\xbe\xef" \
+        + bytes([srv.memory_areas[(S7Area.DB, db)][9]])
