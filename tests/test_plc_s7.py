@@ -389,3 +389,44 @@ def test_jobs_pipelined_exchange_is_one_send(jobs, peer):
     finally:
         ours.close()
         theirs.close()
+
+
+def _replies_for(j, status: bytes) -> tuple[bytes, bytes]:
+    """The PLC's replies to the next exchange (write ack, read ack with ``status``)."""
+    rw, rr = (j.ref + 1) & 0xFFFF, (j.ref + 2) & 0xFFFF
+    w = bytearray.fromhex("0300001602f0803203000000000002000100000501ff")
+    w[11:13] = rw.to_bytes(2, "big")
+    body = bytes.fromhex("32030000") + rr.to_bytes(2, "big") + bytes.fromhex(
+        "0002") + (4 + len(status)).to_bytes(2, "big") + bytes.fromhex("00000401ff04") + (
+        8 * len(status)).to_bytes(2, "big") + status
+    r = bytes([3, 0]) + (len(body) + 7).to_bytes(2, "big") + b"\x02\xf0\x80" + body
+    return bytes(w), r
+
+
+@pytest.mark.parametrize("how", ["one segment", "byte by byte"])
+def test_jobs_take_replies_however_they_arrive(jobs, how):
+    import threading
+
+    make, _ = jobs
+    j = make()
+    ours, theirs = socket.socketpair()
+    ours.settimeout(0.5)
+    j.sock = ours
+    try:
+        for k in range(3):
+            status = bytes((k * 7 + i) & 0xFF for i in range(32))
+            w, r = _replies_for(j, status)
+            if how == "one segment":
+                theirs.sendall(w + r)
+            else:
+                def trickle(data: bytes = w + r) -> None:
+                    for b in data:
+                        theirs.send(bytes([b]))
+                        time.sleep(0.0002)
+                threading.Thread(target=trickle, daemon=True).start()
+            assert bytes(j.exchange(bytes(16))) == status
+            assert j._have == 0  # nothing of this exchange left over
+            theirs.recv(200)
+    finally:
+        ours.close()
+        theirs.close()

@@ -81,3 +81,89 @@ def test_fast_write_then_read_round_trips(db):
     rep = srv._process_request(p.build_read_request(S7Area.DB, db, 4, S7WordLen.BYTE, 6), ADDR)
     assert rep[-6:] == bytes([srv.memory_areas[(S7Area.DB, db)][4]]) + b"\xde\xad\xbe\xef" \
         + bytes([srv.memory_areas[(S7Area.DB, db)][9]])
+
+
+# ------------------------------------------------------------ the buffered connection
+def connected(peer: S7Peer):
+    import snap7
+
+    c = snap7.Client()
+    c.connect("127.0.0.1", 0, 1, peer.port)
+    return c, c.connection.socket
+
+
+def recv_frames(sock, n: int, timeout: float = 2.0) -> list[bytes]:
+    """``n`` complete TPKT frames from the socket, in order."""
+    sock.settimeout(timeout)
+    buf = b""
+    out = []
+    while len(out) < n:
+        while len(buf) < 4 or len(buf) < int.from_bytes(buf[2:4], "big"):
+            chunk = sock.recv(4096)
+            assert chunk, "server closed the connection"
+            buf += chunk
+        k = int.from_bytes(buf[2:4], "big")
+        out.append(buf[:k])
+        buf = buf[k:]
+    return out
+
+
+def tpkt(pdu: bytes, eot: bool = True) -> bytes:
+    return bytes([3, 0]) + (len(pdu) + 7).to_bytes(2, "big") + bytes(
+        [2, 0xF0, 0x80 if eot else 0x00]) + pdu
+
+
+def test_snap7_client_through_the_buffered_connection():
+    with S7Peer() as peer:
+        c, _ = connected(peer)
+        try:
+            c.db_write(peer.db_command, 0, bytes(range(8)))
+            assert c.db_read(peer.db_command, 0, 8) == bytearray(range(8))
+            assert len(c.db_read(peer.db_status, 0, 16)) == 16
+            assert c.get_cpu_state()  # not a DB job: snap7's own handler answers
+        finally:
+            c.disconnect()
+
+
+def test_pipelined_and_fragmented_jobs_are_answered_in_order():
+    p = S7Protocol()
+    with S7Peer() as peer:
+        c, sock = connected(peer)
+        try:
+            w = p.build_write_request(S7Area.DB, peer.db_command, 0, S7WordLen.BYTE,
+                                      b"\x11\x22\x33\x44")
+            r = p.build_read_request(S7Area.DB, peer.db_command, 0, S7WordLen.BYTE, 4)
+            sock.sendall(tpkt(w) + tpkt(r))  # both jobs in one segment
+            wr, rr = recv_frames(sock, 2)
+            assert wr[7 + 12] == 0x05 and wr[-1] == 0xFF
+            assert rr[7 + 12] == 0x04 and rr[-4:] == b"\x11\x22\x33\x44"
+            # a job split over two COTP DT fragments (the first without EOT)
+            r2 = p.build_read_request(S7Area.DB, peer.db_command, 1, S7WordLen.BYTE, 2)
+            sock.sendall(tpkt(r2[:9], eot=False))
+            sock.sendall(tpkt(r2[9:]))
+            (rep,) = recv_frames(sock, 1)
+            assert rep[-2:] == b"\x22\x33"
+        finally:
+            c.disconnect()
+
+
+@pytest.mark.parametrize("bad", [b"\x04\x00\x00\x10" + bytes(12),  # TPKT version 4
+                                 bytes([3, 0, 0, 7, 2, 0x80, 0])])  # COTP disconnect
+def test_bad_or_closing_client_is_dropped_and_the_server_goes_on(bad):
+    with S7Peer() as peer:
+        c, sock = connected(peer)
+        sock.sendall(bad)
+        sock.settimeout(2.0)
+        rest = b""
+        while chunk := sock.recv(4096):  # a DC for the disconnect, then the close
+            rest += chunk
+        if bad[0] == 3:
+            assert rest[:4] == b"\x03\x00\x00\x0a" and rest[5] == 0xC0  # disconnect confirm
+        else:
+            assert rest == b""  # garbage: closed without a word
+        c2, _ = connected(peer)
+        try:
+            assert len(c2.db_read(peer.db_status, 0, 4)) == 4
+        finally:
+            c2.disconnect()
+        c.disconnect()

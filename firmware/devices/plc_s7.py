@@ -60,8 +60,11 @@ class S7Jobs:
 
     Frames are built once with snap7's ``S7Protocol`` (same bytes snap7 would send);
     each job stamps a new PDU reference, sends its frame and checks the whole reply in
-    a preallocated buffer. Every method raises on any failure (timeout, short or foreign
-    reply, S7 error); the adapter then drops the link.
+    a preallocated buffer. Replies are received greedily into one input buffer (the two
+    replies of ``exchange`` often come in one segment: one ``recv`` instead of four);
+    bytes beyond a reply stay there for the next. Every method raises on any failure
+    (timeout, short or foreign reply, S7 error); the adapter then drops the link (and
+    these jobs with it: a new link gets new ones).
     """
 
     def __init__(self, client: Any, db_command: int, db_status: int) -> None:
@@ -81,6 +84,9 @@ class S7Jobs:
         self.read_reply_len = _HEADER + 18 + STATUS_SIZE
         self._wbuf = bytearray(64)
         self._rbuf = bytearray(64)
+        self._in = bytearray(512)
+        self._in_view = memoryview(self._in)
+        self._have = 0  # bytes received and not yet taken
         self.status = memoryview(self._rbuf)[_HEADER + 18:self.read_reply_len]
 
     def _stamp(self, frame: bytearray) -> int:
@@ -90,22 +96,31 @@ class S7Jobs:
         return ref
 
     def _reply(self, buf: bytearray, ref: int, want: int, func: int) -> None:
-        """Receive one reply frame (exactly its TPKT length) into ``buf``; check it."""
-        sock = self.sock
-        view = memoryview(buf)
-        got = 0
+        """Take one reply frame (its TPKT length) into ``buf``, receiving as needed;
+        check it."""
+        inb, view = self._in, self._in_view
+        have = self._have
         need = 4
-        while got < need:
-            n = sock.recv_into(view[got:need])
-            if not n:
-                raise ConnectionError("the PLC closed the connection")
-            got += n
-            if got == 4 and need == 4:
-                if buf[0] != 3:
-                    raise DeviceError(f"not an ISO-on-TCP (TPKT) reply: {bytes(buf[:4])!r}")
-                need = (buf[2] << 8) | buf[3]
+        while True:
+            if have >= 4 and need == 4:
+                if inb[0] != 3:
+                    raise DeviceError(f"not an ISO-on-TCP (TPKT) reply: {bytes(inb[:4])!r}")
+                need = (inb[2] << 8) | inb[3]
                 if not _HEADER + 12 <= need <= 64:
                     raise DeviceError(f"S7 reply of {need} bytes")
+            if have >= need:
+                break
+            if have == len(inb):
+                raise DeviceError("S7 replies overflow the input buffer")
+            n = self.sock.recv_into(view[have:])
+            if not n:
+                raise ConnectionError("the PLC closed the connection")
+            have += n
+        buf[:need] = view[:need]
+        rest = have - need
+        if rest:
+            inb[:rest] = bytes(view[need:have])  # a copy: the ranges may overlap
+        self._have = rest
         pid, kind, _, r_ref, _, _, e_class, e_code = _ACK.unpack_from(buf, _HEADER)
         if pid != 0x32 or kind != 3:
             raise DeviceError(f"not an S7 ACK_DATA reply (id {pid:#x}, type {kind})")

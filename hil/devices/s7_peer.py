@@ -19,15 +19,20 @@ The jobs a PLC link sends every tick (one read-var or write-var item of bytes in
 registered DB, in range) are answered by ``_TrackingServer.answer_db_job`` with the
 bytes snap7's own handlers produce (a test compares them), without snap7's dict-based
 parser, its debug logging and its event records; every other request (and every
-malformed or out-of-range one) goes to snap7's ``_process_request`` unchanged.
+malformed or out-of-range one) goes to snap7's ``_process_request`` unchanged. Each
+connection is served through ``BufferedISOConnection``: one ``recv`` takes every frame
+that arrived together (a pipelined write + read), and the replies to them leave in one
+``send``, where snap7's connection makes three system calls per 4-byte header and body.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import selectors
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -38,7 +43,15 @@ from types import TracebackType
 
 import snap7
 from snap7.datatypes import S7Area
-from snap7.server import EVC_DATA_READ, EVC_DATA_WRITE
+from snap7.error import S7ConnectionError
+from snap7.s7protocol import S7Function
+from snap7.server import (
+    EVC_CLIENT_DISCONNECTED,
+    EVC_CLIENT_EXCEPTION,
+    EVC_DATA_READ,
+    EVC_DATA_WRITE,
+    ServerISOConnection,
+)
 from snap7.type import SrvArea
 
 from tmrctl.firmware.devices.plc_blocks import (
@@ -53,6 +66,7 @@ from tmrctl.firmware.devices.plc_blocks import (
 from tmrctl.hil.devices.plc_logic import PlcProgram
 
 DriveModel = Callable[[PlcProgram, float], None]
+log = logging.getLogger("tmrctl.hil.s7_peer")
 
 
 # JOB header from the PDU ref on, then the one item's address (12 bytes).
@@ -60,6 +74,91 @@ _JOB_ITEM = struct.Struct(">HHHxx3sBHHBBH")
 _SPEC_BYTES = b"\x12\x0a\x10"  # variable spec, 10 bytes follow, S7-Any syntax
 _READ_ACK = struct.Struct(">BBHHHHBBBBBBH")
 _WRITE_ACK = struct.Struct(">BBHHHHBBBBB")
+
+
+class BufferedISOConnection(ServerISOConnection):
+    """snap7's server-side ISO connection (its handshake), with buffered frames.
+
+    ``receive_data`` returns one S7 PDU (COTP DT fragments joined) from an input buffer
+    that one ``recv`` fills with everything that has arrived; ``send_data`` queues the
+    reply and sends the queue as soon as no further complete request is waiting. The
+    socket keeps the 5 s timeout snap7's connection set (TimeoutError while idle, as
+    there: the handler goes on waiting)."""
+
+    def __init__(self, client_socket: socket.socket) -> None:
+        super().__init__(client_socket)
+        self._in = bytearray()
+        self._out = bytearray()
+
+    def _frame_len(self) -> int:
+        """Length of the complete TPKT frame at the head of the input, else 0."""
+        buf = self._in
+        if len(buf) < 4:
+            return 0
+        if buf[0] != 3:
+            raise S7ConnectionError(f"Invalid TPKT version: {buf[0]}")
+        n = (buf[2] << 8) | buf[3]
+        if n < 7:
+            raise S7ConnectionError(f"Invalid TPKT length: {n}")
+        return n if len(buf) >= n else 0
+
+    def _flush(self) -> None:
+        if self._out:
+            out = bytes(self._out)
+            self._out.clear()
+            self.socket.sendall(out)
+
+    def _next_frame(self) -> bytes:
+        n = self._frame_len()
+        while not n:
+            self._flush()
+            try:
+                chunk = self.socket.recv(65536)
+            except TimeoutError:
+                if self._in:
+                    raise S7ConnectionError("Receive deadline exceeded after partial "
+                                            "frame") from None
+                raise
+            if not chunk:
+                raise ConnectionResetError("Connection closed by peer")
+            self._in += chunk
+            if len(self._in) > self.MAX_REASSEMBLED_SIZE:
+                raise S7ConnectionError("Receive buffer overflow")
+            n = self._frame_len()
+        frame = bytes(self._in[:n])
+        del self._in[:n]
+        return frame
+
+    def receive_data(self) -> bytes:
+        fragments: list[bytes] = []
+        total = 0
+        while True:
+            frame = self._next_frame()
+            kind, eot = frame[5], frame[6]
+            if kind == self.COTP_DR:
+                try:
+                    self._flush()
+                    self.socket.sendall(self._build_tpkt(self._build_cotp_dc()))
+                except OSError:
+                    pass  # the peer may already be gone
+                raise ConnectionAbortedError("Client requested disconnect")
+            if kind != self.COTP_DT:
+                raise S7ConnectionError(f"Expected COTP DT, got {kind:#02x}")
+            total += len(frame) - 7
+            if total > self.MAX_REASSEMBLED_SIZE:
+                raise S7ConnectionError("Reassembled COTP request too large")
+            fragments.append(frame[7:])
+            if eot & 0x80:
+                return fragments[0] if len(fragments) == 1 else b"".join(fragments)
+
+    def send_data(self, data: bytes) -> None:
+        self._out += _TPKT_DT.pack(3, 0, len(data) + 7, 2, self.COTP_DT, 0x80)
+        self._out += data
+        if not self._frame_len():
+            self._flush()
+
+
+_TPKT_DT = struct.Struct(">BBHBBB")
 
 
 class _TrackingServer(snap7.Server):
@@ -79,7 +178,52 @@ class _TrackingServer(snap7.Server):
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
             except (OSError, AttributeError):
                 pass
-        return super()._handle_client(client_socket, address)
+        try:
+            conn = BufferedISOConnection(client_socket)
+            if conn.accept_connection():
+                self._serve_connection(conn, address)
+        except Exception as exc:  # noqa: BLE001 - as snap7: a client never kills the server
+            log.error("client handler error for %s: %s", address, exc)
+        finally:
+            self._client_gone(client_socket, address)
+
+    def _serve_connection(self, conn: BufferedISOConnection, address: tuple[str, int]
+                          ) -> None:
+        """Request -> reply until the client leaves or the server stops (snap7's loop,
+        including its block-download hand-shake, on the buffered connection)."""
+        while self.running:
+            try:
+                reply = self._process_request(conn.receive_data(), address)
+                if reply:
+                    conn.send_data(reply)
+                context = self._download_contexts.get(address)
+                if context is not None and context["phase"] == "start_ack":
+                    context["phase"] = "awaiting_fragment"
+                    conn.send_data(self._build_download_service_request(
+                        context, S7Function.DOWNLOAD_BLOCK))
+            except TimeoutError:
+                continue
+            except (ConnectionResetError, ConnectionAbortedError):
+                return
+            except Exception as exc:  # noqa: BLE001 - drop this client, keep serving
+                log.error("error handling client %s: %s", address, exc)
+                self._emit_event(EVC_CLIENT_EXCEPTION, sender=self._event_sender(address))
+                return
+
+    def _client_gone(self, client_socket: socket.socket, address: tuple[str, int]) -> None:
+        """snap7's bookkeeping when a client handler ends."""
+        try:
+            client_socket.close()
+        except OSError:
+            pass
+        with self.client_lock:
+            me = threading.current_thread()
+            if me in self.clients:
+                self.clients.remove(me)
+            self.client_count = max(0, self.client_count - 1)
+        self._download_contexts.pop(address, None)
+        self._upload_contexts.pop(address, None)
+        self._emit_event(EVC_CLIENT_DISCONNECTED, sender=self._event_sender(address))
 
     data_job_hook: Callable[[], None] | None = None  # called for each DB read/write job
 
@@ -127,11 +271,9 @@ class _TrackingServer(snap7.Server):
         return reply
 
     def drop_clients(self) -> None:
-        import socket as _socket
-
         for sk in self.client_sockets:
             try:
-                sk.shutdown(_socket.SHUT_RDWR)  # type: ignore[attr-defined]
+                sk.shutdown(socket.SHUT_RDWR)  # type: ignore[attr-defined]
                 sk.close()  # type: ignore[attr-defined]
             except OSError:
                 pass
