@@ -253,3 +253,37 @@ def test_direct_reader_survives_a_closed_socket_and_reopens():
         card.cleanup()
         tx.shutdown()
     assert card.reader_kind == "closed"
+
+
+def test_udp_multicast_writer_sends_python_cans_datagram(buses):
+    from tmrctl.firmware.devices.can_frames import (
+        BusFrameWriter,
+        UdpMulticastFrameWriter,
+        frame_writer,
+    )
+
+    port, tx, rx_a, _ = buses
+    w = frame_writer(tx)
+    assert isinstance(w, UdpMulticastFrameWriter)
+    assert isinstance(frame_writer(tx, direct=False), BusFrameWriter)
+    sniff = socket.socket(fileno=__import__("os").dup(rx_a.fileno()))
+    try:
+        frames = [(0x181, bytes(range(8))), (0x7FF, b""), (0x183, b"\x01\x02\x03")]
+        for fid, data in frames:
+            w.send(fid, data)
+        wait_readable(rx_a)
+        for fid, data in frames:  # the very bytes python-can's send would put on the wire
+            blob = sniff.recv(4096)
+            want = pack_message(can.Message(arbitration_id=fid, data=data,
+                                            is_extended_id=False))
+            assert blob == want
+        with pytest.raises(ValueError):
+            w.send(0x800, b"")
+        with pytest.raises(ValueError):
+            w.send(0x100, bytes(9))
+        w.send(0x182, b"\x05" * 8)  # and python-can's recv takes it
+        wait_readable(rx_a)
+        msg = rx_a.recv(1.0)
+        assert msg.arbitration_id == 0x182 and bytes(msg.data) == b"\x05" * 8
+    finally:
+        sniff.close()

@@ -1,4 +1,4 @@
-"""Receiving CAN frames on the per-tick path without building ``can.Message`` objects.
+"""CAN frames on the per-tick path without ``can.Message`` objects (read; bench: send).
 
 python-can opens the bus (the interface is chosen by name from the config, as always);
 this module only reads the frames it delivers. ``bus.recv(0)`` costs a ``select``, a
@@ -20,6 +20,10 @@ pending, else ``(can_id, data)`` with ``can_id`` in SocketCAN form (11/29-bit id
 ``CAN_EFF_FLAG``, ``CAN_RTR_FLAG``, ``CAN_ERR_FLAG``) and ``data`` as bytes. A datagram
 that does not decode as a frame is returned as ``(BAD_FRAME, raw)`` so that the caller
 counts it; a broken socket raises ``OSError`` (the caller reopens the bus).
+
+The sending side (``frame_writer``, used by the HIL bench's card emulator) is the same
+idea: on udp_multicast the datagram python-can's ``send`` would build (a test checks
+the bytes), sent on python-can's socket; ``bus.send`` otherwise.
 """
 
 from __future__ import annotations
@@ -168,3 +172,61 @@ def frame_reader(bus: can.BusABC, direct: bool = True) -> FrameReader:
                 fd = getattr(bus, "protocol", None) is can.CanProtocol.CAN_FD
                 return UdpMulticastFrameReader(sock, getattr(mc, "max_buffer", 4096), fd)
     return BusFrameReader(bus)
+
+
+class FrameWriter:
+    """One small interface: ``send(arbitration_id, data)`` of an 11-bit data frame."""
+
+    kind = "abstract"
+
+    def send(self, arbitration_id: int, data: bytes) -> None:
+        raise NotImplementedError
+
+
+class BusFrameWriter(FrameWriter):
+    """Any python-can bus, through ``bus.send(can.Message(...))``."""
+
+    kind = "python-can send"
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self._send = bus.send
+
+    def send(self, arbitration_id: int, data: bytes) -> None:
+        self._send(can.Message(arbitration_id=arbitration_id, data=data,
+                               is_extended_id=False))
+
+
+class UdpMulticastFrameWriter(FrameWriter):
+    """python-can's udp_multicast datagram (``pack_message`` of the same Message), sent
+    on the bus's own socket to its group."""
+
+    kind = "udp_multicast socket"
+
+    def __init__(self, sock: socket.socket, destination: Any) -> None:
+        import msgpack
+
+        self._sendto = sock.sendto
+        self._dest = destination
+        self._packb = msgpack.packb
+
+    def send(self, arbitration_id: int, data: bytes) -> None:
+        if not 0 <= arbitration_id <= 0x7FF or len(data) > 8:
+            raise ValueError(f"not an 11-bit CAN data frame: id {arbitration_id:#x}, "
+                             f"{len(data)} bytes")
+        blob = self._packb({
+            "timestamp": 0.0, "arbitration_id": arbitration_id, "is_extended_id": False,
+            "is_remote_frame": False, "is_error_frame": False, "channel": None,
+            "dlc": len(data), "data": data, "is_fd": False, "bitrate_switch": False,
+            "error_state_indicator": False}, use_bin_type=True)
+        self._sendto(blob, self._dest)
+
+
+def frame_writer(bus: can.BusABC, direct: bool = True) -> FrameWriter:
+    """The fastest writer for this bus (``BusFrameWriter`` unless ``direct`` applies)."""
+    if direct and type(bus).__name__ == "UdpMulticastBus":
+        mc = getattr(bus, "_multicast", None)  # python-can 4.x internals
+        sock = getattr(mc, "_socket", None)
+        dest = getattr(mc, "_send_destination", None)
+        if isinstance(sock, socket.socket) and dest is not None:
+            return UdpMulticastFrameWriter(sock, dest)
+    return BusFrameWriter(bus)

@@ -24,6 +24,7 @@ from typing import Any
 
 import can
 
+from tmrctl.firmware.devices.can_frames import frame_writer
 from tmrctl.firmware.devices.encoder_can import (
     CARD_RESET,
     COUNTS_FRAME,
@@ -80,6 +81,7 @@ class EncoderCardEmulator:
         else:
             self._owns_bus = False
         self.bus = bus
+        self.writer = frame_writer(bus)
         self.counts_per_rev = counts_per_rev
         merged = dict(dbc_ids())
         merged.update(ids or {})
@@ -137,6 +139,13 @@ class EncoderCardEmulator:
         self, t: float, theta_l: float, theta_r: float, gyro_rate: float | None = None
     ) -> list[can.Message]:
         """The frames of one cycle with the current Seq (does not advance it)."""
+        return [can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+                for fid, data in self.payloads_for(t, theta_l, theta_r, gyro_rate)]
+
+    def payloads_for(
+        self, t: float, theta_l: float, theta_r: float, gyro_rate: float | None = None
+    ) -> list[tuple[int, bytes]]:
+        """(id, data) of the frames of one cycle with the current Seq (no advance)."""
         raw_l, raw_r = self.counts_for(theta_l, theta_r)
         ts = self.timestamp_for(t)
         counts = COUNTS_FRAME.pack(_s32(raw_l), _s32(raw_r))
@@ -144,21 +153,12 @@ class EncoderCardEmulator:
         status_data = STATUS_FRAME.pack(
             ts, self.seq, status & 0xFF, crc8_j1850(counts), self.temperature_c
         )
-        msgs = [
-            can.Message(arbitration_id=self.ids["counts"], data=counts, is_extended_id=False),
-            can.Message(arbitration_id=self.ids["status"], data=status_data, is_extended_id=False),
-        ]
+        frames = [(self.ids["counts"], counts), (self.ids["status"], status_data)]
         if gyro_rate is not None:
             rate = max(-(2**31), min(2**31 - 1, round(gyro_rate / YAW_RATE_SCALE)))
             word = (self.gyro_seq << 24) | (ts & 0xFFFFFF)
-            msgs.append(
-                can.Message(
-                    arbitration_id=self.ids["gyro"],
-                    data=GYRO_FRAME.pack(rate, word),
-                    is_extended_id=False,
-                )
-            )
-        return msgs
+            frames.append((self.ids["gyro"], GYRO_FRAME.pack(rate, word)))
+        return frames
 
     def publish(
         self, t: float, theta_l: float, theta_r: float, gyro_rate: float | None = None
@@ -173,7 +173,7 @@ class EncoderCardEmulator:
             self._reset_until = t + RESET_FLAG_S
             self.seq = 0
             self.gyro_seq = 0
-        msgs = self.frames_for(t, theta_l, theta_r, gyro_rate)
+        msgs = self.payloads_for(t, theta_l, theta_r, gyro_rate)
         self.seq = (self.seq + 1) & 0xFF
         if gyro_rate is not None:
             self.gyro_seq = (self.gyro_seq + 1) & 0xFF
@@ -190,9 +190,10 @@ class EncoderCardEmulator:
             self._duplicate -= 1
             kept = kept + kept
         sent = 0
-        for msg in kept:
+        send = self.writer.send
+        for fid, data in kept:
             try:
-                self.bus.send(msg)
+                send(fid, data)
                 sent += 1
             except Exception as exc:  # noqa: BLE001 - count and go on, like the card
                 self.send_errors += 1
