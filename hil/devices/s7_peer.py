@@ -567,9 +567,22 @@ class PeerProcess:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
-    def pause(self) -> None:
-        """SIGSTOP: a hung PLC (the kernel keeps the connection, nothing answers)."""
+    def pause(self, timeout_s: float = 2.0) -> None:
+        """SIGSTOP: a hung PLC (the kernel keeps the connection, nothing answers).
+        Returns once the process is stopped (the signal takes a moment to land; a
+        reaction time counted from here starts when the PLC really went silent)."""
         self.proc.send_signal(signal.SIGSTOP)
+        stat = f"/proc/{self.proc.pid}/stat"
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                with open(stat) as f:
+                    state = f.read().rsplit(")", 1)[1].split()[0]
+            except (OSError, IndexError):
+                return  # gone, or no /proc: nothing more to wait for
+            if state in ("T", "t"):
+                return
+            time.sleep(0.0002)
 
     def resume(self) -> None:
         self.proc.send_signal(signal.SIGCONT)
