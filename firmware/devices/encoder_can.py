@@ -294,11 +294,15 @@ class EncoderCard(HardwareComponent):
 
     def configure(self) -> None:
         """Open the CAN bus (unless one was given). Raises DeviceError naming the bus."""
-        if self._bus is None:
-            self._attach(self._open_bus())
-            self._owns_bus = True
-        else:
-            self._attach(self._bus)
+        try:
+            if self._bus is None:
+                self._attach(self._open_bus())
+                self._owns_bus = True
+            else:
+                self._attach(self._bus)
+        except OSError as exc:  # the socket of the bus is already unusable
+            raise DeviceError(f"encoder card: cannot read CAN interface {self.interface!r} "
+                              f"channel {self.channel!r}: {exc}") from exc
         self._retry_at = None
         self._backoff = self.reopen_backoff_s
 

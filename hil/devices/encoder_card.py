@@ -135,13 +135,6 @@ class EncoderCardEmulator:
         """The raw uint32 card clock (us) at time ``t`` (s)."""
         return (round(t * 1e6) + self.time_offset_us) & _M32
 
-    def frames_for(
-        self, t: float, theta_l: float, theta_r: float, gyro_rate: float | None = None
-    ) -> list[can.Message]:
-        """The frames of one cycle with the current Seq (does not advance it)."""
-        return [can.Message(arbitration_id=fid, data=data, is_extended_id=False)
-                for fid, data in self.payloads_for(t, theta_l, theta_r, gyro_rate)]
-
     def payloads_for(
         self, t: float, theta_l: float, theta_r: float, gyro_rate: float | None = None
     ) -> list[tuple[int, bytes]]:
@@ -173,17 +166,17 @@ class EncoderCardEmulator:
             self._reset_until = t + RESET_FLAG_S
             self.seq = 0
             self.gyro_seq = 0
-        msgs = self.payloads_for(t, theta_l, theta_r, gyro_rate)
+        frames = self.payloads_for(t, theta_l, theta_r, gyro_rate)
         self.seq = (self.seq + 1) & 0xFF
         if gyro_rate is not None:
             self.gyro_seq = (self.gyro_seq + 1) & 0xFF
         self.cycles += 1
         kept = []
-        for kind, msg in zip(_KINDS, msgs, strict=False):
+        for kind, frame in zip(_KINDS, frames, strict=False):
             if self._drop[kind] > 0:
                 self._drop[kind] -= 1
             else:
-                kept.append(msg)
+                kept.append(frame)
         if self.silence:
             return 0
         if self._duplicate > 0:

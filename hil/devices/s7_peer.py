@@ -74,6 +74,7 @@ _JOB_ITEM = struct.Struct(">HHHxx3sBHHBBH")
 _SPEC_BYTES = b"\x12\x0a\x10"  # variable spec, 10 bytes follow, S7-Any syntax
 _READ_ACK = struct.Struct(">BBHHHHBBBBBBH")
 _WRITE_ACK = struct.Struct(">BBHHHHBBBBB")
+_TPKT_DT = struct.Struct(">BBHBBB")  # TPKT v3 + length, COTP DT header
 
 
 class BufferedISOConnection(ServerISOConnection):
@@ -158,18 +159,20 @@ class BufferedISOConnection(ServerISOConnection):
             self._flush()
 
 
-_TPKT_DT = struct.Struct(">BBHBBB")
-
 
 class _TrackingServer(snap7.Server):
-    """snap7's Server, remembering its client sockets so that a PLC crash can be emulated
-    in-process by closing them (Server.stop() alone leaves the connections serving)."""
+    """snap7's Server with the bench's additions: it remembers its client sockets, so
+    that a PLC crash can be emulated in-process by closing them (Server.stop() alone
+    leaves the connections serving); it serves each connection through
+    ``BufferedISOConnection`` and answers the per-tick DB jobs itself
+    (``answer_db_job``). Everything else is snap7's own handling."""
 
     def __init__(self, *args: object, **kwargs: object) -> None:
         super().__init__(*args, **kwargs)
         self.client_sockets: list[object] = []
 
     rt_priority = 0  # > 0: answer clients from a SCHED_FIFO thread (the HIL bench)
+    data_job_hook: Callable[[], None] | None = None  # called for each DB read/write job
 
     def _handle_client(self, client_socket, address):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
         self.client_sockets.append(client_socket)
@@ -224,8 +227,6 @@ class _TrackingServer(snap7.Server):
         self._download_contexts.pop(address, None)
         self._upload_contexts.pop(address, None)
         self._emit_event(EVC_CLIENT_DISCONNECTED, sender=self._event_sender(address))
-
-    data_job_hook: Callable[[], None] | None = None  # called for each DB read/write job
 
     def _process_request(self, request_data, client_address):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
         reply = self.answer_db_job(request_data)
