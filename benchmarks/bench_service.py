@@ -23,7 +23,9 @@ with its target and a ratio against a baseline measured in the same invocation:
    pose). Own work = read + update + write stage costs minus the PLC adapter's
    ``rtt_write_s`` + ``rtt_read_s`` of that tick. Baselines: the same ticks while ARMED
    (no controller), and a second run whose encoder card reads frames through python-can's
-   ``recv`` instead of its socket (``encoder.direct_socket = false``).
+   ``recv`` instead of its socket (``encoder.direct_socket = false``). Then the same
+   tick on a fake clock, back to back and with a 1.5 ms sleep between ticks: how much of
+   the cost is cold caches after the loop sleeps.
 3. Reaction times, exact, with ``Service.tick`` driven by a fake clock (now = t0 + k *
    period): encoder frames stop (virtual CAN bus) -> first tick commanding zero torque;
    the PLC peer process killed or SIGSTOPped (hung) -> first tick commanding zero torque.
@@ -514,6 +516,33 @@ def bench_tick_cost(tmp: Path, seconds: float, idle_seconds: float = 3.0,
     return res
 
 
+# ------------------------------------------------- 2b. the same tick, warm and cold
+def bench_tick_warmth(ticks: int = 3000, gap_s: float = 0.0015) -> dict:
+    """Own work of Service.tick on a fake clock (virtual CAN bus, S7 peer process): back
+    to back, and with ``gap_s`` of sleep between ticks as in the paced loop."""
+    peer = PeerProcess()
+    out: dict[str, float] = {}
+    try:
+        for name, gap in (("back to back", 0.0), (f"{gap_s * 1e3:g} ms sleep between", gap_s)):
+            m = FakeClockService(peer.port, tracking_error_limit=100.0)
+            try:
+                m.bring_up_running(100)
+                svc, own = m.svc, []
+                for _ in range(ticks):
+                    if gap:
+                        time.sleep(gap)
+                    m.tick()
+                    r, u, w = svc._last_costs
+                    own.append((r + u + w - svc.plc.rtt_write_s - svc.plc.rtt_read_s) * 1e6)
+                out[name] = median(own)
+                out[f"{name} state"] = m.state()
+            finally:
+                m.close()
+    finally:
+        peer.kill()
+    return out
+
+
 # ------------------------------------------------------------- 3. reaction, fake clock
 def bench_reaction(tmp: Path, trials: int) -> dict:
     res: dict[str, list] = {"enc_zero": [], "enc_stop_state": [], "plc_kill_zero": [],
@@ -699,6 +728,13 @@ def report_tick(tick: dict, base: dict) -> None:
           f"{tick['tracking_error_m'] * 100:.1f} cm")
 
 
+def report_warmth(w: dict) -> None:
+    print("\nThe same tick warm and cold (fake clock, virtual CAN bus, S7 peer process)")
+    for k, v in w.items():
+        if not k.endswith("state"):
+            print(f"    own work p50 {k:24} {v:6.1f} us   (state {w[k + ' state']})")
+
+
 def report_reaction(rx: dict, exact: list[float], real: dict, stale_ticks: int) -> None:
     print("\nReaction to a lost device (fake clock, exact; medians over trials)")
     enc = [z for z in rx["enc_zero"] if z > 0]
@@ -758,6 +794,7 @@ def main() -> int:
             print("tick cost run ...", flush=True)
             tick = bench_tick_cost(tmp, a.tick_seconds)
             tick_base = bench_tick_cost(tmp, a.tick_seconds, direct=False)
+            warmth = bench_tick_warmth()
         if "reaction" in parts:
             print("reaction trials ...", flush=True)
             rx = bench_reaction(tmp, a.trials)
@@ -767,6 +804,7 @@ def main() -> int:
             report_timing(timing)
         if tick:
             report_tick(tick, tick_base)
+            report_warmth(warmth)
         if rx:
             report_reaction(rx, exact, real, cfg["safety"]["encoder_stale_ticks"])
         print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
