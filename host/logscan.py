@@ -1,7 +1,7 @@
 """A fast streaming scan of MCAP logs, for the replay and report tools.
 
-Why not ``mcaplog.iter_messages``: that reader goes through mcap's pure-Python record
-parser, which parses every message record and every message-index entry field by field.
+Why not mcap's own reader: it goes through mcap's pure-Python record parser, which parses
+every message record and every message-index entry field by field.
 On a 10-minute 500 Hz log (720k messages, 97 MB) it took 5.2 s just to iterate, 10 s with
 JSON decoding, on this VM. This scan walks the file's top-level records itself, skips
 message indexes with a seek, decompresses each chunk once and slices the message records
@@ -9,11 +9,13 @@ out of it with one ``struct.unpack_from`` each (0.8 s for the same file). JSON i
 only for the topics asked for, with ``orjson`` when it is installed (3 us per tick
 message against 26 us for ``json``).
 
-Semantics are those of ``mcaplog.iter_messages``: file order, ``start <= t < end``, memory
-bounded by one chunk, a file cut off by a crash read up to its last complete chunk and a
-``TruncatedLogWarning`` issued (a chunk whose CRC or decompression fails counts as the
-damage). Chunks outside the time window are skipped undecompressed when the file has a
-summary section (so every channel is known without reading them).
+Semantics are those of ``mcaplog.iter_messages`` (which is a thin layer over this scan):
+file order, ``start <= t < end``, memory bounded by one chunk, a file cut off by a crash
+read up to its last complete chunk and a ``TruncatedLogWarning`` issued (a chunk whose
+CRC or decompression fails counts as the damage; so does a summary section cut off after
+the last message, though nothing is lost then). Chunks outside the time window are
+skipped undecompressed when the file has a summary section (so every channel is known
+without reading them).
 
 Record layouts: MCAP specification, records Header 0x01 ... DataEnd 0x0F.
 """
@@ -140,18 +142,27 @@ def check_mcap(path: str | os.PathLike) -> bool:
     raise NotMcapError(f"{path}: not an MCAP file (it starts with {head[:8]!r})")
 
 
+def _ends_with_footer(f: IO[bytes]) -> bool:
+    """True if the file ends with a footer record and the closing magic."""
+    f.seek(0, os.SEEK_END)
+    size = f.tell()
+    if size < 2 * len(MAGIC) + _FOOTER_LEN:
+        return False
+    f.seek(size - len(MAGIC) - _FOOTER_LEN)
+    tail = f.read(_FOOTER_LEN + len(MAGIC))
+    return tail[-len(MAGIC):] == MAGIC and tail[0] == _OP_FOOTER
+
+
 def read_summary_channels(f: IO[bytes]) -> dict[int, Channel] | None:
     """All channels of a finished file from its summary section, or None (no footer, no
     summary, or damage): then chunks cannot be skipped without reading them."""
     try:
         f.seek(0, os.SEEK_END)
         size = f.tell()
-        if size < 2 * len(MAGIC) + _FOOTER_LEN:
+        if not _ends_with_footer(f):
             return None
         f.seek(size - len(MAGIC) - _FOOTER_LEN)
         tail = f.read(_FOOTER_LEN + len(MAGIC))
-        if tail[-len(MAGIC) :] != MAGIC or tail[0] != _OP_FOOTER:
-            return None
         (summary_start,) = _U64.unpack_from(tail, 9)
         if summary_start == 0 or summary_start >= size:
             return None
@@ -278,6 +289,11 @@ def _scan_file(path: Path, wanted: set[str] | None, start_ns: int | None,
                     name, o = _str(body, 0)
                     st.metadata[name] = _str_map(body, o)[0]
                 elif op in (_OP_DATA_END, _OP_FOOTER):
+                    if op == _OP_DATA_END and not _ends_with_footer(f):
+                        msg = (f"{path}: log cut off inside its summary section (after "
+                               "the last message; every message was read)")
+                        st.truncated.append(msg)
+                        warnings.warn(msg, TruncatedLogWarning, stacklevel=2)
                     return
                 else:  # header, message indexes, attachments ...: skip
                     f.seek(n, os.SEEK_CUR)

@@ -337,47 +337,27 @@ def iter_messages(
     ``path`` may also be a list of segments (see segment_paths). Memory stays bounded (one
     chunk at a time). A file cut off by a crash is read up to its last complete chunk,
     then a TruncatedLogWarning is issued; a message that is not valid JSON is skipped
-    with a warning.
+    with a warning. The reading is ``logscan.scan``'s (one implementation; it slices
+    the messages of the wanted topics out of each chunk instead of parsing every record).
     """
+    from tmrctl.host.logscan import ScanStats, check_mcap, scan  # logscan builds on this
+
     paths = [path] if isinstance(path, str | os.PathLike) else list(path)
-    wanted = None if topics is None else set([topics] if isinstance(topics, str) else topics)
+    wanted = None if topics is None else ([topics] if isinstance(topics, str) else topics)
     start_ns = None if start is None else round(start * 1e9)
     end_ns = None if end is None else round(end * 1e9)
     for p in paths:
-        yield from _iter_file(Path(p), wanted, start_ns, end_ns)
-
-
-def _iter_file(
-    path: Path, wanted: set[str] | None, start_ns: int | None, end_ns: int | None
-) -> Iterator[tuple[str, str, float, dict]]:
-    with open(path, "rb") as f:
-        if not _check_start(f, path):
-            return
-        reader = NonSeekingReader(f, validate_crcs=True)
-        stream = reader.iter_messages(
-            topics=wanted, starting_at=start_ns, ending_before=end_ns, log_time_order=False
-        )
-        count = 0
-        while True:
-            try:
-                schema, channel, message = next(stream)
-            except StopIteration:
-                return
-            except Exception as exc:  # noqa: BLE001 - any damage past the last good chunk
-                warnings.warn(
-                    f"{path}: log cut off or damaged after {count} messages "
-                    f"({type(exc).__name__}: {exc}); the rest is lost",
-                    TruncatedLogWarning,
-                    stacklevel=3,
-                )
-                return
-            try:
-                msg = json.loads(message.data)
-            except ValueError as exc:
-                warnings.warn(f"{path}: {channel.topic}: bad JSON skipped: {exc}", stacklevel=3)
+        if not check_mcap(p):
+            warnings.warn(f"{p}: empty or cut before its header", TruncatedLogWarning,
+                          stacklevel=2)
+            continue
+        st = ScanStats()
+        for topic, schema, t_ns, msg in scan(p, wanted, start_ns, end_ns, st):
+            if msg is None and st.bad_json:
+                st.bad_json = 0
+                warnings.warn(f"{p}: {topic}: bad JSON skipped", stacklevel=2)
                 continue
-            count += 1
-            yield channel.topic, schema.name if schema else "", message.log_time / 1e9, msg
+            yield topic, schema, t_ns / 1e9, msg
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
