@@ -287,7 +287,7 @@ class Service:
             "trajectory": self.trajectory.name if self.trajectory else None,
             "devices": {n: Health(d.health).name for n, d in self.devices.items()},
             "timing": {"ticks": snap["ticks"], "overruns": snap["overruns"],
-                       "overrun_share": snap["overrun_share"],
+                       "skipped": snap["skipped"], "overrun_share": snap["overrun_share"],
                        "lateness_p50_us": snap["lateness"]["p50_us"],
                        "lateness_p99_us": snap["lateness"]["p99_us"]},
             "telemetry_dropped": self.telemetry.dropped, "realtime": self.rt_report,
