@@ -203,8 +203,9 @@ def scan(
 ) -> Iterator[tuple[str, str, int, Any]]:
     """Yield ``(topic, schema, log_time_ns, message)`` for the wanted topics (all if
     ``topics`` is None) with ``start_ns <= t < end_ns``, in file order, over one file or a
-    list of segments. ``message`` is the decoded JSON (None if it is not valid JSON;
-    counted in ``stats.bad_json``) or, with ``decode=False``, the raw bytes. ``stats``
+    list of segments. ``message`` is the decoded JSON (a message that is not valid JSON
+    is skipped and counted in ``stats.bad_json``) or, with ``decode=False``, the raw
+    bytes. ``stats``
     (optional) collects counts of every topic in the window, schemas, metadata and
     damage as the scan goes. Raises NotMcapError for a file that is not MCAP."""
     if isinstance(paths, str | os.PathLike):

@@ -352,12 +352,16 @@ def iter_messages(
                           stacklevel=2)
             continue
         st = ScanStats()
+        bad = 0
         for topic, schema, t_ns, msg in scan(p, wanted, start_ns, end_ns, st):
-            if msg is None and st.bad_json:
-                st.bad_json = 0
-                warnings.warn(f"{p}: {topic}: bad JSON skipped", stacklevel=2)
-                continue
+            if st.bad_json != bad:  # scan skips (and counts) a message that is not JSON
+                warnings.warn(f"{p}: {st.bad_json - bad} message(s) not valid JSON, "
+                              "skipped", stacklevel=2)
+                bad = st.bad_json
             yield topic, schema, t_ns / 1e9, msg
+        if st.bad_json != bad:
+            warnings.warn(f"{p}: {st.bad_json - bad} message(s) not valid JSON, skipped",
+                          stacklevel=2)
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:

@@ -270,3 +270,23 @@ def test_rotation_produces_several_valid_files(tmp_path):
         warnings.simplefilter("error")
         reasons = [int(m[3]["reason"]) for m in iter_messages(files)]
     assert reasons == list(range(n))
+
+
+def test_a_message_that_is_not_json_is_skipped_with_a_warning(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "bad.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("tmrctl.Event", "jsonschema", b"{}")
+        cid = w.register_channel("/e", "json", sid)
+        for i, data in enumerate((b'{"n": 1}', b"\xff not json", b'{"n": 3}', b"{")):
+            w.add_message(cid, log_time=i * 1000, data=data, publish_time=i * 1000)
+        w.finish()
+    with pytest.warns(UserWarning, match="not valid JSON") as record:
+        got = list(iter_messages(path))
+    assert len([w for w in record if "JSON" in str(w.message)]) == 2  # the last one too
+    assert [(m[0], m[1], m[3]) for m in got] == [("/e", "tmrctl.Event", {"n": 1}),
+                                                 ("/e", "tmrctl.Event", {"n": 3})]
+    assert [m[2] for m in got] == [0.0, 2e-6]
