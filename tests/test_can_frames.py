@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import select
 import socket
 import time
@@ -20,9 +21,12 @@ from tmrctl.firmware.devices.can_frames import (
     CAN_ERR_FLAG,
     CAN_RTR_FLAG,
     BusFrameReader,
+    BusFrameWriter,
     SocketcanFrameReader,
     UdpMulticastFrameReader,
+    UdpMulticastFrameWriter,
     frame_reader,
+    frame_writer,
 )
 from tmrctl.firmware.devices.encoder_can import EncoderCard
 from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
@@ -256,17 +260,11 @@ def test_direct_reader_survives_a_closed_socket_and_reopens():
 
 
 def test_udp_multicast_writer_sends_python_cans_datagram(buses):
-    from tmrctl.firmware.devices.can_frames import (
-        BusFrameWriter,
-        UdpMulticastFrameWriter,
-        frame_writer,
-    )
-
     port, tx, rx_a, _ = buses
     w = frame_writer(tx)
     assert isinstance(w, UdpMulticastFrameWriter)
     assert isinstance(frame_writer(tx, direct=False), BusFrameWriter)
-    sniff = socket.socket(fileno=__import__("os").dup(rx_a.fileno()))
+    sniff = socket.socket(fileno=os.dup(rx_a.fileno()))
     try:
         frames = [(0x181, bytes(range(8))), (0x7FF, b""), (0x183, b"\x01\x02\x03")]
         for fid, data in frames:

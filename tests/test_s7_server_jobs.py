@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import time
 
 import pytest
 from snap7.datatypes import S7Area, S7WordLen
@@ -54,8 +55,6 @@ def test_fast_answers_are_snap7s_byte_for_byte():
 
 
 def test_fast_jobs_count_as_requests_and_honour_slow_s():
-    import time
-
     peer = S7Peer()
     peer.start()
     try:
