@@ -38,8 +38,7 @@ from tmrctl.hil.devices.s7_peer import (
     PeerHooks,
     PlcCycle,
     ideal_drive,
-    peer_arg_parser,
-    serve_until_signal,
+    run_peer_process,
 )
 
 FC_READ_HOLDING = 3
@@ -214,29 +213,10 @@ class ModbusPeer(PeerHooks):
         self._st_out[:] = buf
 
 
-def run_modbus_peer_process(port: int = 0, portfile: str | None = None,
-                            host: str = "127.0.0.1", watchdog_s: float = 0.05,
-                            torque_limit_nm: float = 10.0, cycle_s: float = 0.001,
-                            dc_bus_v: float = 48.0) -> None:
-    """Process entry: run a ModbusPeer until SIGTERM (or until killed)."""
-    prog = PlcProgram(watchdog_s=watchdog_s, torque_limit_nm=torque_limit_nm)
-    prog.dc_bus_v = dc_bus_v
-    peer = ModbusPeer(prog, host=host, port=port, cycle_s=cycle_s)
-
-    def start() -> int:
-        peer.start()
-        return peer.port
-
-    serve_until_signal(start, peer.stop, portfile)
-
-
 def main(argv: list[str] | None = None) -> None:
     """``python -m tmrctl.hil.devices.modbus_peer --port 0 --portfile F``."""
-    a = peer_arg_parser("Modbus TCP PLC emulator running the tmrctl PLC program").parse_args(
-        argv)
-    run_modbus_peer_process(port=a.port, portfile=a.portfile, host=a.host,
-                            watchdog_s=a.watchdog_s, torque_limit_nm=a.torque_limit,
-                            cycle_s=a.cycle_s, dc_bus_v=a.dc_bus_v)
+    run_peer_process(ModbusPeer, "Modbus TCP PLC emulator running the tmrctl PLC program",
+                     argv)
 
 
 if __name__ == "__main__":

@@ -598,21 +598,6 @@ class PeerProcess:
             self.proc.stdout.close()
 
 
-def run_s7_peer_process(port: int = 0, portfile: str | None = None, host: str = "127.0.0.1",
-                        watchdog_s: float = 0.05, torque_limit_nm: float = 10.0,
-                        cycle_s: float = 0.001, dc_bus_v: float = 48.0) -> None:
-    """Process entry: run an S7Peer until SIGTERM (or until killed)."""
-    prog = PlcProgram(watchdog_s=watchdog_s, torque_limit_nm=torque_limit_nm)
-    prog.dc_bus_v = dc_bus_v
-    peer = S7Peer(prog, host=host, port=port, cycle_s=cycle_s)
-
-    def start() -> int:
-        peer.start()
-        return peer.port
-
-    serve_until_signal(start, peer.stop, portfile)
-
-
 def peer_arg_parser(description: str) -> argparse.ArgumentParser:
     """Command-line options shared by the peer processes."""
     ap = argparse.ArgumentParser(description=description)
@@ -626,12 +611,25 @@ def peer_arg_parser(description: str) -> argparse.ArgumentParser:
     return ap
 
 
+def run_peer_process(peer_class: Callable[..., PeerHooks], description: str,
+                     argv: list[str] | None = None) -> None:
+    """Process entry of a PLC peer (S7 or Modbus): options from ``argv``, then serve the
+    PLC program until SIGTERM (or until killed)."""
+    a = peer_arg_parser(description).parse_args(argv)
+    prog = PlcProgram(watchdog_s=a.watchdog_s, torque_limit_nm=a.torque_limit)
+    prog.dc_bus_v = a.dc_bus_v
+    peer = peer_class(prog, host=a.host, port=a.port, cycle_s=a.cycle_s)
+
+    def start() -> int:
+        peer.start()
+        return peer.port
+
+    serve_until_signal(start, peer.stop, a.portfile)
+
+
 def main(argv: list[str] | None = None) -> None:
     """``python -m tmrctl.hil.devices.s7_peer --port 0 --portfile F``."""
-    a = peer_arg_parser("S7 PLC emulator running the tmrctl PLC program").parse_args(argv)
-    run_s7_peer_process(port=a.port, portfile=a.portfile, host=a.host,
-                        watchdog_s=a.watchdog_s, torque_limit_nm=a.torque_limit,
-                        cycle_s=a.cycle_s, dc_bus_v=a.dc_bus_v)
+    run_peer_process(S7Peer, "S7 PLC emulator running the tmrctl PLC program", argv)
 
 
 if __name__ == "__main__":
