@@ -31,6 +31,7 @@ from __future__ import annotations
 import os
 import socket
 import struct
+from abc import ABC, abstractmethod
 from typing import Any
 
 import can
@@ -54,15 +55,16 @@ def socketcan_id(arbitration_id: int, extended: bool, remote: bool, error: bool)
             | (CAN_RTR_FLAG if remote else 0) | (CAN_ERR_FLAG if error else 0))
 
 
-class FrameReader:
+class FrameReader(ABC):
     """One small interface: ``recv()`` -> ``(can_id, data)`` or None, never blocking."""
 
     kind = "abstract"
 
+    @abstractmethod
     def recv(self) -> Frame | None:
-        raise NotImplementedError
+        """The next pending frame, or None when there is none now."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - a default: most readers hold nothing
         """Release what the reader holds (not the bus: python-can owns that)."""
 
 
@@ -174,13 +176,14 @@ def frame_reader(bus: can.BusABC, direct: bool = True) -> FrameReader:
     return BusFrameReader(bus)
 
 
-class FrameWriter:
+class FrameWriter(ABC):
     """One small interface: ``send(arbitration_id, data)`` of an 11-bit data frame."""
 
     kind = "abstract"
 
+    @abstractmethod
     def send(self, arbitration_id: int, data: bytes) -> None:
-        raise NotImplementedError
+        """Put one frame on the bus (raises on a send failure)."""
 
 
 class BusFrameWriter(FrameWriter):
