@@ -465,7 +465,7 @@ def bench_tick_cost(tmp: Path, seconds: float, idle_seconds: float = 3.0,
             w0, r0 = plc.writes, plc.reads
             can_recv[0] = 0.0
             svc.tick(now, tk.clamped_dt)
-            r, u, w = svc._last_costs
+            r, u, w, _ = svc._last_costs
             if phase in phases and plc.writes == w0 + 1 and plc.reads == r0 + 1:
                 ph = phases[phase]
                 rw, rr = plc.rtt_write_s, plc.rtt_read_s
@@ -532,7 +532,7 @@ def bench_tick_warmth(ticks: int = 3000, gap_s: float = 0.0015) -> dict:
                     if gap:
                         time.sleep(gap)
                     m.tick()
-                    r, u, w = svc._last_costs
+                    r, u, w, _ = svc._last_costs
                     own.append((r + u + w - svc.plc.rtt_write_s - svc.plc.rtt_read_s) * 1e6)
                 out[name] = median(own)
                 out[f"{name} state"] = m.state()
@@ -693,6 +693,14 @@ def report_timing(timing: dict[float, dict[str, list[dict]]]) -> None:
             True, b_p50, "empty loop")
         row(f"{tag} p50 lateness ratio on/off", on_p50 / off_p50, "x", TARGETS["log_ratio"],
             True, math.nan, "(p50s are 12 %-wide histogram bins: ratios step by 1.12)")
+        # the service's own statistics: work minus the PLC round trips, as deployed
+        own_on = median([r["own_p50_us"] for r in on])
+        own_off = median([r["own_p50_us"] for r in off])
+        row(f"{tag} tick own work p50, logging on", own_on, "us", TARGETS["tick_work_us"],
+            True, own_off, "logging off")
+        print(f"  {tag} own work p99 {median([r['own_p99_us'] for r in on]):.0f} us; PLC "
+              f"wire p50 {median([r['wire_p50_us'] for r in on]):.0f} us a tick (service "
+              "status, whole run, 12 %-wide bins)")
         print(f"  {tag} lateness p99 on {on_p99:.0f} us (baseline "
               f"{median([r['lateness_p99_us'] for r in b]):.0f} us); final states "
               f"{sorted({r['state'] for r in on + off})}; exit codes "

@@ -289,7 +289,10 @@ class Service:
             "timing": {"ticks": snap["ticks"], "overruns": snap["overruns"],
                        "skipped": snap["skipped"], "overrun_share": snap["overrun_share"],
                        "lateness_p50_us": snap["lateness"]["p50_us"],
-                       "lateness_p99_us": snap["lateness"]["p99_us"]},
+                       "lateness_p99_us": snap["lateness"]["p99_us"],
+                       "own_p50_us": snap["stages"]["own"]["p50_us"],
+                       "own_p99_us": snap["stages"]["own"]["p99_us"],
+                       "wire_p50_us": snap["stages"]["wire"]["p50_us"]},
             "telemetry_dropped": self.telemetry.dropped, "realtime": self.rt_report,
         }
 
@@ -299,6 +302,7 @@ class Service:
         pc = time.perf_counter
         c0 = pc()
         plc, enc, gnss = self.plc, self.enc, self.gnss
+        wire0 = plc.wire_s
         enc.read(now)
         plc.read(now)
         if self.lockstep:
@@ -412,7 +416,7 @@ class Service:
             started is not None, heading0, tl, tr)
         if self.log_raw:
             self._publish_raw(t)
-        self._last_costs = (c1 - c0, c2 - c1, c3 - c2)
+        self._last_costs = (c1 - c0, c2 - c1, c3 - c2, plc.wire_s - wire0)
 
     def _autostart_step(self, t: float) -> None:
         """Arm, then start ``service.autostart`` once the robot can (HIL demo, tests)."""
@@ -497,8 +501,8 @@ class Service:
         self.telemetry.publish_timing(
             self.t, snap["period_s"], snap["ticks"], snap["overruns"], lat["p50_us"],
             lat["p99_us"], lat["max_us"], stg["read"]["p50_us"], stg["update"]["p50_us"],
-            math.nan, stg["write"]["p50_us"], math.nan, stg["work"]["p50_us"],
-            stg["work"]["p99_us"])
+            stg["write"]["p50_us"], stg["wire"]["p50_us"], stg["own"]["p50_us"],
+            stg["own"]["p99_us"], stg["work"]["p50_us"], stg["work"]["p99_us"])
         self.notifier.status(f"{self.sup.state.value}; overruns {snap['overruns']}; "
                              f"lateness p50 {lat['p50_us']:.0f} us")
 
@@ -549,7 +553,7 @@ class Service:
         clock, stats = self.clock, self.stats
         n = 0
         shutting = False
-        self._last_costs = (0.0, 0.0, 0.0)
+        self._last_costs = (0.0, 0.0, 0.0, 0.0)
         while True:
             tk = clock.wait()
             if tk is None:  # lockstep clock closed
@@ -560,8 +564,8 @@ class Service:
                 self.t0_clock = 0.0 if self.lockstep else now
             self.t = now - self.t0_clock
             self.tick(now, tk.clamped_dt)
-            r, u, w = self._last_costs
-            stats.record(tk.lateness, r, u, w, tk.skipped)
+            r, u, w, wire = self._last_costs
+            stats.record(tk.lateness, r, u, w, tk.skipped, wire)
             n += 1
             if self.sup.events:
                 self._drain_events()

@@ -6,7 +6,7 @@ precompiled ``struct.Struct`` objects into a reused buffer and hands them to the
 with a non-blocking ``send``. A separate recorder process (``tmrctl record``) receives,
 decodes and writes MCAP.
 
-Wire format (version 1, all little-endian; see docs/telemetry.md): every record starts
+Wire format (version 2, all little-endian; see docs/telemetry.md): every record starts
 with a 16-byte header ``magic b"TMRT", version u8, type u8, length u16, seq u32,
 dropped u32`` followed by the record's fields. ``length`` is the whole record's size, so
 several records can travel in one datagram (batching). ``seq`` counts the records the
@@ -41,7 +41,7 @@ from typing import Any
 from tmrctl.firmware.devices.base import DeviceError
 
 MAGIC = b"TMRT"
-VERSION = 1
+VERSION = 2  # 2: TIMING has the wire/own split (cost_wire_us, cost_own_*)
 
 # Record types.
 TICK = 1
@@ -116,12 +116,13 @@ TIMING_LAYOUT: tuple[tuple[str, str], ...] = (
     ("late_p50_us", "d"),  # wake-up lateness over the last window, us
     ("late_p99_us", "d"),
     ("late_max_us", "d"),
-    ("cost_read_us", "d"),  # median cost of each stage over the last window, us
-    ("cost_estimate_us", "d"),
-    ("cost_control_us", "d"),
+    ("cost_read_us", "d"),  # median cost of each stage since start, us (incl. the wire)
+    ("cost_update_us", "d"),
     ("cost_write_us", "d"),
-    ("cost_telemetry_us", "d"),
-    ("cost_total_p50_us", "d"),
+    ("cost_wire_us", "d"),  # median time a tick waited on the PLC link, us
+    ("cost_own_p50_us", "d"),  # the tick's own work: read + update + write - wire, us
+    ("cost_own_p99_us", "d"),
+    ("cost_total_p50_us", "d"),  # read + update + write, us
     ("cost_total_p99_us", "d"),
 )
 TIMING_FIELDS: tuple[str, ...] = tuple(name for name, _ in TIMING_LAYOUT)

@@ -6,7 +6,7 @@ The control loop is written against :class:`LoopClock`::
     while (tick := clock.wait()) is not None:
         t_read = ...; read(tick.now); ...
         update(tick.clamped_dt); write(tick.now)
-        stats.record_tick(tick, read_s, update_s, write_s)
+        stats.record_tick(tick, read_s, update_s, write_s, wire_s)
 
 :class:`FixedRateClock` is phase-locked to absolute deadlines ``t0 + k * period``:
 the deadline of tick ``k`` is computed from ``k`` (never accumulated), so it does not
@@ -449,6 +449,11 @@ class TimingStats:
     nothing lasting. An *overrun* is a tick whose lateness plus work (read + update +
     write) exceeded the period; skipped deadlines are counted separately and both
     make up :attr:`overrun_share`. Percentiles are computed only by :meth:`snapshot`.
+
+    ``wire_s`` is the part of the work spent waiting on a device link (the PLC's
+    request/reply round trips): ``wire`` keeps it, and ``own`` the rest of the work
+    (work - wire), the tick's own CPU cost, so that a slow link and a slow tick are
+    told apart.
     """
 
     STAGES = ("read", "update", "write")
@@ -462,6 +467,8 @@ class TimingStats:
         self.update = LogHistogram()
         self.write = LogHistogram()
         self.work = LogHistogram()
+        self.wire = LogHistogram()
+        self.own = LogHistogram()
         self.ticks = 0
         self.overruns = 0
         self.skipped = 0
@@ -473,8 +480,10 @@ class TimingStats:
         update_s: float = 0.0,
         write_s: float = 0.0,
         skipped: int = 0,
+        wire_s: float = 0.0,
     ) -> None:
-        """Record one tick: its lateness, stage costs (seconds) and deadlines skipped before it."""
+        """Record one tick: its lateness, stage costs (seconds), deadlines skipped before
+        it and the part of the stage costs spent waiting on a device link."""
         self.ticks += 1
         if skipped:
             self.skipped += skipped
@@ -486,12 +495,15 @@ class TimingStats:
         self.update.record(update_s * 1e6)
         self.write.record(write_s * 1e6)
         self.work.record(work * 1e6)
+        self.wire.record(wire_s * 1e6)
+        self.own.record((work - wire_s) * 1e6)
 
     def record_tick(
-        self, tick: Tick, read_s: float = 0.0, update_s: float = 0.0, write_s: float = 0.0
+        self, tick: Tick, read_s: float = 0.0, update_s: float = 0.0, write_s: float = 0.0,
+        wire_s: float = 0.0,
     ) -> None:
         """:meth:`record` with the lateness and skipped count taken from ``tick``."""
-        self.record(tick.lateness, read_s, update_s, write_s, tick.skipped)
+        self.record(tick.lateness, read_s, update_s, write_s, tick.skipped, wire_s)
 
     @property
     def overrun_share(self) -> float:
@@ -513,12 +525,15 @@ class TimingStats:
                 "update": self.update.summary(),
                 "write": self.write.summary(),
                 "work": self.work.summary(),
+                "wire": self.wire.summary(),
+                "own": self.own.summary(),
             },
         }
 
     def reset(self) -> None:
         """Start counting afresh (buffers are kept)."""
-        for h in (self.lateness, self.read, self.update, self.write, self.work):
+        for h in (self.lateness, self.read, self.update, self.write, self.work, self.wire,
+                  self.own):
             h.reset()
         self.ticks = 0
         self.overruns = 0

@@ -34,7 +34,8 @@ from tmrctl.firmware import metrics as fw_metrics
 from tmrctl.host import logscan, schemas
 from tmrctl.host.mcaplog import LOG_METADATA, segment_paths
 
-SUPPORTED_SCHEMA_VERSIONS: tuple[int, ...] = (1,)
+SUPPORTED_SCHEMA_VERSIONS: tuple[int, ...] = (1, 2)  # 2 changed only tmrctl.Timing's cost
+# fields; what is read here (late_*, cost_total_p99_us) is in both
 """Schema versions (``tmrctl.log`` metadata ``schema_version``) this code reads."""
 
 TICK_TOPIC = "/tick"

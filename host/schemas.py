@@ -20,7 +20,7 @@ import json
 import math
 from typing import Any
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: tmrctl.Timing v2 (the wire/own split of the tick cost)
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 
@@ -96,12 +96,14 @@ TICK = _obj(
 
 _TIMING_FLOATS = (
     "period_s", "late_p50_us", "late_p99_us", "late_max_us", "cost_read_us",
-    "cost_estimate_us", "cost_control_us", "cost_write_us", "cost_telemetry_us",
+    "cost_update_us", "cost_write_us", "cost_wire_us", "cost_own_p50_us", "cost_own_p99_us",
     "cost_total_p50_us", "cost_total_p99_us",
 )  # fmt: skip
 TIMING = _obj(
     "tmrctl.Timing",
-    "Loop timing snapshot: wake-up lateness and per-stage costs over the last window, us.",
+    "Loop timing since start, us: wake-up lateness; medians of the read, update and write "
+    "stages and of the wait on the PLC link (wire); the tick's own work (stages - wire) "
+    "and its total (stages), p50 and p99.",
     {
         "t": _NUM,
         "ticks": _INT,
@@ -253,7 +255,7 @@ SCHEMAS: dict[str, dict] = {
 }  # fmt: skip
 """Schema name -> JSON schema. The name is what the MCAP schema record carries."""
 
-VERSIONS: dict[str, int] = {name: 1 for name in SCHEMAS}
+VERSIONS: dict[str, int] = {name: 1 for name in SCHEMAS} | {"tmrctl.Timing": 2}
 """Schema name -> version of that schema (Foxglove's are theirs, pinned at 1 here)."""
 
 

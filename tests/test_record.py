@@ -67,7 +67,7 @@ def test_recorder_process_records_a_fast_stream_and_accounts_for_drops(tmp_path)
         pub.publish_tick(**tick(i))
         if i % 500 == 0:
             pub.publish_raw(100.0 + i * 0.002, tm.RAW_CAN, b"\x01\x02\x03", aux=0x181)
-    pub.publish_timing(110.0, 0.002, n, 3, *[1.0] * 10)
+    pub.publish_timing(110.0, 0.002, n, 3, *[1.0] * 11)
     pub.publish_event(110.0, "supervisor", "test over", "RUN", "IDLE", tm.WARNING)
     pub.close()
     code, output = rec.stop(signal.SIGTERM)
@@ -118,7 +118,7 @@ def test_paced_stream_is_recorded_completely_with_every_topic(tmp_path):
             pub.publish_raw(t, tm.RAW_NMEA, b"$GNGGA,120000.00,,,,,0,,,,,,,,*00\r\n")
             pub.publish_raw(t, tm.RAW_CAN, b"\xaa\xbb", aux=0x201)
     pub.publish_event(103.0, "supervisor", "done", "RUN", "IDLE")
-    pub.publish_timing(103.0, 0.002, n, 0, *[2.0] * 10)
+    pub.publish_timing(103.0, 0.002, n, 0, *[2.0] * 11)
     pub.close()
     code, output = rec.stop(signal.SIGINT)
     assert code == 0, output

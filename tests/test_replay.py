@@ -193,7 +193,7 @@ def test_a_log_written_by_the_real_recorder(capsys, tmp_path):
         pub.publish_tick(**{**tick, "t": t, "x": 0.5 * t, "x_d": 0.5 * t + 0.03,
                             "flags": 1 if i % 4 == 0 else 0})
         if i % 250 == 0:
-            pub.publish_timing(t, 0.002, i, 0, 80.0, 900.0, 2000.0, 5, 5, 5, 5, 5, 30.0, 60.0)
+            pub.publish_timing(t, 0.002, i, 0, 80.0, 900.0, 2000.0, 5, 5, 5, 5, 5, 5, 30.0, 60.0)
         if i % 8 == 7:
             pub.flush()
             while (data := rec.receiver.recv(timeout=0.0)) is not None:
@@ -337,14 +337,21 @@ def versioned_log(path: Path, version: str | None) -> Path:
 
 
 @pytest.mark.parametrize("version, needle", [
-    ("2", "schema version 2 is not supported (this tmrctl reads schema version 1); it was "
-          "written by a newer tmrctl"),
-    ("0", "schema version 0 is not supported (this tmrctl reads schema version 1); it was "
-          "written by an older tmrctl"),
+    ("3", "schema version 3 is not supported (this tmrctl reads schema version 1, 2); it "
+          "was written by a newer tmrctl"),
+    ("0", "schema version 0 is not supported (this tmrctl reads schema version 1, 2); it "
+          "was written by an older tmrctl"),
 ])
 def test_other_schema_versions_are_refused_by_name(tmp_path, version, needle):
     p = run_cli("replay", str(versioned_log(tmp_path / f"v{version}.mcap", version)))
     assert p.returncode == 2 and needle in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_version_1_log_is_still_read(tmp_path, capsys):
+    """Version 2 changed only tmrctl.Timing's cost fields: older logs replay as before."""
+    code = replay.main([str(versioned_log(tmp_path / "v1.mcap", "1"))])
+    out = capsys.readouterr().out
+    assert code == 0 and "not supported" not in out
 
 
 def test_a_log_without_a_version_is_read_with_a_note(tmp_path, capsys):

@@ -296,6 +296,25 @@ def test_percentiles_match_numpy_within_a_bin():
     json.dumps(snap)  # plain data for status/logs
 
 
+def test_wire_time_is_split_from_the_own_work():
+    stats = TimingStats(0.002)
+    for k in range(100):
+        # 30 us read + 40 us update + 10 us write, of which 100..199 us on the wire
+        wire = (100 + k) * 1e-6
+        stats.record(1e-5, 30e-6 + wire * 0.5, 40e-6, 10e-6 + wire * 0.5, wire_s=wire)
+    snap = stats.snapshot()["stages"]
+    assert snap["own"]["max_us"] == pytest.approx(80.0)
+    assert snap["own"]["mean_us"] == pytest.approx(80.0)
+    assert stats.own.min == pytest.approx(80.0)
+    assert snap["wire"]["mean_us"] == pytest.approx(149.5)
+    assert snap["work"]["mean_us"] == pytest.approx(229.5)
+    assert within_one_bin(snap["wire"]["p50_us"], 149.5, stats.wire)
+    stats.record(0.0)  # no wire given: all of it is own work
+    assert stats.wire.count == stats.own.count == 101 and stats.wire.min == 0.0
+    stats.reset()
+    assert stats.wire.count == stats.own.count == 0
+
+
 def test_overruns_skips_and_reset():
     stats = TimingStats(0.001)
     stats.record(0.0001, 0.0001, 0.0002, 0.0001)  # 0.5 ms: fine

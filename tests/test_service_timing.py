@@ -118,3 +118,26 @@ def test_plc_link_loss_zeroes_the_torque_within_3_ticks(loss):
         if m is not None:
             m.close()
         peer.kill()
+
+
+def test_a_ticks_wire_time_is_its_plc_round_trips_and_a_timeout_counts_as_wire():
+    peer = PeerProcess()
+    m = None
+    try:
+        m = FakeClockService(peer.port)
+        m.bring_up_running(50)
+        svc, plc = m.svc, m.svc.plc
+        for _ in range(20):
+            m.tick()
+            r, u, w, wire = svc._last_costs
+            assert wire == pytest.approx(plc.rtt_write_s + plc.rtt_read_s, abs=1e-9)
+            assert 0.0 < wire < r + u + w
+        peer.pause()  # no answers: the read waits its I/O timeout on the wire
+        m.tick()
+        r, u, w, wire = svc._last_costs
+        assert not plc.link_up
+        assert wire >= 0.9 * plc.timeout_s and wire < r + u + w
+    finally:
+        if m is not None:
+            m.close()
+        peer.kill()

@@ -73,7 +73,7 @@ def test_round_trip_every_record_type(sock_path):
         for name in tm.TICK_OPTIONAL:
             del sim_free[name]
         pub.publish_tick(**sim_free)
-        timing = [1.5, 0.002, 1000, 7, *[float(i) for i in range(10)]]
+        timing = [1.5, 0.002, 1000, 7, *[float(i) for i in range(len(tm.TIMING_FIELDS) - 4)]]
         pub.publish_timing(*timing)
         pub.publish_raw(2.0, tm.RAW_CAN, b"\x11\x22\x33", aux=0x181)
         pub.publish_raw(2.1, tm.RAW_PLC, bytes(range(16)), tx=True, aux=42)

@@ -395,6 +395,9 @@ class PlcAdapterBase(HardwareComponent):
         # timing of the last exchange (perf_counter seconds)
         self.rtt_write_s = math.nan
         self.rtt_read_s = math.nan
+        # every second spent in requests (sent and waited for, failed ones too): the
+        # loop takes the difference across a tick as that tick's time on the wire
+        self.wire_s = 0.0
         # derived checks
         self.plc_alive = False
         self.seq_lag = 0
@@ -535,9 +538,11 @@ class PlcAdapterBase(HardwareComponent):
         try:
             self._status_next = self._send_command(client, self._cmd_buf)
         except Exception as exc:  # noqa: BLE001 - any failure drops the link
+            self.wire_s += time.perf_counter() - t0
             self._drop(exc)
             return
-        self.rtt_write_s = time.perf_counter() - t0
+        self.rtt_write_s = rtt = time.perf_counter() - t0
+        self.wire_s += rtt
         self.writes += 1
         self._link_worked = True
 
@@ -550,16 +555,19 @@ class PlcAdapterBase(HardwareComponent):
             return
         data = self._status_next
         self._status_next = None
+        t0 = time.perf_counter()
         try:
             if data is None:
-                t0 = time.perf_counter()
                 data = self._fetch_status(client)
-                self.rtt_read_s = time.perf_counter() - t0
+                self.rtt_read_s = rtt = time.perf_counter() - t0
+                self.wire_s += rtt
             else:  # no request now: the write's round trip carried it
                 self.rtt_read_s = 0.0
             if len(data) != STATUS_SIZE:
                 raise DeviceError(f"status block of {len(data)} bytes, want {STATUS_SIZE}")
         except Exception as exc:  # noqa: BLE001 - any failure drops the link
+            if data is None:  # the request failed: its wait was on the wire
+                self.wire_s += time.perf_counter() - t0
             self._drop(exc)
             return
         self.status_raw = data
