@@ -64,7 +64,7 @@ from tmrctl.firmware import ctl_client
 from tmrctl.firmware.devices.base import create
 from tmrctl.firmware.devices.plc_blocks import PlcCommand
 from tmrctl.firmware.geodesy import LocalTangentPlane
-from tmrctl.firmware.rt import freeze_gc, setup_realtime
+from tmrctl.firmware.rt import die_with_parent, freeze_gc, setup_realtime
 from tmrctl.firmware.service import Service, build_devices
 from tmrctl.firmware.timing import FixedRateClock, TimingStats
 from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
@@ -324,7 +324,8 @@ log_level = "warning"
     err = open(run_dir / "service.stderr", "w")  # noqa: SIM115 - closed below
     proc = subprocess.Popen([sys.executable, "-m", "tmrctl.host.cli", "run", "--config",
                              str(cfg_path)], stdout=err, stderr=err,
-                            stdin=subprocess.DEVNULL, start_new_session=True)
+                            stdin=subprocess.DEVNULL, start_new_session=True,
+                            preexec_fn=die_with_parent())
     result: dict = {"rate": rate, "logging": logging_on}
     try:
         _wait_state(ctl, "DISARMED", proc, 20)
@@ -405,6 +406,27 @@ def bench_timing(tmp: Path, seconds: float, rates: list[float], repeat: int,
 
 
 # ------------------------------------------------------------ 2. tick cost, in-process
+def _tick_cost_service(plc_port: int, gnss_port: str, can_port: int, seconds: float,
+                       direct: bool) -> tuple[Service, EncoderCardEmulator, dict]:
+    cfg = config_mod.load(base={
+        "plc": {"port": plc_port},
+        "encoder": {"interface": "udp_multicast", "channel": CAN_GROUP, "port": can_port,
+                    "direct_socket": direct},
+        "gnss": {"port": gnss_port, "origin_lat": ORIGIN[0], "origin_lon": ORIGIN[1],
+                 "origin_h": ORIGIN[2]},
+        "trajectory": {"circle_radius": max(2.0, SPEED * (seconds + 5) / (2 * math.pi))},
+        "service": {"control_socket": "", "telemetry_socket": "", "record": False,
+                    "realtime": False},
+    })
+    emu = EncoderCardEmulator(interface="udp_multicast", channel=CAN_GROUP,
+                              bus_kwargs={"port": can_port})
+    try:
+        return Service(cfg, devices=build_devices(cfg)), emu, cfg
+    except BaseException:
+        emu.close()
+        raise
+
+
 def bench_tick_cost(tmp: Path, seconds: float, idle_seconds: float = 3.0,
                     direct: bool = True) -> dict:
     """Own work of Service.tick with real adapters, paced at 500 Hz in this process.
@@ -414,20 +436,14 @@ def bench_tick_cost(tmp: Path, seconds: float, idle_seconds: float = 3.0,
     plc_peer = PeerProcess()
     pty = PtyGnss()
     port = can_port() + 1
-    cfg = config_mod.load(base={
-        "plc": {"port": plc_peer.port},
-        "encoder": {"interface": "udp_multicast", "channel": CAN_GROUP, "port": port,
-                    "direct_socket": direct},
-        "gnss": {"port": pty.port, "origin_lat": ORIGIN[0], "origin_lon": ORIGIN[1],
-                 "origin_h": ORIGIN[2]},
-        "trajectory": {"circle_radius": max(2.0, SPEED * (seconds + 5) / (2 * math.pi))},
-        "service": {"control_socket": "", "telemetry_socket": "", "record": False,
-                    "realtime": False},
-    })
-    emu = EncoderCardEmulator(interface="udp_multicast", channel=CAN_GROUP,
-                              bus_kwargs={"port": port})
-    svc = Service(cfg, devices=build_devices(cfg))
+    try:
+        svc, emu, cfg = _tick_cost_service(plc_peer.port, pty.port, port, seconds, direct)
+    except BaseException:
+        pty.close()
+        plc_peer.kill()
+        raise
     plant = WheelPlant(cfg["robot"])
+
     ltp = LocalTangentPlane(*ORIGIN)
     period = svc.period
     clock = FixedRateClock(period)

@@ -38,7 +38,9 @@ import errno
 import gc
 import os
 import resource
+import signal
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 __all__ = ["RtReport", "setup_realtime", "freeze_gc", "pin_to_cpu"]
@@ -108,6 +110,33 @@ def _libc() -> ctypes.CDLL | None:
         except OSError:
             continue
     return None
+
+
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(sig: int = signal.SIGTERM,
+                    then: Callable[[], None] | None = None) -> Callable[[], None]:
+    """A ``preexec_fn`` for ``subprocess.Popen``: the child gets ``sig`` when the thread
+    that started it dies (``PR_SET_PDEATHSIG``), and at once if its parent is already
+    gone, so that a companion or an emulator never outlives what it serves. ``then``
+    runs after (e.g. CPU pinning). Where prctl is missing the child simply lacks it.
+
+    Start such children from a thread that lives as long as they should (the main
+    thread): the signal follows the thread, not the process."""
+    parent = os.getpid()
+    libc = _libc()  # resolved before the fork: the child only calls it
+    prctl = getattr(libc, "prctl", None) if libc is not None else None
+
+    def arm() -> None:
+        if prctl is not None:
+            prctl(PR_SET_PDEATHSIG, sig, 0, 0, 0)
+            if os.getppid() != parent:  # the parent died before the prctl took hold
+                os.kill(os.getpid(), sig)
+        if then is not None:
+            then()
+
+    return arm
 
 
 def _fmt_limit(value: int, unit: str = "") -> str:

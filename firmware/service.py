@@ -37,7 +37,7 @@ from tmrctl.firmware import reference
 from tmrctl.firmware.ctlsock import ControlSocketServer
 from tmrctl.firmware.devices.base import DeviceError, Health, create
 from tmrctl.firmware.lockstep import SocketLockstepClock
-from tmrctl.firmware.rt import freeze_gc, pin_to_cpu, setup_realtime
+from tmrctl.firmware.rt import die_with_parent, freeze_gc, pin_to_cpu, setup_realtime
 from tmrctl.firmware.sdnotify import SdNotifier
 from tmrctl.firmware.stack import ControlStack, StepInput
 from tmrctl.firmware.supervisor import (
@@ -60,17 +60,6 @@ STATE_CODE = {s: i for i, s in enumerate(State)}
 FLAG_SATURATED = 1
 FLAG_RUNNING = 2
 FLAG_GNSS_FIX = 4
-
-
-def _die_with_parent() -> None:
-    """In the recorder child: get SIGTERM when the service dies, so that it finishes the
-    log instead of lingering (PR_SET_PDEATHSIG)."""
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
 
 
 def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
@@ -211,7 +200,7 @@ class Service:
             [sys.executable, "-m", "tmrctl.host.record", "--socket", svc["telemetry_socket"],
              "--out", svc["log_dir"], "--rotate-mb", str(svc["rotate_mb"]),
              "--metadata", meta.name], env=env, stdin=subprocess.DEVNULL,
-            preexec_fn=_die_with_parent)
+            preexec_fn=die_with_parent(signal.SIGTERM))
         log.info("recorder started (pid %d) -> %s; %s", self.recorder.pid, svc["log_dir"],
                  pin_to_cpu(svc["recorder_cpu"], self.recorder.pid, self._cpus))
         deadline = time.monotonic() + 5.0  # let it bind before the loop publishes

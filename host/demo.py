@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from tmrctl.firmware import config, metrics
+from tmrctl.firmware.rt import die_with_parent
 from tmrctl.hil.bench import FAULTS, BenchError, Fault, service_overrides
 from tmrctl.host.mcaplog import iter_messages
 
@@ -69,8 +70,10 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
             lockstep_sets = [f"service.cpu={cpus[0]}", f"service.recorder_cpu={cpus[1]}"]
         # the bench's PLC takes the COMMAND write and the STATUS read in one go
         lockstep_sets.append("plc.one_exchange=true")
+    # own sessions (a Ctrl-C reaches the demo, which stops them in order), but they
+    # end with the demo if it is killed
     bench = subprocess.Popen(bench_cmd, stdout=subprocess.PIPE, text=True,
-                             start_new_session=True)
+                             start_new_session=True, preexec_fn=die_with_parent())
     svc: subprocess.Popen[str] | None = None
     bench_out = ""
     try:
@@ -90,7 +93,7 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
             svc_sets.append("safety.encoder_stale_ticks=10")
         svc = subprocess.Popen(_tmrctl("run", "--config", os.devnull, *sum(
             (["--set", s] for s in svc_sets), [])), stderr=subprocess.PIPE, text=True,
-            start_new_session=True)
+            start_new_session=True, preexec_fn=die_with_parent())
         if lockstep:
             bench_out, _ = bench.communicate(timeout=bench_s * 20 + 120)
             _, err = svc.communicate(timeout=60)

@@ -6,6 +6,7 @@ import gc
 import json
 import math
 import os
+import signal
 import statistics
 import subprocess
 import sys
@@ -506,3 +507,53 @@ def test_cpu_config_keys_validated():
     assert cfg["service"]["cpu"] == 0 and cfg["service"]["recorder_cpu"] == 1
     with pytest.raises(config.ConfigError, match=r"service\.cpu.*\[-1, 1023\]"):
         config.load(overrides=["service.cpu=-2"])
+
+
+# ------------------------------------------------------------- children die with parent
+
+
+def _gone(pid: int, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
+                    return True  # dead, waiting for its (new) parent to reap it
+        except FileNotFoundError:
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_a_plc_peer_process_dies_with_the_process_that_started_it():
+    # the starter prints the peer's pid, then is SIGKILLed (no cleanup runs)
+    starter = subprocess.Popen(
+        [sys.executable, "-c", "import time\n"
+         "from tmrctl.hil.devices.s7_peer import PeerProcess\n"
+         "p = PeerProcess('s7')\nprint(p.proc.pid, flush=True)\ntime.sleep(60)"],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        peer_pid = int(starter.stdout.readline())
+        assert not _gone(peer_pid, 0.3)  # it runs while its starter does
+        starter.kill()
+        starter.wait()
+        assert _gone(peer_pid, 5.0), "the PLC peer outlived its starter"
+    finally:
+        starter.kill()
+        starter.wait()
+
+
+def test_die_with_parent_signals_a_child_whose_parent_is_already_gone(monkeypatch):
+    from tmrctl.firmware.rt import die_with_parent
+
+    # a hook made for another parent: to the child its parent is already gone
+    monkeypatch.setattr(os, "getpid", lambda: 2**22 + 7)
+    hook = die_with_parent(signal.SIGTERM)
+    monkeypatch.undo()
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"],
+                             preexec_fn=hook)
+    try:
+        assert child.wait(5) == -signal.SIGTERM
+    finally:
+        child.kill()
+        child.wait()

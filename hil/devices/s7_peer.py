@@ -63,6 +63,7 @@ from tmrctl.firmware.devices.plc_blocks import (
     pack_status_into,
     unpack_command_into,
 )
+from tmrctl.firmware.rt import die_with_parent
 from tmrctl.hil.devices.plc_logic import PlcProgram
 
 DriveModel = Callable[[PlcProgram, float], None]
@@ -553,8 +554,11 @@ class PeerProcess:
                  timeout_s: float = 15.0) -> None:
         cmd = [sys.executable, "-m", self.MODULES[kind], "--port", str(port)]
         pin = None if cpu is None else (lambda: os.sched_setaffinity(0, {cpu}))
+        # a PLC left behind by a crashed test or benchmark would keep scanning every
+        # 1 ms and disturb every timing measured after it: it dies with its starter
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL,
-                                     text=True, preexec_fn=pin)
+                                     text=True,
+                                     preexec_fn=die_with_parent(signal.SIGKILL, pin))
         assert self.proc.stdout is not None
         with selectors.DefaultSelector() as sel:
             sel.register(self.proc.stdout, selectors.EVENT_READ)
