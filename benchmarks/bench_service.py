@@ -25,7 +25,11 @@ with its target and a ratio against a baseline measured in the same invocation:
    (no controller), and a second run whose encoder card reads frames through python-can's
    ``recv`` instead of its socket (``encoder.direct_socket = false``). Then the same
    tick on a fake clock, back to back and with a 1.5 ms sleep between ticks: how much of
-   the cost is cold caches after the loop sleeps.
+   the cost is cold caches after the loop sleeps. And a *bare tick*: the tick's
+   essential components alone (the robot's socketcan frame reader on kernel
+   ``can_frame`` records, the S7 jobs, the trackers, the pose propagation, the two
+   speed loops, the COMMAND packing), paced the same way: the floor under the service's
+   tick on this machine in this run.
 3. Reaction times, exact, with ``Service.tick`` driven by a fake clock (now = t0 + k *
    period): encoder frames stop (virtual CAN bus) -> first tick commanding zero torque;
    the PLC peer process killed or SIGSTOPped (hung) -> first tick commanding zero torque.
@@ -50,6 +54,7 @@ import shutil
 import signal
 import socket
 import statistics
+import struct
 import subprocess
 import sys
 import tempfile
@@ -559,6 +564,131 @@ def bench_tick_warmth(ticks: int = 3000, gap_s: float = 0.0015) -> dict:
     return out
 
 
+# ------------------------------------------- 2c. a bare tick: the components alone
+_CAN_FRAME = struct.Struct("=IB3x8s")  # the kernel's struct can_frame (socketcan's records)
+
+
+def bare_card_process(port: int, stop: Any, rate: float) -> None:
+    """The card's COUNTS and STATUS frames as kernel ``can_frame`` records on a datagram
+    socket (what socketcan delivers), one cycle per inner tick, 0.5 ms before it."""
+    emu = EncoderCardEmulator(interface="virtual", channel=f"bare-{os.getpid()}")
+    out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    period, t0, k = 1.0 / rate, time.monotonic(), 0
+    try:
+        while not stop.is_set():
+            k += 1
+            wait = t0 + k * period - 0.0005 - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            t = k * period
+            for fid, data in emu.payloads_for(t, 10.0 * t, 11.0 * t):
+                out.sendto(_CAN_FRAME.pack(fid, len(data), data), ("127.0.0.1", port))
+    finally:
+        emu.close()
+
+
+def bench_tick_bare(seconds: float = 6.0, rate: float = 500.0) -> dict:
+    """What the tick's essential parts cost with nothing around them, paced at ``rate``
+    on this machine now: the robot's CAN reader (``SocketcanFrameReader``) on kernel
+    ``can_frame`` records, the two frames decoded and checked, the S7 jobs against the
+    peer process (their wire time subtracted), the STATUS unpacked, the two wheel-speed
+    trackers, the pose propagation, the two super-twisting loops and the COMMAND packed.
+    No supervisor, GNSS, PLC health, telemetry or service glue: the floor under a tick,
+    in the same run as the real one (the VM's speed moves by up to 2x between runs)."""
+    import snap7  # the S7 client, as the adapter's connector opens it
+
+    from tmrctl.firmware.devices.can_frames import SocketcanFrameReader
+    from tmrctl.firmware.devices.encoder_can import (
+        COUNTS_FRAME,
+        STATUS_FRAME,
+        crc8_j1850,
+        dbc_ids,
+    )
+    from tmrctl.firmware.devices.plc_blocks import (
+        COMMAND_SIZE,
+        DB_COMMAND_DEFAULT,
+        DB_STATUS_DEFAULT,
+        PlcStatus,
+        pack_command_into,
+        unpack_status_into,
+    )
+    from tmrctl.firmware.devices.plc_s7 import S7Jobs
+    from tmrctl.firmware.estimator import PoseEstimator, WheelSpeedTracker
+    from tmrctl.firmware.lower import SuperTwistingSpeedLoop
+    from tmrctl.firmware.robot import RobotParams
+
+    p = RobotParams.from_config(config_mod.load()["robot"])
+    ids = dbc_ids()
+    id_counts, id_status = ids["counts"], ids["status"]
+    peer = PeerProcess()
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    ctx = mp.get_context("spawn")
+    stop = ctx.Event()
+    card = ctx.Process(target=bare_card_process, args=(rx.getsockname()[1], stop, rate),
+                       daemon=True)
+    client = snap7.Client()
+    own = array("d")
+    try:
+        card.start()
+        client.connect("127.0.0.1", 0, 1, peer.port)
+        client.connection.socket.settimeout(0.05)
+        jobs = S7Jobs(client, DB_COMMAND_DEFAULT, DB_STATUS_DEFAULT)
+        reader = SocketcanFrameReader(rx)
+        trk_l, trk_r = WheelSpeedTracker(), WheelSpeedTracker()
+        est = PoseEstimator(p.r, p.b, p.L, has_gyro=False)
+        lower_l, lower_r = (SuperTwistingSpeedLoop(p.J, p.mu_w, p.torque_max, p.torque_lag)
+                            for _ in range(2))
+        cmd, status, buf = PlcCommand(), PlcStatus(), bytearray(COMMAND_SIZE)
+        tau_cpr = math.tau / 8192
+        count_l = count_r = 0
+        pending = None
+        clock = FixedRateClock(1.0 / rate)
+        pc = time.perf_counter
+        freeze_gc()
+        end = time.monotonic() + seconds + 1.0
+        while True:
+            tk = clock.wait()
+            if tk.now > end:
+                break
+            c0 = pc()
+            while (frame := reader.recv()) is not None:
+                fid, data = frame
+                if fid == id_counts:
+                    pending = data
+                elif fid == id_status and pending is not None:
+                    _ts, _seq, _bits, crc, _temp = STATUS_FRAME.unpack(data)
+                    if crc8_j1850(pending) == crc:
+                        count_l, count_r = COUNTS_FRAME.unpack(pending)
+                    pending = None
+            w0 = pc()
+            unpack_status_into(jobs.read_status(), status)
+            w1 = pc()
+            dt, t = tk.clamped_dt, tk.now
+            w_l = trk_l.update(dt, tau_cpr * count_l)
+            w_r = trk_r.update(dt, tau_cpr * count_r)
+            est.propagate(t, dt, w_l, w_r, None)
+            cmd.torque_l = lower_l.update(t, dt, 10.0, 0.0, w_l)
+            cmd.torque_r = lower_r.update(t, dt, 11.0, 0.0, w_r)
+            cmd.pc_life = (cmd.pc_life + 1) & 0xFFFF
+            cmd.seq += 1
+            pack_command_into(buf, cmd)
+            w2 = pc()
+            jobs.write_command(buf)
+            c1 = pc()
+            if tk.index > rate:  # the first second is start-up
+                own.append((c1 - c0 - (w1 - w0) - (c1 - w2)) * 1e6)
+    finally:
+        stop.set()
+        card.join(5)
+        if card.is_alive():
+            card.kill()
+        client.disconnect()
+        rx.close()
+        peer.kill()
+    return {"n": len(own), "p50": median(list(own)), "p90": pctl(own, 90)}
+
+
 # ------------------------------------------------------------- 3. reaction, fake clock
 def bench_reaction(tmp: Path, trials: int) -> dict:
     res: dict[str, list] = {"enc_zero": [], "enc_stop_state": [], "plc_kill_zero": [],
@@ -752,6 +882,13 @@ def report_tick(tick: dict, base: dict) -> None:
           f"{tick['tracking_error_m'] * 100:.1f} cm")
 
 
+def report_bare(bare: dict, tick: dict) -> None:
+    print("\nA bare tick: the essential components alone, paced at 500 Hz (see bench_tick_bare)")
+    real = tick["RUNNING"]["own"]["p50"]
+    print(f"    own work p50 {bare['p50']:.1f} us, p90 {bare['p90']:.1f} us over {bare['n']} "
+          f"ticks; the service's tick above is x {real / bare['p50']:.2f} of it")
+
+
 def report_warmth(w: dict) -> None:
     print("\nThe same tick warm and cold (fake clock, virtual CAN bus, S7 peer process)")
     for k, v in w.items():
@@ -819,6 +956,7 @@ def main() -> int:
             tick = bench_tick_cost(tmp, a.tick_seconds)
             tick_base = bench_tick_cost(tmp, a.tick_seconds, direct=False)
             warmth = bench_tick_warmth()
+            bare = bench_tick_bare()
         if "reaction" in parts:
             print("reaction trials ...", flush=True)
             rx = bench_reaction(tmp, a.trials)
@@ -828,6 +966,7 @@ def main() -> int:
             report_timing(timing)
         if tick:
             report_tick(tick, tick_base)
+            report_bare(bare, tick)
             report_warmth(warmth)
         if rx:
             report_reaction(rx, exact, real, cfg["safety"]["encoder_stale_ticks"])
