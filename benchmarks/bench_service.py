@@ -4,7 +4,9 @@ Measures the targets of the loop-service issue on this machine and prints each f
 with its target and a ratio against a baseline measured in the same invocation:
 
 1. Loop timing (``tmrctl run`` as a subprocess, SCHED_FIFO where allowed, as deployed):
-   the S7 peer in its own process (``python -m tmrctl.hil.devices.s7_peer``), the
+   the S7 peer in its own process (``python -m tmrctl.hil.devices.s7_peer``; it answers
+   from SCHED_FIFO 75 threads where allowed, below the service's 80, as the HIL bench's
+   PLC does: a PLC answers promptly, ``--plc-rt-priority``), the
    encoder card emulator on udp_multicast (a thread of this process, one cycle per
    inner tick) and the GNSS on a pty (10 Hz). The robot is armed and runs a circle; the
    emulated wheels turn at the circle's nominal speeds and the GNSS follows the circle
@@ -173,11 +175,11 @@ def encoder_card_process(rate: float, port: int, t_start: Any, stop: Any, radius
 class TimingPeers:
     """The peers of the subprocess runs: S7 process, CAN card process, GNSS pty thread."""
 
-    def __init__(self, tmp: Path, robot: dict, radius: float) -> None:
+    def __init__(self, tmp: Path, robot: dict, radius: float, plc_rt_priority: int) -> None:
         self.tmp = tmp
         self.robot = robot
         self.radius = radius
-        self.plc = PeerProcess()
+        self.plc = PeerProcess(rt_priority=plc_rt_priority)
         self.can_port = can_port()
         self.path = NominalCircle(radius, SPEED, robot["b"], robot["r"])
         self._mp = mp.get_context("spawn")
@@ -207,11 +209,12 @@ class TimingPeers:
         """(Re)start the encoder card process at one cycle per inner tick of ``rate``."""
         self._stop_encoders()
         self._enc_stop.clear()
-        self._enc = self._mp.Process(
+        proc = self._mp.Process(
             target=encoder_card_process, daemon=True,
             args=(rate, self.can_port, self._t_start, self._enc_stop, self.radius,
                   self.robot["b"], self.robot["r"]))
-        self._enc.start()
+        proc.start()
+        self._enc = proc
 
     def _stop_encoders(self) -> None:
         if self._enc is not None:
@@ -381,9 +384,9 @@ def read_log_timing(log_dir: Path) -> dict:
 
 
 def bench_timing(tmp: Path, seconds: float, rates: list[float], repeat: int,
-                 robot: dict) -> dict[float, dict[str, list[dict]]]:
+                 robot: dict, plc_rt_priority: int) -> dict[float, dict[str, list[dict]]]:
     radius = max(2.0, SPEED * (seconds + 10.0) / (2.0 * math.pi))  # one lap > the run
-    peers = TimingPeers(tmp, robot, radius)
+    peers = TimingPeers(tmp, robot, radius, plc_rt_priority)
     out: dict[float, dict[str, list[dict]]] = {}
     try:
         for rate in rates:
@@ -932,6 +935,9 @@ def main() -> int:
     ap.add_argument("--tick-seconds", type=float, default=10.0,
                     help="RUNNING time of the in-process tick-cost run (s)")
     ap.add_argument("--trials", type=int, default=5, help="reaction trials")
+    ap.add_argument("--plc-rt-priority", type=int, default=75,
+                    help="SCHED_FIFO priority of the S7 peer's client threads in the timing "
+                         "runs, below the service's 80 (a PLC answers promptly; 0: normal)")
     ap.add_argument("--only", default="timing,tick,reaction",
                     help="comma list of: timing, tick, reaction")
     ap.add_argument("--baseline-child", nargs=2, type=float, metavar=("RATE", "SECONDS"),
@@ -949,8 +955,11 @@ def main() -> int:
     try:
         timing = tick = rx = None
         if "timing" in parts:
-            print("loop timing runs:", flush=True)
-            timing = bench_timing(tmp, a.seconds, a.rates, a.repeat, cfg["robot"])
+            print(f"loop timing runs (S7 peer's client threads: "
+                  f"{f'SCHED_FIFO {a.plc_rt_priority}' if a.plc_rt_priority else 'normal'}"
+                  " where allowed):", flush=True)
+            timing = bench_timing(tmp, a.seconds, a.rates, a.repeat, cfg["robot"],
+                                  a.plc_rt_priority)
         if "tick" in parts:
             print("tick cost run ...", flush=True)
             tick = bench_tick_cost(tmp, a.tick_seconds)

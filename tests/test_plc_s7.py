@@ -1,8 +1,11 @@
 """S7Plc against a real snap7 server running the PLC program (S7Peer)."""
 
 import math
+import os
 import socket
 import statistics
+import subprocess
+import sys
 import time
 
 import pytest
@@ -430,3 +433,34 @@ def test_jobs_take_replies_however_they_arrive(jobs, how):
     finally:
         ours.close()
         theirs.close()
+
+
+def _may_use_fifo() -> bool:
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    return os.geteuid() == 0 or soft >= 10
+
+
+def test_plc_process_answers_from_fifo_threads_when_asked():
+    peer = PeerProcess("s7", rt_priority=10)
+    a = S7Plc("127.0.0.1", port=peer.port)
+    a.configure()
+    a.activate()
+    try:
+        assert tick_until(a, lambda: a.link_up and a.reads > 0, 5.0), a.last_error
+        tids = [int(t) for t in os.listdir(f"/proc/{peer.proc.pid}/task")]
+        policies = {os.sched_getscheduler(t) for t in tids}
+        if _may_use_fifo():  # the thread that serves our connection runs SCHED_FIFO
+            assert os.SCHED_FIFO in policies, policies
+        else:  # not allowed here: it still serves, as an ordinary thread
+            assert policies == {os.SCHED_OTHER} and a.health != Health.LOST
+    finally:
+        a.cleanup()
+        peer.kill()
+
+
+def test_the_modbus_peer_refuses_an_rt_priority_it_cannot_apply():
+    p = subprocess.run([sys.executable, "-m", "tmrctl.hil.devices.modbus_peer",
+                        "--rt-priority", "10"], capture_output=True, text=True, timeout=30)
+    assert p.returncode != 0 and "--rt-priority is not supported" in p.stderr

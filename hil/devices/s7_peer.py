@@ -545,14 +545,17 @@ class PeerProcess:
     """A PLC peer as its own process (``python -m tmrctl.hil.devices.<kind>_peer``), so
     that a PLC crash (kill), a hung PLC (SIGSTOP) and a restart on the same port can be
     emulated. ``port`` is the bound port once the constructor returns (it reads the
-    ``PORT n`` line the process prints); ``cpu`` pins the process to one CPU.
+    ``PORT n`` line the process prints); ``cpu`` pins the process to one CPU;
+    ``rt_priority`` > 0 has the S7 peer answer from SCHED_FIFO threads where allowed.
     """
 
     MODULES = {"s7": "tmrctl.hil.devices.s7_peer", "modbus": "tmrctl.hil.devices.modbus_peer"}
 
     def __init__(self, kind: str = "s7", port: int = 0, cpu: int | None = None,
-                 timeout_s: float = 15.0) -> None:
+                 timeout_s: float = 15.0, rt_priority: int = 0) -> None:
         cmd = [sys.executable, "-m", self.MODULES[kind], "--port", str(port)]
+        if rt_priority:
+            cmd += ["--rt-priority", str(rt_priority)]
         pin = None if cpu is None else (lambda: os.sched_setaffinity(0, {cpu}))
         # a PLC left behind by a crashed test or benchmark would keep scanning every
         # 1 ms and disturb every timing measured after it: it dies with its starter
@@ -612,6 +615,9 @@ def peer_arg_parser(description: str) -> argparse.ArgumentParser:
     ap.add_argument("--torque-limit", type=float, default=10.0)
     ap.add_argument("--cycle-s", type=float, default=0.001)
     ap.add_argument("--dc-bus-v", type=float, default=48.0)
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="> 0: answer clients from SCHED_FIFO threads at this priority, "
+                         "where allowed (a PLC answers promptly; S7 peer only)")
     return ap
 
 
@@ -623,6 +629,10 @@ def run_peer_process(peer_class: Callable[..., PeerHooks], description: str,
     prog = PlcProgram(watchdog_s=a.watchdog_s, torque_limit_nm=a.torque_limit)
     prog.dc_bus_v = a.dc_bus_v
     peer = peer_class(prog, host=a.host, port=a.port, cycle_s=a.cycle_s)
+    if a.rt_priority:
+        if not hasattr(peer, "rt_priority"):
+            raise SystemExit(f"{description}: --rt-priority is not supported here")
+        peer.rt_priority = a.rt_priority
 
     def start() -> int:
         peer.start()
