@@ -353,6 +353,7 @@ log_level = "warning"
         st = _request(ctl, "status")["status"]
         result.update(st["timing"])
         result["state"] = st["supervisor"]["state"]
+        result["reason"] = st["supervisor"].get("reason", "")
         result["realtime"] = st.get("realtime", "")
         result["telemetry_dropped"] = st.get("telemetry_dropped")
         proc.send_signal(signal.SIGTERM)
@@ -401,7 +402,9 @@ def bench_timing(tmp: Path, seconds: float, rates: list[float], repeat: int,
                     print(f"  {rate:.0f} Hz logging {key:3}: ticks {r['ticks']}, overruns "
                           f"{r['overruns']} ({100 * r['overrun_share']:.2f} %), lateness p50 "
                           f"{r['lateness_p50_us']:.0f} us p99 {r['lateness_p99_us']:.0f} us, "
-                          f"state {r['state']}, exit {r['exit']}", flush=True)
+                          f"state {r['state']}"
+                          + ("" if r["state"] == "RUNNING" else f" ({r['reason']})")
+                          + f", exit {r['exit']}", flush=True)
                 b = runs["baseline"][-1]
                 print(f"  {rate:.0f} Hz baseline   : ticks {b['ticks']}, overruns "
                       f"{b['overruns']} ({100 * b['overrun_share']:.2f} %), lateness p50 "
