@@ -20,16 +20,16 @@ with its target and a ratio against a baseline measured in the same invocation:
    end of the run (they cover the whole run including its ~1 s start-up).
 2. One inner tick's own work, in-process: ``Service`` built from the config with real
    adapters (S7 against the peer process, CAN card on udp_multicast, GNSS on the pty),
-   paced by a FixedRateClock at 500 Hz; a wheel-dynamics plant closes the loop (the
-   PLC command torques drive the emulated wheels, the GNSS follows the integrated
-   pose). Own work = read + update + write stage costs minus the PLC adapter's
-   ``rtt_write_s`` + ``rtt_read_s`` of that tick. Baselines: the same ticks while ARMED
-   (no controller), and a second run whose encoder card reads frames through python-can's
-   ``recv`` instead of its socket (``encoder.direct_socket = false``). Then the same
-   tick on a fake clock, back to back and with a 1.5 ms sleep between ticks: how much of
-   the cost is cold caches after the loop sleeps. And a *bare tick*: the tick's
-   essential components alone (the robot's socketcan frame reader on kernel
-   ``can_frame`` records, the S7 jobs, the trackers, the pose propagation, the two
+   paced by a FixedRateClock at 500 Hz; a wheel-dynamics plant closes the loop (the PLC
+   command torques drive the emulated wheels, the GNSS follows the integrated pose). Own
+   work = read + update + write stage costs minus the tick's wire time (the PLC adapter's
+   requests and replies, as the service's own statistics count it). Baselines: the same
+   ticks while ARMED (no controller), and a second run whose encoder card reads frames
+   through python-can's ``recv`` instead of its socket (``encoder.direct_socket =
+   false``). Then the same tick on a fake clock, back to back and with a 1.5 ms sleep
+   between ticks: how much of the cost is cold caches after the loop sleeps. And a *bare
+   tick*: the tick's essential components alone (the robot's socketcan frame reader on
+   kernel ``can_frame`` records, the S7 jobs, the trackers, the pose propagation, the two
    speed loops, the COMMAND packing), paced the same way: the floor under the service's
    tick on this machine in this run.
 3. Reaction times, exact, with ``Service.tick`` driven by a fake clock (now = t0 + k *
@@ -492,15 +492,15 @@ def bench_tick_cost(tmp: Path, seconds: float, idle_seconds: float = 3.0,
             w0, r0 = plc.writes, plc.reads
             can_recv[0] = 0.0
             svc.tick(now, tk.clamped_dt)
-            r, u, w, _ = svc._last_costs
+            r, u, w, wire = svc._last_costs
             if phase in phases and plc.writes == w0 + 1 and plc.reads == r0 + 1:
                 ph = phases[phase]
-                rw, rr = plc.rtt_write_s, plc.rtt_read_s
-                ph["own"].append((r + u + w - rw - rr) * 1e6)
+                rw, rr = plc.rtt_write_s, plc.rtt_read_s  # this tick's two round trips
+                ph["own"].append((r + u + w - wire) * 1e6)
                 ph["read"].append((r - rr) * 1e6)
                 ph["update"].append(u * 1e6)
                 ph["write"].append((w - rw) * 1e6)
-                ph["rtt"].append((rw + rr) * 1e6)
+                ph["rtt"].append(wire * 1e6)
                 ph["can_recv"].append(can_recv[0] * 1e6)
             n += 1
             if svc.sup.events:
@@ -559,8 +559,8 @@ def bench_tick_warmth(ticks: int = 3000, gap_s: float = 0.0015) -> dict:
                     if gap:
                         time.sleep(gap)
                     m.tick()
-                    r, u, w, _ = svc._last_costs
-                    own.append((r + u + w - svc.plc.rtt_write_s - svc.plc.rtt_read_s) * 1e6)
+                    r, u, w, wire = svc._last_costs
+                    own.append((r + u + w - wire) * 1e6)
                 out[name] = median(own)
                 out[f"{name} state"] = m.state()
             finally:

@@ -43,7 +43,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-__all__ = ["RtReport", "setup_realtime", "freeze_gc", "pin_to_cpu"]
+__all__ = ["RtReport", "setup_realtime", "freeze_gc", "pin_to_cpu", "die_with_parent"]
 
 MCL_CURRENT = 1
 MCL_FUTURE = 2

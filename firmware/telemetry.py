@@ -113,7 +113,7 @@ TIMING_LAYOUT: tuple[tuple[str, str], ...] = (
     ("period_s", "d"),  # configured tick period, s
     ("ticks", "I"),  # ticks since start
     ("overruns", "I"),  # ticks that missed their deadline since start
-    ("late_p50_us", "d"),  # wake-up lateness over the last window, us
+    ("late_p50_us", "d"),  # wake-up lateness since start, us
     ("late_p99_us", "d"),
     ("late_max_us", "d"),
     ("cost_read_us", "d"),  # median cost of each stage since start, us (incl. the wire)
