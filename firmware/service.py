@@ -493,7 +493,9 @@ class Service:
             stg["write"]["p50_us"], stg["wire"]["p50_us"], stg["own"]["p50_us"],
             stg["own"]["p99_us"], stg["work"]["p50_us"], stg["work"]["p99_us"])
         self.notifier.status(f"{self.sup.state.value}; overruns {snap['overruns']}; "
-                             f"lateness p50 {lat['p50_us']:.0f} us")
+                             f"lateness p50 {lat['p50_us']:.0f} us; tick work p50 "
+                             f"{stg['own']['p50_us']:.0f} us + PLC wire "
+                             f"{stg['wire']['p50_us']:.0f} us")
 
     # ------------------------------------------------------------------ main loop
     def run(self, max_ticks: int | None = None) -> int:

@@ -1,5 +1,6 @@
 """The loop service (`tmrctl run`) against real protocol peers on loopback."""
 
+import re
 import signal
 import socket
 import subprocess
@@ -138,6 +139,13 @@ def test_sd_notify_ready_watchdog_stopping(rig, tmp_path):
         got.append(rx.recv(4096))
     assert any(b"READY=1" in g for g in got)
     assert any(b"WATCHDOG=1" in g for g in got)
+    # the periodic STATUS names the tick's own work and its PLC wire time apart
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and not any(b"tick work p50" in g for g in got):
+        got.append(rx.recv(4096))
+    line = next(g for g in got if b"tick work p50" in g).decode()
+    assert re.search(r"STATUS=\w+; overruns \d+; lateness p50 \d+ us; tick work p50 \d+ us "
+                     r"\+ PLC wire \d+ us", line), line
     rig.stop_service()
     rx.settimeout(0.5)
     try:
