@@ -33,11 +33,12 @@ def test_real_time_run_stays_within_the_deadline_miss_budget(tmp_path):
         assert rig.request("arm")["ok"]
         rig.wait_state("ARMED")
         # the share of missed deadlines in a 5 s window while armed. The VM stalls about
-        # 1 % of 1 ms ticks on its own, and now and then for seconds together (a CI run
-        # saw 35 % in one window): a window disturbed like that is measured once more,
-        # and the second must meet the budget (a loop that is late all along fails both)
+        # 1 % of 1 ms ticks on its own, and now and then for seconds or minutes together
+        # (a CI run saw 35 % in one window): a window disturbed like that is measured
+        # again, up to three windows, and the last must meet the budget (a loop that is
+        # late all along fails every one)
         shares = []
-        for _ in range(2):
+        for _ in range(3):
             before = rig.request("status")["status"]["timing"]
             time.sleep(5.0)
             tm = rig.request("status")["status"]["timing"]
