@@ -226,7 +226,8 @@ class LogRun:
         if not tm or len(tm.get("t", ())) == 0:
             return None
         out: dict[str, Any] = {"snapshots": int(len(tm["t"]))}
-        for key in ("late_p50_us", "late_p99_us", "late_max_us", "cost_total_p99_us"):
+        for key in ("late_p50_us", "late_p99_us", "late_max_us", "cost_total_p99_us",
+                    "cost_own_p50_us", "cost_wire_us"):  # own/wire: schema 2 logs only
             v = tm[key][np.isfinite(tm[key])]
             if len(v):
                 out[key] = {"median": float(np.median(v)), "max": float(v.max())}
@@ -370,7 +371,8 @@ def load(
     n_events = 0
     timing: dict[str, list[float]] = {k: [] for k in ("t", "ticks", "overruns", "late_p50_us",
                                                      "late_p99_us", "late_max_us",
-                                                     "cost_total_p99_us")}
+                                                     "cost_total_p99_us", "cost_own_p50_us",
+                                                     "cost_wire_us")}
     recorder = None
     try:
         for topic, schema, t_ns, msg in logscan.scan(paths, wanted, start_ns, end_ns, st):

@@ -305,6 +305,11 @@ def format_summary(s: dict[str, Any]) -> str:
         if "overruns" in tm:
             parts.append(f"{tm['overruns']} overruns" + (f" in {tm['ticks']} ticks"
                                                         if tm.get("ticks") else ""))
+        for key, name in (("cost_own_p50_us", "tick own work p50"),
+                          ("cost_wire_us", "PLC wire p50")):
+            if key in tm:
+                parts.append(f"{name} {tm[key]['median']:.0f} us (worst snapshot "
+                             f"{tm[key]['max']:.0f} us)")
         row("timing", parts)
     if s["recorder"]:
         r = s["recorder"]

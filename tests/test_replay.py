@@ -193,7 +193,9 @@ def test_a_log_written_by_the_real_recorder(capsys, tmp_path):
         pub.publish_tick(**{**tick, "t": t, "x": 0.5 * t, "x_d": 0.5 * t + 0.03,
                             "flags": 1 if i % 4 == 0 else 0})
         if i % 250 == 0:
-            pub.publish_timing(t, 0.002, i, 0, 80.0, 900.0, 2000.0, 5, 5, 5, 5, 5, 5, 30.0, 60.0)
+            k = i // 250  # costs: read, update, write, wire, own p50/p99, total p50/p99
+            pub.publish_timing(t, 0.002, i, 0, 80.0, 900.0, 2000.0, 150.0, 30.0, 100.0,
+                             200.0 + k, 40.0 + k, 90.0, 280.0, 400.0)
         if i % 8 == 7:
             pub.flush()
             while (data := rec.receiver.recv(timeout=0.0)) is not None:
@@ -211,7 +213,12 @@ def test_a_log_written_by_the_real_recorder(capsys, tmp_path):
     assert m["sat_frac"] == pytest.approx(0.25)
     assert s["events"][0]["to"] == "RUNNING" and s["timing"]["snapshots"] == 4
     assert s["timing"]["late_p99_us"]["max"] == 900.0
+    assert s["timing"]["cost_own_p50_us"] == {"median": 41.5, "max": 43.0}
+    assert s["timing"]["cost_wire_us"] == {"median": 201.5, "max": 203.0}
     assert (tmp_path / "f" / "lateness.png").exists()
+    code = replay.main([str(rec.path)])
+    text = capsys.readouterr().out
+    assert code == 0 and "tick own work p50 42 us (worst snapshot 43 us)" in text, text
 
 
 # ------------------------------------------------------------------------- re-run
