@@ -485,13 +485,9 @@ def bench_tick_cost(tmp: Path, seconds: float, idle_seconds: float = 3.0,
         while True:
             tk = clock.wait()
             now = tk.now
-            if svc.t0_clock is None:
-                svc.t0_clock = now
-            svc.now = now  # the loop's clock attribute (newer service versions)
-            svc.t = now - svc.t0_clock
             w0, r0 = plc.writes, plc.reads
             can_recv[0] = 0.0
-            svc.tick(now, tk.clamped_dt)
+            svc.step(now, tk.clamped_dt)
             r, u, w, wire = svc._last_costs
             if phase in phases and plc.writes == w0 + 1 and plc.reads == r0 + 1:
                 ph = phases[phase]

@@ -286,6 +286,15 @@ class Service:
         }
 
     # ------------------------------------------------------------------ the tick
+    def step(self, now: float, dt: float) -> None:
+        """One tick of the loop at clock time ``now``: the loop time (``t``, from the
+        first tick's clock time; 0 in lockstep), then :meth:`tick`."""
+        self.now = now
+        if self.t0_clock is None:
+            self.t0_clock = 0.0 if self.lockstep else now
+        self.t = now - self.t0_clock
+        self.tick(now, dt)
+
     def tick(self, now: float, dt: float) -> None:
         """One inner tick: read -> update -> write (+ telemetry)."""
         pc = time.perf_counter
@@ -549,12 +558,7 @@ class Service:
             tk = clock.wait()
             if tk is None:  # lockstep clock closed
                 break
-            now = tk.now
-            self.now = now
-            if self.t0_clock is None:
-                self.t0_clock = 0.0 if self.lockstep else now
-            self.t = now - self.t0_clock
-            self.tick(now, tk.clamped_dt)
+            self.step(tk.now, tk.clamped_dt)
             r, u, w, wire = self._last_costs
             stats.record(tk.lateness, r, u, w, tk.skipped, wire)
             n += 1

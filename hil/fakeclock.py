@@ -77,6 +77,7 @@ class FakeClockService:
         self.plant = WheelPlant(cfg["robot"])
         self.period = self.svc.period
         self.t0 = time.monotonic()
+        self.svc.t0_clock = self.t0  # loop time 0 at tick 0 of the fake clock
         self.k = 0
         self.frames_on = True
         self.svc.start_devices()
@@ -87,10 +88,7 @@ class FakeClockService:
         now = self.t0 + self.k * p
         if self.frames_on:
             self.emu.publish(now - self.t0, self.plant.theta[0], self.plant.theta[1], None)
-        svc.t0_clock = self.t0
-        svc.now = now
-        svc.t = now - self.t0
-        svc.tick(now, p)
+        svc.step(now, p)
         svc.sup.drain_events()
         cmd = svc.plc.command
         self.plant.step(cmd.torque_l, cmd.torque_r, p)
