@@ -35,7 +35,7 @@ from tmrctl.host import logscan, schemas
 from tmrctl.host.mcaplog import LOG_METADATA, segment_paths
 
 SUPPORTED_SCHEMA_VERSIONS: tuple[int, ...] = (1, 2)  # 2 changed only tmrctl.Timing's cost
-# fields; what is read here (late_*, cost_total_p99_us) is in both
+# fields: late_* and cost_total_p99_us are in both, cost_own/wire only in 2 (NaN in 1)
 """Schema versions (``tmrctl.log`` metadata ``schema_version``) this code reads."""
 
 TICK_TOPIC = "/tick"

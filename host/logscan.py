@@ -142,27 +142,28 @@ def check_mcap(path: str | os.PathLike) -> bool:
     raise NotMcapError(f"{path}: not an MCAP file (it starts with {head[:8]!r})")
 
 
-def _ends_with_footer(f: IO[bytes]) -> bool:
-    """True if the file ends with a footer record and the closing magic."""
+def _footer(f: IO[bytes]) -> tuple[int, bytes] | None:
+    """``(file size, footer record + closing magic)`` if the file ends with them, else
+    None (moves the file position)."""
     f.seek(0, os.SEEK_END)
     size = f.tell()
     if size < 2 * len(MAGIC) + _FOOTER_LEN:
-        return False
+        return None
     f.seek(size - len(MAGIC) - _FOOTER_LEN)
     tail = f.read(_FOOTER_LEN + len(MAGIC))
-    return tail[-len(MAGIC):] == MAGIC and tail[0] == _OP_FOOTER
+    if tail[-len(MAGIC):] != MAGIC or tail[0] != _OP_FOOTER:
+        return None
+    return size, tail
 
 
 def read_summary_channels(f: IO[bytes]) -> dict[int, Channel] | None:
     """All channels of a finished file from its summary section, or None (no footer, no
     summary, or damage): then chunks cannot be skipped without reading them."""
     try:
-        f.seek(0, os.SEEK_END)
-        size = f.tell()
-        if not _ends_with_footer(f):
+        found = _footer(f)
+        if found is None:
             return None
-        f.seek(size - len(MAGIC) - _FOOTER_LEN)
-        tail = f.read(_FOOTER_LEN + len(MAGIC))
+        size, tail = found
         (summary_start,) = _U64.unpack_from(tail, 9)
         if summary_start == 0 or summary_start >= size:
             return None
@@ -290,7 +291,7 @@ def _scan_file(path: Path, wanted: set[str] | None, start_ns: int | None,
                     name, o = _str(body, 0)
                     st.metadata[name] = _str_map(body, o)[0]
                 elif op in (_OP_DATA_END, _OP_FOOTER):
-                    if op == _OP_DATA_END and not _ends_with_footer(f):
+                    if op == _OP_DATA_END and _footer(f) is None:
                         msg = (f"{path}: log cut off inside its summary section (after "
                                "the last message; every message was read)")
                         st.truncated.append(msg)

@@ -352,16 +352,20 @@ def iter_messages(
                           stacklevel=2)
             continue
         st = ScanStats()
-        bad = 0
+        said = 0  # scan skips (and counts) a message that is not JSON: say so as it goes
         for topic, schema, t_ns, msg in scan(p, wanted, start_ns, end_ns, st):
-            if st.bad_json != bad:  # scan skips (and counts) a message that is not JSON
-                warnings.warn(f"{p}: {st.bad_json - bad} message(s) not valid JSON, "
-                              "skipped", stacklevel=2)
-                bad = st.bad_json
+            said = _say_bad_json(p, st.bad_json, said)
             yield topic, schema, t_ns / 1e9, msg
-        if st.bad_json != bad:
-            warnings.warn(f"{p}: {st.bad_json - bad} message(s) not valid JSON, skipped",
-                          stacklevel=2)
+        _say_bad_json(p, st.bad_json, said)
+
+
+def _say_bad_json(path: str | os.PathLike, bad: int, said: int) -> int:
+    """Warn about the messages skipped as not JSON since the last warning; returns the
+    count said so far."""
+    if bad != said:
+        warnings.warn(f"{path}: {bad - said} message(s) not valid JSON, skipped",
+                      stacklevel=3)
+    return bad
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
