@@ -513,13 +513,11 @@ def test_cpu_config_keys_validated():
 
 
 def _gone(pid: int, timeout_s: float) -> bool:
+    from tmrctl.hil.devices.s7_peer import process_state
+
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        try:
-            with open(f"/proc/{pid}/stat") as f:
-                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
-                    return True  # dead, waiting for its (new) parent to reap it
-        except FileNotFoundError:
+        if process_state(pid) in ("Z", ""):  # dead (maybe not yet reaped), or gone
             return True
         time.sleep(0.02)
     return False

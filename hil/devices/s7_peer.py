@@ -541,6 +541,16 @@ def serve_until_signal(peer_start: Callable[[], int], peer_stop: Callable[[], No
         peer_stop()
 
 
+def process_state(pid: int) -> str:
+    """The state letter of process ``pid`` from /proc (``R``, ``S``, ``T`` stopped, ``Z``
+    dead and not yet reaped ...); "" when it is gone or /proc cannot tell."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return ""
+
+
 class PeerProcess:
     """A PLC peer as its own process (``python -m tmrctl.hil.devices.<kind>_peer``), so
     that a PLC crash (kill), a hung PLC (SIGSTOP) and a restart on the same port can be
@@ -580,15 +590,10 @@ class PeerProcess:
         Returns once the process is stopped (the signal takes a moment to land; a
         reaction time counted from here starts when the PLC really went silent)."""
         self.proc.send_signal(signal.SIGSTOP)
-        stat = f"/proc/{self.proc.pid}/stat"
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            try:
-                with open(stat) as f:
-                    state = f.read().rsplit(")", 1)[1].split()[0]
-            except (OSError, IndexError):
-                return  # gone, or no /proc: nothing more to wait for
-            if state in ("T", "t"):
+            state = process_state(self.proc.pid)
+            if state in ("T", "t", ""):  # stopped; or gone / no /proc: nothing to wait for
                 return
             time.sleep(0.0002)
 
