@@ -28,26 +28,21 @@ import snap7
 
 from tmrctl.firmware.devices.plc_blocks import COMMAND_SIZE, STATUS_SIZE
 from tmrctl.firmware.devices.plc_s7 import S7Plc
+from tmrctl.firmware.timing import FixedRateClock
 from tmrctl.hil.devices.s7_peer import PeerProcess
 
 
 def run(exchange: Callable[[], None], ticks: int) -> tuple[float, float, float]:
     """p50 wall, p99 wall, p50 CPU (us) of ``exchange`` at 500 Hz."""
     wall, cpu = [], []
-    period = 0.002
-    next_t = time.monotonic()
+    clock = FixedRateClock(0.002)
     for _ in range(ticks):
+        clock.wait()
         c0 = time.thread_time()
         t0 = time.perf_counter()
         exchange()
         wall.append(time.perf_counter() - t0)
         cpu.append(time.thread_time() - c0)
-        next_t += period
-        d = next_t - time.monotonic()
-        if d > 0:
-            time.sleep(d)
-        else:
-            next_t = time.monotonic()
     wall.sort()
     return (1e6 * statistics.median(wall), 1e6 * wall[int(0.99 * (len(wall) - 1))],
             1e6 * statistics.median(cpu))

@@ -4,15 +4,17 @@ and the steps that bring a PLC to driving."""
 import time
 
 from tmrctl.firmware.devices.plc_blocks import PlcFault
+from tmrctl.firmware.timing import FixedRateClock
 
 PERIOD = 0.002  # 500 Hz inner loop
 
 
 def tick(plc, n=1, durations=None):
-    """n loop ticks of read(); write() at PERIOD; optionally record call durations."""
-    next_t = time.monotonic()
+    """n loop ticks of read(); write() at PERIOD, paced by the loop's own clock (the
+    last tick's period included); optionally record call durations."""
+    clock = FixedRateClock(PERIOD)
     for _ in range(n):
-        now = time.monotonic()
+        now = clock.wait().now
         t0 = time.perf_counter()
         plc.read(now)
         t1 = time.perf_counter()
@@ -20,12 +22,7 @@ def tick(plc, n=1, durations=None):
         t2 = time.perf_counter()
         if durations is not None:
             durations.extend((t1 - t0, t2 - t1))
-        next_t += PERIOD
-        d = next_t - time.monotonic()
-        if d > 0:
-            time.sleep(d)
-        else:
-            next_t = time.monotonic()
+    clock.wait()
 
 
 def tick_until(plc, cond, timeout=3.0):
