@@ -23,7 +23,8 @@ def main(argv: list[str] | None = None) -> int:
     delegated = {"record": "tmrctl.host.record", "replay": "tmrctl.host.replay",
                  "report": "tmrctl.host.report", "run": "tmrctl.firmware.service",
                  "config": "tmrctl.firmware.config_check", "hil": "tmrctl.hil.bench",
-                 "demo": "tmrctl.host.demo"}
+                 "demo": "tmrctl.host.demo", "campaign": "tmrctl.host.campaigncmd",
+                 "tune": "tmrctl.host.tune"}
     if argv[:1] and argv[0] in delegated:
         return _delegate(delegated[argv[0]], argv[1:])
 
@@ -43,6 +44,8 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("config", help="tmrctl config check FILE: validate a config")
     sub.add_parser("hil", help="the hardware-in-the-loop bench: tmrctl hil --config FILE")
     sub.add_parser("demo", help="bench + service on the built-in simulated robot")
+    sub.add_parser("campaign", help="Monte Carlo campaign of simulated runs (Dask)")
+    sub.add_parser("tune", help="tune controller gains with Optuna over a campaign spec")
     args = parser.parse_args(argv)
     if args.command == "sim":
         try:

@@ -39,6 +39,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compare", action="store_true",
                    help="run SMC and PID on the same scenario and print them side by side")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--from-campaign", metavar="DIR",
+                   help="re-run one run of the campaign in DIR (with --run K)")
+    p.add_argument("--run", type=int, metavar="K", help="the campaign run to re-run")
+    p.add_argument("--variant", metavar="NAME",
+                   help="the campaign variant to re-run (default the spec's first)")
     p.add_argument("--no-log", action="store_true", help="skip the MCAP log")
 
 
@@ -54,13 +59,15 @@ def _overrides(a: argparse.Namespace) -> list[str]:
     return sets + list(a.set)
 
 
-def run_one(cfg: dict[str, dict[str, Any]], label: str, record_inputs: bool = False
-            ) -> tuple[sim.SimResult, dict[str, Any]]:
-    """Build and run one scenario; returns the result and its metrics."""
+def run_one(cfg: dict[str, dict[str, Any]], label: str, record_inputs: bool = False,
+            progress: bool = True) -> tuple[sim.SimResult, dict[str, Any]]:
+    """Build and run one scenario; returns the result and its metrics (the one evaluation
+    used by `tmrctl sim`, campaigns and tuning)."""
     from tmrctl.host.progress import ProgressBar
 
     sc = sim.build(cfg)
-    res = sim.run(sc, ProgressBar(f"sim {label}"), record_inputs=record_inputs)
+    res = sim.run(sc, ProgressBar(f"sim {label}") if progress else None,
+                  record_inputs=record_inputs)
     m = metrics.compute(res.signals, sc.robot.torque_max, sc.robot.r,
                         cfg["observer"]["hold_speed"])
     m.update(diverged=res.diverged, sim_s=res.sim_s, wall_s=res.wall_s,
@@ -71,12 +78,29 @@ def run_one(cfg: dict[str, dict[str, Any]], label: str, record_inputs: bool = Fa
     return res, m
 
 
+def _campaign_config(a: argparse.Namespace) -> dict[str, dict[str, Any]]:
+    from tmrctl.host import campaign
+
+    if a.run is None:
+        raise ValueError("--from-campaign needs --run K")
+    if a.config or a.robot or _overrides(a):
+        raise ValueError("--from-campaign takes the run's whole config from the campaign; "
+                         "it cannot be combined with --config, --robot, --set or scenario "
+                         "options")
+    try:
+        cfg, _ = campaign.run_config(a.from_campaign, a.run, a.variant)
+    except campaign.CampaignError as e:
+        raise ValueError(str(e)) from None
+    return cfg
+
+
 def main(a: argparse.Namespace) -> int:
     from tmrctl.host import figures, simlog
     from tmrctl.host.table import format_table
 
     try:
-        cfg = config.load(a.config, a.robot, _overrides(a))
+        cfg = _campaign_config(a) if a.from_campaign else config.load(a.config, a.robot,
+                                                                       _overrides(a))
         kinds = ("smc", "pid") if a.compare else (cfg["controller"]["type"],)
         cfgs = {}
         for kind in kinds:
@@ -84,7 +108,7 @@ def main(a: argparse.Namespace) -> int:
             c["controller"]["type"] = kind
             sim.build(c)  # validate the whole scenario before running anything
             cfgs[kind.upper()] = c
-    except (config.ConfigError, sim.ScenarioError) as e:
+    except (config.ConfigError, sim.ScenarioError, ValueError) as e:
         for line in str(e).splitlines():
             print(f"tmrctl sim: error: {line}", file=sys.stderr)
         return 2
