@@ -135,6 +135,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "duration": K(10.0 * math.pi, 0.01, 86400.0,
                       "run length, s (sim, demo and the service's runs; default one lap)"),
         "plant_rate": K(1000.0, 1000.0, 100000.0, "plant integration rate, Hz"),
+        "encoder_reversed": K("none", choices=("none", "left", "right"),
+                              doc="bench: that encoder counts backwards (to test tmrctl "
+                              "commission encoders)"),
+        "lifted": K(False, doc="bench: tracks off the ground (tmrctl commission torque)"),
         "seed": K(1, 0, 2**31 - 1, "random seed of the sensor noise"),
         "initial_offset": K([0.0, 0.1, 0.0], length=3,
                             doc="initial pose offset from the reference start, body frame "
@@ -166,6 +170,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "channel": K("can0", doc="CAN channel (udp_multicast: a group address)"),
         "port": K(43113, 1024, 65535, "udp_multicast port"),
         "stale_after": K(0.01, 0.001, 1.0, "no frame for this long: stale, s"),
+        "left_direction": K("forward", choices=("forward", "reversed"),
+                            doc="left encoder count direction (tmrctl commission encoders)"),
+        "right_direction": K("forward", choices=("forward", "reversed"),
+                             doc="right encoder count direction"),
+        "gyro_direction": K("forward", choices=("forward", "reversed"),
+                            doc="gyro sign: reversed when it reads clockwise as positive"),
         "direct_socket": K(True, doc="read socketcan/udp_multicast frames from python-can's "
                            "socket directly (false: python-can's recv, one can.Message a "
                            "frame)"),
@@ -209,6 +219,17 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "summary_file": K("", doc="write timing, stops and events here as JSON at exit"),
         "log_level": K("info", choices=("debug", "info", "warning", "error"),
                        doc="stderr (journald) log level"),
+    },
+    "commission": {
+        "jog_speed": K(0.3, 0.01, 2.0, "jog: highest track speed, m/s"),
+        "deadman_s": K(0.3, 0.02, 5.0, "jog: a command not refreshed this long stops, s"),
+        "test_torque": K(1.0, 0.05, 100.0, "encoder check and torque test: torque, N m"),
+        "test_s": K(1.0, 0.05, 30.0, "encoder check and torque test: drive time, s"),
+        "standstill_speed": K(0.01, 0.001, 1.0, "commissioning: standstill below this "
+                              "track speed, m/s"),
+        "standstill_hold_s": K(0.2, 0.0, 5.0, "standstill held this long, then the "
+                               "brakes, s"),
+        "timeout_s": K(15.0, 1.0, 600.0, "a check or test that runs longer stops, s"),
     },
     "trajectory": {
         "circle_radius": K(2.0, 0.2, 1000.0, "circle radius, m"),

@@ -17,7 +17,10 @@ may send several requests on one connection; replies come back in order, one lin
 Request fields:
 
 ``cmd`` (string, required)
-    ``"status"``, ``"arm"``, ``"disarm"``, ``"start"`` or ``"stop"``.
+    ``"status"``, ``"arm"``, ``"disarm"``, ``"start"``, ``"stop"`` or ``"commission"``.
+``task`` (string, required for ``commission``): ``"jog"``, ``"encoders"``, ``"torque"``
+    or ``"report"``; a jog takes ``speed`` (m/s) and ``yaw_rate`` (rad/s), or ``left``
+    and ``right`` track speeds (m/s), and must be sent again within the deadman time.
 ``trajectory`` (string, required for ``start`` and only valid there)
     A built-in name (``"figure8"``, ``"circle"``, ``"line"``) or an absolute path of a CSV
     file (``"/path/to/file.csv"``). Which names exist is the service's business.
@@ -78,7 +81,7 @@ __all__ = [
 ]
 
 PROTOCOL_VERSION = 1
-COMMANDS = ("status", "arm", "disarm", "start", "stop")
+COMMANDS = ("status", "arm", "disarm", "start", "stop", "commission")
 _ENVELOPE = ("cmd", "id", "v")
 _ARGS: dict[str, tuple[str, ...]] = {
     "status": (),
@@ -86,7 +89,9 @@ _ARGS: dict[str, tuple[str, ...]] = {
     "disarm": (),
     "start": ("trajectory",),
     "stop": (),
+    "commission": ("task", "speed", "yaw_rate", "left", "right"),
 }
+COMMISSION_TASKS = ("jog", "encoders", "torque", "report")
 _MAX_TRAJECTORY_CHARS = 1024
 _SUN_PATH_MAX = 107  # bytes, without the terminating NUL
 
@@ -157,6 +162,19 @@ def parse_request(line: bytes) -> tuple[str, dict[str, Any], Any]:
                 "field 'trajectory' must be a built-in name or an absolute path", req_id
             )
         args["trajectory"] = traj
+    if cmd == "commission":
+        task = req.get("task")
+        if task not in COMMISSION_TASKS:
+            raise RequestError(f"field 'task' must be one of {', '.join(COMMISSION_TASKS)}",
+                               req_id)
+        args["task"] = task
+        for key in ("speed", "yaw_rate", "left", "right"):
+            if key in req:
+                v = req[key]
+                if isinstance(v, bool) or not isinstance(v, int | float) \
+                        or not math.isfinite(v):
+                    raise RequestError(f"field {key!r} must be a finite number", req_id)
+                args[key] = float(v)
     return cmd, args, req_id
 
 

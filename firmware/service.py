@@ -34,6 +34,7 @@ from typing import Any
 
 from tmrctl.firmware import config as config_mod
 from tmrctl.firmware import reference
+from tmrctl.firmware.commissioning import TASKS, CommissionError, Commissioning, CommissionLimits
 from tmrctl.firmware.ctlsock import ControlSocketServer
 from tmrctl.firmware.devices.base import DeviceError, Health, create
 from tmrctl.firmware.lockstep import SocketLockstepClock
@@ -83,7 +84,10 @@ def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
         bus_kwargs = {"port": e["port"]}
     enc = create("encoder", "can_card", interface=e["interface"], channel=e["channel"],
                  counts_per_rev=cfg["robot"]["counts_per_rev"], bus_kwargs=bus_kwargs,
-                 stale_after_s=e["stale_after"], direct_socket=e["direct_socket"])
+                 stale_after_s=e["stale_after"], direct_socket=e["direct_socket"],
+                 sign_l=-1 if e["left_direction"] == "reversed" else 1,
+                 sign_r=-1 if e["right_direction"] == "reversed" else 1,
+                 gyro_sign=-1 if e["gyro_direction"] == "reversed" else 1)
     devices = {"plc": plc, "encoder": enc}
     if g["enabled"]:
         devices["gnss"] = create("gnss", "nmea_serial", port=g["port"], baudrate=g["baudrate"],
@@ -128,6 +132,7 @@ class Service:
         self.sin = SupervisorInputs()
         self.sin.inner_period_s = self.period
         self.stack = ControlStack(cfg, 0.0, 0.0, 0.0, pose_known=False)
+        self.commission = Commissioning(CommissionLimits.from_config(cfg))
         self.inp = StepInput()
         self.stats = TimingStats(self.period)
         udp = None
@@ -231,15 +236,70 @@ class Service:
         elif cmd == "disarm":
             ok, msg = self.sup.disarm(t)
             self.stack.stop()
+            self.commission.cancel()
         elif cmd == "stop":
-            ok, msg = self.sup.stop(t)
+            if self.commission.task is not None:
+                self.commission.task.abort("stop requested by operator")
+                ok, msg = True, f"stopping {self.commission.task.name}"
+            else:
+                ok, msg = self.sup.stop(t)
         elif cmd == "start":
             ok, msg = self.start_trajectory(str(args.get("trajectory", "figure8")))
+        elif cmd == "commission":
+            return self.commission_request(args)
         else:
             return {"ok": False, "error": f"unknown command {cmd!r}"}
         if ok:
             self.telemetry.publish_event(t, "operator", f"{cmd}: {msg}")
         return {"ok": ok, "message": msg} if ok else {"ok": False, "error": msg}
+
+    def commission_request(self, args: dict[str, Any]) -> dict[str, Any]:
+        """`tmrctl commission`: start a task, refresh a jog, or fetch the last report."""
+        what = args.get("task")
+        task = self.commission.task
+        if what == "report":
+            return {"ok": True, "running": task.name if task else None,
+                    "report": self.commission.last_report}
+        if what == "jog" and task is not None and task.name == "jog":
+            try:
+                return {"ok": True, "message": task.command(self.t, args)}  # deadman refresh
+            except CommissionError as e:
+                return {"ok": False, "error": str(e)}
+        if task is not None:
+            return {"ok": False, "error": f"{task.name} is running; stop it first"}
+        if what not in TASKS:
+            return {"ok": False, "error": f"unknown commissioning task {what!r}; one of "
+                    + ", ".join((*TASKS, "report"))}
+        if self.sup.state is not State.ARMED:
+            return {"ok": False, "error": f"commissioning needs ARMED (state "
+                    f"{self.sup.state.name}): arm first"}
+        try:
+            _, started = self.commission.begin(str(what), self.t, args)
+        except CommissionError as e:
+            return {"ok": False, "error": str(e)}
+        ok, msg = self.sup.begin_commissioning(self.t, str(what))
+        if not ok:
+            self.commission.cancel()
+            return {"ok": False, "error": msg}
+        self.telemetry.publish_event(self.t, "operator", f"commission {what}: {started}")
+        return {"ok": True, "message": started}
+
+    def _commission_step(self, t: float, dt: float, inp: StepInput) -> tuple[float, float,
+                                                                              bool]:
+        """One tick of the commissioning task; ends it in the supervisor when done."""
+        m = self.commission.meas
+        st = self.plc.status
+        m.w_l, m.w_r = self.stack.w_l, self.stack.w_r
+        m.theta_l, m.theta_r, m.gyro = inp.theta_l, inp.theta_r, inp.gyro
+        m.drive_speed_l, m.drive_speed_r = st.speed_l, st.speed_r
+        m.drive_torque_l, m.drive_torque_r = st.torque_l, st.torque_r
+        T_l, T_r, release = self.commission.step(t, dt)
+        if self.commission.task is None:
+            rep = self.commission.last_report or {}
+            self.sup.end_commissioning(t, str(rep.get("ended", rep.get("aborted", "done"))))
+            self.telemetry.publish_event(t, "commission", json.dumps(rep, default=str)[:4000])
+            log.info("commissioning %s: %s", rep.get("task"), json.dumps(rep, default=str))
+        return T_l, T_r, release
 
     def start_trajectory(self, name: str) -> tuple[bool, str]:
         if self.sup.state is not State.ARMED:
@@ -386,6 +446,12 @@ class Service:
                                                      State.SAFE_STOP, State.FAULT):
             stack.stop()
             self.trajectory = None
+        release = out.enable
+        if self.commission.task is not None:
+            if self.sup.state is State.COMMISSIONING:
+                T_l, T_r, release = self._commission_step(t, dt, inp)
+            else:  # the supervisor stopped it (e-stop, stale data...): torque is cut
+                self.commission.cancel()
         if not plc.link_up:  # nothing reaches the drives: command zero at once
             T_l = T_r = 0.0
         bad = not (T_l == T_l and T_r == T_r and stack.x == stack.x and stack.phi == stack.phi)
@@ -398,7 +464,7 @@ class Service:
         c2 = pc()
         cmd = plc.command
         cmd.enable = out.enable
-        cmd.brake_release = out.enable
+        cmd.brake_release = release
         cmd.reset_faults = resetting
         cmd.torque_l, cmd.torque_r = T_l, T_r
         plc.write(now)

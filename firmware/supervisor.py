@@ -127,6 +127,7 @@ class State(enum.Enum):
     SAFE_STOP = "SAFE_STOP"
     CONTROLLED_STOP = "CONTROLLED_STOP"
     FAULT = "FAULT"
+    COMMISSIONING = "COMMISSIONING"  # jog, encoder check, torque test (firmware/commissioning.py)
 
 
 class Mode(enum.IntEnum):
@@ -146,6 +147,7 @@ _MODE = {
     State.CONTROLLED_STOP: Mode.RAMP_DOWN,
     State.SAFE_STOP: Mode.ZERO_TORQUE,
     State.FAULT: Mode.ZERO_TORQUE,
+    State.COMMISSIONING: Mode.RUN,
 }
 _ENABLE = {
     State.STARTING: False,
@@ -156,8 +158,10 @@ _ENABLE = {
     State.CONTROLLED_STOP: True,
     State.SAFE_STOP: False,
     State.FAULT: False,
+    State.COMMISSIONING: True,
 }
-_ACTIVE = frozenset({State.ARMED, State.RUNNING, State.DEGRADED, State.CONTROLLED_STOP})
+_ACTIVE = frozenset({State.ARMED, State.RUNNING, State.DEGRADED, State.CONTROLLED_STOP,
+                     State.COMMISSIONING})
 
 
 @dataclass(frozen=True)
@@ -530,6 +534,20 @@ class Supervisor:
         self._sat_since = _NAN
         self._transition(self._now(t), State.RUNNING, "started by operator")
         return True, "running"
+
+    def begin_commissioning(self, t: float | None, what: str) -> tuple[bool, str]:
+        """ARMED -> COMMISSIONING: a commissioning task drives (the safety rules hold)."""
+        if self._shutdown:
+            return False, "shutting down"
+        if self.state is not State.ARMED:
+            return False, f"commissioning needs ARMED (state {self.state.name})"
+        self._transition(self._now(t), State.COMMISSIONING, f"commissioning: {what}")
+        return True, what
+
+    def end_commissioning(self, t: float | None, why: str) -> None:
+        """COMMISSIONING -> ARMED once the task stands still with the brakes on."""
+        if self.state is State.COMMISSIONING:
+            self._transition(self._now(t), State.ARMED, f"commissioning ended: {why}")
 
     def stop(self, t: float | None = None) -> tuple[bool, str]:
         """Controlled stop (RUNNING/DEGRADED -> CONTROLLED_STOP -> DISARMED)."""

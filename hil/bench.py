@@ -47,6 +47,7 @@ from tmrctl.hil.devices import nmea_emitter
 from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
 from tmrctl.hil.devices.gnss_pty import PtyGnss
 from tmrctl.hil.devices.plc_logic import PlcProgram
+from tmrctl.hil.plant import LiftedPlant
 from tmrctl.hil.sensors import GnssFixSim, SimSensors
 
 FAULTS = ("gnss-silence", "gnss-garbage", "gnss-float", "gnss-single", "gnss-jump",
@@ -116,6 +117,9 @@ class Bench:
         except sim.ScenarioError as e:
             raise BenchError(str(e)) from None
         self.plant = self.scenario.plant
+        if cfg["sim"]["lifted"]:  # on stands: the torque test of tmrctl commission
+            pl = self.plant
+            self.plant = LiftedPlant(pl.p, pl.terrain, pl.x, pl.y, pl.phi)
         s = dict(cfg["sensors"])
         self.sensors = SimSensors(s, cfg["robot"]["counts_per_rev"], cfg["sim"]["seed"])
         g = cfg["gnss"]
@@ -168,7 +172,10 @@ class Bench:
         self.bus = can.Bus(interface="udp_multicast", channel=CAN_GROUP, port=self.can_port,
                            fd=False, hop_limit=0)
         wrap = any(f.name == "counter-wrap" for f in self.faults)
-        self.emu = EncoderCardEmulator(self.bus, counts_offset=(2**31 - 2000) if wrap else 0)
+        rev = self.cfg["sim"]["encoder_reversed"]  # a miswired encoder, for tmrctl commission
+        self.emu = EncoderCardEmulator(self.bus, counts_offset=(2**31 - 2000) if wrap else 0,
+                                       sign_l=-1 if rev == "left" else 1,
+                                       sign_r=-1 if rev == "right" else 1)
         self.pty = PtyGnss()
         ep = self.endpoints()
         (self.workdir / "endpoints.json").write_text(json.dumps(ep, indent=2) + "\n")

@@ -28,9 +28,12 @@ class WheelPlant:
     pose is integrated from the sprocket speeds without slip.
     """
 
-    def __init__(self, robot: dict[str, Any], phi0: float = 0.0) -> None:
+    def __init__(self, robot: dict[str, Any], phi0: float = 0.0, lifted: bool = False
+                 ) -> None:
         self.r, self.b = robot["r"], robot["b"]
-        self.J = robot["J"] + robot["m"] * self.r ** 2 / 2.0
+        self.lifted = lifted  # on stands: the sprockets alone, the hull stands still
+        self.J = robot["J"] + (0.0 if lifted else robot["m"] * self.r ** 2 / 2.0)
+        self.om = 0.0
         self.mu = robot["mu_w"]
         self.theta = [0.0, 0.0]
         self.w = [0.0, 0.0]
@@ -43,8 +46,10 @@ class WheelPlant:
             w += (T - self.mu * w - 0.3 * math.tanh(10.0 * w)) / self.J * dt
             self.w[i] = w
             self.theta[i] += w * dt
+        if self.lifted:
+            return
         v = self.r * (self.w[0] + self.w[1]) / 2.0
-        om = self.r * (self.w[1] - self.w[0]) / self.b
+        om = self.om = self.r * (self.w[1] - self.w[0]) / self.b
         self.x += v * math.cos(self.phi) * dt
         self.y += v * math.sin(self.phi) * dt
         self.phi += om * dt
@@ -62,19 +67,29 @@ class FakeClockService:
     right before each tick while ``frames_on``. ``safety`` overrides ``[safety]`` keys.
     """
 
-    def __init__(self, plc_port: int, **safety: object) -> None:
+    def __init__(self, plc_port: int, peer: Any = None, lifted: bool = False,
+                 gyro: bool = False, encoder_sign_l: int = 1,
+                 sections: dict[str, dict[str, Any]] | None = None, **safety: object
+                 ) -> None:
+        """``peer``: the in-process PLC peer, told the plant's sprocket speeds (the drive
+        model, as the bench does); ``gyro``: the card sends the plant's yaw rate;
+        ``encoder_sign_l`` -1: a left encoder that counts backwards."""
         cfg = config_mod.load(base={
             "plc": {"port": plc_port}, "gnss": {"enabled": False}, "safety": safety,
-            "service": {"control_socket": "", "telemetry_socket": "", "record": False}})
+            "service": {"control_socket": "", "telemetry_socket": "", "record": False},
+            **(sections or {})})
         channel = f"fakeclock-{os.getpid()}-{id(self)}"
         enc = create("encoder", "can_card", interface="virtual", channel=channel,
                      counts_per_rev=cfg["robot"]["counts_per_rev"],
                      stale_after_s=cfg["encoder"]["stale_after"])
         plc = create("plc", "s7", host="127.0.0.1", port=plc_port,
                      timeout_s=cfg["plc"]["timeout"])
-        self.emu = EncoderCardEmulator(interface="virtual", channel=channel)
+        self.emu = EncoderCardEmulator(interface="virtual", channel=channel,
+                                       sign_l=encoder_sign_l)
         self.svc = Service(cfg, devices={"plc": plc, "encoder": enc})
-        self.plant = WheelPlant(cfg["robot"])
+        self.plant = WheelPlant(cfg["robot"], lifted=lifted)
+        self.peer = peer
+        self.gyro = gyro
         self.period = self.svc.period
         self.t0 = time.monotonic()
         self.svc.t0_clock = self.t0  # loop time 0 at tick 0 of the fake clock
@@ -87,11 +102,20 @@ class FakeClockService:
         svc, p = self.svc, self.period
         now = self.t0 + self.k * p
         if self.frames_on:
-            self.emu.publish(now - self.t0, self.plant.theta[0], self.plant.theta[1], None)
+            self.emu.publish(now - self.t0, self.plant.theta[0], self.plant.theta[1],
+                             self.plant.om if self.gyro else None)
         svc.step(now, p)
         svc.sup.drain_events()
         cmd = svc.plc.command
-        self.plant.step(cmd.torque_l, cmd.torque_r, p)
+        brake = not cmd.brake_release or not cmd.enable
+        T_l, T_r = (0.0, 0.0) if brake else (cmd.torque_l, cmd.torque_r)
+        self.plant.step(T_l, T_r, p)
+        if brake:  # the brakes hold the sprockets
+            self.plant.w = [0.0, 0.0]
+        if self.peer is not None:
+            prog = self.peer.program
+            prog.meas_speed_l, prog.meas_speed_r = self.plant.w
+            prog.meas_torque_l, prog.meas_torque_r = T_l, T_r
         self.k += 1
         return cmd
 

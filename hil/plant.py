@@ -216,3 +216,22 @@ class PrescribedSlipPlant(Plant):
         self.v_y = -self.w * icr_offset(self.v_x, self.w, p.L, ter.mu_t)
         self.s_l, self.s_r = sl, sr
         self._pose(dt)
+
+
+class LiftedPlant(Plant):
+    """The robot on stands, tracks off the ground (commissioning's torque test): each
+    sprocket spins free, J w' = T - mu_w w (eq 13 without traction); the hull stands."""
+
+    def __init__(self, p: RobotParams, terrain: Terrain, x: float = 0.0, y: float = 0.0,
+                 phi: float = 0.0) -> None:
+        super().__init__(p, x, y, phi)
+        self.terrain = terrain
+
+    def step(self, dt: float, T_l: float, T_r: float) -> None:
+        p = self.p
+        self._lag(dt, T_l, T_r)
+        self.w_l += dt * (self.T_l - p.mu_w * self.w_l) / p.J
+        self.w_r += dt * (self.T_r - p.mu_w * self.w_r) / p.J
+        self.v_x = self.v_y = self.w = 0.0
+        self.s_l = self.s_r = 0.0
+        self._pose(dt)

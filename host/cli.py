@@ -20,6 +20,8 @@ def main(argv: list[str] | None = None) -> int:
         return _delegate("tmrctl.firmware.probe_gnss", argv[2:])
     if argv[:1] == ["ctl"]:
         return _delegate("tmrctl.firmware.ctl_client", argv[1:])
+    if argv[:1] == ["commission"]:
+        return _delegate("tmrctl.firmware.commission_client", argv[1:])
     delegated = {"record": "tmrctl.host.record", "replay": "tmrctl.host.replay",
                  "report": "tmrctl.host.report", "run": "tmrctl.firmware.service",
                  "config": "tmrctl.firmware.config_check", "hil": "tmrctl.hil.bench",
@@ -37,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     simcmd.add_arguments(p_sim)
     sub.add_parser("probe", help="probe a device: tmrctl probe gnss --port PORT | --replay F")
     sub.add_parser("ctl", help="talk to the running service: tmrctl ctl status|arm|...")
+    sub.add_parser("commission", help="jog, encoder check, torque test (service ARMED)")
     sub.add_parser("record", help="record the loop's telemetry stream to MCAP")
     sub.add_parser("replay", help="summary, metrics, figures and re-run of an MCAP log")
     sub.add_parser("report", help="compare several runs (logs or metrics.json)")

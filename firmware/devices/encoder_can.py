@@ -140,6 +140,7 @@ class EncoderCard(HardwareComponent):
         lost_after_s: float = 0.5,
         sign_l: int = 1,
         sign_r: int = 1,
+        gyro_sign: int = 1,
         max_frames_per_read: int = 64,
         reopen_backoff_s: float = 0.05,
         reopen_backoff_max_s: float = 2.0,
@@ -153,9 +154,10 @@ class EncoderCard(HardwareComponent):
             )
         if counts_per_rev <= 0:
             raise DeviceError(f"encoder card: counts_per_rev must be > 0, got {counts_per_rev}")
-        if sign_l not in (1, -1) or sign_r not in (1, -1):
+        if sign_l not in (1, -1) or sign_r not in (1, -1) or gyro_sign not in (1, -1):
             raise DeviceError(
-                f"encoder card: sign_l/sign_r must be +1 or -1, got {sign_l}, {sign_r}"
+                f"encoder card: sign_l/sign_r/gyro_sign must be +1 or -1, got {sign_l}, "
+                f"{sign_r}, {gyro_sign}"
             )
         if not (stale_after_s > 0 and lost_after_s >= stale_after_s):
             raise DeviceError(
@@ -186,6 +188,7 @@ class EncoderCard(HardwareComponent):
         self.lost_after_s = float(lost_after_s)
         self.sign_l = sign_l
         self.sign_r = sign_r
+        self.gyro_sign = gyro_sign
         self.max_frames_per_read = int(max_frames_per_read)
         self.reopen_backoff_s = float(reopen_backoff_s)
         self.reopen_backoff_max_s = float(reopen_backoff_max_s)
@@ -537,5 +540,5 @@ class EncoderCard(HardwareComponent):
             d -= 0x1000000
         self.gyro_time_us = base + d
         self.gyro_time = self.gyro_time_us * TIMESTAMP_SCALE
-        self.yaw_rate = rate * YAW_RATE_SCALE
+        self.yaw_rate = self.gyro_sign * rate * YAW_RATE_SCALE
         self.gyro_arrival = now
