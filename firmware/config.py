@@ -189,6 +189,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "origin_h": K(500.0, -1000.0, 10000.0, "ENU origin ellipsoidal height, m"),
         "min_quality": K("float", choices=("fixed", "float", "single"),
                          doc="lowest fix quality the estimator uses"),
+        "max_bytes_per_tick": K(512, 16, 65536, "bytes the loop reads from the port per "
+                                "tick at most (the rest waits for the next tick)"),
+        "max_speed": K(10.0, 0.1, 1000.0, "fixes with a faster ground speed are refused "
+                       "as implausible, m/s"),
     },
     "safety": {
         "encoder_stale_ticks": K(3, 1, 1000, "stale encoder data for this many ticks: stop"),
@@ -362,6 +366,12 @@ def load(config_file: str | Path | None = None, robot_file: str | Path | None = 
     if c["outer_rate"] > c["inner_rate"]:
         problems.append(f"controller.outer_rate: got {c['outer_rate']:g}; allowed: at most "
                         f"controller.inner_rate ({c['inner_rate']:g})")
+    g = cfg["gnss"]
+    if g["max_bytes_per_tick"] * c["inner_rate"] < g["baudrate"] / 10.0:
+        problems.append(f"gnss.max_bytes_per_tick: got {g['max_bytes_per_tick']}; allowed: at "
+                        f"least gnss.baudrate / 10 / controller.inner_rate "
+                        f"({g['baudrate'] / 10.0 / c['inner_rate']:.0f} bytes), or the port's "
+                        "input falls behind")
     o = cfg["observer"]
     if o["s_min"] >= o["s_max"]:
         problems.append("observer.s_min must be below observer.s_max")

@@ -173,6 +173,13 @@ class PoseEstimator:
         jump), True when it was applied. After ``reinit_after`` fixes in a row are rejected,
         GNSS is trusted again and the position re-initialised from the fix.
         """
+        if not (math.isfinite(t_fix) and math.isfinite(e) and math.isfinite(n)) or any(
+                v is not None and not math.isfinite(v) for v in (v_e, v_n, heading)):
+            # NaN passes the gate below (every comparison with NaN is False): refuse it
+            # here. It counts as a rejection but never towards re-initialisation.
+            self.rejected += 1
+            self.rejected_in_row = max(1, self.rejected_in_row)
+            return False
         j = self._at(t_fix)
         # what we now believe the pose was at t_fix: the estimate then, plus every
         # correction applied or pending since

@@ -92,7 +92,9 @@ def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
     if g["enabled"]:
         devices["gnss"] = create("gnss", "nmea_serial", port=g["port"], baudrate=g["baudrate"],
                                  origin=(g["origin_lat"], g["origin_lon"], g["origin_h"]),
-                                 min_quality=g["min_quality"], clock=clock)
+                                 min_quality=g["min_quality"], clock=clock,
+                                 max_bytes_per_tick=g["max_bytes_per_tick"],
+                                 max_speed=g["max_speed"])
     return devices
 
 
@@ -505,6 +507,8 @@ class Service:
                 and time.monotonic() < deadline:
             time.sleep(0.0001)
             enc.read(now)
+            if gnss is not None:
+                gnss.poll(now)  # the loop reads the port itself (no reader thread)
             self.barrier_waits += 1
         if time.monotonic() >= deadline:
             self.barrier_timeouts += 1

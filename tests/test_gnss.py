@@ -408,6 +408,7 @@ def test_clock_is_used_for_arrival_times(peer, receivers):
     deadline = time.monotonic() + 2.0
     while rx.parser.latest is None or rx.parser.latest.heading_rad is None:
         assert time.monotonic() < deadline
+        rx.poll(time.monotonic())  # the loop's read, without the fix bookkeeping
         time.sleep(0.005)
     rx.read(time.monotonic() + 1000.0)
     assert rx.latest.t_arrival > time.monotonic() + 999.0

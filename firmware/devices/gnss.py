@@ -2,14 +2,26 @@
 
 Two layers, one implementation of parsing:
 
-- :class:`NmeaParser` (no I/O): frames a raw byte stream (NMEA lines, u-blox UBX binary
-  frames, garbage), counts every rejected piece by reason, decodes GGA, RMC, VTG, GST and
-  HDT with pynmeagps, and assembles the sentences of one epoch (same UTC time) into one
-  immutable :class:`GnssFix` in the local ENU frame. Used by the receiver's thread, by
-  ``probe_gnss`` and by tests on plain bytes.
-- :class:`GnssReceiver` (``create("gnss", "nmea_serial", ...)``): a reader thread does
-  the serial I/O and parsing and publishes the newest fix by one attribute assignment;
-  the control loop's ``read(now)`` only picks it up (no locks, no I/O, never blocks).
+- :class:`NmeaParser` (no I/O): frames a raw byte stream (NMEA lines, u-blox UBX and
+  RTCM3 binary frames, garbage) in work linear in its input, counts every rejected piece
+  by reason, decodes GGA, RMC, VTG, GST and HDT (and Unicore's GGAH, RMCH... variants)
+  with pynmeagps, refuses implausible values (each reason counted), and assembles the
+  sentences of one epoch (same UTC time) into one immutable :class:`GnssFix` in the
+  local ENU frame. Complete UBX / RTCM3 frames go to optional hooks (``on_ubx``,
+  ``on_rtcm``), so receiver configuration (ACK-ACK / ACK-NAK) reads the same stream.
+  Used by the receiver, by ``probe_gnss`` and by tests on plain bytes.
+- :class:`GnssReceiver` (``create("gnss", "nmea_serial", ...)``): the control loop's
+  ``read(now)`` reads the port without blocking, at most ``max_bytes_per_tick`` bytes a
+  tick (the rest waits for the next tick; partial frames carry over in the parser's
+  buffer), and parses them; a thread only reopens a lost port.
+
+Why not pyubx2's ``UBXReader`` for framing: it reads from a stream, blocking for the
+length a header claims (which would block the loop on a serial port), and after a bad
+checksum it drops the whole claimed length (up to 64 kB), losing the NMEA sentences
+inside it; on the ``b5 62 01 07 00 10`` junk of issue 11 it never delivers the valid
+sentences between the fake headers. The framer here resyncs at the next possible frame
+start, with a bounded checksum budget (``CHECK_CREDIT_PER_BYTE``); pyubx2 parses the
+complete frames handed to ``on_ubx`` where a consumer wants them decoded.
 
 Epoch assembly: RMC and GST carry the UTC time; VTG and HDT do not and belong to the
 epoch of the last timed sentence. A fix is published (``new_fix``) when the GGA of an
@@ -33,11 +45,13 @@ import re
 import threading
 import time
 from collections.abc import Callable
+from itertools import accumulate
 from typing import Any, NamedTuple
 
 import serial
-from pynmeagps import VALCKSUM, NMEAMessage, NMEAReader
+from pynmeagps import VALCKSUM, VALNONE, NMEAMessage, NMEAReader
 from pynmeagps.nmeatypes_core import NMEA_MSGIDS
+from pyubx2.ubxtypes_core import UBX_CLASSES as UBX_CLASS_NAMES
 
 from tmrctl.firmware.devices.base import DeviceError, HardwareComponent, Health, register
 from tmrctl.firmware.geodesy import LocalTangentPlane, compass_deg_to_enu_yaw
@@ -46,10 +60,36 @@ KNOT_MPS = 1852.0 / 3600.0
 KMH_MPS = 1.0 / 3.6
 MAX_LINE = 1024  # longest NMEA line accepted (PUBX,03 is ~420 bytes); longer = truncated
 MAX_UBX_PAYLOAD = 4096  # RXM-RAWX with 64 signals is ~2 kB; a longer "frame" is garbage
+MAX_RTCM_PAYLOAD = 1023  # RTCM3: 10-bit length
+# Checksum work allowed per received byte (UBX Fletcher, RTCM CRC-24Q), and the most that
+# may be saved up. Headers that claim a long frame cost that length to verify; repeated
+# fake headers (b5 62 .. .. 00 10 every 6 bytes) would cost ~700x the input. With this
+# budget the framer's work stays linear in its input whatever the bytes; a real frame is
+# refused only while the port is flooded with such headers (counted in ``over_budget``).
+CHECK_CREDIT_PER_BYTE = 4
+CHECK_CREDIT_MAX = 4 * (MAX_UBX_PAYLOAD + 8)
+# Time going backwards this many GGA epochs in a row is a new time base (receiver reset,
+# a capture replayed again): accepted then, counted in ``time_reset``.
+TIME_RESET_EPOCHS = 10
+DEFAULT_MAX_SPEED = 10.0  # m/s; the robot's track speed limit is 2.5 m/s
 
 USED_TYPES = frozenset({"GGA", "RMC", "VTG", "GST", "HDT"})
 # Standard NMEA sentence types pynmeagps knows; "FOO" is its dummy test message.
 KNOWN_TYPES = frozenset(NMEA_MSGIDS) - {"FOO"}
+
+# Reasons a decoded sentence is refused (each counted by name, and in "implausible").
+IMPLAUSIBLE_REASONS = (
+    "bad_time",  # UTC time of day outside [0, 86400)
+    "bad_lat",  # latitude not finite or outside [-90, 90]
+    "bad_lon",  # longitude not finite or outside [-180, 180]
+    "bad_alt",  # altitude or geoid separation not finite / beyond +-100 km
+    "bad_hdop",  # HDOP not finite or negative
+    "bad_speed",  # ground speed not finite, negative or above max_speed
+    "bad_course",  # course over ground not finite or outside [0, 360]
+    "bad_heading",  # HDT heading not finite or outside [0, 360]
+    "bad_std",  # GST sigma not finite or negative
+    "time_backwards",  # a timed sentence older than the last published epoch
+)
 
 COUNTER_NAMES = (
     "sentences_ok",  # GGA/RMC/VTG/GST/HDT with data, used
@@ -61,8 +101,14 @@ COUNTER_NAMES = (
     "parse_errors",  # good checksum but fields pynmeagps or we cannot decode
     "garbage",  # runs of bytes that are neither NMEA nor UBX
     "garbage_bytes",  # bytes in those runs
-    "ubx",  # complete u-blox UBX binary frames with a good checksum (skipped)
+    "ubx",  # complete u-blox UBX binary frames with a good checksum (to on_ubx)
+    "rtcm",  # complete RTCM3 frames with a good CRC-24Q (to on_rtcm)
+    "over_budget",  # frame headers not verified: checksum work budget spent (a flood)
+    "hook_errors",  # on_ubx / on_rtcm consumers that raised (the stream goes on)
     "fixes",  # epochs published (one per GGA with a position)
+    "implausible",  # sentences refused by a plausibility check (the reasons below)
+    *IMPLAUSIBLE_REASONS,
+    "time_reset",  # time went backwards TIME_RESET_EPOCHS epochs in a row: new time base
 )
 
 
@@ -142,42 +188,135 @@ def _checksum_ok(content: bytes, given: bytes) -> bool:
     return cs == int(given, 16)
 
 
+def ubx_checksum(body: bytes | bytearray | memoryview) -> tuple[int, int]:
+    """UBX 8-bit Fletcher checksum (CK_A, CK_B) over class, id, length and payload.
+
+    CK_A is the byte sum, CK_B the sum of the running sums: both by C loops (sum,
+    itertools.accumulate), ~30 ns a byte against ~75 for pyubx2's calc_checksum."""
+    return sum(body) & 0xFF, sum(accumulate(body)) & 0xFF
+
+
+def _crc24q_table() -> tuple[int, ...]:
+    table = []
+    for i in range(256):
+        crc = i << 16
+        for _ in range(8):
+            crc <<= 1
+            if crc & 0x1000000:
+                crc ^= 0x1864CFB
+        table.append(crc & 0xFFFFFF)
+    return tuple(table)
+
+
+_CRC24Q = _crc24q_table()
+
+
+def crc24q(data: bytes | bytearray | memoryview) -> int:
+    """RTCM3 CRC-24Q (same result as pyrtcm's calc_crc24q, table-driven: ~10x faster)."""
+    crc = 0
+    table = _CRC24Q
+    for b in data:
+        crc = ((crc << 8) & 0xFFFFFF) ^ table[(crc >> 16) ^ b]
+    return crc
+
+
+# UBX classes u-blox defines (pyubx2's list; 0x66 is its dummy test class): a header with
+# another class byte is garbage at once, without waiting for the length it claims.
+UBX_CLASSES = frozenset(k[0] for k in UBX_CLASS_NAMES) - {0x66}
+# Payload lengths of fixed-size messages a ZED-F9P sends: a header of one of these with
+# another length is garbage at once (b5 62 01 07 00 10 claims a 4 kB NAV-PVT).
+UBX_FIXED_LENGTHS: dict[tuple[int, int], tuple[int, ...]] = {
+    (0x05, 0x00): (2,),  # ACK-NAK
+    (0x05, 0x01): (2,),  # ACK-ACK
+    (0x01, 0x01): (20,),  # NAV-POSECEF
+    (0x01, 0x02): (28,),  # NAV-POSLLH
+    (0x01, 0x03): (16,),  # NAV-STATUS
+    (0x01, 0x04): (18,),  # NAV-DOP
+    (0x01, 0x05): (32,),  # NAV-ATT
+    (0x01, 0x07): (92,),  # NAV-PVT
+    (0x01, 0x11): (20,),  # NAV-VELECEF
+    (0x01, 0x12): (36,),  # NAV-VELNED
+    (0x01, 0x13): (28,),  # NAV-HPPOSECEF
+    (0x01, 0x14): (36,),  # NAV-HPPOSLLH
+    (0x01, 0x20): (16,),  # NAV-TIMEGPS
+    (0x01, 0x21): (20,),  # NAV-TIMEUTC
+    (0x01, 0x22): (20,),  # NAV-CLOCK
+    (0x01, 0x3C): (40, 64),  # NAV-RELPOSNED (M8 / F9)
+    (0x01, 0x61): (4,),  # NAV-EOE
+}
+
+
+class UbxFrame(NamedTuple):
+    """One complete UBX frame with a good checksum, as handed to ``on_ubx``.
+
+    ``raw`` is the whole frame (sync to checksum): ``pyubx2.UBXReader.parse(raw)`` gives
+    the decoded message (ACK-ACK, ACK-NAK, MON-VER...) when the consumer wants it."""
+
+    msg_class: int
+    msg_id: int
+    payload: bytes
+    raw: bytes
+
+
 # '$' followed by printable ASCII other than '$'.
 _LINE = re.compile(rb"\$[\x20-\x23\x25-\x7e]*")
 _SENTENCE = re.compile(rb"\$([^*]*)\*([0-9A-Fa-f]{2})")
 _ADDRESS = re.compile(r"[A-Z0-9]{2,16}")
-_FRAME_START = re.compile(rb"[$\r\n]|\xb5b")
+_FRAME_START = re.compile(rb"[$\r\n\xd3]|\xb5b")
 _EOL = re.compile(rb"[\r\n]+")
 
 
 class NmeaParser:
-    """Raw receiver bytes -> counted sentences -> per-epoch :class:`GnssFix`.
+    """Raw receiver bytes -> counted sentences and frames -> per-epoch :class:`GnssFix`.
+
+    Frames a mixed stream of NMEA lines, UBX and RTCM3 frames and garbage in work linear
+    in its input: every byte is scanned once (garbage runs by a C regex search), and the
+    checksum work on headers that claim long frames is bounded by a credit per byte
+    (CHECK_CREDIT_PER_BYTE); resync after a bad header is at the next possible frame
+    start, so sentences embedded in junk are still found.
 
     ``feed(data, t_arrival)`` may be given any chunking (one byte at a time or a whole
     file); incomplete frames wait in a buffer. ``flush()`` at end of stream classifies
     what is left. ``on_fix(fix, new_epoch)`` is called for each published fix
     (new_epoch=True) and each refinement of the current one (new_epoch=False).
-    With ``origin=None`` the first fix's position becomes the ENU origin.
+    ``on_ubx(frame)`` gets every UBX frame with a good checksum (:class:`UbxFrame`),
+    ``on_rtcm(frame)`` every RTCM3 frame with a good CRC (bytes). With ``origin=None`` the
+    first fix's position becomes the ENU origin. Fixes with a ground speed above
+    ``max_speed`` (m/s) are refused, like every other implausible value (see
+    IMPLAUSIBLE_REASONS).
     """
 
     def __init__(
         self,
         origin: tuple[float, float, float] | None = None,
         on_fix: Callable[[GnssFix, bool], None] | None = None,
+        on_ubx: Callable[[UbxFrame], None] | None = None,
+        on_rtcm: Callable[[bytes], None] | None = None,
+        max_speed: float = DEFAULT_MAX_SPEED,
     ) -> None:
         self.ltp: LocalTangentPlane | None = (
             LocalTangentPlane(*origin) if origin is not None else None
         )
         self.on_fix = on_fix
+        self.on_ubx = on_ubx
+        self.on_rtcm = on_rtcm
+        if not (isinstance(max_speed, int | float) and 0.0 < max_speed < math.inf):
+            raise ValueError(f"max_speed must be a finite speed > 0 m/s, got {max_speed!r}")
+        self.max_speed = float(max_speed)
         self.counts: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
         self.types: dict[str, int] = {}  # ignored/unknown sentence types -> count
         self.latest: GnssFix | None = None
         self.seq = 0  # number of epochs published
+        self.bytes_scanned = 0  # bytes the framer has consumed (work measure, tests)
+        self.check_bytes = 0  # bytes run through UBX/RTCM checksums (work measure)
         self._buf = bytearray()
         self._in_garbage = False
+        self._credit = CHECK_CREDIT_MAX
         self._epoch: float | None = None  # UTC key of the epoch being assembled
         self._pending: dict[str, float | None] = {}
         self._published_epoch: float | None = None
+        self._backwards_in_row = 0
+        self._plain_seen: set[str] = set()  # used types seen without Unicore's H suffix
         self._t_arrival = 0.0
 
     # ----------------------------------------------------------------- framing
@@ -188,6 +327,8 @@ class NmeaParser:
         buf = self._buf
         i = 0
         n = len(buf)
+        credit = self._credit
+        mark = 0  # checksum credit is earned per byte scanned, up to CHECK_CREDIT_MAX
         while i < n:
             b = buf[i]
             if b == 0x24:  # '$'
@@ -209,27 +350,90 @@ class NmeaParser:
                 m = _EOL.match(buf, i)
                 i = m.end()
                 self._in_garbage = False
-            elif b == 0xB5 and i + 1 < n and buf[i + 1] == 0x62:
+            elif b == 0xB5:
+                if i + 1 >= n:
+                    break  # maybe the start of a UBX header: wait for the next byte
+                if buf[i + 1] != 0x62:
+                    i = self._garbage(buf, i + 1, n, 1)
+                    continue
                 if n - i < 6:
                     break
+                cls, mid = buf[i + 2], buf[i + 3]
                 length = buf[i + 4] | (buf[i + 5] << 8)
-                if length > MAX_UBX_PAYLOAD:
+                fixed = UBX_FIXED_LENGTHS.get((cls, mid))
+                if (
+                    length > MAX_UBX_PAYLOAD
+                    or cls not in UBX_CLASSES
+                    or (fixed is not None and length not in fixed)
+                ):
                     i = self._garbage(buf, i + 2, n, 2)
                     continue
                 end = i + 8 + length
                 if end > n:
                     break
-                if self._ubx_checksum_ok(buf, i, length):
+                credit = min(CHECK_CREDIT_MAX, credit + CHECK_CREDIT_PER_BYTE * (i - mark))
+                mark = i
+                cost = length + 4
+                if cost > credit:
+                    self.counts["over_budget"] += 1
+                    i = self._garbage(buf, i + 2, n, 2)
+                    continue
+                credit -= cost
+                self.check_bytes += cost
+                body = memoryview(buf)[i + 2 : i + 6 + length]
+                ok = ubx_checksum(body) == (buf[end - 2], buf[end - 1])
+                body.release()
+                if ok:
                     self.counts["ubx"] += 1
                     self._in_garbage = False
+                    if self.on_ubx is not None:
+                        raw = bytes(buf[i:end])
+                        self._deliver(self.on_ubx, UbxFrame(cls, mid, raw[6:-2], raw))
                     i = end
                 else:
                     i = self._garbage(buf, i + 2, n, 2)
-            elif b == 0xB5 and i + 1 >= n:
-                break  # maybe the start of a UBX header: wait for the next byte
+            elif b == 0xD3:  # RTCM3: d3, 6 reserved zero bits, 10-bit length, body, CRC
+                if n - i < 3:
+                    break
+                length = ((buf[i + 1] & 0x03) << 8) | buf[i + 2]
+                if buf[i + 1] & 0xFC or length < 2:
+                    i = self._garbage(buf, i + 1, n, 1)
+                    continue
+                end = i + 6 + length
+                if end > n:
+                    break
+                credit = min(CHECK_CREDIT_MAX, credit + CHECK_CREDIT_PER_BYTE * (i - mark))
+                mark = i
+                cost = length + 3
+                if cost > credit:
+                    self.counts["over_budget"] += 1
+                    i = self._garbage(buf, i + 1, n, 1)
+                    continue
+                credit -= cost
+                self.check_bytes += cost
+                body = memoryview(buf)[i : end - 3]
+                crc = crc24q(body)
+                body.release()
+                if crc == (buf[end - 3] << 16 | buf[end - 2] << 8 | buf[end - 1]):
+                    self.counts["rtcm"] += 1
+                    self._in_garbage = False
+                    if self.on_rtcm is not None:
+                        self._deliver(self.on_rtcm, bytes(buf[i:end]))
+                    i = end
+                else:
+                    i = self._garbage(buf, i + 1, n, 1)
             else:
                 i = self._garbage(buf, i, n, 0)
+        self._credit = min(CHECK_CREDIT_MAX, credit + CHECK_CREDIT_PER_BYTE * (i - mark))
+        self.bytes_scanned += i
         del buf[:i]
+
+    def _deliver(self, hook: Callable[[Any], None], item: object) -> None:
+        """Hand a frame to a consumer; its failure never stops the stream."""
+        try:
+            hook(item)
+        except Exception:
+            self.counts["hook_errors"] += 1
 
     def _garbage(self, buf: bytearray, i: int, n: int, already: int) -> int:
         """Skip a run of garbage from i; returns where the next frame may start."""
@@ -243,14 +447,6 @@ class NmeaParser:
         self.counts["garbage_bytes"] += already + (j - i)
         return j
 
-    @staticmethod
-    def _ubx_checksum_ok(buf: bytearray, i: int, length: int) -> bool:
-        ck_a = ck_b = 0
-        for k in range(i + 2, i + 6 + length):
-            ck_a = (ck_a + buf[k]) & 0xFF
-            ck_b = (ck_b + ck_a) & 0xFF
-        return buf[i + 6 + length] == ck_a and buf[i + 7 + length] == ck_b
-
     def reset_buffer(self) -> None:
         """Drop buffered bytes (after an internal error); counters and fix are kept."""
         self._buf.clear()
@@ -260,7 +456,7 @@ class NmeaParser:
         """End of stream: count what is left in the buffer (partial line or frame)."""
         buf = self._buf
         if buf:
-            if buf[0] == 0x24 or buf[:2] == b"\xb5b":
+            if buf[0] == 0x24 or buf[:2] == b"\xb5b" or buf[0] == 0xD3:
                 self.counts["truncated"] += 1
             else:
                 if not self._in_garbage:
@@ -287,24 +483,77 @@ class NmeaParser:
         if address[0] == "P":  # proprietary (PUBX, PGRM...): never used here
             self._count_type("ignored", address)
             return
-        if len(address) != 5:
-            self.counts["parse_errors"] += 1
+        if len(address) == 6 and address[5] == "H" and address[2:5] in USED_TYPES:
+            # Unicore UM98x: GGAH, RMCH, VTGH, GSTH, HDTH... carry the fields of GGA, RMC...
+            # (pynmeagps' Unicore tables map them to the same payloads). A UM982 sends
+            # them for its second (heading) antenna beside the plain sentences: once the
+            # plain type is seen, the H one is not used for the position
+            msg_id = address[2:5]
+            if msg_id in self._plain_seen:
+                self._count_type("ignored", address[2:])
+                return
+            # parse as the plain type (checksum already verified above)
+            line = b"$" + address[:5].encode() + content[6:] + b"*00"
+            validate = VALNONE
+        elif len(address) != 5:
+            msg_id = address[2:]
+            if msg_id in KNOWN_TYPES:  # Unicore HPR, HPD, THS2... : not used here
+                self._count_type("ignored", msg_id)
+            else:
+                self.counts["parse_errors"] += 1
             return
-        msg_id = address[2:]
-        if msg_id not in USED_TYPES:
-            self._count_type("ignored" if msg_id in KNOWN_TYPES else "unknown", msg_id)
-            return
+        else:
+            msg_id = address[2:]
+            if msg_id not in USED_TYPES:
+                self._count_type("ignored" if msg_id in KNOWN_TYPES else "unknown", msg_id)
+                return
+            self._plain_seen.add(msg_id)
+            validate = VALCKSUM
         try:
-            msg = NMEAReader.parse(line, validate=VALCKSUM)
+            msg = NMEAReader.parse(line, validate=validate)
             handled = getattr(self, "_on_" + msg_id.lower())(msg)
         except Exception:  # a bad field must never stop the stream
             self.counts["parse_errors"] += 1
             return
+        if handled is None:
+            return  # refused as implausible (counted by reason)
         self.counts["sentences_ok" if handled else "empty"] += 1
 
     def _count_type(self, reason: str, key: str) -> None:
         self.counts[reason] += 1
         self.types[key] = self.types.get(key, 0) + 1
+
+    def _refuse(self, reason: str) -> None:
+        """A decoded sentence fails a plausibility check: counted, not used."""
+        self.counts["implausible"] += 1
+        self.counts[reason] += 1
+
+    # ------------------------------------------------------------ plausibility
+    def _time_ok(self, t_utc: float | None, gga: bool = False) -> bool:
+        """A timed sentence's UTC: within the day and not older than the last published
+        epoch (across midnight counts as forward). Refusals are counted."""
+        if t_utc is None:
+            return True
+        if not 0.0 <= t_utc < 86401.0:  # 60.x s in a leap second
+            self._refuse("bad_time")
+            return False
+        last = self._published_epoch
+        if last is None:
+            return True
+        dt = (round(t_utc, 3) - last) % 86400.0
+        if dt == 0.0 or dt < 43200.0:
+            if gga:
+                self._backwards_in_row = 0
+            return True
+        if gga:
+            self._backwards_in_row += 1
+            if self._backwards_in_row >= TIME_RESET_EPOCHS:  # a new time base
+                self._backwards_in_row = 0
+                self.counts["time_reset"] += 1
+                self._published_epoch = None
+                return True
+        self._refuse("time_backwards")
+        return False
 
     # ---------------------------------------------------------- epoch assembly
     def _enter_epoch(self, t_utc: float | None) -> None:
@@ -324,9 +573,16 @@ class NmeaParser:
             if self.on_fix is not None:
                 self.on_fix(self.latest, False)
 
-    def _velocity(self, speed: float, cog_deg: float | None) -> dict[str, float | None]:
+    def _velocity(self, speed: float, cog_deg: float | None) -> dict[str, float | None] | None:
+        """Speed and course fields; None (counted) when either is implausible."""
+        if not 0.0 <= speed <= self.max_speed:  # NaN fails too
+            self._refuse("bad_speed")
+            return None
         if cog_deg is None:
             return {"speed_mps": speed, "course_rad": None, "v_east": None, "v_north": None}
+        if not 0.0 <= cog_deg <= 360.0:
+            self._refuse("bad_course")
+            return None
         course = compass_deg_to_enu_yaw(cog_deg)
         return {
             "speed_mps": speed,
@@ -335,13 +591,30 @@ class NmeaParser:
             "v_north": speed * math.sin(course),
         }
 
-    def _on_gga(self, msg: NMEAMessage) -> bool:
+    def _on_gga(self, msg: NMEAMessage) -> bool | None:
         t_utc = _seconds_of_day(msg.time)
         lat, lon, alt = _num(msg.lat), _num(msg.lon), _num(msg.alt)
         if t_utc is None or lat is None or lon is None or alt is None:
             return False
+        sep = _num(msg.sep) or 0.0
+        hdop = _num(msg.HDOP)
+        # NaN fails every range test below (each written so that it must pass)
+        if not -90.0 <= lat <= 90.0:
+            self._refuse("bad_lat")
+            return None
+        if not -180.0 <= lon <= 180.0:
+            self._refuse("bad_lon")
+            return None
+        if not (-1e5 <= alt <= 1e5 and -1e5 <= sep <= 1e5):
+            self._refuse("bad_alt")
+            return None
+        if hdop is not None and not 0.0 <= hdop < math.inf:
+            self._refuse("bad_hdop")
+            return None
+        if not self._time_ok(t_utc, gga=True):
+            return None
         self._enter_epoch(t_utc)
-        height = alt + (_num(msg.sep) or 0.0)
+        height = alt + sep
         if self.ltp is None:
             self.ltp = LocalTangentPlane(lat, lon, height)
         east, north, up = self.ltp.to_enu(lat, lon, height)
@@ -357,8 +630,8 @@ class NmeaParser:
             lon_deg=lon,
             height=height,
             quality=quality,
-            num_sv=int(msg.numSV or 0),
-            hdop=_num(msg.HDOP),
+            num_sv=max(0, int(msg.numSV or 0)),
+            hdop=hdop,
             std_east=p.get("std_east"),
             std_north=p.get("std_north"),
             std_up=p.get("std_up"),
@@ -380,34 +653,51 @@ class NmeaParser:
             self.on_fix(fix, new_epoch)
         return True
 
-    def _on_rmc(self, msg: NMEAMessage) -> bool:
+    def _on_rmc(self, msg: NMEAMessage) -> bool | None:
         speed_kn = _num(msg.spd)
         if msg.status != "A" or speed_kn is None:
             return False
-        self._enter_epoch(_seconds_of_day(msg.time))
-        self._apply(self._velocity(speed_kn * KNOT_MPS, _num(msg.cog)))
+        t_utc = _seconds_of_day(msg.time)
+        fields = self._velocity(speed_kn * KNOT_MPS, _num(msg.cog))
+        if fields is None or not self._time_ok(t_utc):
+            return None
+        self._enter_epoch(t_utc)
+        self._apply(fields)
         return True
 
-    def _on_vtg(self, msg: NMEAMessage) -> bool:
+    def _on_vtg(self, msg: NMEAMessage) -> bool | None:
         sog_kmh, sog_kn = _num(msg.sogk), _num(msg.sogn)
         if msg.posMode == "N" or (sog_kmh is None and sog_kn is None):
             return False
         speed = sog_kmh * KMH_MPS if sog_kmh is not None else sog_kn * KNOT_MPS
-        self._apply(self._velocity(speed, _num(msg.cogt)))
+        fields = self._velocity(speed, _num(msg.cogt))
+        if fields is None:
+            return None
+        self._apply(fields)
         return True
 
-    def _on_gst(self, msg: NMEAMessage) -> bool:
+    def _on_gst(self, msg: NMEAMessage) -> bool | None:
         std_lat, std_lon = _num(msg.stdLat), _num(msg.stdLong)
         if std_lat is None or std_lon is None:
             return False
-        self._enter_epoch(_seconds_of_day(msg.time))
-        self._apply({"std_east": std_lon, "std_north": std_lat, "std_up": _num(msg.stdAlt)})
+        std_alt = _num(msg.stdAlt)
+        if not all(0.0 <= v < math.inf for v in (std_lat, std_lon, std_alt) if v is not None):
+            self._refuse("bad_std")
+            return None
+        t_utc = _seconds_of_day(msg.time)
+        if not self._time_ok(t_utc):
+            return None
+        self._enter_epoch(t_utc)
+        self._apply({"std_east": std_lon, "std_north": std_lat, "std_up": std_alt})
         return True
 
-    def _on_hdt(self, msg: NMEAMessage) -> bool:
+    def _on_hdt(self, msg: NMEAMessage) -> bool | None:
         heading = _num(msg.headingT)
         if heading is None:
             return False
+        if not 0.0 <= heading <= 360.0:
+            self._refuse("bad_heading")
+            return None
         self._apply({"heading_rad": compass_deg_to_enu_yaw(heading)})
         return True
 
@@ -432,14 +722,21 @@ def parse_stream(
 
 @register("gnss", "nmea_serial")
 class GnssReceiver(HardwareComponent):
-    """ZED-F9P (or any NMEA receiver) on a serial port, read by a background thread.
+    """ZED-F9P (or any NMEA receiver) on a serial port, read by the control loop.
 
-    After each ``read(now)``: ``latest`` (newest :class:`GnssFix` or None), ``new_fix``
-    (a new epoch since the previous read), ``usable`` (latest is fresh, i.e. younger
-    than ``stale_timeout``, and its quality >= ``min_quality``) and ``health``:
-    OK = usable; DEGRADED = data flowing but no fix, fix stale or below min_quality;
-    LOST = port closed/disappeared or no bytes for ``lost_timeout``. ``now`` must be on
-    the same time base as ``clock`` (default time.monotonic).
+    Each ``read(now)`` polls the port without blocking (``poll``): it takes what has
+    arrived, at most ``max_bytes_per_tick`` bytes (the rest waits in the OS buffer for the
+    next tick), feeds the parser, and updates: ``latest`` (newest :class:`GnssFix` or
+    None), ``new_fix`` (a new epoch since the previous read), ``usable`` (latest is fresh,
+    i.e. younger than ``stale_timeout``, and its quality >= ``min_quality``) and
+    ``health``: OK = usable; DEGRADED = data flowing but no fix, fix stale or below
+    min_quality; LOST = port closed/disappeared or no bytes for ``lost_timeout``. The work
+    of a tick is bounded by that byte count (the framer is linear, see NmeaParser); a
+    thread only reopens a lost port (blocking open and back-off off the loop). ``now``
+    must be on the same time base as ``clock`` (default time.monotonic).
+
+    ``on_ubx`` / ``on_rtcm`` receive the UBX / RTCM3 frames read from the port (in the
+    loop thread: keep them cheap, e.g. append to a deque).
     """
 
     name = "gnss"
@@ -455,12 +752,20 @@ class GnssReceiver(HardwareComponent):
         lost_timeout: float = 2.0,
         read_timeout: float = 0.02,
         reopen_backoff: tuple[float, float] = (0.05, 2.0),
+        max_bytes_per_tick: int = 512,
+        max_speed: float = DEFAULT_MAX_SPEED,
+        on_ubx: Callable[[UbxFrame], None] | None = None,
+        on_rtcm: Callable[[bytes], None] | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(port, str) or not port:
             raise DeviceError(f"gnss: port must be a device path, got {port!r}")
         if not isinstance(baudrate, int) or baudrate <= 0:
             raise DeviceError(f"gnss {port}: baudrate must be a positive int, got {baudrate!r}")
+        if not isinstance(max_bytes_per_tick, int) or max_bytes_per_tick < 1:
+            raise DeviceError(
+                f"gnss {port}: max_bytes_per_tick must be an int >= 1, got {max_bytes_per_tick!r}"
+            )
         try:
             self.min_quality = quality_from_name(min_quality)
         except ValueError as exc:
@@ -484,32 +789,40 @@ class GnssReceiver(HardwareComponent):
         self.clock = clock
         self.stale_timeout = float(stale_timeout)
         self.lost_timeout = float(lost_timeout)
-        self.read_timeout = float(read_timeout)
+        self.read_timeout = float(read_timeout)  # kept for callers; reads never wait now
         self.reopen_backoff = (float(reopen_backoff[0]), float(reopen_backoff[1]))
-        # Loop side (written only by read()).
+        self.max_bytes_per_tick = max_bytes_per_tick
+        # Loop side (written only by read()/poll()).
         self.latest: GnssFix | None = None
         self.new_fix = False
         self.usable = False
-        # Thread side; the loop only reads these references.
-        self.parser = NmeaParser(self.ltp.origin, self._on_fix)
+        try:
+            self.parser = NmeaParser(
+                self.ltp.origin, None, on_ubx=on_ubx, on_rtcm=on_rtcm, max_speed=max_speed
+            )
+        except ValueError as exc:
+            raise DeviceError(f"gnss {port}: {exc}") from None
         self.raw_tap: Any = None  # a collections.deque the loop drains, when logging raw
         self.link: dict[str, int] = {
             "port_lost": 0,
             "reopen_attempts": 0,
             "reopened": 0,
             "reader_errors": 0,
+            "bytes_read": 0,
+            "full_ticks": 0,  # polls that took max_bytes_per_tick (more was waiting)
         }
-        self._published: tuple[int, GnssFix | None] = (0, None)
         self._read_seq = 0
         self._last_rx: float | None = None
         self._link_up = False
         self._serial: serial.Serial | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._lost = threading.Event()  # set by the loop when the port failed
 
     # ----------------------------------------------------------------- lifecycle
     def _open(self) -> serial.Serial:
-        return serial.Serial(self.port, self.baudrate, timeout=self.read_timeout)
+        # timeout=0: read() returns at once with what is there (never blocks the loop)
+        return serial.Serial(self.port, self.baudrate, timeout=0)
 
     def configure(self) -> None:
         """Open the serial port; DeviceError naming the port if it cannot be opened."""
@@ -522,7 +835,7 @@ class GnssReceiver(HardwareComponent):
         self._link_up = True
 
     def activate(self) -> None:
-        """Start the reader thread (configures first if needed)."""
+        """Start the port keeper thread (configures first if needed)."""
         if self.running:
             return
         if self._serial is None:
@@ -532,8 +845,9 @@ class GnssReceiver(HardwareComponent):
         self._thread.start()
 
     def deactivate(self) -> None:
-        """Stop the reader thread; the port stays open."""
+        """Stop the port keeper thread; the port stays open."""
         self._stop.set()
+        self._lost.set()  # wake it
         thread = self._thread
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=2.0)
@@ -548,17 +862,13 @@ class GnssReceiver(HardwareComponent):
 
     @property
     def running(self) -> bool:
-        """True while the reader thread is alive."""
+        """True while the port keeper thread is alive."""
         return self._thread is not None and self._thread.is_alive()
 
     @property
     def counters(self) -> dict[str, int]:
         """Sentence counters (see COUNTER_NAMES) plus link events. Copies; not per tick."""
         return {**self.parser.counts, **self.link}
-
-    # ------------------------------------------------------------- reader thread
-    def _on_fix(self, fix: GnssFix, new_epoch: bool) -> None:
-        self._published = (self.parser.seq, fix)  # one reference swap
 
     def _close_serial(self) -> None:
         ser, self._serial = self._serial, None
@@ -568,47 +878,67 @@ class GnssReceiver(HardwareComponent):
             except Exception:  # closing a vanished port may fail
                 pass
 
+    # ----------------------------------------------------------- keeper thread
     def _run(self) -> None:
+        """Reopen the port after the loop lost it (blocking I/O only, with back-off)."""
         backoff = self.reopen_backoff[0]
         while not self._stop.is_set():
-            ser = self._serial
-            if ser is None:
-                self.link["reopen_attempts"] += 1
-                try:
-                    self._serial = self._open()
-                except Exception:  # port still gone: wait and retry
-                    self._stop.wait(backoff)
-                    backoff = min(backoff * 2.0, self.reopen_backoff[1])
-                    continue
-                self.link["reopened"] += 1
-                self._link_up = True
-                backoff = self.reopen_backoff[0]
+            if self._serial is not None:
+                self._lost.wait()
+                self._lost.clear()
                 continue
+            self.link["reopen_attempts"] += 1
             try:
-                waiting = ser.in_waiting
-                data = ser.read(waiting if waiting > 0 else 1)
-            except Exception:  # port vanished (EIO, unplugged)
-                self.link["port_lost"] += 1
-                self._link_up = False
-                self._close_serial()
+                ser = self._open()
+            except Exception:  # port still gone: wait and retry
+                self._stop.wait(backoff)
+                backoff = min(backoff * 2.0, self.reopen_backoff[1])
                 continue
-            if data:
-                now = self.clock()
-                self._last_rx = now
-                tap = self.raw_tap
-                if tap is not None:  # raw bytes for the log (deque: thread-safe append)
-                    tap.append(data)
-                try:
-                    self.parser.feed(data, now)
-                except Exception:  # a parser bug must not kill the reader thread
-                    self.link["reader_errors"] += 1
-                    self.parser.reset_buffer()
+            self._serial = ser  # one reference swap; the loop picks it up
+            self.link["reopened"] += 1
+            self._link_up = True
+            backoff = self.reopen_backoff[0]
 
     # ---------------------------------------------------------------- loop side
-    def read(self, now: float) -> None:
-        """Take the newest published fix and update health (no I/O, no locks)."""
+    def poll(self, now: float) -> None:
+        """Read what has arrived (at most max_bytes_per_tick) and parse it. Never blocks.
+
+        ``now`` is not used for the arrival time (``clock()`` is, as for the fixes'
+        t_arrival); it is part of the loop-side signature."""
+        ser = self._serial
+        if ser is None:
+            return
         try:
-            seq, fix = self._published
+            data = ser.read(self.max_bytes_per_tick)
+        except Exception:  # port vanished (EIO, unplugged): the keeper reopens it
+            self.link["port_lost"] += 1
+            self._link_up = False
+            if self._serial is ser:
+                self._close_serial()
+            self._lost.set()
+            return
+        if not data:
+            return
+        t = self.clock()
+        self._last_rx = t
+        self.link["bytes_read"] += len(data)
+        if len(data) >= self.max_bytes_per_tick:
+            self.link["full_ticks"] += 1
+        tap = self.raw_tap
+        if tap is not None:  # raw bytes for the log
+            tap.append(data)
+        try:
+            self.parser.feed(data, t)
+        except Exception:  # a parser bug must not stop the loop
+            self.link["reader_errors"] += 1
+            self.parser.reset_buffer()
+
+    def read(self, now: float) -> None:
+        """Poll the port, take the newest fix and update health (never raises)."""
+        try:
+            self.poll(now)
+            parser = self.parser
+            seq, fix = parser.seq, parser.latest
             self.new_fix = seq != self._read_seq
             self._read_seq = seq
             self.latest = fix
