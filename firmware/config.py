@@ -15,6 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+# UART rates a u-blox (or Unicore) GNSS receiver supports; anything else is a typo.
+GNSS_BAUD_RATES = (4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
+
 
 class ConfigError(ValueError):
     """One or more configuration problems; ``problems`` lists them, one line each."""
@@ -367,6 +370,9 @@ def load(config_file: str | Path | None = None, robot_file: str | Path | None = 
         problems.append(f"controller.outer_rate: got {c['outer_rate']:g}; allowed: at most "
                         f"controller.inner_rate ({c['inner_rate']:g})")
     g = cfg["gnss"]
+    if g["baudrate"] not in GNSS_BAUD_RATES:
+        problems.append(f"gnss.baudrate: got {g['baudrate']}; allowed: one of "
+                        f"{', '.join(map(str, GNSS_BAUD_RATES))}")
     if g["max_bytes_per_tick"] * c["inner_rate"] < g["baudrate"] / 10.0:
         problems.append(f"gnss.max_bytes_per_tick: got {g['max_bytes_per_tick']}; allowed: at "
                         f"least gnss.baudrate / 10 / controller.inner_rate "

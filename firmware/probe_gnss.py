@@ -18,6 +18,7 @@ import sys
 import time
 from typing import TextIO
 
+from tmrctl.firmware.config import GNSS_BAUD_RATES
 from tmrctl.firmware.devices.gnss import GnssFix, NmeaParser
 
 EXIT_OK = 0
@@ -161,8 +162,14 @@ def main(argv: list[str]) -> int:
         return EXIT_ERROR
     except SystemExit as exc:  # --help
         return int(exc.code or 0)
-    if args.duration < 0 or args.baud <= 0:
-        print("tmrctl probe gnss: --duration must be >= 0 and --baud > 0", file=sys.stderr)
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        print(f"tmrctl probe gnss: --duration must be a finite time > 0 s, got "
+              f"{args.duration!r}", file=sys.stderr)
+        return EXIT_ERROR
+    if args.baud not in GNSS_BAUD_RATES:
+        print(f"tmrctl probe gnss: --baud must be a standard rate "
+              f"({', '.join(map(str, GNSS_BAUD_RATES))}), got {args.baud}",
+              file=sys.stderr)
         return EXIT_ERROR
 
     error: str | None = None

@@ -368,9 +368,8 @@ class NmeaParser:
                 ):
                     i = self._garbage(buf, i + 2, n, 2)
                     continue
-                end = i + 8 + length
-                if end > n:
-                    break
+                # the budget is checked before waiting for the claimed length: under a
+                # flood of fake headers nothing waits behind them
                 credit = min(CHECK_CREDIT_MAX, credit + CHECK_CREDIT_PER_BYTE * (i - mark))
                 mark = i
                 cost = length + 4
@@ -378,6 +377,9 @@ class NmeaParser:
                     self.counts["over_budget"] += 1
                     i = self._garbage(buf, i + 2, n, 2)
                     continue
+                end = i + 8 + length
+                if end > n:
+                    break
                 credit -= cost
                 self.check_bytes += cost
                 body = memoryview(buf)[i + 2 : i + 6 + length]
@@ -399,9 +401,14 @@ class NmeaParser:
                 if buf[i + 1] & 0xFC or length < 2:
                     i = self._garbage(buf, i + 1, n, 1)
                     continue
-                end = i + 6 + length
-                if end > n:
+                if n - i < 5:
                     break
+                msg_type = (buf[i + 3] << 4) | (buf[i + 4] >> 4)
+                if not (1001 <= msg_type <= 1299 or msg_type >= 4001):
+                    # not an RTCM 3 message number (standard 1001-1299, proprietary
+                    # 4001-4095): garbage at once, without waiting for its length
+                    i = self._garbage(buf, i + 1, n, 1)
+                    continue
                 credit = min(CHECK_CREDIT_MAX, credit + CHECK_CREDIT_PER_BYTE * (i - mark))
                 mark = i
                 cost = length + 3
@@ -409,6 +416,9 @@ class NmeaParser:
                     self.counts["over_budget"] += 1
                     i = self._garbage(buf, i + 1, n, 1)
                     continue
+                end = i + 6 + length
+                if end > n:
+                    break
                 credit -= cost
                 self.check_bytes += cost
                 body = memoryview(buf)[i : end - 3]
@@ -453,15 +463,29 @@ class NmeaParser:
         self._in_garbage = False
 
     def flush(self) -> None:
-        """End of stream: count what is left in the buffer (partial line or frame)."""
+        """End of stream: count what is left in the buffer (partial line or frame).
+
+        A binary frame whose header is complete but whose claimed length never came is
+        truncated, and the bytes after its sync are scanned again: sentences inside it
+        are found (each pass moves past one header, so this stays linear)."""
         buf = self._buf
-        if buf:
-            if buf[0] == 0x24 or buf[:2] == b"\xb5b" or buf[0] == 0xD3:
+        while buf:
+            if buf[0] == 0x24:
                 self.counts["truncated"] += 1
-            else:
-                if not self._in_garbage:
-                    self.counts["garbage"] += 1
-                self.counts["garbage_bytes"] += len(buf)
+                buf.clear()
+                break
+            sync, header = (2, 6) if buf[:2] == b"\xb5b" else (1, 5) if buf[0] == 0xD3 else (0, 0)
+            if sync:
+                self.counts["truncated"] += 1
+                rest = bytes(buf[sync:]) if len(buf) > header else b""
+                buf.clear()
+                self._in_garbage = False
+                if rest:
+                    self.feed(rest, self._t_arrival)
+                continue
+            if not self._in_garbage:
+                self.counts["garbage"] += 1
+            self.counts["garbage_bytes"] += len(buf)
             buf.clear()
         self._in_garbage = False
 
