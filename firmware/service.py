@@ -345,6 +345,8 @@ class Service:
                        "own_p99_us": snap["stages"]["own"]["p99_us"],
                        "wire_p50_us": snap["stages"]["wire"]["p50_us"]},
             "telemetry_dropped": self.telemetry.dropped, "realtime": self.rt_report,
+            # the GNSS adapter's counters: sentences, frames, refusals by reason
+            "gnss": dict(getattr(self.gnss, "counters", None) or {}),
         }
 
     # ------------------------------------------------------------------ the tick

@@ -32,6 +32,10 @@ from tmrctl.firmware.estimator import PoseEstimator
 from tmrctl.firmware.geodesy import LocalTangentPlane
 from tmrctl.hil.devices.gnss_pty import PtyGnss
 from tmrctl.hil.devices.nmea_emitter import (
+    FAKE_RTCM_1005,
+    FAKE_RTCM_MSM7,
+    FAKE_UBX_PVT,
+    FAKE_UBX_RAWX,
     SimFix,
     epoch_sentences,
     gga,
@@ -41,9 +45,7 @@ from tmrctl.hil.devices.nmea_emitter import (
 
 ORIGIN = (48.137154, 11.576124, 520.0)
 LTP = LocalTangentPlane(*ORIGIN)
-FAKE_PVT = b"\xb5\x62\x01\x07\x00\x10"  # issue 11: NAV-PVT header claiming 4 kB
-FAKE_RAWX = b"\xb5\x62\x02\x15\x00\x10"  # RXM-RAWX, variable length: claims 4 kB
-FAKE_RTCM = b"\xd3\x03\xff\x3e\xd0"  # RTCM 1005 header claiming 1023 bytes
+FAKE_PVT, FAKE_RAWX, FAKE_RTCM = FAKE_UBX_PVT, FAKE_UBX_RAWX, FAKE_RTCM_MSM7
 
 
 def sim_fix(t, east=0.0, north=0.0, **kw):
@@ -68,7 +70,7 @@ def assert_linear(parser: NmeaParser, n_bytes: int) -> None:
 
 
 # ------------------------------------------------------------------- framing
-@pytest.mark.parametrize("header", [FAKE_PVT, FAKE_RAWX, FAKE_RTCM])
+@pytest.mark.parametrize("header", [FAKE_PVT, FAKE_RAWX, FAKE_RTCM, FAKE_RTCM_1005])
 def test_fake_long_headers_cost_linear_work_and_hide_no_sentence(header):
     """Junk headers claiming long frames, with valid epochs between them."""
     reps = 4000
@@ -80,10 +82,10 @@ def test_fake_long_headers_cost_linear_work_and_hide_no_sentence(header):
     assert (fixes[-1].east, fixes[-1].north) == pytest.approx((19.0, -19.0), abs=1e-3)
     assert p.counts["sentences_ok"] == 20
     assert_linear(p, len(stream))
-    if header != FAKE_PVT:  # NAV-PVT is 92 bytes: refused on its header, no checksum
-        assert p.check_bytes > 0
-    else:
+    if header in (FAKE_PVT, FAKE_RTCM_1005):  # fixed sizes: refused on the header alone
         assert p.check_bytes == 0
+    else:
+        assert p.check_bytes > 0
 
 
 def test_pyubx2_loses_the_sentences_inside_a_fake_frame():
@@ -310,8 +312,9 @@ def test_unicore_high_precision_sentences_give_fixes_with_their_digits():
 
 # ------------------------------------------------------------------ property based
 junk_bytes = st.binary(max_size=600) | st.lists(
-    st.sampled_from([FAKE_PVT, FAKE_RAWX, FAKE_RTCM, b"$", b"$GNGGA,", b"\r\n", b"*", b"\xb5",
-                     b"\xb5b", b"\xd3", b",", b"nan", b"9999", b"\x00"]),
+    st.sampled_from([FAKE_PVT, FAKE_RAWX, FAKE_RTCM, FAKE_RTCM_1005, b"$", b"$GNGGA,",
+                     b"\r\n", b"*", b"\xb5", b"\xb5b", b"\xd3", b",", b"nan", b"9999",
+                     b"\x00"]),
     max_size=120).map(b"".join)
 
 

@@ -246,6 +246,13 @@ UBX_FIXED_LENGTHS: dict[tuple[int, int], tuple[int, ...]] = {
 }
 
 
+# RTCM3 messages of fixed length (payload bytes): station ARP (1005, 1006 with height),
+# GPS and GLONASS ephemerides (1019, 1020). Other lengths for these are garbage at once.
+RTCM_FIXED_LENGTHS = {1005: 19, 1006: 21, 1019: 61, 1020: 45}
+# A CRC-24Q byte costs about as much as 2 Fletcher bytes here (table lookups, not sum()).
+RTCM_CHECK_WEIGHT = 2
+
+
 class UbxFrame(NamedTuple):
     """One complete UBX frame with a good checksum, as handed to ``on_ubx``.
 
@@ -404,14 +411,16 @@ class NmeaParser:
                 if n - i < 5:
                     break
                 msg_type = (buf[i + 3] << 4) | (buf[i + 4] >> 4)
-                if not (1001 <= msg_type <= 1299 or msg_type >= 4001):
+                fixed_len = RTCM_FIXED_LENGTHS.get(msg_type, length)
+                if not (1001 <= msg_type <= 1299 or msg_type >= 4001) or fixed_len != length:
                     # not an RTCM 3 message number (standard 1001-1299, proprietary
-                    # 4001-4095): garbage at once, without waiting for its length
+                    # 4001-4095), or a fixed-size one of another length: garbage at
+                    # once, without waiting for the length it claims
                     i = self._garbage(buf, i + 1, n, 1)
                     continue
                 credit = min(CHECK_CREDIT_MAX, credit + CHECK_CREDIT_PER_BYTE * (i - mark))
                 mark = i
-                cost = length + 3
+                cost = RTCM_CHECK_WEIGHT * (length + 3)
                 if cost > credit:
                     self.counts["over_budget"] += 1
                     i = self._garbage(buf, i + 1, n, 1)

@@ -302,3 +302,30 @@ def _deg2(yaw_rad: float) -> float:
 
 def _course_deg(course_rad: float | None) -> float | str:
     return "" if course_rad is None else _deg2(course_rad)
+
+
+# UBX header claiming a 4 kB NAV-PVT (issue 11's junk; NAV-PVT is 92 bytes), and one of
+# a variable-length class (RXM-RAWX) claiming 4 kB: the framer has to verify it.
+FAKE_UBX_PVT = b"\xb5\x62\x01\x07\x00\x10"
+FAKE_UBX_RAWX = b"\xb5\x62\x02\x15\x00\x10"
+FAKE_RTCM_1005 = b"\xd3\x03\xff\x3e\xd0"  # RTCM3 1005 (19 bytes) claiming 1023
+FAKE_RTCM_MSM7 = b"\xd3\x03\xff\x43\x50"  # RTCM3 1077 (variable) claiming 1023
+
+
+def mixed_junk(n: int, seed: int = 0) -> bytes:
+    """n deterministic bytes of hostile serial input, none of it a valid frame: runs of
+    fake UBX headers (mostly issue 11's), a few fake long UBX/RTCM headers, random bytes,
+    and '$' lines that are not NMEA (too long, bad checksum)."""
+    rng = random.Random(seed)
+    out = bytearray()
+    while len(out) < n:
+        kind = rng.random()
+        if kind < 0.5:
+            out += FAKE_UBX_PVT * rng.randint(1, 40)
+        elif kind < 0.58:
+            out += rng.choice((FAKE_UBX_RAWX, FAKE_RTCM_1005, FAKE_RTCM_MSM7)) * rng.randint(1, 4)
+        elif kind < 0.8:
+            out += rng.randbytes(rng.randint(1, 200))
+        else:
+            out += b"$GNGGA," + b"9" * rng.randint(0, 1200) + b"*00\r\n"
+    return bytes(out[:n])
