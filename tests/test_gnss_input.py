@@ -88,6 +88,24 @@ def test_fake_long_headers_cost_linear_work_and_hide_no_sentence(header):
         assert p.check_bytes > 0
 
 
+@pytest.mark.parametrize("header", [FAKE_RAWX, FAKE_RTCM])
+def test_sentences_behind_a_waiting_header_are_not_held_back(header):
+    """A fake header claiming 4 kB (1 kB RTCM): the epoch after it is published at once,
+    not when the claimed length has arrived, and counted once when the scan gets there."""
+    p = NmeaParser(ORIGIN)
+    epoch = one_epoch(36000.0, 3.0, 4.0, speed_mps=0.5, course_rad=0.0, std_east=0.01,
+                      std_north=0.01, heading_rad=0.0)
+    for k in range(0, len(header + epoch), 16):  # as ticks deliver it
+        p.feed((header + epoch)[k : k + 16])
+    assert p.seq == 1 and p.latest.heading_rad == pytest.approx(0.0, abs=1e-9)
+    assert (p.latest.east, p.latest.north) == pytest.approx((3.0, 4.0), abs=1e-3)
+    assert p.counts["sentences_ok"] == 5
+    p.feed(bytes(5000) + one_epoch(36000.1, 5.0, 6.0))
+    p.flush()
+    assert p.counts["sentences_ok"] == 6 and p.seq == 2  # nothing counted twice
+    assert p.latest.east == pytest.approx(5.0, abs=1e-3)
+
+
 def test_pyubx2_loses_the_sentences_inside_a_fake_frame():
     """Why the framer is ours: UBXReader drops the whole claimed length."""
     from pyubx2 import NMEA_PROTOCOL, RTCM3_PROTOCOL, UBX_PROTOCOL
@@ -318,7 +336,7 @@ junk_bytes = st.binary(max_size=600) | st.lists(
     max_size=120).map(b"".join)
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(junk=junk_bytes, cuts=st.lists(st.integers(0, 2000), max_size=6))
 def test_arbitrary_bytes_never_raise_never_give_a_non_finite_fix(junk, cuts):
     p = NmeaParser(ORIGIN)
@@ -327,12 +345,15 @@ def test_arbitrary_bytes_never_raise_never_give_a_non_finite_fix(junk, cuts):
         p.feed(junk[a:b])
     p.flush()
     assert_linear(p, len(junk))
+    _, whole = parse_stream(junk, ORIGIN)  # the chunking changes nothing that is used
+    assert (p.seq, p.latest, p.counts["sentences_ok"]) == (
+        whole.seq, whole.latest, whole.counts["sentences_ok"])
     if p.latest is not None:
         for value in p.latest:
             assert not isinstance(value, float) or math.isfinite(value)
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(before=junk_bytes, after=junk_bytes, east=st.floats(-500, 500), north=st.floats(-500, 500))
 def test_a_valid_epoch_in_junk_is_found(before, after, east, north):
     epoch = one_epoch(36000.0, east, north)

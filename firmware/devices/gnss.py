@@ -271,6 +271,7 @@ _SENTENCE = re.compile(rb"\$([^*]*)\*([0-9A-Fa-f]{2})")
 _ADDRESS = re.compile(r"[A-Z0-9]{2,16}")
 _FRAME_START = re.compile(rb"[$\r\n\xd3]|\xb5b")
 _EOL = re.compile(rb"[\r\n]+")
+_COMPLETE_LINE = re.compile(rb"\$[\x20-\x23\x25-\x7e]*[\r\n]")
 
 
 class NmeaParser:
@@ -317,6 +318,11 @@ class NmeaParser:
         self.bytes_scanned = 0  # bytes the framer has consumed (work measure, tests)
         self.check_bytes = 0  # bytes run through UBX/RTCM checksums (work measure)
         self._buf = bytearray()
+        self._base = 0  # stream offset of _buf[0]
+        # lines read ahead inside a binary frame still waiting for its claimed length:
+        # stream offset of the '$' -> of its terminator (skipped when the scan gets there)
+        self._peeked: dict[int, int] = {}
+        self._peek_to = 0  # stream offset up to which lines were read ahead
         self._in_garbage = False
         self._credit = CHECK_CREDIT_MAX
         self._epoch: float | None = None  # UTC key of the epoch being assembled
@@ -339,6 +345,12 @@ class NmeaParser:
         while i < n:
             b = buf[i]
             if b == 0x24:  # '$'
+                if self._peeked:
+                    done = self._peeked.pop(self._base + i, None)
+                    if done is not None:  # read ahead already
+                        i = done - self._base
+                        self._in_garbage = False
+                        continue
                 m = _LINE.match(buf, i)
                 j = m.end()
                 if j >= n:  # no terminator yet
@@ -386,6 +398,7 @@ class NmeaParser:
                     continue
                 end = i + 8 + length
                 if end > n:
+                    self._read_ahead(buf, i + 1, n)
                     break
                 credit -= cost
                 self.check_bytes += cost
@@ -427,6 +440,7 @@ class NmeaParser:
                     continue
                 end = i + 6 + length
                 if end > n:
+                    self._read_ahead(buf, i + 1, n)
                     break
                 credit -= cost
                 self.check_bytes += cost
@@ -446,6 +460,30 @@ class NmeaParser:
         self._credit = min(CHECK_CREDIT_MAX, credit + CHECK_CREDIT_PER_BYTE * (i - mark))
         self.bytes_scanned += i
         del buf[:i]
+        self._base += i
+        if self._peeked:
+            base = self._base
+            for k in [k for k in self._peeked if k < base]:
+                del self._peeked[k]
+
+    def _read_ahead(self, buf: bytearray, j: int, n: int) -> None:
+        """A binary header at j-1 waits for the length it claims: the complete NMEA lines
+        after it are handled now, not after that length arrived (a fake header claiming
+        4 kB would otherwise hold the next fixes back 0.36 s at 115200 baud). Should the
+        frame turn out valid, lines read inside it were bytes of its payload: with a good
+        NMEA checksum and CR/LF there, that is as unlikely as such a line in any noise.
+        Each byte is read ahead at most once."""
+        base = self._base
+        start = max(j, self._peek_to - base)
+        last = start
+        for m in _COMPLETE_LINE.finditer(buf, start, n):
+            a, t = m.start(), m.end() - 1
+            if t - a <= MAX_LINE:
+                self._line(bytes(buf[a:t]))
+                self._peeked[base + a] = base + t
+            last = m.end()
+        partial = buf.rfind(b"$", last, n)  # an unfinished line: read it next time
+        self._peek_to = base + (partial if partial >= 0 else n)
 
     def _deliver(self, hook: Callable[[Any], None], item: object) -> None:
         """Hand a frame to a consumer; its failure never stops the stream."""
@@ -468,6 +506,8 @@ class NmeaParser:
 
     def reset_buffer(self) -> None:
         """Drop buffered bytes (after an internal error); counters and fix are kept."""
+        self._base += len(self._buf)
+        self._peeked.clear()
         self._buf.clear()
         self._in_garbage = False
 
@@ -481,12 +521,14 @@ class NmeaParser:
         while buf:
             if buf[0] == 0x24:
                 self.counts["truncated"] += 1
+                self._base += len(buf)
                 buf.clear()
                 break
             sync, header = (2, 6) if buf[:2] == b"\xb5b" else (1, 5) if buf[0] == 0xD3 else (0, 0)
             if sync:
                 self.counts["truncated"] += 1
                 rest = bytes(buf[sync:]) if len(buf) > header else b""
+                self._base += len(buf) - len(rest)
                 buf.clear()
                 self._in_garbage = False
                 if rest:
@@ -495,6 +537,7 @@ class NmeaParser:
             if not self._in_garbage:
                 self.counts["garbage"] += 1
             self.counts["garbage_bytes"] += len(buf)
+            self._base += len(buf)
             buf.clear()
         self._in_garbage = False
 
