@@ -198,6 +198,8 @@ origin_lon = {ORIGIN[1]}
 origin_h = {ORIGIN[2]}
 [trajectory]
 circle_radius = {radius}
+[sim]
+duration = {2 * math.pi * radius}
 [safety]
 tracking_error_limit = 100.0
 torque_saturation_limit = 60.0

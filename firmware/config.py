@@ -192,7 +192,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "origin_h": K(500.0, -1000.0, 10000.0, "ENU origin ellipsoidal height, m"),
         "min_quality": K("float", choices=("fixed", "float", "single"),
                          doc="lowest fix quality the estimator uses"),
-        "max_bytes_per_tick": K(512, 16, 65536, "bytes the loop reads from the port per "
+        "max_bytes_per_tick": K(256, 16, 65536, "bytes the loop reads from the port per "
                                 "tick at most (the rest waits for the next tick)"),
         "max_speed": K(10.0, 0.1, 1000.0, "fixes with a faster ground speed are refused "
                        "as implausible, m/s"),

@@ -828,7 +828,7 @@ class GnssReceiver(HardwareComponent):
         lost_timeout: float = 2.0,
         read_timeout: float = 0.02,
         reopen_backoff: tuple[float, float] = (0.05, 2.0),
-        max_bytes_per_tick: int = 512,
+        max_bytes_per_tick: int = 256,
         max_speed: float = DEFAULT_MAX_SPEED,
         on_ubx: Callable[[UbxFrame], None] | None = None,
         on_rtcm: Callable[[bytes], None] | None = None,
