@@ -41,7 +41,9 @@ from __future__ import annotations
 
 import enum
 import math
+import os
 import re
+import select
 import threading
 import time
 from collections.abc import Callable
@@ -894,6 +896,7 @@ class GnssReceiver(HardwareComponent):
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._lost = threading.Event()  # set by the loop when the port failed
+        self._hup_checked = -math.inf
 
     # ----------------------------------------------------------------- lifecycle
     def _open(self) -> serial.Serial:
@@ -979,21 +982,41 @@ class GnssReceiver(HardwareComponent):
     def poll(self, now: float) -> None:
         """Read what has arrived (at most max_bytes_per_tick) and parse it. Never blocks.
 
-        ``now`` is not used for the arrival time (``clock()`` is, as for the fixes'
-        t_arrival); it is part of the loop-side signature."""
+        The arrival time of the bytes is ``clock()``; ``now`` only paces the hang-up
+        check."""
         ser = self._serial
         if ser is None:
             return
+        fd = getattr(ser, "fd", None)  # pyserial's POSIX port: its fd is non-blocking
         try:
-            data = ser.read(self.max_bytes_per_tick)
+            if fd is not None:
+                # one read(2): ~7 us when idle, against ~26 for pyserial's read(), which
+                # selects and builds a Timeout first (measured under load)
+                try:
+                    data = os.read(fd, self.max_bytes_per_tick)
+                except BlockingIOError:
+                    return
+                if not data:
+                    # nothing there (pyserial's termios VMIN=0 reads 0 bytes), or a
+                    # hang-up: readable with 0 bytes. Told apart by select, every 50 ms
+                    if abs(now - self._hup_checked) < 0.05:
+                        return
+                    self._hup_checked = now
+                    if not select.select([fd], [], [], 0)[0]:
+                        return
+                    data = os.read(fd, self.max_bytes_per_tick)
+                    if not data:
+                        raise OSError("serial port hung up")
+            else:
+                data = ser.read(self.max_bytes_per_tick)
+                if not data:
+                    return
         except Exception:  # port vanished (EIO, unplugged): the keeper reopens it
             self.link["port_lost"] += 1
             self._link_up = False
             if self._serial is ser:
                 self._close_serial()
             self._lost.set()
-            return
-        if not data:
             return
         t = self.clock()
         self._last_rx = t
