@@ -322,6 +322,7 @@ torque_saturation_limit = 60.0
 control_socket = "{ctl}"
 telemetry_socket = "{tel}"
 record = {"true" if logging_on else "false"}
+require_recording = {"true" if logging_on else "false"}
 log_dir = "{run_dir / 'logs'}"
 log_level = "warning"
 """
@@ -427,7 +428,7 @@ def _tick_cost_service(plc_port: int, gnss_port: str, can_port: int, seconds: fl
                  "origin_h": ORIGIN[2]},
         "trajectory": {"circle_radius": max(2.0, SPEED * (seconds + 5) / (2 * math.pi))},
         "service": {"control_socket": "", "telemetry_socket": "", "record": False,
-                    "realtime": False},
+                    "realtime": False, "require_recording": False},
     })
     emu = EncoderCardEmulator(interface="udp_multicast", channel=CAN_GROUP,
                               bus_kwargs={"port": can_port})

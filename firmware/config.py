@@ -209,6 +209,15 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "summary_file": K("", doc="write timing, stops and events here as JSON at exit"),
         "log_level": K("info", choices=("debug", "info", "warning", "error"),
                        doc="stderr (journald) log level"),
+        "require_recording": K(True, doc="refuse arm and start while nothing records"),
+    },
+    "record": {
+        "min_free_mb": K(64.0, 0.0, 1e6, "the recorder keeps this much of the disk free: "
+                         "below it it closes the log (summary written) and stops, MiB"),
+        "keep_mb": K(0.0, 0.0, 1e9, "keep the logs of service.log_dir to this total by "
+                     "deleting the oldest (dashcam; 0: keep all), MiB"),
+        "idle_raw_decimation": K(10, 1, 1000, "while DISARMED, log the raw device "
+                                 "traffic every Nth tick only (1: every tick)"),
     },
     "trajectory": {
         "circle_radius": K(2.0, 0.2, 1000.0, "circle radius, m"),

@@ -37,10 +37,12 @@ from tmrctl.firmware import reference
 from tmrctl.firmware.ctlsock import ControlSocketServer
 from tmrctl.firmware.devices.base import DeviceError, Health, create
 from tmrctl.firmware.lockstep import SocketLockstepClock
+from tmrctl.firmware.recorder_monitor import RecorderMonitor
 from tmrctl.firmware.rt import die_with_parent, freeze_gc, pin_to_cpu, setup_realtime
 from tmrctl.firmware.sdnotify import SdNotifier
 from tmrctl.firmware.stack import ControlStack, StepInput
 from tmrctl.firmware.supervisor import (
+    Event,
     Mode,
     SafetyLimits,
     State,
@@ -139,6 +141,9 @@ class Service:
         self.ctl: ControlSocketServer | None = None
         self.notifier = SdNotifier()
         self.recorder: subprocess.Popen[bytes] | None = None
+        self.recmon = RecorderMonitor("service.record is false" if not svc["record"]
+                                      else "no telemetry socket" if not svc["telemetry_socket"]
+                                      else "recorder not started yet")
         self.trajectory: reference.Trajectory | None = None
         self.run_length = math.inf  # a run ends after min(path duration, sim.duration)
         self.t_start = 0.0
@@ -187,8 +192,12 @@ class Service:
 
     def start_recorder(self) -> None:
         svc = self.cfg["service"]
+        if svc["telemetry_udp"]:
+            self.recmon.elsewhere(f"udp {svc['telemetry_udp']}")
         if not svc["record"] or not svc["telemetry_socket"] or svc["telemetry_udp"]:
             return
+        rec = self.cfg["record"]
+        status_r, status_w = os.pipe()
         os.makedirs(svc["log_dir"], exist_ok=True)
         meta = tempfile.NamedTemporaryFile("w", suffix=".json", delete=False)
         json.dump({f"config.{k}": {kk: json.dumps(vv) for kk, vv in v.items()}
@@ -199,17 +208,20 @@ class Service:
         self.recorder = subprocess.Popen(
             [sys.executable, "-m", "tmrctl.host.record", "--socket", svc["telemetry_socket"],
              "--out", svc["log_dir"], "--rotate-mb", str(svc["rotate_mb"]),
-             "--metadata", meta.name], env=env, stdin=subprocess.DEVNULL,
+             "--metadata", meta.name, "--min-free-mb", str(rec["min_free_mb"]),
+             "--keep-mb", str(rec["keep_mb"]), "--status-fd", str(status_w)],
+            env=env, stdin=subprocess.DEVNULL, pass_fds=(status_w,),
             preexec_fn=die_with_parent(signal.SIGTERM))
+        os.close(status_w)  # the recorder holds the only write end: EOF when it dies
+        self.recmon.attach(self.recorder, status_r)
         log.info("recorder started (pid %d) -> %s; %s", self.recorder.pid, svc["log_dir"],
                  pin_to_cpu(svc["recorder_cpu"], self.recorder.pid, self._cpus))
         deadline = time.monotonic() + 5.0  # let it bind before the loop publishes
         while not os.path.exists(svc["telemetry_socket"]) and time.monotonic() < deadline:
             if self.recorder.poll() is not None:
-                log.error("recorder exited with %s; running without a log",
-                          self.recorder.returncode)
                 break
             time.sleep(0.02)
+        self._check_recorder()
 
     def start_control_socket(self) -> None:
         path = self.cfg["service"]["control_socket"]
@@ -223,6 +235,8 @@ class Service:
         t = self.t
         if cmd == "status":
             return {"ok": True, "status": self.status()}
+        if cmd in ("arm", "start") and self._not_recording():
+            return {"ok": False, "error": self._not_recording()}
         if cmd == "arm":
             # the PLC latches its watchdog (it is tripped at power-up and after a lost
             # link): a reset pulse while arming clears it
@@ -241,9 +255,30 @@ class Service:
             self.telemetry.publish_event(t, "operator", f"{cmd}: {msg}")
         return {"ok": ok, "message": msg} if ok else {"ok": False, "error": msg}
 
+    def _not_recording(self) -> str:
+        """Why arm / start are refused for want of a log ("" if they are not)."""
+        self._check_recorder()
+        if self.recmon.recording or not self.cfg["service"]["require_recording"]:
+            return ""
+        return (f"nothing records ({self.recmon.reason}); service.require_recording "
+                "refuses a run that cannot be reviewed")
+
+    def _check_recorder(self) -> None:
+        """Report at once a recorder that stopped (log, event, sd_notify STATUS)."""
+        reason = self.recmon.poll(self.t)
+        if not reason:
+            return
+        log.error("%s; the loop goes on without a log", reason)
+        st = self.sup.state
+        self.sup.events.append(Event(self.t, st, st, reason))
+        self.notifier.status(f"{st.value}; {reason.upper()}")
+
     def start_trajectory(self, name: str) -> tuple[bool, str]:
         if self.sup.state is not State.ARMED:
             return False, f"not armed (state {self.sup.state.value})"
+        blocker = self._not_recording()
+        if blocker:
+            return False, blocker
         tr = self.cfg["trajectory"]
         try:
             traj = reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"])
@@ -283,6 +318,7 @@ class Service:
                        "own_p99_us": snap["stages"]["own"]["p99_us"],
                        "wire_p50_us": snap["stages"]["wire"]["p50_us"]},
             "telemetry_dropped": self.telemetry.dropped, "realtime": self.rt_report,
+            "recorder": self.recmon.status(),
         }
 
     # ------------------------------------------------------------------ the tick
@@ -501,7 +537,8 @@ class Service:
             lat["p99_us"], lat["max_us"], stg["read"]["p50_us"], stg["update"]["p50_us"],
             stg["write"]["p50_us"], stg["wire"]["p50_us"], stg["own"]["p50_us"],
             stg["own"]["p99_us"], stg["work"]["p50_us"], stg["work"]["p99_us"])
-        self.notifier.status(f"{self.sup.state.value}; overruns {snap['overruns']}; "
+        rec = "" if self.recmon.recording else f"{self.recmon.reason.upper()}; "
+        self.notifier.status(f"{self.sup.state.value}; {rec}overruns {snap['overruns']}; "
                              f"lateness p50 {lat['p50_us']:.0f} us; tick work p50 "
                              f"{stg['own']['p50_us']:.0f} us + PLC wire "
                              f"{stg['wire']['p50_us']:.0f} us")
@@ -566,6 +603,8 @@ class Service:
                 self._drain_events()
             if self.ctl is not None and n % 5 == 0:
                 self.ctl.poll()
+            if n % 50 == 25:
+                self._check_recorder()
             if n % self._status_every == 0:
                 self._publish_timing()
             if self.sup.state not in (State.FAULT, State.SAFE_STOP) and not shutting:
@@ -591,7 +630,8 @@ class Service:
                 "telemetry": {"records": self.telemetry.records, "dropped": self.telemetry.dropped},
                 "barrier_waits": self.barrier_waits,
                 "barrier_timeouts": self.barrier_timeouts, "realtime": self.rt_report,
-                "cpu": self.cpu_report, "devices": self.device_counters()}
+                "cpu": self.cpu_report, "devices": self.device_counters(),
+                "recorder": self.recmon.status()}
 
     def device_counters(self) -> dict[str, dict[str, Any]]:
         """The adapters' and the estimator's counters (copies; for reports, not per tick)."""
@@ -623,11 +663,17 @@ class Service:
         self.telemetry.flush()
         path = self.cfg["service"]["summary_file"]
         if path:
+            tmp = f"{path}.part"  # renamed when complete: never a half-written summary
             try:
-                with open(path, "w") as f:
+                with open(tmp, "w") as f:
                     json.dump(self.summary(), f, indent=1, default=str)
+                os.replace(tmp, path)
             except OSError as e:
                 log.error("cannot write %s: %s", path, e)
+                try:
+                    os.unlink(tmp)
+                except OSError:
+                    pass
         for dev in self.devices.values():
             try:
                 dev.deactivate()

@@ -65,7 +65,8 @@ class FakeClockService:
     def __init__(self, plc_port: int, **safety: object) -> None:
         cfg = config_mod.load(base={
             "plc": {"port": plc_port}, "gnss": {"enabled": False}, "safety": safety,
-            "service": {"control_socket": "", "telemetry_socket": "", "record": False}})
+            "service": {"control_socket": "", "telemetry_socket": "", "record": False,
+                        "require_recording": False}})
         channel = f"fakeclock-{os.getpid()}-{id(self)}"
         enc = create("encoder", "can_card", interface="virtual", channel=channel,
                      counts_per_rev=cfg["robot"]["counts_per_rev"],

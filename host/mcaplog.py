@@ -19,6 +19,12 @@ Rotation: with ``rotate_bytes`` the log continues in ``<stem>_001.mcap``,
 ``<stem>_002.mcap`` ... once a segment has grown past ``rotate_bytes`` (checked after each
 write, so a segment ends at the first chunk boundary past the limit). Every segment is a
 complete MCAP file with the metadata repeated.
+
+Write errors (a full disk): the writer's output goes through ``StagedFile``, which hands
+bytes to the OS only in whole pieces and keeps what the OS refused. An ``OSError`` from
+``write()``, ``flush()`` or ``close()`` therefore leaves the writer consistent: once space
+is freed, ``close()`` can be called again and finishes the file with its summary. If it
+cannot, ``abandon()`` closes the file as it is (readable up to its last complete chunk).
 """
 
 from __future__ import annotations
@@ -141,6 +147,7 @@ class McapLog:
         self._channels: dict[str, tuple[int, str]] = {}
         self._sequence: dict[int, int] = {}
         self._closed = False
+        self._finished = False  # the current segment's summary is staged
         self._dirty = False
         self._last_flush = time.monotonic()
         self._open_segment()
@@ -184,6 +191,8 @@ class McapLog:
         self._writer.add_message(channel, log_time, data, publish_time, seq)
         self.messages_written += 1
         self._dirty = True
+        if self._file.error is not None:  # a chunk the OS refused (kept staged)
+            raise self._file.error
         self.maybe_flush()
         if self.rotate_bytes is not None and self._file.tell() >= self.rotate_bytes:
             self._rotate()
@@ -217,12 +226,27 @@ class McapLog:
         self._last_flush = time.monotonic()
 
     def close(self) -> None:
-        """Finish the log (summary, footer) and close the file. Safe to call again."""
+        """Finish the log (summary, footer) and close the file. Safe to call again; after
+        an OSError (a full disk) a second call retries what the OS refused."""
         if self._closed:
             return
         self._finish_segment()
         self.messages_flushed = self.messages_written
         self._closed = True
+
+    def abandon(self) -> None:
+        """Close the file as it is, without what the OS refused (after close() failed):
+        it reads up to its last complete chunk. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._file is not None:
+            self._file.discard()
+
+    @property
+    def bytes_staged(self) -> int:
+        """Bytes of the current segment not yet accepted by the OS."""
+        return 0 if self._file is None else self._file.staged
 
     @property
     def closed(self) -> bool:
@@ -240,7 +264,8 @@ class McapLog:
     def _open_segment(self) -> None:
         self._segment += 1
         path = segment_path(self.path, self._segment)
-        self._file = open(path, "wb")  # noqa: SIM115 - closed in _finish_segment
+        self._file = StagedFile(path)
+        self._finished = False
         self.paths.append(path)
         self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=self.compression)
         self._writer.start(profile="", library="tmrctl")
@@ -260,7 +285,9 @@ class McapLog:
         self._file.flush()
 
     def _finish_segment(self) -> None:
-        self._writer.finish()
+        if not self._finished:  # the summary goes into the stage; only the flush can fail
+            self._writer.finish()
+            self._finished = True
         self._file.flush()
         if self.fsync:
             os.fsync(self._file.fileno())
@@ -286,6 +313,69 @@ class McapLog:
         self._channels[topic] = (channel, schema)
         self._sequence[channel] = 0
         return channel
+
+
+class StagedFile:
+    """The MCAP writer's output file: bytes are staged and handed to the OS in pieces of
+    ``push_bytes`` (and on flush()). A write the OS refuses (ENOSPC) never raises inside
+    the mcap writer (which would leave its chunk index half updated): the bytes stay
+    staged, ``error`` holds the OSError, and flush() raises it until a retry succeeds."""
+
+    def __init__(self, path: str | os.PathLike, push_bytes: int = 64 * 1024) -> None:
+        self._fd: int | None = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC
+                                       | os.O_CLOEXEC, 0o644)
+        self._buf = bytearray()
+        self._done = 0  # bytes the OS accepted
+        self.push_bytes = push_bytes
+        self.error: OSError | None = None
+
+    @property
+    def staged(self) -> int:
+        return len(self._buf)
+
+    def write(self, data: bytes) -> int:
+        self._buf += data
+        if len(self._buf) >= self.push_bytes and self.error is None:
+            try:
+                self._push()
+            except OSError as exc:
+                self.error = exc
+        return len(data)
+
+    def tell(self) -> int:
+        return self._done + len(self._buf)
+
+    def _push(self) -> None:
+        buf = self._buf
+        while buf:
+            n = os.write(self._fd, buf)
+            self._done += n
+            del buf[:n]
+
+    def flush(self) -> None:
+        """Hand every staged byte to the OS; OSError (and the bytes kept) if refused."""
+        if self._fd is None:
+            return
+        try:
+            self._push()
+        except OSError as exc:
+            self.error = exc
+            raise
+        self.error = None
+
+    def fileno(self) -> int:
+        return self._fd if self._fd is not None else -1
+
+    def close(self) -> None:
+        self.flush()
+        self.discard()
+
+    def discard(self) -> None:
+        """Close without writing what is staged."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+        self._buf.clear()
 
 
 def _flush_writer(writer: Writer, stream: IO[bytes]) -> None:

@@ -28,6 +28,13 @@ listened). The totals go into a final /recorder message and into the
 SIGTERM or SIGINT: finish the MCAP (summary, footer) and exit 0. SIGKILL: the file is
 readable up to its last flush (at most ``--flush-s`` old).
 
+Disk limits (``tmrctl.host.storage``): ``--min-free-mb`` keeps that much of the disk free
+(below it the log is closed, summary written, and the recorder exits 1 saying why);
+``--keep-mb`` deletes the oldest logs of the directory beyond that total (dashcam). A
+write the OS refuses (ENOSPC) closes the log the same way, using a small reserve file
+for the summary. The reason is in the summary (``stopped_by``), on stderr, and, with
+``--status-fd N``, as a JSON line on that file descriptor (the service reads it).
+
 Live view (``--live [PORT]``): everything written to the MCAP is also served to Foxglove
 over its WebSocket protocol on 127.0.0.1:PORT (default 8765; 0 picks a free port), with
 the same topics and JSON schemas, using foxglove-sdk (``LiveView``). Open Foxglove, "Open
@@ -53,6 +60,7 @@ from tmrctl.firmware import telemetry as tm
 from tmrctl.firmware.devices.base import DeviceError
 from tmrctl.host import schemas
 from tmrctl.host.mcaplog import McapLog
+from tmrctl.host.storage import MIB, StorageGuard
 
 _SEQ_MOD = 1 << 32
 _TYPE_NAMES = {code: name.lower() for code, name in tm.RECORD_TYPES.items()}
@@ -157,6 +165,9 @@ class Recorder:
         flush_interval_s: float = 1.0,
         frame_id: str = "world",
         live: LiveView | None = None,
+        min_free_bytes: int = 0,
+        keep_bytes: int = 0,
+        status_fd: int | None = None,
     ) -> None:
         out = Path(out)
         if out.suffix != ".mcap":
@@ -165,6 +176,17 @@ class Recorder:
             out, n = out / f"{stem}.mcap", 1
             while out.exists():
                 out, n = out.with_name(f"{stem}-{n}.mcap"), n + 1
+        self.status_fd = status_fd
+        self.stop_reason = ""  # why recording stopped before it was asked to ("": it was not)
+        self.summary_written = False
+        self.guard = StorageGuard(out.parent, min_free_bytes, keep_bytes)
+        if keep_bytes:  # a quarter of the budget a segment: there is always one to delete
+            quarter = max(64 * 1024, keep_bytes // 4)
+            rotate_bytes = min(rotate_bytes or quarter, quarter)
+        refused = self.guard.enforce([])
+        if refused:
+            raise OSError(refused)
+        self.guard.reserve()
         self.frame_id = frame_id
         self.receiver: tm.TelemetryReceiver | None = None
         if socket_path is not None or udp is not None:
@@ -180,9 +202,13 @@ class Recorder:
             }
         }
         meta.update(metadata or {})
-        self.log = McapLog(
-            out, metadata=meta, rotate_bytes=rotate_bytes, flush_interval_s=flush_interval_s
-        )
+        try:
+            self.log = McapLog(
+                out, metadata=meta, rotate_bytes=rotate_bytes, flush_interval_s=flush_interval_s
+            )
+        except OSError:
+            self.guard.release()
+            raise
         self.live = live
         if live is not None:
             self.log = _TeeLog(self.log, live)
@@ -218,18 +244,45 @@ class Recorder:
         if self.receiver is None:
             raise ValueError("recorder has no socket to receive from")
         deadline = None if duration is None else time.monotonic() + duration
+        next_check = time.monotonic() + 1.0
+        segments = 1
+        self.say("recording", path=str(self.path))
         try:
             while not self._stop.is_set():
-                if deadline is not None and time.monotonic() >= deadline:
+                now = time.monotonic()
+                if deadline is not None and now >= deadline:
                     break
+                if now >= next_check or len(self.log.paths) != segments:
+                    # the disk limits: about once a second, and at once on a new segment
+                    next_check, segments = now + 1.0, len(self.log.paths)
+                    self.stop_reason = self.guard.enforce(self.log.paths)
+                    if self.stop_reason:
+                        break
                 data = self.receiver.recv(timeout=poll_s)
                 if data is None:
                     self.log.maybe_flush()
                 else:
                     self.handle(data)
-            self._drain()
+            if not self.stop_reason:
+                self._drain()
+        except OSError as exc:  # the disk filled up (ENOSPC) or went away
+            self.stop_reason = f"write error: {exc}"
         finally:
             self.close()
+            if self.stop_reason:
+                self.say("stopped", reason=self.stop_reason, summary=self.summary_written)
+            else:
+                self.say("done", summary=self.summary_written)
+
+    def say(self, state: str, **fields: Any) -> None:
+        """One JSON status line on ``status_fd`` (the service's monitor), if any."""
+        if self.status_fd is None:
+            return
+        line = json.dumps({"state": state, **fields}, default=str) + "\n"
+        try:
+            os.write(self.status_fd, line.encode())
+        except OSError:  # nobody listens any more (the service is gone)
+            self.status_fd = None
 
     def _drain(self, limit_s: float = 1.0) -> None:
         """Record what is already queued on the socket (on stop), for at most limit_s."""
@@ -280,21 +333,45 @@ class Recorder:
         }
 
     def close(self) -> None:
-        """Write the final /recorder stats, finish the MCAP, close the socket. Idempotent."""
+        """Write the final /recorder stats, finish the MCAP, close the socket. Idempotent.
+
+        After a write error the summary goes into the room the reserve file leaves; if
+        even that is refused the log is closed as it is (``summary_written`` False)."""
         if self.log.closed:
             return
         stats = self.stats()
         try:
-            self.log.write("/recorder", "tmrctl.RecorderStats", self._last_t, stats)
+            try:
+                self.log.write("/recorder", "tmrctl.RecorderStats", self._last_t, stats)
+            except OSError:
+                pass  # staged all the same; the close below writes it or says why not
             summary = {k: v for k, v in stats.items() if k != "by_type"}
             summary.update({f"by_type.{k}": v for k, v in stats["by_type"].items()})
             summary["last_error"] = self.last_error
+            summary["stopped_by"] = self.stop_reason
             summary["files"] = [p.name for p in self.log.paths]
+            summary["retention_deleted"] = len(self.guard.deleted)
             self.log.add_metadata("tmrctl.recorder.summary", summary)
         finally:
-            self.log.close()
+            self._close_log()
+            self.guard.release()
             if self.receiver is not None:
                 self.receiver.close()
+
+    def _close_log(self) -> None:
+        try:
+            self.log.close()
+        except OSError as exc:
+            if not self.stop_reason:
+                self.stop_reason = f"write error: {exc}"
+            self.guard.release()  # room for the summary and footer
+            try:
+                self.log.close()
+            except OSError as again:
+                self.log.abandon()
+                self.stop_reason += f"; log closed without its summary ({again})"
+                return
+        self.summary_written = True
 
     # ---------------------------------------------------------------- internals
 
@@ -394,6 +471,15 @@ def _tick_message(seq: int, f: dict[str, Any]) -> dict[str, Any]:
 # ---------------------------------------------------------------------- CLI
 
 
+def _say_fd(fd: int | None, state: str, reason: str) -> None:
+    """A status line on ``fd`` from before a Recorder exists."""
+    if fd is not None:
+        try:
+            os.write(fd, (json.dumps({"state": state, "reason": reason}) + "\n").encode())
+        except OSError:
+            pass
+
+
 def _udp_address(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep or not port.isdigit() or int(port) > 65535:
@@ -426,6 +512,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--metadata", metavar="FILE.json", help="run config to store as metadata")
     p.add_argument("--flush-s", type=float, default=1.0, help="flush interval, s (default 1)")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--min-free-mb", type=float, default=0.0, metavar="N",
+                   help="keep N MiB of the disk free: close the log and stop below it")
+    p.add_argument("--keep-mb", type=float, default=0.0, metavar="N",
+                   help="delete the oldest logs of the directory beyond N MiB in all")
+    p.add_argument("--status-fd", type=int, metavar="FD",
+                   help="write JSON status lines (recording, stopped + reason) to FD")
     p.add_argument("--live", type=int, nargs="?", const=LIVE_PORT, metavar="PORT",
                    help="also serve the stream to Foxglove on ws://127.0.0.1:PORT "
                    f"(default {LIVE_PORT}; 0: a free port); needs foxglove-sdk")
@@ -447,10 +539,14 @@ def main(argv: list[str] | None = None) -> int:
             metadata=metadata,
             flush_interval_s=args.flush_s,
             live=live,
+            min_free_bytes=int(args.min_free_mb * MIB),
+            keep_bytes=int(args.keep_mb * MIB),
+            status_fd=args.status_fd,
         )
     except (OSError, ValueError, DeviceError) as exc:
         if "live" in locals() and live is not None:
             live.close()
+        _say_fd(args.status_fd, "stopped", str(exc))
         print(f"tmrctl record: {exc}", file=sys.stderr)
         return 1
 
@@ -467,8 +563,13 @@ def main(argv: list[str] | None = None) -> int:
               flush=True)
     try:
         rec.run(duration=args.duration)
-    except OSError as exc:  # the disk filled up or went away: the log is cut, say so
+    except OSError as exc:  # the socket went away: the log is closed, say so
         print(f"tmrctl record: stopped by {exc}", file=sys.stderr)
+        return 1
+    if rec.stop_reason:
+        print(f"tmrctl record: stopped: {rec.stop_reason}; "
+              f"{'log closed with its summary' if rec.summary_written else 'log cut'}"
+              f" -> {', '.join(map(str, rec.log.paths))}", file=sys.stderr)
         return 1
     s = rec.stats()
     print(

@@ -1,0 +1,235 @@
+"""Storage faults (issue 11, finding 11): the recorder on a small disk the test mounts
+itself, an injected ENOSPC, dashcam retention, and the service and the demo reporting a
+stopped recorder."""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from tmrctl.firmware import telemetry as tm
+from tmrctl.host import mcaplog
+from tmrctl.host.mcaplog import McapLog, iter_messages, read_metadata
+from tmrctl.host.storage import MIB, StorageGuard, free_bytes
+
+TICK = {name: 0.5 + 0.01 * i for i, name in enumerate(tm.TICK_FIELDS)}
+TICK.update(supervisor=2, flags=1)
+TICK.update({name: math.nan for name in tm.TICK_OPTIONAL})
+
+
+@contextlib.contextmanager
+def small_fs(size: str = "3m"):
+    """A tmpfs of ``size`` mounted for the test (root); unmounted after."""
+    d = tempfile.mkdtemp(prefix="tmrctl-small-")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", d],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        os.rmdir(d)
+        pytest.fail(f"cannot mount a tmpfs (needs root): {r.stderr.strip()}; the injected "
+                    "ENOSPC test covers the writer, not this")
+    try:
+        yield Path(d)
+    finally:
+        subprocess.run(["umount", "-l", d], check=False)
+        os.rmdir(d)
+
+
+def has_summary(path: Path) -> bool:
+    with open(path, "rb") as f:
+        return make_reader(f).get_summary() is not None
+
+
+def feed_until_exit(proc: subprocess.Popen, sock: str, limit_s: float = 60.0) -> int:
+    """Publish ticks (with varied values, so that they compress badly) until the
+    recorder exits; returns the ticks published."""
+    pub = tm.TelemetryPublisher(sock, batch_bytes=60000, max_delay_s=0.05)
+    n = 0
+    deadline = time.monotonic() + limit_s
+    try:
+        while proc.poll() is None and time.monotonic() < deadline:
+            for _ in range(200):
+                v = (n * 2654435761 % 1000003) / 1000003.0
+                pub.publish_tick(**{**TICK, "t": 1.0 + n * 0.002, "x": v, "y": v * 7.3,
+                                    "e_x": v * 1e-3, "T_l": v - 0.5})
+                n += 1
+            pub.flush()
+            time.sleep(0.005)
+    finally:
+        pub.close()
+    return n
+
+
+def start_recorder(out: Path, sock: str, *extra: str) -> tuple[subprocess.Popen, int]:
+    r, w = os.pipe()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tmrctl.host.record", "--socket", sock, "--out", str(out),
+         "--flush-s", "0.2", "--status-fd", str(w), *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, pass_fds=(w,))
+    os.close(w)
+    line = proc.stdout.readline()
+    assert line.startswith("recording "), line + proc.stderr.read()
+    return proc, r
+
+
+def status_lines(fd: int) -> list[dict]:
+    with os.fdopen(fd, "rb") as f:
+        return [json.loads(x) for x in f.read().splitlines() if x.strip()]
+
+
+def test_recorder_keeps_min_free_and_closes_with_its_summary(tmp_path):
+    with small_fs() as disk:
+        sock = str(tmp_path / "tel.sock")
+        proc, fd = start_recorder(disk / "logs", sock, "--min-free-mb", "1")
+        fed = feed_until_exit(proc, sock)
+        _, err = proc.communicate(timeout=20)
+        assert proc.returncode == 1, err
+        assert "disk nearly full" in err and "with its summary" in err
+        assert "Traceback" not in err
+        said = status_lines(fd)
+        assert said[0]["state"] == "recording"
+        assert said[-1]["state"] == "stopped" and "disk nearly full" in said[-1]["reason"]
+        assert said[-1]["summary"] is True
+        # it stopped before the floor was crossed by much: 1 MiB floor, 1 s check
+        assert free_bytes(disk) > 0.5 * MIB
+        (log,) = sorted((disk / "logs").glob("*.mcap"))
+        assert has_summary(log)
+        md = read_metadata(log)["tmrctl.recorder.summary"]
+        assert "disk nearly full" in md["stopped_by"]
+        ticks = sum(1 for m in iter_messages(log, topics=["/tick"]))
+        assert 1000 < ticks <= fed
+        # `tmrctl replay` reads it as any finished log
+        r = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "replay", str(log)],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        assert "Traceback" not in r.stderr
+        assert not (disk / "logs" / ".tmrctl-reserve").exists()
+
+
+def test_recorder_on_a_disk_that_fills_anyway_uses_its_reserve_for_the_summary(tmp_path):
+    with small_fs() as disk:
+        sock = str(tmp_path / "tel.sock")
+        proc, fd = start_recorder(disk / "logs", sock, "--min-free-mb", "0")
+        feed_until_exit(proc, sock)
+        _, err = proc.communicate(timeout=20)
+        assert proc.returncode == 1 and "Traceback" not in err, err
+        said = status_lines(fd)[-1]
+        assert said["state"] == "stopped" and "No space left" in said["reason"], said
+        assert said["summary"] is True
+        (log,) = sorted((disk / "logs").glob("*.mcap"))
+        assert has_summary(log)
+        assert "No space left" in read_metadata(log)["tmrctl.recorder.summary"]["stopped_by"]
+        assert sum(1 for _ in iter_messages(log, topics=["/tick"])) > 1000
+
+
+def test_recorder_refuses_to_start_below_the_floor(tmp_path):
+    with small_fs("1m") as disk:
+        r = subprocess.run([sys.executable, "-m", "tmrctl.host.record", "--socket",
+                            str(tmp_path / "s.sock"), "--out", str(disk), "--min-free-mb",
+                            "2"], capture_output=True, text=True, timeout=30)
+        assert r.returncode != 0 and "disk nearly full" in r.stderr
+        assert "Traceback" not in r.stderr
+        assert not list(disk.glob("*.mcap"))
+
+
+def test_injected_enospc_keeps_the_writer_consistent(tmp_path, monkeypatch):
+    """No filesystem of our own: os.write refuses, then space comes back."""
+    log = McapLog(tmp_path / "x.mcap", flush_interval_s=1e9)
+    real_write = os.write
+    full = {"on": False}
+
+    def write(fd, data):
+        if full["on"]:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(fd, data)
+
+    monkeypatch.setattr(mcaplog.os, "write", write)
+    for i in range(2000):
+        log.write("/tick", "tmrctl.Tick", i * 0.002, {"seq": i, "t": i * 0.002})
+    log.flush()
+    full["on"] = True
+    with pytest.raises(OSError):
+        for i in range(2000, 60000):  # fills the stage past its push size
+            log.write("/tick", "tmrctl.Tick", i * 0.002, {"seq": i, "t": i * 0.002})
+    with pytest.raises(OSError):
+        log.close()
+    assert not log.closed and log.bytes_staged > 0
+    full["on"] = False  # space freed: the second close finishes the file
+    log.close()
+    assert log.closed and has_summary(tmp_path / "x.mcap")
+    seqs = [m["seq"] for _, _, _, m in iter_messages(tmp_path / "x.mcap")]
+    assert seqs == list(range(len(seqs))) and len(seqs) > 2000
+
+
+def test_abandon_leaves_a_log_readable_up_to_its_last_chunk(tmp_path, monkeypatch):
+    log = McapLog(tmp_path / "y.mcap", flush_interval_s=1e9)
+    for i in range(500):
+        log.write("/tick", "tmrctl.Tick", i * 0.002, {"seq": i, "t": i * 0.002})
+    log.flush()
+    monkeypatch.setattr(mcaplog.os, "write",
+                        lambda fd, d: (_ for _ in ()).throw(OSError(errno.ENOSPC, "full")))
+    with pytest.raises(OSError):
+        log.close()
+    log.abandon()
+    assert log.closed
+    with pytest.warns(mcaplog.TruncatedLogWarning):
+        seqs = [m["seq"] for _, _, _, m in iter_messages(tmp_path / "y.mcap")]
+    assert seqs == list(range(500))
+
+
+def test_keep_mb_rotates_and_deletes_the_oldest_segments(tmp_path):
+    sock = str(tmp_path / "tel.sock")
+    out = tmp_path / "logs"
+    out.mkdir()
+    old = out / "tmrctl_20000101-000000.mcap"  # an earlier run's log: oldest of all
+    old.write_bytes(mcaplog.MAGIC + bytes(300_000))
+    os.utime(old, (1, 1))
+    keep = 1.0
+    proc, fd = start_recorder(out, sock, "--keep-mb", str(keep), "--min-free-mb", "0")
+    pub = tm.TelemetryPublisher(sock, batch_bytes=60000, max_delay_s=0.05)
+    n = 0
+    sizes = []
+    t_end = time.monotonic() + 8.0
+    while time.monotonic() < t_end:
+        for _ in range(200):
+            v = (n * 2654435761 % 1000003) / 1000003.0
+            pub.publish_tick(**{**TICK, "t": 1.0 + n * 0.002, "x": v, "y": v * 3.1})
+            n += 1
+        pub.flush()
+        time.sleep(0.01)
+        sizes.append(sum(p.stat().st_size for p in out.glob("*.mcap")))
+    pub.close()
+    proc.terminate()
+    _, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    os.close(fd)
+    logs = sorted(out.glob("*.mcap"))
+    assert not old.exists()  # the oldest went first
+    total = sum(p.stat().st_size for p in logs)
+    written = n * 150  # ~150 B a tick compressed: several times the budget
+    assert written > 3 * keep * MIB
+    # bounded: the budget plus the segment being written (a quarter of it) and a second
+    assert total <= 1.3 * keep * MIB and max(sizes) <= 1.6 * keep * MIB, (total, max(sizes))
+    newest = logs[-1]
+    assert has_summary(newest)
+    assert int(read_metadata(newest)["tmrctl.recorder.summary"]["retention_deleted"]) >= 2
+
+
+def test_storage_guard_never_deletes_the_segment_being_written(tmp_path):
+    cur = tmp_path / "tmrctl_x.mcap"
+    cur.write_bytes(bytes(10_000))
+    other = tmp_path / "notes.mcap"  # not a tmrctl log: not ours to delete
+    other.write_bytes(bytes(10_000))
+    g = StorageGuard(tmp_path, 0, keep_bytes=1000)
+    assert g.enforce([cur]) == ""
+    assert cur.exists() and other.exists() and g.deleted == []
