@@ -142,6 +142,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "slip_left": K("0.2*cos(t)", doc="prescribed plant: left slip as a function of t"),
         "slip_right": K("0.2*cos(t)", doc="prescribed plant: right slip as a function of t"),
         "sigma": K(0.1, 0.005, 10.0, "shear relaxation length, m"),
+        "bench_max_late": K(0.02, 0.001, 10.0, "HIL bench: an encoder cycle or GNSS epoch "
+                            "later than this marks the run invalid (bench lost real time), s"),
+        "bench_late_share": K(0.02, 0.0, 1.0, "HIL bench: share of plant steps more than an "
+                              "inner period behind that marks the run invalid"),
     },
     "plc": {
         "interface": K("s7", choices=("s7", "modbus"), doc="PLC protocol"),

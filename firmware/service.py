@@ -162,6 +162,8 @@ class Service:
         self.barrier_timeouts = 0
         self._t_ctl = (0.0, 0.0)
         self.log_raw = svc["log_raw"]
+        self._raw_idle_every = cfg["record"]["idle_raw_decimation"]
+        self._raw_k = 0
         self._can_raw: list[tuple[int, bytes]] = []
         self._nmea_raw: collections.deque[bytes] = collections.deque(maxlen=256)
         self._nmea_buf = bytearray()
@@ -271,7 +273,7 @@ class Service:
         log.error("%s; the loop goes on without a log", reason)
         st = self.sup.state
         self.sup.events.append(Event(self.t, st, st, reason))
-        self.notifier.status(f"{st.value}; {reason.upper()}")
+        self.notifier.status(f"{st.value}; {_shout(reason)}")
 
     def start_trajectory(self, name: str) -> tuple[bool, str]:
         if self.sup.state is not State.ARMED:
@@ -449,7 +451,12 @@ class Service:
             nan if vn is None else vn, nan if hd is None else hd, ran,
             started is not None, heading0, tl, tr)
         if self.log_raw:
-            self._publish_raw(t)
+            # disarmed nothing is driven: every Nth tick's PLC blocks and CAN frames tell
+            # the same story at a tenth of the log (/tick and /input, which the replay
+            # tools re-run from, stay at the full rate)
+            self._raw_k += 1
+            self._publish_raw(t, self.sup.state is not State.DISARMED
+                              or self._raw_k % self._raw_idle_every == 0)
         self._last_costs = (c1 - c0, c2 - c1, c3 - c2, plc.wire_s - wire0)
 
     def _autostart_step(self, t: float) -> None:
@@ -500,14 +507,16 @@ class Service:
                              supervisor=STATE_CODE[self.sup.state],
                              flags=FLAG_GNSS_FIX if fix else 0)
 
-    def _publish_raw(self, t: float) -> None:
-        """This tick's device traffic: PLC blocks, CAN frames, complete NMEA sentences."""
+    def _publish_raw(self, t: float, blocks: bool = True) -> None:
+        """This tick's device traffic: PLC blocks and CAN frames (unless ``blocks`` is
+        False), complete NMEA sentences."""
         tel, plc = self.telemetry, self.plc
-        tel.publish_raw(t, RAW_PLC, plc.command_raw, tx=True)
-        tel.publish_raw(t, RAW_PLC, plc.status_raw)
         can_raw = self._can_raw
-        for fid, data in can_raw:
-            tel.publish_raw(t, RAW_CAN, data, aux=fid)
+        if blocks:
+            tel.publish_raw(t, RAW_PLC, plc.command_raw, tx=True)
+            tel.publish_raw(t, RAW_PLC, plc.status_raw)
+            for fid, data in can_raw:
+                tel.publish_raw(t, RAW_CAN, data, aux=fid)
         can_raw.clear()
         q = self._nmea_raw
         if q:
@@ -537,7 +546,7 @@ class Service:
             lat["p99_us"], lat["max_us"], stg["read"]["p50_us"], stg["update"]["p50_us"],
             stg["write"]["p50_us"], stg["wire"]["p50_us"], stg["own"]["p50_us"],
             stg["own"]["p99_us"], stg["work"]["p50_us"], stg["work"]["p99_us"])
-        rec = "" if self.recmon.recording else f"{self.recmon.reason.upper()}; "
+        rec = "" if self.recmon.recording else f"{_shout(self.recmon.reason)}; "
         self.notifier.status(f"{self.sup.state.value}; {rec}overruns {snap['overruns']}; "
                              f"lateness p50 {lat['p50_us']:.0f} us; tick work p50 "
                              f"{stg['own']['p50_us']:.0f} us + PLC wire "
@@ -691,6 +700,12 @@ class Service:
                 self.recorder.kill()
         if self.clock is not None:
             self.clock.close()
+
+
+def _shout(reason: str) -> str:
+    """"recorder stopped: why" as STATUS shows it: the first words in capitals."""
+    head, sep, rest = reason.partition(": ")
+    return head.upper() + sep + rest
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -35,7 +35,6 @@ from pathlib import Path
 from typing import Any
 
 import can
-import numpy as np
 
 from tmrctl.firmware import config as config_mod
 from tmrctl.firmware.devices.gnss import Quality
@@ -43,11 +42,13 @@ from tmrctl.firmware.geodesy import LocalTangentPlane
 from tmrctl.firmware.lockstep import BenchLockstep
 from tmrctl.firmware.timing import FixedRateClock
 from tmrctl.hil import sim
+from tmrctl.hil.benchtiming import BenchTiming
 from tmrctl.hil.devices import nmea_emitter
 from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
 from tmrctl.hil.devices.gnss_pty import PtyGnss
 from tmrctl.hil.devices.plc_logic import PlcProgram
 from tmrctl.hil.sensors import GnssFixSim, SimSensors
+from tmrctl.hil.truthlog import TruthWriter
 
 FAULTS = ("gnss-silence", "gnss-garbage", "gnss-float", "gnss-single", "gnss-jump",
           "plc-kill", "plc-slow", "can-silence", "encoder-loss", "encoder-dup",
@@ -134,9 +135,14 @@ class Bench:
         self.t = 0.0
         self.running = False
         self.plc_dead = False
-        self.truth: dict[str, list[float]] = {k: [] for k in (
-            "t", "x", "y", "phi", "w_l", "w_r", "s_l", "s_r", "T_l", "T_r", "theta_l",
-            "theta_r")}
+        self.truth: TruthWriter | None = None  # stream_truth(): rows go to disk as they come
+        self.timing = BenchTiming(self.inner_dt, cfg["sim"]["bench_max_late"],
+                                  cfg["sim"]["bench_late_share"])
+        self._measure = False  # real time: the bench times its own emissions
+        svc_prio = cfg["service"]["rt_priority"]
+        self.rt_priority = max(1, svc_prio - 10)  # plant and emulators: below the service
+        self.rt_report = ""
+        self.t0_monotonic = math.nan
         self.stopped_by = ""
         self.ticks = 0  # lockstep ticks the service completed
         self.loop_wall_s = math.nan  # wall time of the lockstep loop
@@ -156,7 +162,8 @@ class Bench:
             # above it, so that pipelined jobs (plc.one_exchange) are both answered
             # before the service runs again: one hand-over each way instead of two
             svc_prio = self.cfg["service"]["rt_priority"]
-            self.peer.rt_priority = min(99, svc_prio + 5) if self.lockstep else 75
+            self.peer.rt_priority = (min(99, svc_prio + 5) if self.lockstep
+                                     else max(1, svc_prio - 5))
             self.peer.start()
         else:
             from tmrctl.hil.devices.modbus_peer import ModbusPeer
@@ -242,8 +249,12 @@ class Bench:
         gyro = self.sensors.gyro(p)
         if not emu.silence:
             emu.publish(self.t, p.theta_l, p.theta_r, gyro)
+            if self._measure:
+                self.timing.can_sent(time.monotonic())
             if not lost:
                 self.enc_samples += 1
+        elif self._measure:
+            self.timing.can_paused()
         fix = self.sensors.gnss(self.t, p)
         if fix is not None:
             self._send_fix(fix)
@@ -274,6 +285,8 @@ class Bench:
             self.pty.send_lines(lines)
             return
         self.pty.send_lines(lines)
+        if self._measure:
+            self.timing.nmea_sent(time.monotonic() - self.t0_monotonic - fix.t_arrival)
         self.gnss_epochs += 1
 
     def step_plant(self, dt: float) -> None:
@@ -282,12 +295,16 @@ class Bench:
         for _ in range(self.nsub):
             self.plant.step(sub, T_l, T_r)
 
+    def stream_truth(self, path: Path) -> None:
+        """Stream the true plant state to ``path`` (.npz at the end; OSError now if the
+        file cannot be created)."""
+        self.truth = TruthWriter(path)
+
     def record_truth(self) -> None:
         p, tr = self.plant, self.truth
-        for k, v in (("t", self.t), ("x", p.x), ("y", p.y), ("phi", p.phi), ("w_l", p.w_l),
-                     ("w_r", p.w_r), ("s_l", p.s_l), ("s_r", p.s_r), ("T_l", p.T_l),
-                     ("T_r", p.T_r), ("theta_l", p.theta_l), ("theta_r", p.theta_r)):
-            tr[k].append(v)
+        if tr is not None:  # the order of truthlog.FIELDS
+            tr.append((self.t, p.x, p.y, p.phi, p.w_l, p.w_r, p.s_l, p.s_r, p.T_l, p.T_r,
+                       p.theta_l, p.theta_r))
 
     # ----------------------------------------------------------------- running
     def run_lockstep(self, duration: float, service_sock: str) -> None:
@@ -326,10 +343,13 @@ class Bench:
         dt_p = self.inner_dt / self.nsub
         from tmrctl.firmware.rt import setup_realtime
 
-        self.rt_report = setup_realtime(priority=70).describe()  # fewer late frames
+        # below the service's control thread, above everything at normal priority
+        self.rt_report = setup_realtime(priority=self.rt_priority).describe()
         clock = FixedRateClock(dt_p)
         enc_every = self.nsub  # encoder frames at the inner rate
         self.running = True
+        self._measure = True
+        timing = self.timing
         k = 0
         t0 = None
         try:
@@ -340,6 +360,8 @@ class Bench:
                 if t0 is None:
                     t0 = tk.now
                     self.t0_monotonic = t0
+                else:
+                    timing.plant_step(tk.lateness, tk.skipped, dt_p)
                 self.t = tk.now - t0
                 if self.t >= duration:
                     self.stopped_by = "duration"
@@ -354,9 +376,20 @@ class Bench:
         finally:
             clock.close()
 
-    def save_truth(self, path: Path) -> None:
-        np.savez(path, **{k: np.asarray(v) for k, v in self.truth.items()},
-                 t0_monotonic=getattr(self, "t0_monotonic", math.nan))
+    def save_truth(self) -> str:
+        """Finish the truth stream (the .npz); "" or why it could not be written."""
+        if self.truth is None:
+            return ""
+        self.truth.finish(self.t0_monotonic)
+        return self.truth.error
+
+    def end_report(self) -> dict[str, Any]:
+        """The bench's last stdout line: how it stopped, and its own timing."""
+        out = {"stopped": self.stopped_by or "signal", "t": self.t, "ticks": self.ticks,
+               "loop_wall_s": self.loop_wall_s, "t0_monotonic": self.t0_monotonic}
+        if self._measure:
+            out["bench_timing"] = {**self.timing.report(), "rt": self.rt_report}
+        return out
 
 
 def service_overrides(ep: dict[str, Any]) -> list[str]:
@@ -371,6 +404,16 @@ def service_overrides(ep: dict[str, Any]) -> list[str]:
     return sets
 
 
+def _rt_priority(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a SCHED_FIFO priority (1..99)")
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="tmrctl hil", description="the HIL bench")
     ap.add_argument("--config", metavar="FILE.toml", help="bench + service config")
@@ -383,6 +426,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--truth", metavar="FILE.npz", help="save the true plant state here")
     ap.add_argument("--cpu", type=int, default=-1, metavar="N",
                     help="pin the bench to CPU N (default: no pinning)")
+    ap.add_argument("--rt-priority", type=_rt_priority, metavar="N",
+                    help="SCHED_FIFO priority of the plant and emulators (default "
+                    "service.rt_priority - 10: below the service's loop)")
     a = ap.parse_args(argv)
     if a.cpu >= 0:
         from tmrctl.firmware.rt import pin_to_cpu
@@ -392,6 +438,13 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_mod.load(a.config, overrides=a.set)
         faults = [Fault.parse(f) for f in a.fault]
         bench = Bench(cfg, faults, a.lockstep, a.workdir)
+        if a.rt_priority is not None:
+            bench.rt_priority = a.rt_priority
+        if a.truth:
+            bench.stream_truth(Path(a.truth))
+    except OSError as e:
+        print(f"tmrctl hil: error: --truth {a.truth}: {e.strerror or e}", file=sys.stderr)
+        return 2
     except (config_mod.ConfigError, BenchError) as e:
         for line in str(e).splitlines():
             print(f"tmrctl hil: error: {line}", file=sys.stderr)
@@ -412,10 +465,12 @@ def main(argv: list[str] | None = None) -> int:
             bench.run_lockstep(duration, svc_sock)
         else:
             bench.run_realtime(duration)
-        if a.truth:
-            bench.save_truth(Path(a.truth))
-        print(json.dumps({"stopped": bench.stopped_by or "signal", "t": bench.t,
-                          "ticks": bench.ticks, "loop_wall_s": bench.loop_wall_s}), flush=True)
+        end = bench.end_report()
+        truth_error = bench.save_truth()
+        if truth_error:
+            end["truth_error"] = truth_error
+            print(f"tmrctl hil: {truth_error}", file=sys.stderr)
+        print(json.dumps(end), flush=True)
     finally:
         bench.close()
         for s, h in prev.items():

@@ -5,6 +5,13 @@ processes speaking the real protocols on loopback, runs one lap (figure-8 on law
 default), stops both cleanly and reports: the Table-3-style metrics (against the bench's
 true plant state), the loop's timing, the supervisor's faults and stops, and where the
 MCAP log and the figures are.
+
+A run is only reported as the controller's result when it is valid: the bench kept real
+time (its own lateness within ``sim.bench_max_late`` / ``sim.bench_late_share``) and the
+recorder logged the whole run. Otherwise metrics.json says ``"valid": false`` with the
+reason ("bench lost real time: ...", "recorder stopped: ...") and the findings, and the
+demo prints them in place of the table. A run that left nothing to evaluate (no service
+summary, no truth: a full disk) gives its findings and exit code 1, never a traceback.
 """
 
 from __future__ import annotations
@@ -33,6 +40,29 @@ FLAG_SATURATED = 1
 FLAG_RUNNING = 2
 
 
+class DemoFindings(RuntimeError):
+    """The run cannot be evaluated; ``findings`` says why, one line each."""
+
+    def __init__(self, findings: list[str]) -> None:
+        self.findings = findings
+        super().__init__("; ".join(findings))
+
+
+def _read_json(path: Path, what: str) -> tuple[dict[str, Any] | None, str]:
+    """A JSON object file, or (None, why not in one line)."""
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None, f"{what} {path} was not written"
+    except OSError as e:
+        return None, f"{what} {path}: {e.strerror or e}"
+    except ValueError:
+        return None, f"{what} {path} is empty or cut short (a full disk?)"
+    if not isinstance(data, dict):
+        return None, f"{what} {path} is not a JSON object"
+    return data, ""
+
+
 def _tmrctl(*args: str) -> list[str]:
     return [sys.executable, "-m", "tmrctl.host.cli", *args]
 
@@ -52,6 +82,7 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
     truth = work / "truth.npz"
     summary = work / "service_summary.json"
     truth.unlink(missing_ok=True)
+    truth.with_name(truth.name + ".part").unlink(missing_ok=True)
     summary.unlink(missing_ok=True)
     (work / "cfg.json").write_text(json.dumps(cfg))
     base_sets = [*sets]
@@ -102,8 +133,12 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
             svc.send_signal(signal.SIGTERM)  # the service first: it ramps down, logs, exits
             _, err = svc.communicate(timeout=30)
             bench.send_signal(signal.SIGTERM)
-            bench.wait(timeout=30)
-        (work / "service_stderr.log").write_text(err or "")
+            bench_out, _ = bench.communicate(timeout=30)
+        try:
+            (work / "service_stderr.log").write_text(err or "")
+        except OSError as e:  # a full disk: the findings below say what it cost
+            print(f"tmrctl demo: cannot keep the service's stderr: {e.strerror or e}",
+                  file=sys.stderr)
         if svc.returncode != 0:
             raise BenchError(f"the service exited {svc.returncode}: {err[-2000:]}")
     finally:
@@ -114,9 +149,9 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
                     p.wait(10)
                 except (ProcessLookupError, subprocess.TimeoutExpired):
                     os.killpg(p.pid, signal.SIGKILL)
-    m = evaluate(cfg, out, truth, summary)
+    end = _last_json(bench_out)
+    m = evaluate(cfg, out, truth, summary, end, work / "service_stderr.log")
     if lockstep:
-        end = _last_json(bench_out)
         wall, ticks = end.get("loop_wall_s", math.nan), end.get("ticks", 0)
         # simulated seconds per wall second of the lockstep loop (start-up excluded)
         m["lockstep_speed"] = ticks / cfg["controller"]["inner_rate"] / wall if wall > 0 else 0.0
@@ -159,11 +194,61 @@ def _wait_for_lap(ctl: Path, lap: float, svc: subprocess.Popen[str]) -> None:
     return
 
 
+def _findings(summ: dict[str, Any] | None, bench_end: dict[str, Any],
+              stderr_path: Path | None) -> list[str]:
+    """What makes a run not the controller's result: a stopped recorder, a bench that
+    lost real time or could not write its truth."""
+    found = []
+    rec = (summ or {}).get("recorder") or {}
+    if rec and not rec.get("recording", True) and "service.record" not in rec.get("reason", ""):
+        t = rec.get("stopped_t")
+        found.append(str(rec.get("reason", "recorder stopped"))
+                     + (f" at t={t:.1f} s" if isinstance(t, int | float) else "")
+                     + ("" if rec.get("summary_written") is not False
+                        else " (its log has no summary)"))
+    elif summ is None and stderr_path is not None:
+        try:
+            text = stderr_path.read_text(errors="replace")
+        except OSError:
+            text = ""
+        found += sorted({ln.split(": ", 1)[-1] for ln in text.splitlines()
+                         if "recorder stopped:" in ln})
+    bt = bench_end.get("bench_timing") or {}
+    if bt and not bt.get("valid", True):
+        found.append(str(bt.get("reason", "bench lost real time")))
+    if bench_end.get("truth_error") and "stream stopped" in bench_end["truth_error"]:
+        found.append(f"bench: {bench_end['truth_error']}")
+    return found
+
+
+def _load_truth(path: Path, bench_end: dict[str, Any]) -> tuple[Any, str]:
+    """The bench's truth: its .npz, else the stream it left (the .npz could not be
+    written: a full disk), with t0 from the bench's end line; (None, why) if neither."""
+    from tmrctl.hil.truthlog import load_part
+
+    try:
+        return np.load(path), ""
+    except (OSError, ValueError) as e:
+        why = f"the bench's truth {path}: {getattr(e, 'strerror', '') or e}"
+    part = path.with_name(path.name + ".part")
+    try:
+        cols = load_part(part)
+    except (OSError, ValueError):
+        return None, why
+    return {**cols, "t0_monotonic": float(bench_end.get("t0_monotonic", math.nan))}, ""
+
+
 def evaluate(cfg: dict[str, dict[str, Any]], out: Path, truth_path: Path,
-             summary_path: Path) -> dict[str, Any]:
-    """Metrics of a bench run: the service's log against the bench's true plant state."""
-    summ = json.loads(summary_path.read_text())
-    tr = np.load(truth_path)
+             summary_path: Path, bench_end: dict[str, Any] | None = None,
+             stderr_path: Path | None = None) -> dict[str, Any]:
+    """Metrics of a bench run: the service's log against the bench's true plant state.
+    DemoFindings if the run left nothing to evaluate."""
+    bench_end = bench_end or {}
+    summ, why_summ = _read_json(summary_path, "the service's summary")
+    findings = _findings(summ, bench_end, stderr_path)
+    tr, why_truth = _load_truth(truth_path, bench_end)
+    if summ is None or tr is None:
+        raise DemoFindings([w for w in (why_summ, why_truth) if w] + findings)
     mcaps = sorted((out / "logs").glob("*.mcap"))
     rows: dict[str, list[float]] = {k: [] for k in (
         "t", "x_d", "y_d", "T_l", "T_r", "s_l_hat", "s_r_hat", "w_l_ref", "w_r_ref", "flags",
@@ -213,6 +298,11 @@ def evaluate(cfg: dict[str, dict[str, Any]], out: Path, truth_path: Path,
         log_dropped=int(summ["telemetry"]["dropped"]) + int(recorder.get("gaps", 0) or 0),
         log_files=[str(p) for p in mcaps], lockstep=summ["lockstep"],
         realtime=summ["realtime"])
+    m["valid"] = not findings
+    m["invalid_reason"] = "; ".join(findings)
+    m["findings"] = findings
+    if bench_end.get("bench_timing"):
+        m["bench_timing"] = bench_end["bench_timing"]
     m["_signals"] = sig
     return m
 
@@ -269,6 +359,11 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     try:
         m = run_demo(cfg, out, a.lockstep, a.fault, sets)
+    except DemoFindings as e:
+        print("tmrctl demo: the run cannot be evaluated:", file=sys.stderr)
+        for line in e.findings:
+            print(f"  finding: {line}", file=sys.stderr)
+        return 1
     except (BenchError, subprocess.TimeoutExpired, FileNotFoundError, OSError) as e:
         print(f"tmrctl demo: error: {e}", file=sys.stderr)
         return 1
@@ -278,7 +373,18 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t0
     sig = m.pop("_signals")
     m["wall_s"] = wall
-    print(format_table({cfg["controller"]["type"].upper(): m}))
+    if m["valid"]:
+        print(format_table({cfg["controller"]["type"].upper(): m}))
+    else:  # not the controller's result: no table that could be quoted as one
+        print(f"RUN INVALID: {m['invalid_reason']}")
+        for line in m["findings"]:
+            print(f"  finding: {line}")
+    bt = m.get("bench_timing")
+    if bt:
+        print(f"bench: plant steps late > {bt['plant']['limit_ms']:g} ms "
+              f"{bt['plant']['late']}/{bt['plant']['n']}, worst {bt['plant']['max_ms']:.1f} ms;"
+              f" encoder cycles worst {bt['can']['max_ms']:.1f} ms late, GNSS epochs worst "
+              f"{bt['nmea']['max_ms']:.1f} ms ({bt.get('rt', '')})")
     print(f"loop: overruns {100 * m['overrun_frac']:.2f} % of ticks, lateness p50 "
           f"{m['lateness_p50_us']:.0f} us, p99 {m['lateness_p99_us']:.0f} us ({m['realtime']})")
     if "lockstep_speed" in m:
@@ -291,11 +397,15 @@ def main(argv: list[str] | None = None) -> int:
               + ", ".join(f"{x:.1f}" for x in m["safe_stop_latency_ms"]))
     print(f"lap: {m['sim_s']:.1f} s in {wall:.1f} s wall; log dropped {m['log_dropped']} "
           f"records")
-    (out / "metrics.json").write_text(json.dumps(m, indent=2, default=str) + "\n")
-    if a.json:
-        Path(a.json).write_text(json.dumps(m, indent=2, default=str) + "\n")
-    if not a.no_figures and len(sig["t"]):
-        figures.all_figures({"HIL " + cfg["controller"]["type"].upper(): sig}, out)
+    try:
+        (out / "metrics.json").write_text(json.dumps(m, indent=2, default=str) + "\n")
+        if a.json:
+            Path(a.json).write_text(json.dumps(m, indent=2, default=str) + "\n")
+        if not a.no_figures and len(sig["t"]):
+            figures.all_figures({"HIL " + cfg["controller"]["type"].upper(): sig}, out)
+    except OSError as e:
+        print(f"tmrctl demo: error: cannot write the results: {e}", file=sys.stderr)
+        return 1
     print(f"wrote {out}/: metrics.json, MCAP log in logs/"
           + ("" if a.no_figures else ", figures"))
     return 0

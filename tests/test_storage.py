@@ -233,3 +233,166 @@ def test_storage_guard_never_deletes_the_segment_being_written(tmp_path):
     g = StorageGuard(tmp_path, 0, keep_bytes=1000)
     assert g.enforce([cur]) == ""
     assert cur.exists() and other.exists() and g.deleted == []
+
+
+# ------------------------------------------------------------ the service's view
+
+
+@pytest.fixture
+def rig(tmp_path):
+    from tests.service_rig import Rig
+
+    r = Rig(tmp_path)
+    yield r
+    r.close()
+
+
+def _recv_until(rx, pred, timeout: float = 10.0) -> list[bytes]:
+    got: list[bytes] = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not any(pred(g) for g in got):
+        try:
+            got.append(rx.recv(4096))
+        except TimeoutError:
+            break
+    return got
+
+
+def test_service_reports_a_recorder_stopped_by_a_full_disk(rig, tmp_path):
+    import socket
+
+    with small_fs() as disk:
+        text = rig.cfg_path.read_text().replace(f'log_dir = "{tmp_path / "logs"}"',
+                                                f'log_dir = "{disk}"')
+        rig.cfg_path.write_text(text + "\n[record]\nmin_free_mb = 2.2\n")
+        path = str(tmp_path / "notify.sock")
+        rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        rx.bind(path)
+        rx.settimeout(1.0)
+        rig.start_service(env={"NOTIFY_SOCKET": path})
+        st = rig.wait_state("DISARMED")
+        assert st["recorder"]["recording"] is True
+        # idle, the service logs ~100 kB/s: 0.8 MiB above the floor goes in seconds
+        got = _recv_until(rx, lambda g: b"RECORDER STOPPED" in g, timeout=40.0)
+        line = next(g for g in got if b"RECORDER STOPPED" in g).decode()
+        assert "disk nearly full" in line
+        st = rig.request("status")["status"]
+        assert st["recorder"]["recording"] is False
+        assert "disk nearly full" in st["recorder"]["reason"]
+        assert st["recorder"]["summary_written"] is True
+        ticks = st["timing"]["ticks"]
+        r = rig.request("arm")
+        assert not r["ok"] and "nothing records" in r["error"] and "disk nearly full" in r["error"]
+        time.sleep(0.5)  # the loop goes on
+        assert rig.request("status")["status"]["timing"]["ticks"] > ticks + 100
+        code, _, err = rig.stop_service()
+        assert code == 0 and "Traceback" not in err
+        assert "recorder stopped: disk nearly full" in err  # the journal
+        (log,) = sorted(disk.glob("*.mcap"))
+        assert has_summary(log)
+        rx.close()
+
+
+def test_service_reports_a_killed_recorder_and_refuses_to_arm(rig, tmp_path):
+    import signal
+
+    rig.cfg_path.write_text(rig.cfg_path.read_text()
+                            + f'summary_file = "{tmp_path / "summary.json"}"\n')
+    rig.start_service()
+    rig.wait_state("DISARMED")
+    pid = int(subprocess.run(["pgrep", "-f", f"tmrctl.host.record --socket {tmp_path}"],
+                             capture_output=True, text=True).stdout.split()[0])
+    os.kill(pid, signal.SIGKILL)
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        st = rig.request("status")["status"]
+        if not st["recorder"]["recording"]:
+            break
+        time.sleep(0.05)
+    assert st["recorder"]["reason"] == "recorder stopped: killed by SIGKILL"
+    r = rig.request("arm")
+    assert not r["ok"] and "killed by SIGKILL" in r["error"]
+    code, _, err = rig.stop_service()
+    assert code == 0
+    summ = json.loads((tmp_path / "summary.json").read_text())
+    assert any("recorder stopped: killed by SIGKILL" in e["reason"] for e in summ["events"])
+    assert summ["recorder"]["recording"] is False
+
+
+def test_require_recording_false_lets_a_run_start_without_a_log(tmp_path):
+    from tests.service_rig import Rig
+
+    rig = Rig(tmp_path, extra="record = false\nrequire_recording = false\n")
+    try:
+        rig.start_service()
+        st = rig.wait_state("DISARMED")
+        assert st["recorder"] == {"recording": False, "reason": "service.record is false"}
+        assert rig.request("arm")["ok"]
+    finally:
+        rig.close()
+
+
+def test_disarmed_the_raw_traffic_is_decimated_and_armed_it_is_not(rig, tmp_path):
+    rig.start_service()
+    rig.wait_state("DISARMED")
+    time.sleep(2.0)
+    assert rig.request("arm")["ok"]
+    rig.wait_state("ARMED")
+    time.sleep(2.0)
+    code, _, err = rig.stop_service()
+    assert code == 0, err
+    logs = sorted((tmp_path / "logs").glob("*.mcap"))
+    states, plc = {}, {}
+    for topic, _, t, m in iter_messages(logs, topics=["/tick", "/raw/plc"]):
+        if topic == "/tick":
+            states[round(t, 4)] = m["supervisor"]
+        else:
+            plc[round(t, 4)] = plc.get(round(t, 4), 0) + 1
+    from tmrctl.firmware.service import STATE_CODE
+    from tmrctl.firmware.supervisor import State
+
+    def share(disarmed: bool):
+        ticks = [t for t, s in states.items() if (s == STATE_CODE[State.DISARMED]) == disarmed]
+        return sum(plc.get(t, 0) for t in ticks) / 2 / len(ticks), len(ticks)
+
+    disarmed, n_d = share(True)
+    other, n_o = share(False)  # STARTING, ARMED (or FAULT, should the loaded PLC lag)
+    assert n_d > 300 and n_o > 300
+    assert abs(disarmed - 0.1) < 0.02  # every 10th tick (record.idle_raw_decimation)
+    assert other == 1.0  # every tick
+
+
+def test_demo_on_a_full_disk_reports_the_stopped_recorder_and_keeps_driving(tmp_path):
+    with small_fs() as disk:
+        out = disk / "demo"
+        r = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "demo", "--lockstep",
+                            "--out", str(out), "--no-figures", "--duration", "20",
+                            "--set", "record.min_free_mb=1"],
+                           capture_output=True, text=True, timeout=300)
+        text = r.stdout + r.stderr
+        assert "Traceback" not in text and r.returncode == 0, text
+        assert "RUN INVALID: recorder stopped: disk nearly full" in r.stdout
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["valid"] is False and "recorder stopped" in m["invalid_reason"]
+        # the loop drove the whole lap after the recorder stopped
+        assert any("trajectory done" in e["reason"] for e in m["events"])
+        stop = next(e for e in m["events"] if "recorder stopped" in e["reason"])
+        assert 1.0 < stop["t"] < 19.0
+        (log,) = sorted((out / "logs").glob("*.mcap"))
+        assert has_summary(log)
+        rp = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "replay", str(log)],
+                            capture_output=True, text=True, timeout=120)
+        assert rp.returncode == 0 and "Traceback" not in rp.stderr, rp.stderr
+
+
+def test_demo_with_an_empty_service_summary_reports_a_finding(tmp_path):
+    from tmrctl.firmware import config
+    from tmrctl.host.demo import DemoFindings, evaluate
+
+    (tmp_path / "logs").mkdir()
+    summ = tmp_path / "service_summary.json"
+    summ.write_text("")
+    with pytest.raises(DemoFindings) as e:
+        evaluate(config.load(), tmp_path, tmp_path / "truth.npz", summ)
+    assert any("empty or cut short" in f for f in e.value.findings)
+    assert any("truth" in f for f in e.value.findings)
