@@ -66,9 +66,11 @@ def test_real_time_lap(tmp_path):
         m = demo(tmp_path, attempt, False)
         print(f"\nreal-time lap {attempt}: overruns {100 * m['overrun_frac']:.2f} %, "
               f"ss_rms {100 * m['ss_rms']:.2f} cm, faults {m['faults']}")
-        if not m["faults"] and m["overrun_frac"] <= RT_LAP_OVERRUN_BUDGET:
+        # a lap in which the bench itself lost real time measures the bench: run again
+        if m["valid"] and not m["faults"] and m["overrun_frac"] <= RT_LAP_OVERRUN_BUDGET:
             break
     tmp_path = tmp_path / attempt  # check the attempt that counted
+    assert m["valid"], m["invalid_reason"]
     assert not m["diverged"]
     assert m["faults"] == [], m["faults"]
     assert m["ss_rms"] <= 0.03
