@@ -153,7 +153,11 @@ def from_metrics(path: Path) -> list[Run]:
         raise ToolError(f"{path}: expected a JSON object of metrics")
     if "e_max" in data:
         name = str(data.get("controller", path.parent.name or path.stem)).upper()
-        return [Run(name=name, source=path, metrics=data)]
+        notes = []
+        if data.get("valid") is False:  # a demo run that measured the bench, not the robot
+            name += " (INVALID)"
+            notes.append(f"RUN INVALID, not the controller's result: {data.get('invalid_reason')}")
+        return [Run(name=name, source=path, metrics=data, notes=notes)]
     runs = [Run(name=str(k), source=path, metrics=v) for k, v in data.items()
             if isinstance(v, dict) and "e_max" in v]
     if not runs:

@@ -119,3 +119,17 @@ def test_part_stream_of_a_killed_bench_is_readable(tmp_path):
         f.write(b"\x00" * 13)  # a cut last row
     cols = load_part(w.part)
     assert len(cols["t"]) == 20_000 and cols["theta_r"][-1] == 19_999.0
+
+
+def test_report_marks_an_invalid_demo_run(tmp_path):
+    from tmrctl.host.report import from_metrics
+
+    p = tmp_path / "metrics.json"
+    p.write_text(json.dumps({"e_max": 0.1, "controller": "smc", "valid": False,
+                             "invalid_reason": "bench lost real time: 3 GNSS epoch(s)"}))
+    (run,) = from_metrics(p)
+    assert run.name.endswith("(INVALID)")
+    assert any("bench lost real time" in n for n in run.notes)
+    p.write_text(json.dumps({"e_max": 0.1, "controller": "smc", "valid": True}))
+    (run,) = from_metrics(p)
+    assert run.name == "SMC" and run.notes == []

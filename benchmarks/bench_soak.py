@@ -1,0 +1,312 @@
+"""Soak benchmark (issue 11): bench + service in real time for an hour, not in CI.
+
+The HIL bench (`tmrctl hil`, real time) and the loop service (`tmrctl run`, with its
+companion recorder and ``record.keep_mb`` retention) run for ``--minutes`` (default 60):
+the first ``--idle-share`` of it disarmed, then driving figure-8 laps one after the other
+(arm, start, wait for the lap to end, start again). Every ``--sample-s`` it samples:
+
+- RSS (VmRSS) of the service, the recorder and the bench;
+- the service's tick and overrun counters (`status`);
+- the size of the log directory, against ``record.keep_mb``;
+- the size of the bench's streamed truth on disk.
+
+It prints the samples once a minute and, at the end:
+
+- RSS of each process: first sample after the warm-up (``--warmup-s``), last, largest,
+  and the spread (max - min) / min after the warm-up; target: flat within 10 %;
+- overruns per 5-minute window (and per minute);
+- the log size: largest seen against ``keep_mb``, the logging rate disarmed and driving
+  (MB/min written, from the recorder's file sizes and the retention's deletions);
+- the bench's own timing (its lateness meters and its verdict).
+
+Usage: python benchmarks/bench_soak.py [--minutes 60] [--keep-mb 20] [--set KEY=VALUE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from tmrctl.firmware import ctl_client
+from tmrctl.firmware.rt import die_with_parent
+from tmrctl.hil.bench import service_overrides
+
+MIB = 1024 * 1024
+
+
+def _tmrctl(*args: str) -> list[str]:
+    return [sys.executable, "-m", "tmrctl.host.cli", *args]
+
+
+def rss_mb(pid: int | None) -> float:
+    """VmRSS of ``pid`` in MiB (nan when it is gone)."""
+    if pid is None:
+        return float("nan")
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def children(pid: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
+    return [int(x) for x in out.split()]
+
+
+def dir_bytes(d: Path) -> int:
+    total = 0
+    for p in d.glob("*.mcap"):
+        try:
+            total += p.stat().st_size
+        except OSError:
+            pass
+    return total
+
+
+def request(ctl: Path, cmd: str, **args: Any) -> dict[str, Any]:
+    try:
+        return ctl_client.request(str(ctl), cmd, timeout=2.0, **args)
+    except (ctl_client.ControlConnectionError, ctl_client.ControlProtocolError) as e:
+        return {"ok": False, "error": str(e)}
+
+
+class Driver:
+    """Arms and starts laps one after the other once driving begins."""
+
+    def __init__(self, ctl: Path, trajectory: str) -> None:
+        self.ctl = ctl
+        self.trajectory = trajectory
+        self.laps = 0
+        self.refusals: list[str] = []
+        self._next = 0.0
+
+    def step(self, st: dict[str, Any]) -> None:
+        now = time.monotonic()
+        if now < self._next:
+            return
+        state = st["supervisor"]["state"]
+        if state in ("DISARMED", "FAULT", "SAFE_STOP"):
+            r = request(self.ctl, "arm")
+            self._next = now + 0.5
+            if not r.get("ok"):
+                self.refusals.append(f"arm: {r.get('error')}")
+        elif state == "ARMED" and st["trajectory"] is None:
+            r = request(self.ctl, "start", trajectory=self.trajectory)
+            self._next = now + 1.0
+            if r.get("ok"):
+                self.laps += 1
+            else:
+                self.refusals.append(f"start: {r.get('error')}")
+
+
+def summarise(samples: list[dict[str, Any]], warmup_s: float) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    after = [s for s in samples if s["t"] >= warmup_s] or samples
+    for who in ("service", "recorder", "bench"):
+        vals = [s[who] for s in after if s[who] == s[who]]
+        if not vals:
+            continue
+        lo, hi = min(vals), max(vals)
+        out[who] = {"first": vals[0], "last": vals[-1], "max": hi, "min": lo,
+                    "spread": (hi - lo) / lo if lo > 0 else float("nan"),
+                    "growth_mb_per_min": (vals[-1] - vals[0]) / max(
+                        1e-9, (after[-1]["t"] - after[0]["t"]) / 60.0)}
+    return out
+
+
+def windows(samples: list[dict[str, Any]], width_s: float) -> list[dict[str, Any]]:
+    """Ticks and overruns in each window of ``width_s`` (from the service's counters)."""
+    rows, start = [], samples[0]
+    for s in samples[1:]:
+        if s["t"] - start["t"] >= width_s - 1e-6 or s is samples[-1]:
+            ticks = s["ticks"] - start["ticks"]
+            over = s["overruns"] - start["overruns"]
+            rows.append({"from_s": start["t"], "to_s": s["t"], "ticks": ticks,
+                         "overruns": over, "share": over / ticks if ticks else 0.0,
+                         "phase": s["phase"]})
+            start = s
+    return rows
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=60.0)
+    ap.add_argument("--idle-share", type=float, default=0.5,
+                    help="share of the run spent disarmed before the laps (default 0.5)")
+    ap.add_argument("--keep-mb", type=float, default=20.0, help="record.keep_mb")
+    ap.add_argument("--sample-s", type=float, default=10.0)
+    ap.add_argument("--warmup-s", type=float, default=60.0,
+                    help="RSS flatness is judged after this (imports, buffers, first laps)")
+    ap.add_argument("--trajectory", default="figure8")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--out", metavar="DIR", help="keep the run here (default: a temp dir)")
+    ap.add_argument("--json", metavar="FILE", help="write the samples and results here")
+    a = ap.parse_args()
+    if not (a.minutes > 0 and 0 <= a.idle_share <= 1 and a.sample_s > 0):
+        print("bench_soak: --minutes and --sample-s must be > 0, --idle-share in [0, 1]",
+              file=sys.stderr)
+        return 2
+    run_s = 60.0 * a.minutes
+    idle_s = a.idle_share * run_s
+    tmp = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="bench-soak-"))
+    work, logs = tmp / "hil", tmp / "logs"
+    for d in (work, logs):
+        d.mkdir(parents=True, exist_ok=True)
+    sets = [*a.set]
+    bench = subprocess.Popen(
+        _tmrctl("hil", "--workdir", str(work), "--truth", str(work / "truth.npz"),
+                "--duration", str(run_s + 120.0), *sum((["--set", s] for s in sets), [])),
+        stdout=subprocess.PIPE, text=True, start_new_session=True,
+        preexec_fn=die_with_parent())
+    svc = None
+    samples: list[dict[str, Any]] = []
+    driver = Driver(work / "ctl.sock", a.trajectory)
+    bench_end: dict[str, Any] = {}
+    try:
+        ep = json.loads(bench.stdout.readline())["endpoints"]
+        svc_sets = [*sets, *service_overrides(ep),
+                    f'service.control_socket="{work / "ctl.sock"}"',
+                    f'service.telemetry_socket="{work / "tel.sock"}"',
+                    f'service.log_dir="{logs}"', f'service.summary_file="{tmp / "summary.json"}"',
+                    "service.status_period=1.0", f"record.keep_mb={a.keep_mb}",
+                    "safety.encoder_stale_ticks=10", "service.log_level=warning"]
+        svc = subprocess.Popen(_tmrctl("run", "--config", os.devnull,
+                                       *sum((["--set", s] for s in svc_sets), [])),
+                               stderr=open(tmp / "service_stderr.log", "w"),  # noqa: SIM115
+                               start_new_session=True, preexec_fn=die_with_parent())
+        t0 = time.monotonic()
+        next_sample = 0.0
+        next_print = 60.0
+        rec_pid = None
+        print(f"soak: {a.minutes:g} min ({idle_s / 60:.1f} disarmed, then laps), "
+              f"record.keep_mb {a.keep_mb:g}, in {tmp}", flush=True)
+        print(f"{'t min':>6} {'phase':>8} {'svc MB':>7} {'rec MB':>7} {'bench MB':>8} "
+              f"{'ticks':>9} {'overruns':>8} {'log MB':>7} {'truth MB':>8} {'laps':>5}",
+              flush=True)
+        while True:
+            t = time.monotonic() - t0
+            if t >= run_s or svc.poll() is not None or bench.poll() is not None:
+                break
+            st = request(work / "ctl.sock", "status").get("status")
+            phase = "idle" if t < idle_s else "laps"
+            if st is not None and phase == "laps":
+                driver.step(st)
+            if t >= next_sample and st is not None:
+                next_sample += a.sample_s
+                if rec_pid is None or rss_mb(rec_pid) != rss_mb(rec_pid):
+                    kids = children(svc.pid)
+                    rec_pid = kids[0] if kids else None
+                part = work / "truth.npz.part"
+                s = {"t": t, "phase": phase, "service": rss_mb(svc.pid),
+                     "recorder": rss_mb(rec_pid), "bench": rss_mb(bench.pid),
+                     "ticks": st["timing"]["ticks"], "overruns": st["timing"]["overruns"],
+                     "log_bytes": dir_bytes(logs),
+                     "truth_bytes": part.stat().st_size if part.exists() else 0,
+                     "laps": driver.laps, "state": st["supervisor"]["state"],
+                     "recording": st.get("recorder", {}).get("recording")}
+                samples.append(s)
+                if t >= next_print or len(samples) == 1:
+                    next_print += 60.0
+                    print(f"{t / 60:6.1f} {phase:>8} {s['service']:7.1f} {s['recorder']:7.1f} "
+                          f"{s['bench']:8.1f} {s['ticks']:9d} {s['overruns']:8d} "
+                          f"{s['log_bytes'] / MIB:7.1f} {s['truth_bytes'] / MIB:8.1f} "
+                          f"{driver.laps:5d}", flush=True)
+            time.sleep(0.2)
+    finally:
+        if svc is not None and svc.poll() is None:
+            svc.send_signal(signal.SIGTERM)
+            try:
+                svc.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(svc.pid, signal.SIGKILL)
+        if bench.poll() is None:
+            bench.send_signal(signal.SIGTERM)
+        try:
+            rest, _ = bench.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(bench.pid, signal.SIGKILL)
+            rest, _ = bench.communicate()
+        for line in reversed((rest or "").splitlines()):
+            try:
+                bench_end = json.loads(line)
+                break
+            except ValueError:
+                continue
+    if len(samples) < 2:
+        print("bench_soak: too few samples (the service or the bench stopped early); see "
+              f"{tmp / 'service_stderr.log'}", file=sys.stderr)
+        return 1
+    report(a, samples, bench_end, driver, tmp, idle_s)
+    if not a.out:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+def _rate_mb_per_min(samples: list[dict[str, Any]], phase: str) -> float:
+    """Logging rate in a phase, from the log directory's growth where retention had not
+    yet deleted anything (nan if it always had)."""
+    ph = [s for s in samples if s["phase"] == phase]
+    best = float("nan")
+    for a_, b_ in zip(ph, ph[1:], strict=False):
+        grown = b_["log_bytes"] - a_["log_bytes"]
+        if grown >= 0 and b_["t"] > a_["t"]:
+            rate = grown / MIB / ((b_["t"] - a_["t"]) / 60.0)
+            best = rate if best != best else max(best, rate)
+    return best
+
+
+def report(a: argparse.Namespace, samples: list[dict[str, Any]], bench_end: dict[str, Any],
+           driver: Driver, tmp: Path, idle_s: float) -> None:
+    rss = summarise(samples, min(a.warmup_s, samples[-1]["t"] / 2))
+    print("\nRSS after the warm-up (MiB): first, last, max; spread (max-min)/min "
+          "[target <= 10 %]; growth")
+    for who, r in rss.items():
+        print(f"  {who:9s} {r['first']:7.1f} {r['last']:7.1f} {r['max']:7.1f}  "
+              f"spread {100 * r['spread']:5.1f} % {'ok' if r['spread'] <= 0.10 else 'OVER'}; "
+              f"{r['growth_mb_per_min']:+.2f} MB/min")
+    width = 300.0 if samples[-1]["t"] >= 300.0 else samples[-1]["t"] / 2
+    print(f"\noverruns per {width / 60:.1f}-minute window:")
+    for w in windows(samples, width):
+        print(f"  {w['from_s'] / 60:5.1f}-{w['to_s'] / 60:5.1f} min ({w['phase']}): "
+              f"{w['overruns']} of {w['ticks']} ticks = {100 * w['share']:.2f} %")
+    print("overruns per minute: " + ", ".join(
+        f"{100 * w['share']:.2f} %" for w in windows(samples, 60.0)))
+    keep = a.keep_mb * MIB
+    largest = max(s["log_bytes"] for s in samples)
+    print(f"\nlog: largest {largest / MIB:.1f} MiB against record.keep_mb {a.keep_mb:g} "
+          f"({100 * largest / keep:.0f} %); last {samples[-1]['log_bytes'] / MIB:.1f} MiB; "
+          f"rate disarmed {_rate_mb_per_min(samples, 'idle'):.2f} MB/min, driving "
+          f"{_rate_mb_per_min(samples, 'laps'):.2f} MB/min")
+    try:
+        summ = json.loads((tmp / "summary.json").read_text())
+        print(f"recorder: {summ.get('recorder')}")
+    except (OSError, ValueError):
+        pass
+    print(f"truth on disk: {samples[-1]['truth_bytes'] / MIB:.1f} MiB at the end "
+          f"(streamed; the bench's RSS above)")
+    print(f"laps started: {driver.laps}; refusals: {len(driver.refusals)}"
+          + (f" (first: {driver.refusals[0]})" if driver.refusals else ""))
+    bt = bench_end.get("bench_timing")
+    if bt:
+        print(f"bench timing: valid {bt['valid']} {bt['reason']}; plant {bt['plant']}; "
+              f"can {bt['can']}; nmea {bt['nmea']}")
+    if a.json:
+        Path(a.json).write_text(json.dumps({"samples": samples, "rss": rss,
+                                            "bench_end": bench_end}, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
