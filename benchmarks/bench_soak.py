@@ -66,13 +66,18 @@ def children(pid: int) -> list[int]:
     return [int(x) for x in out.split()]
 
 
-def dir_bytes(d: Path) -> int:
+def dir_bytes(d: Path, seen: dict[str, int] | None = None) -> int:
+    """Bytes of the logs in ``d`` now; ``seen`` keeps each file's largest size, so that
+    sum(seen.values()) is what was written, retention's deletions included."""
     total = 0
     for p in d.glob("*.mcap"):
         try:
-            total += p.stat().st_size
+            size = p.stat().st_size
         except OSError:
-            pass
+            continue
+        total += size
+        if seen is not None:
+            seen[p.name] = max(size, seen.get(p.name, 0))
     return total
 
 
@@ -134,9 +139,10 @@ def windows(samples: list[dict[str, Any]], width_s: float) -> list[dict[str, Any
         if s["t"] - start["t"] >= width_s - 1e-6 or s is samples[-1]:
             ticks = s["ticks"] - start["ticks"]
             over = s["overruns"] - start["overruns"]
+            phase = start["phase"] if start["phase"] == s["phase"] else "idle -> laps"
             rows.append({"from_s": start["t"], "to_s": s["t"], "ticks": ticks,
                          "overruns": over, "share": over / ticks if ticks else 0.0,
-                         "phase": s["phase"]})
+                         "phase": phase})
             start = s
     return rows
 
@@ -174,6 +180,7 @@ def main() -> int:
     svc = None
     samples: list[dict[str, Any]] = []
     driver = Driver(work / "ctl.sock", a.trajectory)
+    seen: dict[str, int] = {}
     bench_end: dict[str, Any] = {}
     try:
         ep = json.loads(bench.stdout.readline())["endpoints"]
@@ -182,7 +189,10 @@ def main() -> int:
                     f'service.telemetry_socket="{work / "tel.sock"}"',
                     f'service.log_dir="{logs}"', f'service.summary_file="{tmp / "summary.json"}"',
                     "service.status_period=1.0", f"record.keep_mb={a.keep_mb}",
-                    "safety.encoder_stale_ticks=10", "service.log_level=warning"]
+                    "safety.encoder_stale_ticks=10", "service.log_level=warning",
+                    # a controlled stop at the end of a lap coasts ~0.9 m past the start:
+                    # allow the next lap to start from there
+                    "safety.start_distance=2.0"]
         svc = subprocess.Popen(_tmrctl("run", "--config", os.devnull,
                                        *sum((["--set", s] for s in svc_sets), [])),
                                stderr=open(tmp / "service_stderr.log", "w"),  # noqa: SIM115
@@ -213,13 +223,15 @@ def main() -> int:
                 s = {"t": t, "phase": phase, "service": rss_mb(svc.pid),
                      "recorder": rss_mb(rec_pid), "bench": rss_mb(bench.pid),
                      "ticks": st["timing"]["ticks"], "overruns": st["timing"]["overruns"],
-                     "log_bytes": dir_bytes(logs),
+                     "log_bytes": dir_bytes(logs, seen),
+                     "written_bytes": sum(seen.values()),
                      "truth_bytes": part.stat().st_size if part.exists() else 0,
                      "laps": driver.laps, "state": st["supervisor"]["state"],
                      "recording": st.get("recorder", {}).get("recording")}
                 samples.append(s)
                 if t >= next_print or len(samples) == 1:
-                    next_print += 60.0
+                    if t >= next_print:
+                        next_print += 60.0
                     print(f"{t / 60:6.1f} {phase:>8} {s['service']:7.1f} {s['recorder']:7.1f} "
                           f"{s['bench']:8.1f} {s['ticks']:9d} {s['overruns']:8d} "
                           f"{s['log_bytes'] / MIB:7.1f} {s['truth_bytes'] / MIB:8.1f} "
@@ -256,16 +268,12 @@ def main() -> int:
 
 
 def _rate_mb_per_min(samples: list[dict[str, Any]], phase: str) -> float:
-    """Logging rate in a phase, from the log directory's growth where retention had not
-    yet deleted anything (nan if it always had)."""
+    """Logging rate in a phase (MiB a minute written, retention's deletions included)."""
     ph = [s for s in samples if s["phase"] == phase]
-    best = float("nan")
-    for a_, b_ in zip(ph, ph[1:], strict=False):
-        grown = b_["log_bytes"] - a_["log_bytes"]
-        if grown >= 0 and b_["t"] > a_["t"]:
-            rate = grown / MIB / ((b_["t"] - a_["t"]) / 60.0)
-            best = rate if best != best else max(best, rate)
-    return best
+    if len(ph) < 2 or ph[-1]["t"] <= ph[0]["t"]:
+        return float("nan")
+    return (ph[-1]["written_bytes"] - ph[0]["written_bytes"]) / MIB / (
+        (ph[-1]["t"] - ph[0]["t"]) / 60.0)
 
 
 def report(a: argparse.Namespace, samples: list[dict[str, Any]], bench_end: dict[str, Any],
@@ -288,8 +296,9 @@ def report(a: argparse.Namespace, samples: list[dict[str, Any]], bench_end: dict
     largest = max(s["log_bytes"] for s in samples)
     print(f"\nlog: largest {largest / MIB:.1f} MiB against record.keep_mb {a.keep_mb:g} "
           f"({100 * largest / keep:.0f} %); last {samples[-1]['log_bytes'] / MIB:.1f} MiB; "
-          f"rate disarmed {_rate_mb_per_min(samples, 'idle'):.2f} MB/min, driving "
-          f"{_rate_mb_per_min(samples, 'laps'):.2f} MB/min")
+          f"written {samples[-1]['written_bytes'] / MIB:.1f} MiB in all; rate disarmed "
+          f"{_rate_mb_per_min(samples, 'idle'):.2f} MiB/min, driving "
+          f"{_rate_mb_per_min(samples, 'laps'):.2f} MiB/min")
     try:
         summ = json.loads((tmp / "summary.json").read_text())
         print(f"recorder: {summ.get('recorder')}")
