@@ -149,6 +149,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "slip_left": K("0.2*cos(t)", doc="prescribed plant: left slip as a function of t"),
         "slip_right": K("0.2*cos(t)", doc="prescribed plant: right slip as a function of t"),
         "sigma": K(0.1, 0.005, 10.0, "shear relaxation length, m"),
+        "bench_max_late": K(0.02, 0.001, 10.0, "HIL bench: an encoder cycle or GNSS epoch "
+                            "later than this marks the run invalid (bench lost real time), s"),
+        "bench_late_share": K(0.02, 0.0, 1.0, "HIL bench: share of plant steps more than an "
+                              "inner period behind that marks the run invalid"),
     },
     "plc": {
         "interface": K("s7", choices=("s7", "modbus"), doc="PLC protocol"),
@@ -226,6 +230,15 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "summary_file": K("", doc="write timing, stops and events here as JSON at exit"),
         "log_level": K("info", choices=("debug", "info", "warning", "error"),
                        doc="stderr (journald) log level"),
+        "require_recording": K(True, doc="refuse arm and start while nothing records"),
+    },
+    "record": {
+        "min_free_mb": K(64.0, 0.0, 1e6, "the recorder keeps this much of the disk free: "
+                         "below it it closes the log (summary written) and stops, MiB"),
+        "keep_mb": K(0.0, 0.0, 1e9, "keep the logs of service.log_dir to this total by "
+                     "deleting the oldest (dashcam; 0: keep all), MiB"),
+        "idle_raw_decimation": K(10, 1, 1000, "while DISARMED, log the raw device "
+                                 "traffic every Nth tick only (1: every tick)"),
     },
     "commission": {
         "jog_speed": K(0.3, 0.01, 2.0, "jog: highest track speed, m/s"),

@@ -76,7 +76,8 @@ class FakeClockService:
         ``encoder_sign_l`` -1: a left encoder that counts backwards."""
         cfg = config_mod.load(base={
             "plc": {"port": plc_port}, "gnss": {"enabled": False}, "safety": safety,
-            "service": {"control_socket": "", "telemetry_socket": "", "record": False},
+            "service": {"control_socket": "", "telemetry_socket": "", "record": False,
+                        "require_recording": False},
             **(sections or {})})
         channel = f"fakeclock-{os.getpid()}-{id(self)}"
         enc = create("encoder", "can_card", interface="virtual", channel=channel,
