@@ -142,6 +142,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "slip_left": K("0.2*cos(t)", doc="prescribed plant: left slip as a function of t"),
         "slip_right": K("0.2*cos(t)", doc="prescribed plant: right slip as a function of t"),
         "sigma": K(0.1, 0.005, 10.0, "shear relaxation length, m"),
+        "brake_torque": K(20.0, 0.0, 1000.0, "bench plant: holding torque of each "
+                          "sprocket's spring-applied brake, N m"),
     },
     "plc": {
         "interface": K("s7", choices=("s7", "modbus"), doc="PLC protocol"),
@@ -186,7 +188,17 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "tracking_error_limit": K(1.0, 0.01, 100.0, "tracking error limit, m"),
         "torque_saturation_limit": K(1.0, 0.01, 60.0, "torque at its limit this long, s"),
         "max_wheel_accel": K(100.0, 1.0, 10000.0, "sprocket speed reference rate, rad/s^2"),
-        "stop_ramp": K(0.5, 0.01, 10.0, "controlled stop: torque ramp to zero, s"),
+        "controlled_stop_decel": K(1.0, 0.05, 10.0, "controlled stop: deceleration of the "
+                                   "speed references to standstill, m/s^2"),
+        "standstill_speed": K(0.02, 0.001, 0.5, "standstill: encoder track speeds at or "
+                              "below this, m/s"),
+        "standstill_hold": K(0.04, 0.0, 1.0, "standstill: ... held for this long, s"),
+        "stop_timeout": K(1.0, 0.05, 30.0, "controlled stop: no standstill this long past "
+                          "speed / decel: brakes applied anyway, s"),
+        "brake_confirm": K(0.2, 0.005, 5.0, "controlled stop: the PLC must report the brakes "
+                           "engaged within this, else SAFE_STOP, s"),
+        "loop_stall_limit": K(0.025, 0.004, 1.0, "a tick this long after the previous one "
+                              "while torque is produced: SAFE_STOP (loop stall), s"),
         "start_distance": K(0.5, 0.01, 100.0, "start only this close to the path start, m"),
     },
     "service": {
@@ -204,7 +216,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
                           "pin the companion recorder to this CPU (-1: no pinning)"),
         "status_period": K(1.0, 0.05, 60.0, "timing snapshot / sd_notify STATUS period, s"),
         "lockstep_socket": K("", doc="HIL lockstep: take ticks from this socket"),
-        "autostart": K("", doc="arm and start this trajectory by itself (HIL demo)"),
+        "autostart": K("", doc="arm and start this trajectory by itself (HIL demo); "
+                       "the word arm: arm only"),
         "log_raw": K(True, doc="log the raw device traffic (PLC blocks, CAN, NMEA)"),
         "summary_file": K("", doc="write timing, stops and events here as JSON at exit"),
         "log_level": K("info", choices=("debug", "info", "warning", "error"),

@@ -40,6 +40,7 @@ from tmrctl.firmware.lockstep import SocketLockstepClock
 from tmrctl.firmware.rt import die_with_parent, freeze_gc, pin_to_cpu, setup_realtime
 from tmrctl.firmware.sdnotify import SdNotifier
 from tmrctl.firmware.stack import ControlStack, StepInput
+from tmrctl.firmware.stopping import SpeedRampStop
 from tmrctl.firmware.supervisor import (
     Mode,
     SafetyLimits,
@@ -100,7 +101,12 @@ def safety_limits(cfg: dict[str, dict[str, Any]]) -> SafetyLimits:
                         torque_saturation_limit_s=s["torque_saturation_limit"],
                         max_wheel_speed=r["wheel_speed_max"],
                         max_wheel_accel=s["max_wheel_accel"], max_torque=r["torque_max"],
-                        controlled_stop_ramp_s=s["stop_ramp"])
+                        controlled_stop_decel=s["controlled_stop_decel"],
+                        standstill_speed_mps=s["standstill_speed"],
+                        standstill_hold_s=s["standstill_hold"],
+                        stop_timeout_s=s["stop_timeout"],
+                        brake_confirm_s=s["brake_confirm"],
+                        loop_stall_limit_s=s["loop_stall_limit"])
 
 
 class Service:
@@ -128,6 +134,7 @@ class Service:
         self.sin = SupervisorInputs()
         self.sin.inner_period_s = self.period
         self.stack = ControlStack(cfg, 0.0, 0.0, 0.0, pose_known=False)
+        self.stopper = SpeedRampStop(self.stack.p.r, self.limits.controlled_stop_decel)
         self.inp = StepInput()
         self.stats = TimingStats(self.period)
         udp = None
@@ -168,6 +175,15 @@ class Service:
         self._all_events: list[Any] = []
         self._autostart_next = 0.0
         self._plc_up_t = -math.inf
+        self._plc_fail_t = -math.inf  # first failed exchange since the last good one
+        self._enc_samples_seen = -1
+        self._enc_empty_reads = 0
+        self._prev_now = 0.0
+        # a tick more than 3 periods after the previous one is reported as a loop stall
+        self._stall_report_s = 3.0 * self.period
+        self._stall_event_t = -math.inf
+        self.loop_stalls = 0
+        self.loop_stall_max_s = 0.0
         self._reset_until = -math.inf
         self.rt_report = ""
         self.cpu_report = ""  # CPU affinity as set at start (service.cpu)
@@ -242,8 +258,9 @@ class Service:
         return {"ok": ok, "message": msg} if ok else {"ok": False, "error": msg}
 
     def start_trajectory(self, name: str) -> tuple[bool, str]:
-        if self.sup.state is not State.ARMED:
-            return False, f"not armed (state {self.sup.state.value})"
+        ok, msg = self.sup.start_check()
+        if not ok:
+            return False, msg
         tr = self.cfg["trajectory"]
         try:
             traj = reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"])
@@ -281,7 +298,9 @@ class Service:
                        "lateness_p99_us": snap["lateness"]["p99_us"],
                        "own_p50_us": snap["stages"]["own"]["p50_us"],
                        "own_p99_us": snap["stages"]["own"]["p99_us"],
-                       "wire_p50_us": snap["stages"]["wire"]["p50_us"]},
+                       "wire_p50_us": snap["stages"]["wire"]["p50_us"],
+                       "loop_stalls": self.loop_stalls,
+                       "loop_stall_max_ms": round(self.loop_stall_max_s * 1e3, 3)},
             "telemetry_dropped": self.telemetry.dropped, "realtime": self.rt_report,
         }
 
@@ -292,8 +311,26 @@ class Service:
         self.now = now
         if self.t0_clock is None:
             self.t0_clock = 0.0 if self.lockstep else now
+            self._prev_now = now
         self.t = now - self.t0_clock
+        gap = now - self._prev_now
+        self._prev_now = now
+        self.sin.loop_gap_s = gap
+        if gap > self._stall_report_s:
+            self._loop_stall(gap)
         self.tick(now, dt)
+
+    def _loop_stall(self, gap: float) -> None:
+        """A loop stall: a timing event of its own (the supervisor's rule cuts the torque
+        beyond ``safety.loop_stall_limit``); never blamed on a device."""
+        self.loop_stalls += 1
+        self.loop_stall_max_s = max(self.loop_stall_max_s, gap)
+        if self.t - self._stall_event_t >= 0.1:  # at most 10 events a second in the log
+            self._stall_event_t = self.t
+            text = (f"loop stall: tick {gap * 1e3:.1f} ms after the previous one "
+                    f"(period {self.period * 1e3:.1f} ms; {self.loop_stalls} stalls so far)")
+            self.telemetry.publish_event(self.t, "timing", text)
+            log.warning("t=%.3f %s", self.t, text)
 
     def tick(self, now: float, dt: float) -> None:
         """One inner tick: read -> update -> write (+ telemetry)."""
@@ -348,19 +385,26 @@ class Service:
             self._fix_t = fix_t_before
             sin.gnss_age_s = t - fix_t_before
         st = plc.status
-        sin.encoder_age_s = enc.age(now)
-        # the link counts as lost when no exchange worked for link_grace (a reconnect
-        # after one slow reply is not a loss), or when the PLC's own watchdog cut the
-        # drives while we were driving (outside the reset pulse that arming sends)
+        sin.encoder_age_s = self._encoder_age(now)
+        # the link counts as lost when the exchanges failed for link_grace (a reconnect
+        # after one slow reply is not a loss; time the loop was away, trying nothing, does
+        # not count), or when the PLC's own watchdog cut the drives while we were driving
+        # (outside the reset pulse that arming sends)
         if plc.link_up:
             self._plc_up_t = now
+            self._plc_fail_t = math.inf
+        elif self._plc_fail_t == math.inf:
+            self._plc_fail_t = now
         resetting = now < self._reset_until
         tripped = (st.watchdog_tripped and not resetting
                    and self.sup.state in (State.ARMED, State.RUNNING, State.DEGRADED,
                                           State.CONTROLLED_STOP))
-        sin.plc_link_up = now - self._plc_up_t <= self.link_grace and not tripped
+        sin.plc_link_up = now - self._plc_fail_t <= self.link_grace and not tripped
         sin.plc_estop = st.estop_active
         sin.plc_drive_ready = st.drive_ready
+        sin.brake_engaged = st.brake_engaged
+        wl, wr = abs(stack.w_l), abs(stack.w_r)
+        sin.track_speed_mps = stack.p.r * (wl if wl > wr else wr)
         ctrl = stack.ctrl
         if ctrl is not None:
             up = ctrl.upper
@@ -375,17 +419,25 @@ class Service:
         if self.autostart and t >= self._autostart_next:
             self._autostart_step(t)
         T_l = T_r = 0.0
-        ran = out.mode != Mode.ZERO_TORQUE and ctrl is not None
+        ran = out.mode == Mode.RUN and ctrl is not None
+        stopper = self.stopper
         if ran:
             T_l, T_r = stack.control(inp)
             self._t_ctl = (T_l, T_r)
             k = out.torque_scale
             T_l *= k
             T_r *= k
+        elif out.mode == Mode.RAMP_DOWN and ctrl is not None:
+            # the controlled stop: the speed loops take the references down to zero
+            if not stopper.active:
+                stopper.begin(t, ctrl.w_l_ref, ctrl.w_r_ref)
+            T_l, T_r = stopper.torques(ctrl, t, dt, stack.w_l, stack.w_r)
         elif ctrl is not None and self.sup.state in (State.DISARMED, State.ARMED,
                                                      State.SAFE_STOP, State.FAULT):
             stack.stop()
             self.trajectory = None
+        if stopper.active and out.mode != Mode.RAMP_DOWN:
+            stopper.end()
         if not plc.link_up:  # nothing reaches the drives: command zero at once
             T_l = T_r = 0.0
         bad = not (T_l == T_l and T_r == T_r and stack.x == stack.x and stack.phi == stack.phi)
@@ -398,12 +450,12 @@ class Service:
         c2 = pc()
         cmd = plc.command
         cmd.enable = out.enable
-        cmd.brake_release = out.enable
+        cmd.brake_release = out.brake_release  # only while driving (Supervisor.driving)
         cmd.reset_faults = resetting
         cmd.torque_l, cmd.torque_r = T_l, T_r
         plc.write(now)
         c3 = pc()
-        self._publish(t, T_l, T_r, ctrl, inp.fix)
+        self._publish(t, T_l, T_r, ctrl if ran else None, inp.fix)
         nan = math.nan
         gy, hd, ve, vn = inp.gyro, inp.fix_heading, inp.fix_ve, inp.fix_vn
         tl, tr = self._t_ctl if ran else (nan, nan)
@@ -416,12 +468,32 @@ class Service:
             self._publish_raw(t)
         self._last_costs = (c1 - c0, c2 - c1, c3 - c2, plc.wire_s - wire0)
 
+    def _encoder_age(self, now: float) -> float:
+        """Encoder data age judged by arrival: the reads that brought no new sample, in
+        periods, not the wall time since the last sample (a loop that was away, or woke
+        before the card's next frame, did not see the card fall silent). Never less
+        than zero, never more than the wall-clock age."""
+        enc = self.enc
+        n = enc.samples
+        if n == 0:
+            return enc.age(now)  # nothing arrived yet (inf)
+        if n != self._enc_samples_seen:
+            self._enc_samples_seen = n
+            self._enc_empty_reads = 0
+        else:
+            self._enc_empty_reads += 1
+        age = enc.age(now)
+        seen = self._enc_empty_reads * self.period
+        return seen if seen < age else age
+
     def _autostart_step(self, t: float) -> None:
         """Arm, then start ``service.autostart`` once the robot can (HIL demo, tests)."""
         state = self.sup.state
         if state is State.DISARMED and (self.gnss is None or self._fix_t > -math.inf):
             self.handle_request("arm", {})
             self._autostart_next = t + 0.2  # let the PLC's reset pulse clear its latches
+        elif state is State.ARMED and self.autostart == "arm":  # arm only: stand armed
+            self.autostart = ""
         elif state is State.ARMED and not self.plc.status.watchdog_tripped:
             ok, msg = self.start_trajectory(self.autostart)
             if ok:
@@ -568,7 +640,9 @@ class Service:
                 self.ctl.poll()
             if n % self._status_every == 0:
                 self._publish_timing()
-            if self.sup.state not in (State.FAULT, State.SAFE_STOP) and not shutting:
+            # the watchdog is the loop's health, not the robot's state: pinged while the
+            # loop runs on time, also latched in SAFE_STOP or FAULT and while shutting down
+            if self.sin.loop_gap_s <= self.limits.loop_stall_limit_s:
                 self.notifier.watchdog()
             if self.stop_requested and not shutting:
                 shutting = True
@@ -590,6 +664,7 @@ class Service:
                             "reason": e.reason} for e in self._all_events],
                 "telemetry": {"records": self.telemetry.records, "dropped": self.telemetry.dropped},
                 "barrier_waits": self.barrier_waits,
+                "loop_stalls": self.loop_stalls, "loop_stall_max_s": self.loop_stall_max_s,
                 "barrier_timeouts": self.barrier_timeouts, "realtime": self.rt_report,
                 "cpu": self.cpu_report, "devices": self.device_counters()}
 

@@ -12,10 +12,10 @@ States and what the output is in each::
 
     STARTING         ZERO_TORQUE  enable off  until the first fresh encoder data + PLC link
     DISARMED         ZERO_TORQUE  enable off
-    ARMED            ZERO_TORQUE  enable on   drives enabled, controllers idle
+    ARMED            ZERO_TORQUE  enable on   drives enabled, brakes engaged, controllers idle
     RUNNING          RUN          enable on   controllers drive the trajectory
     DEGRADED         RUN          enable on   GNSS below RTK float: odometry + gyro only
-    CONTROLLED_STOP  RAMP_DOWN    enable on   torque_scale ramps 1 -> 0, then ARMED/DISARMED
+    CONTROLLED_STOP  RAMP_DOWN    enable on   stop category 1 (phases below), then ARMED/DISARMED
     SAFE_STOP        ZERO_TORQUE  enable off  latched until arm() or disarm()
     FAULT            ZERO_TORQUE  enable off  PLC link lost; latched until arm() (link up)
 
@@ -36,9 +36,25 @@ Rules, checked every tick in this order of precedence:
    trajectory done -> CONTROLLED_STOP that ends in ARMED (ready for the next start).
 4. GNSS below RTK float or older than ``gnss_max_age_s``: RUNNING -> DEGRADED (still RUN);
    recovered before ``gnss_degraded_timeout_s`` -> RUNNING; otherwise CONTROLLED_STOP.
-5. A CONTROLLED_STOP ends, when its ramp is done, in DISARMED (faults, stop(), shutdown)
-   or ARMED (trajectory done). After a fault-triggered stop the robot moves again only
+5. A CONTROLLED_STOP (stop category 1) runs through phases, each one an event in
+   :attr:`Supervisor.events` (from and to state both CONTROLLED_STOP for the inner ones):
+   *decelerating* (the loop ramps the speed references to zero at
+   ``controlled_stop_decel``, brakes released), *standstill* (the encoder track speeds
+   stayed at or below ``standstill_speed_mps`` for ``standstill_hold_s``; or the stop
+   overran its expected time by ``stop_timeout_s``: brakes applied anyway), *brakes
+   engaged* (the PLC status confirms them; not within ``brake_confirm_s`` -> SAFE_STOP),
+   then *disabled*: zero torque, the stop ends in DISARMED (faults, stop(), shutdown) or
+   ARMED (trajectory done). After a fault-triggered stop the robot moves again only
    after arm() and start().
+6. A loop stall (the tick came ``loop_gap_s`` after the previous one) longer than
+   ``loop_stall_limit_s`` while torque is produced -> SAFE_STOP with a loop-stall reason.
+   A shorter stall is only reported (by the loop, as a timing event); a stall never
+   counts as stale encoder data: the loop judges encoder freshness by what arrived.
+
+Brakes: :attr:`SupervisorOutput.brake_release` is true only while the robot is
+*driving* (:attr:`Supervisor.driving`: RUNNING, DEGRADED, and a CONTROLLED_STOP until
+standstill). ARMED and idle means enabled with the brakes engaged. Arm and start are
+refused while the robot still moves (not at standstill as defined above).
 
 The encoder staleness threshold is ``(encoder_stale_ticks + 0.5) * inner_period_s``: data
 that missed ``encoder_stale_ticks`` ticks is still accepted, one more missed tick trips
@@ -80,6 +96,7 @@ __all__ = [
     "Mode",
     "SafetyLimits",
     "State",
+    "StopPhase",
     "StopRecord",
     "Supervisor",
     "SupervisorInputs",
@@ -158,6 +175,18 @@ _ENABLE = {
     State.FAULT: False,
 }
 _ACTIVE = frozenset({State.ARMED, State.RUNNING, State.DEGRADED, State.CONTROLLED_STOP})
+_TORQUE = frozenset({State.RUNNING, State.DEGRADED, State.CONTROLLED_STOP})
+_DRIVING = frozenset({State.RUNNING, State.DEGRADED, State.CONTROLLED_STOP})
+"""States in which the robot is driven and its brakes are released (a CONTROLLED_STOP only
+until standstill: see :attr:`Supervisor.driving`)."""
+
+
+class StopPhase(enum.IntEnum):
+    """The phases of a controlled stop (stop category 1)."""
+
+    NONE = 0  # no controlled stop
+    DECELERATING = 1  # speed references ramped to zero, brakes released
+    BRAKING = 2  # at standstill: brakes commanded, waiting for the PLC to confirm
 
 
 @dataclass(frozen=True)
@@ -173,8 +202,12 @@ class SafetyLimits:
     max_wheel_speed: float = 25.0  # rad/s
     max_wheel_accel: float = 100.0  # rad/s^2
     max_torque: float = 10.0  # N m
-    controlled_stop_decel: float = 1.0  # m/s^2, for the loop's speed-reference ramp
-    controlled_stop_ramp_s: float = 0.5  # torque_scale 1 -> 0 in this time
+    controlled_stop_decel: float = 1.0  # m/s^2, the loop's speed-reference ramp to zero
+    standstill_speed_mps: float = 0.02  # track speed at or below this counts as still
+    standstill_hold_s: float = 0.04  # ... for this long: standstill
+    stop_timeout_s: float = 1.0  # no standstill this long past v / decel: brake anyway
+    brake_confirm_s: float = 0.2  # the PLC must report the brakes engaged within this
+    loop_stall_limit_s: float = 0.025  # a tick this late after the previous: torque cut
 
     def __post_init__(self) -> None:
         if not isinstance(self.encoder_stale_ticks, int) or self.encoder_stale_ticks < 1:
@@ -195,7 +228,11 @@ class SafetyLimits:
             "max_wheel_accel",
             "max_torque",
             "controlled_stop_decel",
-            "controlled_stop_ramp_s",
+            "standstill_speed_mps",
+            "standstill_hold_s",
+            "stop_timeout_s",
+            "brake_confirm_s",
+            "loop_stall_limit_s",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float):
@@ -219,6 +256,9 @@ class SupervisorInputs:
         "any_nan",
         "torque_saturated",
         "trajectory_done",
+        "track_speed_mps",
+        "brake_engaged",
+        "loop_gap_s",
     )
 
     def __init__(self) -> None:
@@ -233,6 +273,9 @@ class SupervisorInputs:
         self.any_nan = False  # a NaN anywhere in the estimate or the commands
         self.torque_saturated = False  # a torque command hit max_torque this tick
         self.trajectory_done = False
+        self.track_speed_mps = 0.0  # max |r w| of the two tracks, from the encoders
+        self.brake_engaged = True  # the PLC status reports the holding brakes applied
+        self.loop_gap_s = 0.0  # s from the previous tick to this one (0: unknown)
 
     def __repr__(self) -> str:
         fields = ", ".join(f"{n}={getattr(self, n)!r}" for n in self.__slots__)
@@ -242,18 +285,20 @@ class SupervisorInputs:
 class SupervisorOutput:
     """What the loop applies this tick."""
 
-    __slots__ = ("mode", "torque_scale", "enable", "reason")
+    __slots__ = ("mode", "torque_scale", "enable", "brake_release", "reason")
 
     def __init__(self) -> None:
         self.mode = Mode.ZERO_TORQUE
-        self.torque_scale = 0.0  # 1.0 in RUN, 1.0 -> 0.0 in RAMP_DOWN, 0.0 otherwise
+        self.torque_scale = 0.0  # 1.0 in RUN and RAMP_DOWN, 0.0 otherwise
         self.enable = False  # the PLC drive-enable flag
+        self.brake_release = False  # the PLC brake-release flag: only while driving
         self.reason = "starting"  # reason of the last state change
 
     def __repr__(self) -> str:
         return (
             f"SupervisorOutput(mode={self.mode.name}, torque_scale={self.torque_scale:.3f}, "
-            f"enable={self.enable}, reason={self.reason!r})"
+            f"enable={self.enable}, brake_release={self.brake_release}, "
+            f"reason={self.reason!r})"
         )
 
 
@@ -300,6 +345,10 @@ class Supervisor:
         self._sat_since = _NAN
         self._ramp_start = _NAN
         self._after_ramp = State.DISARMED
+        self.stop_phase = StopPhase.NONE
+        self._stop_v0 = 0.0  # track speed when the controlled stop began, m/s
+        self._phase_t = _NAN  # start of the current stop phase
+        self._still_since = _NAN  # since when the tracks are at or below standstill speed
         self._stop_trigger_t = _NAN
         self._stop_reason = ""
         self._shutdown = False
@@ -315,6 +364,11 @@ class Supervisor:
         state = self.state
         age = inputs.encoder_age_s
         enc_ok = age <= (lim.encoder_stale_ticks + 0.5) * inputs.inner_period_s
+        if inputs.track_speed_mps <= lim.standstill_speed_mps and enc_ok:
+            if self._still_since != self._still_since:
+                self._still_since = t
+        else:
+            self._still_since = _NAN
 
         if state is State.STARTING:
             if enc_ok and inputs.plc_link_up:
@@ -324,8 +378,17 @@ class Supervisor:
                 self._transition(t, State.FAULT, "PLC link lost")
         elif state in _ACTIVE:
             te = inputs.tracking_error_m
+            gap = inputs.loop_gap_s
             if inputs.plc_estop:
                 self._transition(t, State.SAFE_STOP, "e-stop pressed (PLC status)")
+            elif state in _TORQUE and not (gap <= lim.loop_stall_limit_s):
+                self._transition(
+                    t,
+                    State.SAFE_STOP,
+                    f"loop stall: tick {gap * 1e3:.1f} ms after the previous one > "
+                    f"{lim.loop_stall_limit_s * 1e3:.1f} ms: torque cut",
+                    trigger_t=t - gap if gap == gap and gap < math.inf else t,
+                )
             elif not enc_ok:
                 self._transition(
                     t,
@@ -343,7 +406,7 @@ class Supervisor:
             elif state is State.RUNNING or state is State.DEGRADED:
                 self._check_running(t, inputs, state)
             if self.state is State.CONTROLLED_STOP:
-                self._ramp(t)
+                self._stop_phases(t, inputs)
 
         if self._stop_trigger_t == self._stop_trigger_t and self.output.mode is Mode.ZERO_TORQUE:
             self._record_stop(t)
@@ -408,19 +471,77 @@ class Supervisor:
     def _begin_controlled_stop(self, t: float, reason: str, after: State) -> None:
         self._after_ramp = after
         self._ramp_start = t
-        self._transition(t, State.CONTROLLED_STOP, reason)
+        self._phase_t = t
+        v0 = self._inputs.track_speed_mps if self._inputs is not None else 0.0
+        self._stop_v0 = v0 if v0 == v0 and v0 < math.inf else 0.0
+        self.stop_phase = StopPhase.DECELERATING
+        self._transition(
+            t,
+            State.CONTROLLED_STOP,
+            f"{reason}: decelerating at {self.limits.controlled_stop_decel:.2f} m/s^2 "
+            f"from {self._stop_v0:.2f} m/s",
+        )
 
-    def _ramp(self, t: float) -> None:
-        ramp_s = self.limits.controlled_stop_ramp_s
-        elapsed = t - self._ramp_start
-        if not (elapsed < ramp_s - 1e-9):  # a NaN time ends the ramp too
+    def _phase_event(self, t: float, reason: str) -> None:
+        """A stop phase: an event from CONTROLLED_STOP to CONTROLLED_STOP."""
+        self.events.append(Event(t, State.CONTROLLED_STOP, State.CONTROLLED_STOP, reason))
+        self.output.reason = reason
+
+    def _stop_phases(self, t: float, inputs: SupervisorInputs) -> None:
+        """Decelerating -> standstill (brakes commanded) -> brakes engaged -> disabled."""
+        lim = self.limits
+        out = self.output
+        if self.stop_phase is StopPhase.DECELERATING:
+            since = self._still_since
+            if since == since and t - since >= lim.standstill_hold_s - 1e-9:
+                why = (
+                    f"standstill after {t - self._ramp_start:.3f} s (track speeds <= "
+                    f"{lim.standstill_speed_mps:.3f} m/s for {lim.standstill_hold_s:.3f} s)"
+                )
+            elif not (
+                t - self._ramp_start
+                <= self._stop_v0 / lim.controlled_stop_decel + lim.stop_timeout_s
+            ):
+                why = (
+                    f"standstill not reached in {t - self._ramp_start:.3f} s (track speed "
+                    f"{inputs.track_speed_mps:.3f} m/s)"
+                )
+            else:
+                return
+            self.stop_phase = StopPhase.BRAKING
+            self._phase_t = t
+            out.brake_release = False
+            self._phase_event(t, why + ": engaging the brakes")
+            return
+        if inputs.brake_engaged:
+            self._phase_event(t, f"brakes engaged after {t - self._phase_t:.3f} s (PLC status)")
             after = self._after_ramp
             self._transition(
-                t, after, "controlled stop done" + (": shutdown" if self._shutdown else "")
+                t,
+                after,
+                "controlled stop done: disabled, brakes holding"
+                + (": shutdown" if self._shutdown else ""),
             )
-            return
-        scale = 1.0 - elapsed / ramp_s
-        self.output.torque_scale = scale if scale < 1.0 else 1.0
+        elif not (t - self._phase_t <= lim.brake_confirm_s):
+            self._transition(
+                t,
+                State.SAFE_STOP,
+                f"brakes not confirmed by the PLC within {lim.brake_confirm_s:.3f} s",
+            )
+
+    @property
+    def driving(self) -> bool:
+        """The one notion of *driving*: the robot is moved under control, so its brakes
+        are released. True in RUNNING and DEGRADED and in a controlled stop until
+        standstill; false in every other state (ARMED and idle: brakes engaged)."""
+        return self.state in _DRIVING and self.stop_phase is not StopPhase.BRAKING
+
+    @property
+    def standstill(self) -> bool:
+        """The encoder track speeds stayed at or below the standstill speed for the hold
+        time (as of the last step)."""
+        since = self._still_since
+        return since == since and self._t - since >= self.limits.standstill_hold_s - 1e-9
 
     def _transition(
         self, t: float, to: State, reason: str, trigger_t: float | None = None
@@ -432,9 +553,12 @@ class Supervisor:
         prev_mode = out.mode
         mode = _MODE[to]
         self.state = to
+        if to is not State.CONTROLLED_STOP:
+            self.stop_phase = StopPhase.NONE
         self.events.append(Event(t, frm, to, reason))
         out.mode = mode
         out.enable = _ENABLE[to]
+        out.brake_release = self.driving
         out.torque_scale = 0.0 if mode is Mode.ZERO_TORQUE else 1.0
         out.reason = reason
         if (
@@ -474,7 +598,33 @@ class Supervisor:
         te = inp.tracking_error_m
         if inp.any_nan or te != te:
             why.append("NaN in control data")
+        if not self.standstill:
+            why.append(self._moving_text())
         return why
+
+    def _moving_text(self) -> str:
+        inp = self._inputs
+        v = inp.track_speed_mps if inp is not None else _NAN
+        return (
+            f"robot still moving (track speed {v:.3f} m/s, standstill is <= "
+            f"{self.limits.standstill_speed_mps:.3f} m/s for {self.limits.standstill_hold_s:.3f} s)"
+            ": wait for standstill"
+        )
+
+    def start_check(self) -> tuple[bool, str]:
+        """Whether a start would be accepted by the state (not the GNSS): (ok, reason)."""
+        state = self.state
+        if self._shutdown:
+            return False, "start refused: shutting down"
+        if state is State.RUNNING or state is State.DEGRADED:
+            return False, f"start refused: already running (state {state.name})"
+        if state is State.CONTROLLED_STOP:
+            return False, "start refused: a controlled stop is under way; wait for it to end"
+        if state is not State.ARMED:
+            return False, f"start refused: not armed (state {state.name})"
+        if not self.standstill:
+            return False, "start refused: " + self._moving_text()
+        return True, "ok"
 
     def arm(self, t: float | None = None) -> tuple[bool, str]:
         """Enable the drives (DISARMED, SAFE_STOP or FAULT -> ARMED) if nothing blocks it."""
@@ -511,11 +661,9 @@ class Supervisor:
 
         The caller loads the trajectory and clears ``trajectory_done`` before calling.
         """
-        state = self.state
-        if self._shutdown:
-            return False, "shutting down"
-        if state is not State.ARMED:
-            return False, f"start refused: not armed (state {state.name})"
+        ok, why = self.start_check()
+        if not ok:
+            return False, why
         inp = self._inputs
         if inp is None:
             return False, "start refused: no inputs yet"
@@ -591,6 +739,9 @@ class Supervisor:
             "torque_scale": round(out.torque_scale, 4),
             "enable": out.enable,
             "reason": out.reason,
+            "brake_release": out.brake_release,
+            "stop_phase": self.stop_phase.name,
+            "standstill": self.standstill,
             "degraded_for_s": round(degraded_for, 4),
             "last_stop_latency_ms": None if lat != lat else round(lat * 1e3, 3),
             "stops": len(self.stops),

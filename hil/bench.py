@@ -203,7 +203,9 @@ class Bench:
 
     def _torques(self) -> tuple[float, float]:
         prog = self.peer.program
-        if self.plc_dead or prog.brake_engaged or not prog.drive_enable:
+        # spring-applied brakes: held whenever the PLC does not release them (or is dead)
+        self.plant.brake = self.plc_dead or prog.brake_engaged
+        if self.plc_dead or not prog.drive_enable:
             return 0.0, 0.0
         return prog.torque_out_l, prog.torque_out_r
 

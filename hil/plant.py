@@ -59,6 +59,10 @@ class Plant(ABC):
         self.s_l = self.s_r = 0.0  # true longitudinal slip
         self.F_l = self.F_r = 0.0  # traction forces, N
         self.t = 0.0
+        # holding brakes on both sprockets (set by the bench from the PLC's brake output;
+        # spring-applied: engaged unless released). The terrain plant models them.
+        self.brake = False
+        self.brake_torque = 20.0  # N m per sprocket, the most the brake holds
 
     def _lag(self, dt: float, T_l: float, T_r: float) -> None:
         tm = self.p.torque_max
@@ -90,8 +94,24 @@ class Plant(ABC):
         """Advance by dt under commanded torques (N m)."""
 
 
+def braked(w_free: float, dw_max: float) -> float:
+    """A sprocket speed after a holding brake of at most ``dw_max`` (rad/s this step):
+    implicit Coulomb friction, so a sprocket the brake can stop sticks at exactly zero."""
+    if w_free > dw_max:
+        return w_free - dw_max
+    if w_free < -dw_max:
+        return w_free + dw_max
+    return 0.0
+
+
 class TerrainPlant(Plant):
-    """Slip from shear traction: the physically honest plant."""
+    """Slip from shear traction: the physically honest plant.
+
+    On a grade (``terrain.slope``, rising toward world +x) the hull feels gravity's
+    component along its heading, -m g sin(atan(slope)) cos(phi), and the normal load is
+    m g cos(atan(slope)); the lateral component is left out (the lateral balance is
+    quasi-static, eq 8). With :attr:`brake` set the sprockets are held by up to
+    :attr:`brake_torque` each."""
 
     def __init__(self, p: RobotParams, terrain: Terrain, sigma: float = 0.1, x: float = 0.0,
                  y: float = 0.0, phi: float = 0.0) -> None:
@@ -104,7 +124,9 @@ class TerrainPlant(Plant):
         """Advance by dt under commanded torques (limited and lagged by the drives)."""
         p, ter = self.p, self.terrain
         self._lag(dt, T_l, T_r)
-        N = 0.5 * p.m * G  # load per track (Assumption 1)
+        grade = ter.slope
+        cos_a = 1.0 / math.sqrt(1.0 + grade * grade)
+        N = 0.5 * p.m * G * cos_a  # load per track (Assumption 1)
         muN = ter.mu * N
         jf = p.L / self.sigma
         F_l = muN * janosi(self.z_l * jf, ter.K)
@@ -112,8 +134,12 @@ class TerrainPlant(Plant):
         self.F_l, self.F_r = F_l, F_r
         r, J = p.r, p.J
         # eq 13 (corrected): J w' = T - r F - mu_w w
-        self.w_l += dt * (self.T_l - r * F_l - p.mu_w * self.w_l) / J
-        self.w_r += dt * (self.T_r - r * F_r - p.mu_w * self.w_r) / J
+        w_l = self.w_l + dt * (self.T_l - r * F_l - p.mu_w * self.w_l) / J
+        w_r = self.w_r + dt * (self.T_r - r * F_r - p.mu_w * self.w_r) / J
+        if self.brake:
+            dw = dt * self.brake_torque / J
+            w_l, w_r = braked(w_l, dw), braked(w_r, dw)
+        self.w_l, self.w_r = w_l, w_r
         hb = 0.5 * p.b
         v_l = self.v_x - hb * self.w
         v_r = self.v_x + hb * self.w
@@ -121,7 +147,8 @@ class TerrainPlant(Plant):
         R_l = rr * math.tanh(v_l / V_ROLL)
         R_r = rr * math.tanh(v_r / V_ROLL)
         # eq 9 (corrected): hull in the body frame
-        self.v_x += dt * ((F_l + F_r - R_l - R_r) / p.m + self.w * self.v_y)
+        g_along = G * grade * cos_a * math.cos(self.phi)  # g sin(alpha) cos(phi)
+        self.v_x += dt * ((F_l + F_r - R_l - R_r) / p.m - g_along + self.w * self.v_y)
         eps = icr_offset(self.v_x, self.w, p.L, ter.mu_t)
         c = turning_resistance(self.w, self.v_x, eps, p, ter.mu_t)
         self.w = (self.w + dt * hb * (F_r - F_l) / p.Iz) / (1.0 + dt * c / p.Iz)

@@ -90,6 +90,7 @@ def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
         kappa = cfg["observer"]["kappa_prescribed"]
     else:
         plant = TerrainPlant(p, ter, sim["sigma"], x0, y0, phi0)
+        plant.brake_torque = sim["brake_torque"]
     stack = ControlStack(cfg, x0, y0, phi0, traj, kappa)
     sensors = None
     if sim["sensing"] == "rtk":

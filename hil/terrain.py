@@ -20,13 +20,16 @@ class TerrainError(ValueError):
 class Terrain:
     """Ground parameters. mu: peak shear (traction) coefficient; K: Janosi shear
     deformation modulus (m); mu_roll: rolling resistance coefficient (eq 10); mu_t:
-    lateral (turning) resistance coefficient (eq 12)."""
+    lateral (turning) resistance coefficient (eq 12); slope: grade as a fraction (rise
+    over run, 0.10 = 10 %), the ground rising toward world +x (east); the terrain plant
+    applies gravity's component along the robot's heading to the hull (docs/model.md)."""
 
     name: str
     mu: float
     K: float
     mu_roll: float
     mu_t: float
+    slope: float = 0.0
 
 
 PRESETS: dict[str, Terrain] = {
@@ -34,9 +37,13 @@ PRESETS: dict[str, Terrain] = {
     "lawn": Terrain("lawn", 0.60, 0.030, 0.07, 0.50),
     "dry_sand": Terrain("dry_sand", 0.55, 0.025, 0.12, 0.55),
     "wet_clay": Terrain("wet_clay", 0.40, 0.012, 0.09, 0.35),
+    # lawn on a 10 % grade rising toward east: the bench's holding test (brakes, ARMED)
+    "lawn_slope10": Terrain("lawn_slope10", 0.60, 0.030, 0.07, 0.50, slope=0.10),
 }
 
-_RANGES = {"mu": (0.05, 2.0), "K": (1e-4, 0.5), "mu_roll": (0.0, 0.5), "mu_t": (0.05, 2.0)}
+_RANGES = {"mu": (0.05, 2.0), "K": (1e-4, 0.5), "mu_roll": (0.0, 0.5), "mu_t": (0.05, 2.0),
+           "slope": (-1.0, 1.0)}
+_OPTIONAL = {"slope": 0.0}
 
 
 def load(name_or_file: str) -> Terrain:
@@ -60,7 +67,7 @@ def load(name_or_file: str) -> Terrain:
         if f.name == "name":
             continue
         lo, hi = _RANGES[f.name]
-        v = body.get(f.name)
+        v = body.get(f.name, _OPTIONAL.get(f.name))
         if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v) \
                 or not lo <= v <= hi:
             problems.append(f"{path}: terrain.{f.name}: got {v!r}; allowed: a number in "

@@ -81,11 +81,12 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
         if not line:
             raise BenchError(f"the bench did not start (exit {bench.wait()})")
         ep = json.loads(line)["endpoints"]
+        auto = cfg["service"]["autostart"] or cfg["sim"]["trajectory"]  # "arm": arm only
         svc_sets = [*base_sets, *service_overrides(ep),
                     f'service.control_socket="{work / "ctl.sock"}"',
                     f'service.telemetry_socket="{work / "tel.sock"}"',
                     f'service.log_dir="{logs}"', f'service.summary_file="{summary}"',
-                    f'service.autostart="{cfg["sim"]["trajectory"]}"',
+                    f'service.autostart="{auto}"',
                     "service.status_period=0.5", *lockstep_sets]
         if not lockstep:
             # the bench is a Python process on a shared VM: a frame can be 10 ms late
@@ -207,7 +208,7 @@ def evaluate(cfg: dict[str, dict[str, Any]], out: Path, truth_path: Path,
         events=[{"t": e["t"], "from": e["from"], "to": e["to"], "reason": e["reason"]}
                 for e in summ["events"]],
         faults=[{"t": e["t"], "state": e["to"], "reason": e["reason"]} for e in summ["events"]
-                if e["to"] in FAULT_STATES
+                if e["to"] in FAULT_STATES and e["from"] != e["to"]  # not a stop's phase
                 and not any(w in e["reason"] for w in NORMAL_ENDS)],
         safe_stop_latency_ms=[1000.0 * s["latency_s"] for s in stops],
         log_dropped=int(summ["telemetry"]["dropped"]) + int(recorder.get("gaps", 0) or 0),

@@ -96,7 +96,8 @@ def test_bad_slip_expression(expr, needle):
 
 
 def test_terrain_presets_and_files(tmp_path):
-    assert set(PRESETS) == {"asphalt", "lawn", "dry_sand", "wet_clay"}
+    assert set(PRESETS) == {"asphalt", "lawn", "dry_sand", "wet_clay", "lawn_slope10"}
+    assert PRESETS["lawn_slope10"].slope == 0.10 and PRESETS["lawn"].slope == 0.0
     f = tmp_path / "mud.toml"
     f.write_text('[terrain]\nname = "mud"\nmu = 0.3\nK = 0.04\nmu_roll = 0.15\nmu_t = 0.3\n')
     assert load(str(f)).name == "mud"
@@ -106,3 +107,43 @@ def test_terrain_presets_and_files(tmp_path):
     assert "terrain.mu" in str(ei.value) and "foo" in str(ei.value)
     with pytest.raises(TerrainError, match="unknown terrain 'moon'"):
         load("moon")
+
+
+def _rest_on(ter, phi, brake, seconds=10.0, dt=1e-3):
+    pl = TerrainPlant(P, ter, phi=phi)
+    pl.brake = brake
+    for _ in range(round(seconds / dt)):
+        pl.step(dt, 0.0, 0.0)
+    return pl
+
+
+@pytest.mark.parametrize("phi", [0.0, math.pi])
+def test_a_10_percent_grade_rolls_a_free_robot_downhill_and_the_brakes_hold_it(phi):
+    ter = PRESETS["lawn_slope10"]
+    free = _rest_on(ter, phi, brake=False, seconds=3.0)
+    # gravity along the slope (0.98 m/s^2) beats lawn's rolling resistance (0.68 m/s^2)
+    assert free.x < -0.3  # downhill is -x whichever way it faces
+    held = _rest_on(ter, phi, brake=True)
+    # held sprockets: only the tracks' shear deformation gives way (millimetres)
+    assert math.hypot(held.x, held.y) < 0.005
+    assert held.w_l == 0.0 and held.w_r == 0.0
+    flat = _rest_on(PRESETS["lawn"], phi, brake=False, seconds=3.0)
+    assert math.hypot(flat.x, flat.y) < 1e-9  # no grade: nothing moves
+
+
+def test_a_brake_weaker_than_the_load_slips():
+    pl = TerrainPlant(P, PRESETS["lawn_slope10"])
+    pl.brake = True
+    pl.brake_torque = 0.1  # N m, below the 0.8 N m a sprocket needs on 10 %
+    for _ in range(3000):
+        pl.step(1e-3, 0.0, 0.0)
+    assert pl.x < -0.1 and pl.w_l < 0.0
+
+
+def test_terrain_file_slope_optional_and_bounded(tmp_path):
+    f = tmp_path / "hill.toml"
+    f.write_text("[terrain]\nmu = 0.6\nK = 0.03\nmu_roll = 0.07\nmu_t = 0.5\nslope = 0.2\n")
+    assert load(str(f)).slope == 0.2
+    f.write_text("[terrain]\nmu = 0.6\nK = 0.03\nmu_roll = 0.07\nmu_t = 0.5\nslope = 3\n")
+    with pytest.raises(TerrainError, match="terrain.slope"):
+        load(str(f))

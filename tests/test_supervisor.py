@@ -19,6 +19,7 @@ from tmrctl.firmware.supervisor import (
     Mode,
     SafetyLimits,
     State,
+    StopPhase,
     Supervisor,
     SupervisorInputs,
     gnss_rank,
@@ -31,7 +32,9 @@ class Sim:
     """A supervisor fed by a synthetic robot: encoders every tick, GNSS at 10 Hz."""
 
     def __init__(self, limits: SafetyLimits | None = None) -> None:
-        self.sup = Supervisor(limits)
+        # a standstill hold of (almost) nothing, and a robot that stops at once outside a
+        # controlled stop, so the rules other than standstill are seen without waiting
+        self.sup = Supervisor(limits or SafetyLimits(standstill_hold_s=1e-9))
         self.inp = SupervisorInputs()
         self.inp.inner_period_s = DT
         self.inp.plc_link_up = True
@@ -43,6 +46,10 @@ class Sim:
         self.encoder_alive = True
         self.gnss_alive = True
         self.trace: list[tuple[float, State, Mode, float]] = []
+        # a synthetic robot: cruise speed while RUN, the limits' deceleration while
+        # RAMP_DOWN, at once otherwise; the PLC's brakes follow the release flag
+        self.cruise = 1.0
+        self.v = 0.0
 
     def tick(self):
         self.k += 1
@@ -56,6 +63,15 @@ class Sim:
             inp.gnss_age_s = (self.k % 50) * DT  # a fix every 0.1 s
         else:
             inp.gnss_age_s += DT
+        mode = self.sup.output.mode
+        if mode is Mode.RUN:
+            self.v = self.cruise
+        else:
+            a = self.sup.limits.controlled_stop_decel if mode is Mode.RAMP_DOWN else math.inf
+            self.v = max(0.0, self.v - a * DT)
+        inp.track_speed_mps = self.v
+        inp.brake_engaged = not self.sup.output.brake_release
+        inp.loop_gap_s = DT
         out = self.sup.step(self.t, inp)
         self.trace.append((self.t, self.sup.state, out.mode, out.torque_scale))
         return out
@@ -76,7 +92,7 @@ class Sim:
         raise AssertionError(f"condition not reached in {max_s} s; state {self.sup.state}")
 
     def running(self) -> Sim:
-        self.run(0.01)
+        self.run(0.05)
         assert self.sup.state is State.DISARMED
         assert self.sup.arm() == (True, "armed")
         self.tick()
@@ -85,6 +101,12 @@ class Sim:
         self.tick()
         assert self.sup.state is State.RUNNING
         return self
+
+
+def stop_time(sim: Sim) -> float:
+    """Decelerating from cruise to the standstill speed (the hold is ~0 in Sim)."""
+    lim = sim.sup.limits
+    return (sim.cruise - lim.standstill_speed_mps) / lim.controlled_stop_decel
 
 
 def test_starting_until_first_encoder_and_plc_status():
@@ -194,13 +216,9 @@ def test_gnss_loss_of_five_seconds_ramps_down_after_timeout_and_stays_stopped():
     assert took == pytest.approx(lim.gnss_degraded_timeout_s, abs=2 * DT)
     assert sim.sup.state is State.CONTROLLED_STOP
     assert "GNSS degraded" in sim.sup.output.reason
-    # the ramp: torque_scale falls monotonically to zero in controlled_stop_ramp_s
-    scales = []
-    while sim.sup.output.mode is Mode.RAMP_DOWN:
-        sim.tick()
-        scales.append(sim.sup.output.torque_scale)
-    assert all(a >= b for a, b in zip(scales, scales[1:], strict=False))
-    assert len(scales) == pytest.approx(lim.controlled_stop_ramp_s / DT, abs=2)
+    # the stop: decelerating until standstill (brakes released), brakes, disabled
+    took = sim.run_until(lambda s: s.sup.output.mode is not Mode.RAMP_DOWN)
+    assert took == pytest.approx(stop_time(sim), abs=3 * DT)
     assert sim.sup.state is State.DISARMED and sim.sup.output.mode is Mode.ZERO_TORQUE
     sim.run(5.0 - (sim.t - t_loss))
     sim.gnss_alive = True
@@ -314,7 +332,7 @@ def test_nan_during_controlled_stop_escalates():
     sim.tick()
     assert sim.sup.state is State.SAFE_STOP and sim.sup.output.mode is Mode.ZERO_TORQUE
     rec = sim.sup.stops[-1]
-    assert rec.reason == "stop requested by operator"  # timed from the first trigger
+    assert rec.reason.startswith("stop requested by operator")  # from the first trigger
     assert rec.latency_s == pytest.approx(0.1 + DT, abs=1e-9)
 
 
@@ -330,7 +348,8 @@ def test_tracking_error_controlled_stop():
     assert "tracking error 1.200 m" in out.reason
     sim.inp.tracking_error_m = 0.0
     sim.run(0.25)
-    assert 0.4 < sim.sup.output.torque_scale < 0.6
+    assert sim.sup.output.mode is Mode.RAMP_DOWN and sim.sup.output.brake_release
+    assert 0.7 < sim.v < 0.8  # decelerating at 1 m/s^2
     sim.run_until(lambda s: s.sup.output.mode is Mode.ZERO_TORQUE)
     assert sim.sup.state is State.DISARMED
 
@@ -381,7 +400,7 @@ def test_operator_commands():
     assert sim.sup.stop() == (True, "stopping")
     assert sim.sup.output.mode is Mode.RAMP_DOWN
     took = sim.run_until(lambda s: s.sup.state is State.DISARMED)
-    assert took == pytest.approx(sim.sup.limits.controlled_stop_ramp_s, abs=2 * DT)
+    assert took == pytest.approx(stop_time(sim), abs=3 * DT)
     assert sim.sup.output.mode is Mode.ZERO_TORQUE and not sim.sup.output.enable
     assert sim.sup.stop()[0] is True  # stopping a stopped robot is fine
     sim.sup.arm()
@@ -404,7 +423,7 @@ def test_shutdown_ramps_down_then_done():
     sim.run(0.25)
     assert not sim.sup.shutdown_done
     took = sim.run_until(lambda s: s.sup.shutdown_done)
-    assert 0.2 < took < 0.3
+    assert 0.7 < took < 0.8  # 1 m/s at 1 m/s^2, 0.25 s of it gone
     assert sim.sup.output.mode is Mode.ZERO_TORQUE and sim.sup.state is State.DISARMED
     assert sim.sup.arm() == (False, "shutting down")
     assert "shutdown" in sim.sup.drain_events()[-1].reason
@@ -419,7 +438,7 @@ def test_shutdown_when_idle_is_done_at_once():
 
 
 def test_events_have_time_states_and_reasons_and_are_bounded():
-    sup = Supervisor(event_capacity=4)
+    sup = Supervisor(SafetyLimits(standstill_hold_s=1e-9), event_capacity=4)
     sim = Sim()
     sim.sup = sup
     sim.running()
@@ -462,9 +481,9 @@ def test_stop_latency_records():
     sim = Sim().running()
     sim.sup.stop()
     sim.run_until(lambda s: s.sup.output.mode is Mode.ZERO_TORQUE)
-    assert sim.sup.last_stop_latency_s == pytest.approx(0.5, abs=2 * DT)
+    assert sim.sup.last_stop_latency_s == pytest.approx(stop_time(sim), abs=3 * DT)
     st = sim.sup.status()
-    assert st["last_stop_latency_ms"] == pytest.approx(500, abs=4)
+    assert st["last_stop_latency_ms"] == pytest.approx(1e3 * stop_time(sim), abs=6)
     assert st["state"] == "DISARMED" and st["mode"] == "ZERO_TORQUE"
     sim.sup.arm()
     sim.sup.start()
@@ -505,3 +524,137 @@ def test_command_limiter():
     assert lim.torque(math.nan) == 0.0 and lim.torque_nan == 1
     lim.reset(1.0, -1.0)
     assert lim.wheel_speeds(1.0, 5.0, DT) == pytest.approx((1.0, -0.8))
+
+
+# ---------------------------------------------------------------- stops that stop (issue 12)
+def test_controlled_stop_phases_brakes_and_disable_in_the_timeline():
+    sim = Sim(SafetyLimits(standstill_hold_s=0.04)).running()
+    assert sim.sup.output.brake_release and sim.sup.driving
+    sim.run(0.5)
+    sim.sup.drain_events()
+    sim.inp.trajectory_done = True
+    sim.tick()
+    sim.inp.trajectory_done = False
+    releases = []
+    sim.run_until(lambda s: releases.append(s.sup.output.brake_release)
+                  or s.sup.state is not State.CONTROLLED_STOP, max_s=3.0)
+    ev = sim.sup.drain_events()
+    assert [(e.from_state, e.to_state) for e in ev] == [
+        (State.RUNNING, State.CONTROLLED_STOP),
+        (State.CONTROLLED_STOP, State.CONTROLLED_STOP),
+        (State.CONTROLLED_STOP, State.CONTROLLED_STOP),
+        (State.CONTROLLED_STOP, State.ARMED),
+    ]
+    assert "trajectory done: decelerating at 1.00 m/s^2 from 1.00 m/s" in ev[0].reason
+    assert ev[1].reason.startswith("standstill after") and "engaging the brakes" in ev[1].reason
+    assert ev[2].reason.startswith("brakes engaged")
+    assert ev[3].reason.startswith("controlled stop done: disabled")
+    # standstill = the speed at or below the threshold for the hold time
+    assert ev[1].t - ev[0].t == pytest.approx(stop_time(sim) + 0.04, abs=3 * DT)
+    # brakes released while decelerating, applied from standstill on, never released again
+    first_applied = releases.index(False)
+    assert all(releases[:first_applied]) and not any(releases[first_applied:])
+    assert sim.sup.state is State.ARMED and sim.sup.output.mode is Mode.ZERO_TORQUE
+    assert sim.sup.output.enable and not sim.sup.output.brake_release  # ARMED: brakes on
+    sim.run(1.0)
+    assert sim.sup.state is State.ARMED and not sim.sup.output.brake_release
+    assert sim.sup.start()[0] and sim.sup.output.brake_release  # driving again
+
+
+def test_armed_and_idle_holds_the_brakes_and_only_driving_releases_them():
+    sim = Sim()
+    sim.run(0.01)
+    sim.sup.arm()
+    out = sim.run(0.5)
+    assert sim.sup.state is State.ARMED and out.enable and not out.brake_release
+    assert not sim.sup.driving
+    sim.sup.start()
+    assert sim.sup.driving and sim.sup.output.brake_release
+    sim.sup.disarm()
+    assert not sim.sup.output.enable and not sim.sup.output.brake_release
+    sim.sup.arm()
+    sim.sup.start()
+    sim.inp.plc_estop = True
+    sim.tick()
+    assert sim.sup.state is State.SAFE_STOP and not sim.sup.output.brake_release
+
+
+def test_arm_and_start_wait_for_standstill_and_start_says_already_running():
+    sim = Sim(SafetyLimits(standstill_hold_s=0.04))
+    sim.run(0.1)
+    inp = sim.inp
+
+    def still_for(seconds: float, speed: float = 0.0) -> None:
+        for _ in range(round(seconds / DT)):
+            sim.t += DT
+            inp.track_speed_mps = speed
+            sim.sup.step(sim.t, inp)
+
+    still_for(DT, 0.3)  # pushed while disarmed
+    ok, msg = sim.sup.arm()
+    assert not ok and "still moving" in msg and "0.300 m/s" in msg
+    still_for(0.02)
+    assert not sim.sup.arm()[0]  # not held still long enough yet
+    still_for(0.03)
+    assert sim.sup.arm() == (True, "armed")
+    still_for(DT, 0.5)
+    ok, msg = sim.sup.start()
+    assert not ok and "still moving" in msg
+    still_for(0.1)
+    assert sim.sup.start() == (True, "running")
+    sim.tick()
+    ok, msg = sim.sup.start()
+    assert not ok and "already running" in msg and "not armed" not in msg
+    sim.sup.stop()
+    ok, msg = sim.sup.start()
+    assert not ok and "controlled stop" in msg
+
+
+def test_a_stop_that_never_reaches_standstill_brakes_after_the_timeout():
+    lim = SafetyLimits(standstill_hold_s=0.04, stop_timeout_s=0.5)
+    sim = Sim(lim).running()
+    sim.sup.stop()
+    t0 = sim.t
+    took = sim.run_until(lambda s: (setattr(s, "v", 1.0) or True)
+                         and s.sup.stop_phase is not StopPhase.DECELERATING, max_s=5.0)
+    assert took == pytest.approx(1.0 / lim.controlled_stop_decel + 0.5, abs=3 * DT)
+    assert "standstill not reached" in sim.sup.output.reason
+    assert not sim.sup.output.brake_release
+    sim.run_until(lambda s: s.sup.state is State.DISARMED)
+    assert sim.t - t0 < 2.0
+
+
+def test_brakes_not_confirmed_by_the_plc_is_a_safe_stop():
+    sim = Sim().running()
+    sim.sup.stop()
+    sim.run_until(lambda s: s.sup.stop_phase is StopPhase.BRAKING)
+    t0 = sim.t
+    sim.sup.output.brake_release = True  # make the synthetic PLC keep them released
+    took = sim.run_until(lambda s: (setattr(s.sup.output, "brake_release", True) or True)
+                         and s.sup.state is not State.CONTROLLED_STOP)
+    sim.sup.output.brake_release = False
+    assert sim.sup.state is State.SAFE_STOP and "brakes not confirmed" in sim.sup.output.reason
+    assert took == pytest.approx(sim.sup.limits.brake_confirm_s, abs=2 * DT)
+    assert sim.t - t0 == pytest.approx(took)
+
+
+def test_loop_stall_beyond_the_limit_cuts_torque_shorter_ones_do_not():
+    sim = Sim().running()
+    lim = sim.sup.limits
+    sim.inp.loop_gap_s = 0.9 * lim.loop_stall_limit_s
+    sim.sup.step(sim.t + 0.9 * lim.loop_stall_limit_s, sim.inp)
+    assert sim.sup.state is State.RUNNING
+    sim.run(0.1)
+    sim.inp.loop_gap_s = 0.030
+    sim.sup.step(sim.t + 0.030, sim.inp)
+    assert sim.sup.state is State.SAFE_STOP
+    assert sim.sup.output.reason.startswith("loop stall: tick 30.0 ms")
+    assert "encoder" not in sim.sup.output.reason
+    assert sim.sup.stops[-1].latency_s == pytest.approx(0.030)
+    # not while the torque is already zero (ARMED and idle)
+    sim2 = Sim()
+    sim2.run(0.01)
+    sim2.sup.arm()
+    sim2.inp.loop_gap_s = math.inf
+    sim2.sup.step(sim2.t + 1.0, sim2.inp)
+    assert sim2.sup.state is State.ARMED
