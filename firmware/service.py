@@ -430,7 +430,7 @@ class Service:
         elif out.mode == Mode.RAMP_DOWN and ctrl is not None:
             # the controlled stop: the speed loops take the references down to zero
             if not stopper.active:
-                stopper.begin(t, ctrl.w_l_ref, ctrl.w_r_ref)
+                stopper.begin(t, ctrl.w_l_ref, ctrl.w_r_ref, stack.v_meas)
             T_l, T_r = stopper.torques(ctrl, t, dt, stack.w_l, stack.w_r)
         elif ctrl is not None and self.sup.state in (State.DISARMED, State.ARMED,
                                                      State.SAFE_STOP, State.FAULT):

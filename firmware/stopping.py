@@ -4,7 +4,7 @@ When the supervisor enters CONTROLLED_STOP the loop stops following the trajecto
 drives the two sprocket-speed loops (the same super-twisting or PI loops that ran the
 trajectory) with references that fall linearly from the last ones to zero. Both tracks
 are scaled by the same factor, so the robot keeps the curvature it had (it stops along
-the arc of the path it was on) and decelerates at ``decel`` (m/s^2) in body speed, or,
+the arc of the path it was on) and decelerates at ``decel`` (m/s^2) in hull speed, or,
 turning on the spot, at ``decel`` in track speed. Once at zero the loops hold zero
 speed until the supervisor has the brakes engaged.
 
@@ -37,14 +37,21 @@ class SpeedRampStop:
         self.w_l0 = self.w_r0 = 0.0
         self.w_l_ref = self.w_r_ref = 0.0
 
-    def begin(self, t: float, w_l_ref: float, w_r_ref: float) -> None:
-        """Start the ramp at time t from the sprocket-speed references (rad/s) in force."""
+    def begin(self, t: float, w_l_ref: float, w_r_ref: float, v_hull: float = math.nan
+              ) -> None:
+        """Start the ramp at time t from the sprocket-speed references (rad/s) in force.
+
+        ``v_hull`` (m/s), the estimated hull speed, sets the ramp's length, so that the hull
+        (not the slipping tracks) decelerates at ``decel``; it is trusted between 80 % and
+        100 % of the references' own speed (which includes the slip compensation)."""
         w_l_ref = w_l_ref if math.isfinite(w_l_ref) else 0.0
         w_r_ref = w_r_ref if math.isfinite(w_r_ref) else 0.0
         r = self.r
-        v0 = 0.5 * r * (w_l_ref + w_r_ref)
+        v_ref = abs(0.5 * r * (w_l_ref + w_r_ref))
+        v = abs(v_hull) if math.isfinite(v_hull) else v_ref
+        v = v_ref if v > v_ref else (0.8 * v_ref if v < 0.8 * v_ref else v)
         turn = 0.5 * r * abs(w_r_ref - w_l_ref)  # track speed of the turn, b/2 |w|
-        self.duration = max(abs(v0), turn) / self.decel
+        self.duration = max(v, turn) / self.decel
         self.t0 = t
         self.w_l0, self.w_r0 = w_l_ref, w_r_ref
         self.w_l_ref, self.w_r_ref = w_l_ref, w_r_ref

@@ -38,7 +38,7 @@ Rules, checked every tick in this order of precedence:
    recovered before ``gnss_degraded_timeout_s`` -> RUNNING; otherwise CONTROLLED_STOP.
 5. A CONTROLLED_STOP (stop category 1) runs through phases, each one an event in
    :attr:`Supervisor.events` (from and to state both CONTROLLED_STOP for the inner ones):
-   *decelerating* (the loop ramps the speed references to zero at
+   *decelerating* (the transition's reason is the cause; the loop ramps the speed references to zero at
    ``controlled_stop_decel``, brakes released), *standstill* (the encoder track speeds
    stayed at or below ``standstill_speed_mps`` for ``standstill_hold_s``; or the stop
    overran its expected time by ``stop_timeout_s``: brakes applied anyway), *brakes
@@ -475,17 +475,17 @@ class Supervisor:
         v0 = self._inputs.track_speed_mps if self._inputs is not None else 0.0
         self._stop_v0 = v0 if v0 == v0 and v0 < math.inf else 0.0
         self.stop_phase = StopPhase.DECELERATING
-        self._transition(
+        self._transition(t, State.CONTROLLED_STOP, reason)
+        self._phase_event(
             t,
-            State.CONTROLLED_STOP,
-            f"{reason}: decelerating at {self.limits.controlled_stop_decel:.2f} m/s^2 "
-            f"from {self._stop_v0:.2f} m/s",
+            f"decelerating at {self.limits.controlled_stop_decel:.2f} m/s^2 "
+            f"from {self._stop_v0:.2f} m/s (track speed)",
         )
 
     def _phase_event(self, t: float, reason: str) -> None:
-        """A stop phase: an event from CONTROLLED_STOP to CONTROLLED_STOP."""
+        """A stop phase: an event from CONTROLLED_STOP to CONTROLLED_STOP (the output's
+        reason stays the stop's cause)."""
         self.events.append(Event(t, State.CONTROLLED_STOP, State.CONTROLLED_STOP, reason))
-        self.output.reason = reason
 
     def _stop_phases(self, t: float, inputs: SupervisorInputs) -> None:
         """Decelerating -> standstill (brakes commanded) -> brakes engaged -> disabled."""

@@ -332,7 +332,7 @@ def test_nan_during_controlled_stop_escalates():
     sim.tick()
     assert sim.sup.state is State.SAFE_STOP and sim.sup.output.mode is Mode.ZERO_TORQUE
     rec = sim.sup.stops[-1]
-    assert rec.reason.startswith("stop requested by operator")  # from the first trigger
+    assert rec.reason == "stop requested by operator"  # timed from the first trigger
     assert rec.latency_s == pytest.approx(0.1 + DT, abs=1e-9)
 
 
@@ -543,14 +543,16 @@ def test_controlled_stop_phases_brakes_and_disable_in_the_timeline():
         (State.RUNNING, State.CONTROLLED_STOP),
         (State.CONTROLLED_STOP, State.CONTROLLED_STOP),
         (State.CONTROLLED_STOP, State.CONTROLLED_STOP),
+        (State.CONTROLLED_STOP, State.CONTROLLED_STOP),
         (State.CONTROLLED_STOP, State.ARMED),
     ]
-    assert "trajectory done: decelerating at 1.00 m/s^2 from 1.00 m/s" in ev[0].reason
-    assert ev[1].reason.startswith("standstill after") and "engaging the brakes" in ev[1].reason
-    assert ev[2].reason.startswith("brakes engaged")
-    assert ev[3].reason.startswith("controlled stop done: disabled")
+    assert ev[0].reason == "trajectory done"  # the cause, then the phases
+    assert ev[1].reason == "decelerating at 1.00 m/s^2 from 1.00 m/s (track speed)"
+    assert ev[2].reason.startswith("standstill after") and "engaging the brakes" in ev[2].reason
+    assert ev[3].reason.startswith("brakes engaged")
+    assert ev[4].reason.startswith("controlled stop done: disabled")
     # standstill = the speed at or below the threshold for the hold time
-    assert ev[1].t - ev[0].t == pytest.approx(stop_time(sim) + 0.04, abs=3 * DT)
+    assert ev[2].t - ev[0].t == pytest.approx(stop_time(sim) + 0.04, abs=3 * DT)
     # brakes released while decelerating, applied from standstill on, never released again
     first_applied = releases.index(False)
     assert all(releases[:first_applied]) and not any(releases[first_applied:])
@@ -618,7 +620,7 @@ def test_a_stop_that_never_reaches_standstill_brakes_after_the_timeout():
     took = sim.run_until(lambda s: (setattr(s, "v", 1.0) or True)
                          and s.sup.stop_phase is not StopPhase.DECELERATING, max_s=5.0)
     assert took == pytest.approx(1.0 / lim.controlled_stop_decel + 0.5, abs=3 * DT)
-    assert "standstill not reached" in sim.sup.output.reason
+    assert "standstill not reached" in sim.sup.events[-1].reason
     assert not sim.sup.output.brake_release
     sim.run_until(lambda s: s.sup.state is State.DISARMED)
     assert sim.t - t0 < 2.0

@@ -1,0 +1,110 @@
+"""Stops that stop, brakes that hold (issue 12), on the HIL bench in lockstep: the bench's
+true plant state against the service's log. Runs are cached per module."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tmrctl.firmware import config
+from tmrctl.host.demo import run_demo
+from tmrctl.host.mcaplog import iter_messages
+
+_RUNS: dict[tuple[str, ...], dict[str, Any]] = {}
+
+
+@pytest.fixture(scope="module")
+def lockstep(tmp_path_factory):
+    root = tmp_path_factory.mktemp("stops")
+
+    def get(*sets: str) -> dict[str, Any]:
+        if sets not in _RUNS:
+            out = root / f"run{len(_RUNS)}"
+            cfg = config.load(overrides=list(sets))
+            m = run_demo(cfg, out, True, [], list(sets), quiet=True)
+            summ = json.loads((out / "hil" / "service_summary.json").read_text())
+            ticks = [(msg["t"], msg["T_l"], msg["T_r"]) for _tp, _s, _t, msg in
+                     iter_messages(sorted((out / "logs").glob("*.mcap")), topics=["/tick"])]
+            _RUNS[sets] = {"cfg": cfg, "m": m, "summ": summ, "out": Path(out),
+                           "truth": dict(np.load(out / "hil" / "truth.npz")),
+                           "ticks": np.asarray(ticks, dtype=float)}
+        return _RUNS[sets]
+
+    yield get
+    _RUNS.clear()
+
+
+def hull_speed(tr: dict[str, np.ndarray]) -> np.ndarray:
+    """True hull speed (m/s) per truth sample, from the positions."""
+    t, x, y = tr["t"], tr["x"], tr["y"]
+    v = np.hypot(np.diff(x), np.diff(y)) / np.diff(t)
+    return np.concatenate([v, v[-1:]])
+
+
+def event(run: dict[str, Any], frm: str, to: str, starts: str = "") -> dict[str, Any]:
+    (e,) = [e for e in run["summ"]["events"]
+            if e["from"] == frm and e["to"] == to and e["reason"].startswith(starts)]
+    return e
+
+
+# a half lap ends where a whole one does: at the figure-8's crossing, at its top speed
+HALF_LAP = f"sim.duration={5 * math.pi}"
+
+
+def test_the_controlled_stop_at_the_end_of_the_figure8_stops_brakes_and_disables(lockstep):
+    run = lockstep(HALF_LAP)
+    decel = run["cfg"]["safety"]["controlled_stop_decel"]
+    tr = run["truth"]
+    t, v = tr["t"], hull_speed(tr)
+    t_c = event(run, "RUNNING", "CONTROLLED_STOP")["t"]  # lockstep: service = bench time
+    assert event(run, "RUNNING", "CONTROLLED_STOP")["reason"] == "trajectory done"
+    i_c = int(np.searchsorted(t, t_c))
+    v0 = float(v[i_c])
+    assert v0 > 1.4  # at speed
+    # standstill: from here to the end of the run (3 s later) the hull moves < 5 mm/s
+    moving = np.nonzero(v > 0.005)[0]
+    i_s = int(moving[-1]) + 1
+    t_still = float(t[i_s])
+    assert t[-1] - t_still > 1.0
+    travel = float(np.hypot(np.diff(tr["x"][i_c:i_s + 1]), np.diff(tr["y"][i_c:i_s + 1])).sum())
+    print(f"\nstop from {v0:.3f} m/s: {travel:.3f} m in {t_still - t_c:.3f} s "
+          f"(v^2/2a {v0 * v0 / (2 * decel):.3f} m, v/a {v0 / decel:.3f} s)")
+    assert travel <= v0 * v0 / (2 * decel) + 0.05
+    assert t_still - t_c <= v0 / decel + 0.2
+    # the timeline: each phase of the stop, in order
+    phases = [e["reason"] for e in run["summ"]["events"]
+              if e["from"] == "CONTROLLED_STOP" and e["t"] >= t_c]
+    assert [p.split(" ")[0] for p in phases] == ["decelerating", "standstill", "brakes",
+                                                 "controlled"]
+    t_brakes = event(run, "CONTROLLED_STOP", "CONTROLLED_STOP", "brakes engaged")["t"]
+    assert t_brakes - t_still <= 0.1
+    t_off = event(run, "CONTROLLED_STOP", "ARMED")["t"]
+    assert "disabled" in event(run, "CONTROLLED_STOP", "ARMED")["reason"]
+    # no torque commanded after disable, none delivered by the drives soon after
+    tk = run["ticks"]
+    after = tk[tk[:, 0] >= t_off]
+    assert len(after) > 500 and np.all(after[:, 1:] == 0.0)
+    w = t >= t_off + 0.05
+    assert np.abs(tr["T_l"][w]).max() < 1e-3 and np.abs(tr["T_r"][w]).max() < 1e-3
+    # and it stays put, brakes holding
+    assert math.hypot(tr["x"][-1] - tr["x"][i_s], tr["y"][-1] - tr["y"][i_s]) < 0.005
+
+
+def test_armed_and_idle_on_a_10_percent_slope_drifts_at_most_1cm_in_10s(lockstep):
+    # the line starts heading east, straight up the grade: all of gravity along the tracks
+    run = lockstep("sim.terrain=lawn_slope10", "sim.trajectory=line", "sim.duration=11",
+                   "service.autostart=arm")
+    tr = run["truth"]
+    t_a = event(run, "DISARMED", "ARMED")["t"]
+    assert [e["to"] for e in run["summ"]["events"]][-1] == "ARMED"  # armed to the end
+    t = tr["t"]
+    i0, i1 = int(np.searchsorted(t, t_a)), int(np.searchsorted(t, t_a + 10.0))
+    assert t[-1] >= t_a + 10.0
+    drift = math.hypot(tr["x"][i1] - tr["x"][i0], tr["y"][i1] - tr["y"][i0])
+    print(f"\nARMED on 10 %: drift {1000 * drift:.2f} mm in 10 s")
+    assert drift <= 0.01
