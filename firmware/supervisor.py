@@ -38,10 +38,11 @@ Rules, checked every tick in this order of precedence:
    recovered before ``gnss_degraded_timeout_s`` -> RUNNING; otherwise CONTROLLED_STOP.
 5. A CONTROLLED_STOP (stop category 1) runs through phases, each one an event in
    :attr:`Supervisor.events` (from and to state both CONTROLLED_STOP for the inner ones):
-   *decelerating* (the transition's reason is the cause; the loop ramps the speed references to zero at
-   ``controlled_stop_decel``, brakes released), *standstill* (the encoder track speeds
-   stayed at or below ``standstill_speed_mps`` for ``standstill_hold_s``; or the stop
-   overran its expected time by ``stop_timeout_s``: brakes applied anyway), *brakes
+   *decelerating* (the transition's reason is the cause; the loop ramps the speed
+   references to zero at ``controlled_stop_decel``, brakes released), *standstill*
+   (the encoder track speeds stayed at or below ``standstill_speed_mps`` for
+   ``standstill_hold_s``; or the stop overran its expected time by ``stop_timeout_s``:
+   brakes applied anyway), *brakes
    engaged* (the PLC status confirms them; not within ``brake_confirm_s`` -> SAFE_STOP),
    then *disabled*: zero torque, the stop ends in DISARMED (faults, stop(), shutdown) or
    ARMED (trajectory done). After a fault-triggered stop the robot moves again only
@@ -54,7 +55,8 @@ Rules, checked every tick in this order of precedence:
 Brakes: :attr:`SupervisorOutput.brake_release` is true only while the robot is
 *driving* (:attr:`Supervisor.driving`: RUNNING, DEGRADED, and a CONTROLLED_STOP until
 standstill). ARMED and idle means enabled with the brakes engaged. Arm and start are
-refused while the robot still moves (not at standstill as defined above).
+refused while the robot still moves (an encoder track speed above
+``standstill_speed_mps``, or no fresh encoder data to tell).
 
 The encoder staleness threshold is ``(encoder_stale_ticks + 0.5) * inner_period_s``: data
 that missed ``encoder_stale_ticks`` ticks is still accepted, one more missed tick trips
@@ -537,6 +539,12 @@ class Supervisor:
         return self.state in _DRIVING and self.stop_phase is not StopPhase.BRAKING
 
     @property
+    def moving(self) -> bool:
+        """An encoder track speed above the standstill speed as of the last step (or no
+        fresh encoder data to tell): arm and start are refused."""
+        return self._still_since != self._still_since
+
+    @property
     def standstill(self) -> bool:
         """The encoder track speeds stayed at or below the standstill speed for the hold
         time (as of the last step)."""
@@ -598,7 +606,7 @@ class Supervisor:
         te = inp.tracking_error_m
         if inp.any_nan or te != te:
             why.append("NaN in control data")
-        if not self.standstill:
+        if self.moving:
             why.append(self._moving_text())
         return why
 
@@ -606,9 +614,8 @@ class Supervisor:
         inp = self._inputs
         v = inp.track_speed_mps if inp is not None else _NAN
         return (
-            f"robot still moving (track speed {v:.3f} m/s, standstill is <= "
-            f"{self.limits.standstill_speed_mps:.3f} m/s for {self.limits.standstill_hold_s:.3f} s)"
-            ": wait for standstill"
+            f"robot still moving (track speed {v:.3f} m/s > "
+            f"{self.limits.standstill_speed_mps:.3f} m/s): wait for standstill"
         )
 
     def start_check(self) -> tuple[bool, str]:
@@ -622,7 +629,7 @@ class Supervisor:
             return False, "start refused: a controlled stop is under way; wait for it to end"
         if state is not State.ARMED:
             return False, f"start refused: not armed (state {state.name})"
-        if not self.standstill:
+        if self.moving:
             return False, "start refused: " + self._moving_text()
         return True, "ok"
 

@@ -201,3 +201,37 @@ def test_bad_config_is_refused_with_every_problem(tmp_path):
                           capture_output=True, text=True, timeout=30)
     assert keys.returncode == 0 and "[safety]" in keys.stdout
     assert "encoder_stale_ticks = 3" in keys.stdout
+
+
+def test_watchdog_pinged_throughout_a_latched_safe_stop(rig, tmp_path):
+    """The watchdog is the loop's health, not the robot's state: a latched SAFE_STOP keeps
+    its pings (systemd would otherwise restart the service and lose the latch)."""
+    path = str(tmp_path / "notify.sock")
+    rx = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    rx.bind(path)
+    rig.start_service(env={"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "400000"})
+    rig.wait_state("DISARMED")
+    assert rig.request("arm")["ok"]
+    rig.wait_state("ARMED")
+    rig.enc_silent = True  # the card falls silent: SAFE_STOP, latched
+    st = rig.wait_state("SAFE_STOP")
+    assert "encoder data stale" in st["supervisor"]["reason"]
+    rig.enc_silent = False
+    rx.setblocking(False)
+    try:
+        while True:
+            rx.recv(4096)  # what came before the stop
+    except BlockingIOError:
+        pass
+    rx.settimeout(0.5)
+    pings, t_end = 0, time.monotonic() + 2.0
+    while time.monotonic() < t_end:
+        try:
+            pings += rx.recv(4096).count(b"WATCHDOG=1")
+        except TimeoutError:
+            pass
+    # one ping every WATCHDOG_USEC / 2 = 0.2 s: about 10 in 2 s (none before the fix)
+    assert pings >= 5, pings
+    assert rig.request("status")["status"]["supervisor"]["state"] == "SAFE_STOP"  # latched
+    assert rig.stop_service()[0] == 0
+    rx.close()

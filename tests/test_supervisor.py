@@ -595,9 +595,7 @@ def test_arm_and_start_wait_for_standstill_and_start_says_already_running():
     still_for(DT, 0.3)  # pushed while disarmed
     ok, msg = sim.sup.arm()
     assert not ok and "still moving" in msg and "0.300 m/s" in msg
-    still_for(0.02)
-    assert not sim.sup.arm()[0]  # not held still long enough yet
-    still_for(0.03)
+    still_for(DT)
     assert sim.sup.arm() == (True, "armed")
     still_for(DT, 0.5)
     ok, msg = sim.sup.start()
