@@ -178,7 +178,7 @@ class Service:
         self._plc_fail_t = -math.inf  # first failed exchange since the last good one
         self._enc_samples_seen = -1
         self._enc_empty_reads = 0
-        self._prev_now = 0.0
+        self._prev_now = math.nan  # clock time of the previous tick
         # a tick more than 3 periods after the previous one is reported as a loop stall
         self._stall_report_s = 3.0 * self.period
         self._stall_event_t = -math.inf
@@ -311,9 +311,8 @@ class Service:
         self.now = now
         if self.t0_clock is None:
             self.t0_clock = 0.0 if self.lockstep else now
-            self._prev_now = now
         self.t = now - self.t0_clock
-        gap = now - self._prev_now
+        gap = now - self._prev_now if self._prev_now == self._prev_now else 0.0
         self._prev_now = now
         self.sin.loop_gap_s = gap
         if gap > self._stall_report_s:

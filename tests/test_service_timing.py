@@ -142,3 +142,57 @@ def test_a_ticks_wire_time_is_its_plc_round_trips_and_a_timeout_counts_as_wire()
         if m is not None:
             m.close()
         peer.kill()
+
+
+def _stall(m: FakeClockService, stall_ticks: int, backlog_late: bool) -> None:
+    """The loop is away for ``stall_ticks`` periods while the card keeps sampling; its
+    frames are in the socket when the loop looks again, or (``backlog_late``, a VM stall
+    that held the card's sender too) arrive one tick after the loop is back."""
+    p = m.period
+    backlog = []
+    for _ in range(stall_ticks):
+        m.k += 1
+        backlog.append((m.k * p, m.plant.theta[0], m.plant.theta[1]))
+        m.plant.step(m.svc.plc.command.torque_l, m.svc.plc.command.torque_r, p)
+    if not backlog_late:
+        for t, a, b in backlog:
+            m.emu.publish(t, a, b, None)
+        backlog = []
+    m.frames_on = not backlog_late
+    m.tick()  # the first tick after the stall
+    for t, a, b in backlog:
+        m.emu.publish(t, a, b, None)
+    m.frames_on = True
+
+
+@pytest.mark.parametrize("backlog_late", [False, True])
+def test_a_loop_stall_is_reported_as_a_loop_stall_not_as_stale_encoders(s7_peer, backlog_late):
+    """The loop held for 15 ms (plus the tick it was due) while the card keeps sending:
+    the encoders are judged by what arrived when the loop looked, the stall is a timing
+    event of its own, and (shorter than safety.loop_stall_limit) the run goes on."""
+    m = FakeClockService(s7_peer.port)  # encoder_stale_ticks 3: 7 ms
+    try:
+        m.bring_up_running()
+        m.svc.sup.drain_events()
+        n = round(0.015 / m.period)
+        _stall(m, n, backlog_late)
+        for _ in range(20):
+            m.tick()
+        assert m.state() == "RUNNING", m.svc.sup.status()
+        assert m.svc.loop_stalls == 1
+        assert m.svc.loop_stall_max_s == pytest.approx((n + 1) * m.period, abs=1e-6)
+    finally:
+        m.close()
+
+
+def test_a_loop_stall_beyond_the_limit_cuts_the_torque_as_a_loop_stall(s7_peer):
+    m = FakeClockService(s7_peer.port, loop_stall_limit=0.02)
+    try:
+        m.bring_up_running()
+        _stall(m, round(0.03 / m.period) - 1, backlog_late=False)
+        cmd = m.svc.plc.command
+        assert m.state() == "SAFE_STOP" and cmd.torque_l == 0.0 and cmd.torque_r == 0.0
+        reason = m.svc.sup.status()["reason"]
+        assert reason.startswith("loop stall: tick 30.0 ms") and "encoder" not in reason
+    finally:
+        m.close()
