@@ -142,6 +142,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "slip_left": K("0.2*cos(t)", doc="prescribed plant: left slip as a function of t"),
         "slip_right": K("0.2*cos(t)", doc="prescribed plant: right slip as a function of t"),
         "sigma": K(0.1, 0.005, 10.0, "shear relaxation length, m"),
+        "soft_start": K(False, doc="start the simulated run with the trajectory.ramp_s "
+                        "soft start (default: the paper's step start, as in Table 3)"),
         "brake_torque": K(20.0, 0.0, 1000.0, "bench plant: holding torque of each "
                           "sprocket's spring-applied brake, N m"),
     },
@@ -227,6 +229,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "circle_radius": K(2.0, 0.2, 1000.0, "circle radius, m"),
         "speed": K(1.0, 0.05, 5.0, "speed of circle / line / waypoint paths, m/s"),
         "line_length": K(30.0, 0.5, 10000.0, "straight line length, m"),
+        "ramp_s": K(4.0, 0.0, 60.0, "soft start: time-scaling ramp from standstill to the "
+                    "path's speed, s (0: the paper's step start); the service always, "
+                    "tmrctl sim with sim.soft_start"),
     },
 }
 

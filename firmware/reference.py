@@ -206,3 +206,48 @@ def make(name: str, speed: float = 1.0, circle_radius: float = 2.0,
         return from_csv(name, speed)
     raise TrajectoryError(f"unknown trajectory {name!r}; use figure8, circle, line "
                           "or a .csv file")
+
+
+class SoftStart(Trajectory):
+    """Any trajectory started from standstill through a time-scaling ramp (soft start).
+
+    The wrapped path is followed at path time s(t) instead of t, with the path speed
+    factor s'(t) rising smoothly from 0 to 1 over ``ramp_s`` (a smoothstep, u = t / T):
+
+        s'(t) = 3 u^2 - 2 u^3,  s''(t) = 6 (u - u^2) / T,  s(t) = T (u^3 - u^4 / 2),
+
+    and s(t) = t - T / 2 after the ramp. s' and s'' are continuous (both zero at u = 0 and
+    s'' zero at u = 1), so position, heading, v_d = V(s) s', w_d = W(s) s' and their
+    feed-forward derivatives v_d' = V'(s) s'^2 + V(s) s'' (likewise w_d') are continuous:
+    the reference leaves standstill without a step and reaches the path's speed at T. The
+    run lasts T / 2 longer than the wrapped path. ``ramp_s`` 0 is the wrapped path as is.
+    """
+
+    def __init__(self, inner: Trajectory, ramp_s: float) -> None:
+        if not (ramp_s >= 0.0) or math.isinf(ramp_s):
+            raise TrajectoryError(f"ramp_s must be finite and >= 0, got {ramp_s!r}")
+        self.inner = inner
+        self.ramp_s = float(ramp_s)
+        self.name = inner.name
+        self.duration = inner.duration + 0.5 * self.ramp_s
+
+    def sample(self, t: float) -> RefState:
+        T = self.ramp_s
+        if not (t < T):  # after the ramp (and a zero ramp): the path, T / 2 behind
+            return self.inner.sample(t - 0.5 * T)
+        if t <= 0.0:
+            x, y, phi, *_ = self.inner.sample(0.0)
+            return x, y, phi, 0.0, 0.0, 0.0, 0.0
+        u = t / T
+        u2 = u * u
+        s = T * u2 * (u - 0.5 * u2)
+        ds = u2 * (3.0 - 2.0 * u)
+        dds = 6.0 * (u - u2) / T
+        x, y, phi, v, w, dv, dw = self.inner.sample(s)
+        ds2 = ds * ds
+        return x, y, phi, v * ds, w * ds, dv * ds2 + v * dds, dw * ds2 + w * dds
+
+
+def soft_start(traj: Trajectory, ramp_s: float) -> Trajectory:
+    """``traj`` with a soft start of ``ramp_s`` seconds (``traj`` itself when 0)."""
+    return SoftStart(traj, ramp_s) if ramp_s > 0.0 else traj

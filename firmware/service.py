@@ -266,6 +266,7 @@ class Service:
             traj = reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"])
         except reference.TrajectoryError as e:
             return False, str(e)
+        traj = reference.soft_start(traj, tr["ramp_s"])  # from standstill, without a step
         x0, y0 = traj.sample(0.0)[:2]
         d = math.hypot(self.stack.x - x0, self.stack.y - y0)
         limit = self.cfg["safety"]["start_distance"]

@@ -72,6 +72,7 @@ def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
                               tr["line_length"])
     except reference.TrajectoryError as e:
         raise ScenarioError(str(e)) from None
+    traj = reference.soft_start(traj, tr["ramp_s"] if sim["soft_start"] else 0.0)
     try:
         ter = terrain_mod.load(sim["terrain"])
     except terrain_mod.TerrainError as e:

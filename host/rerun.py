@@ -96,9 +96,10 @@ def _trajectory(cfg: dict[str, dict[str, Any]], log_dir: Path) -> reference.Traj
             raise RerunError(f"the log's trajectory file {name!r} is not found (nor "
                              f"{beside}); the re-run needs the same reference path")
     try:
-        return reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"])
+        traj = reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"])
     except reference.TrajectoryError as e:
         raise RerunError(f"trajectory: {e}") from None
+    return reference.soft_start(traj, tr["ramp_s"] if cfg["sim"]["soft_start"] else 0.0)
 
 
 def _config(run: LogRun, overrides: list[str]) -> dict[str, dict[str, Any]]:
@@ -265,6 +266,8 @@ def _rerun_service(run: LogRun, overrides: list[str]) -> RerunResult:
     first = None
     wall0 = time.perf_counter()
     tr = cfg["trajectory"]
+    # the service's soft start (logs from before it recorded no ramp: a step start)
+    ramp_s = tr["ramp_s"] if "ramp_s" in run.section("trajectory") else 0.0
     for _topic, _schema, t_ns, msg in logscan.scan(run.paths, (INPUT_TOPIC,), None, hi):
         if not isinstance(msg, dict) or "running" not in msg:
             raise RerunError(f"{run.path}: {INPUT_TOPIC} records lack the service's "
@@ -280,6 +283,7 @@ def _rerun_service(run: LogRun, overrides: list[str]) -> RerunResult:
                                       tr["line_length"])
             except reference.TrajectoryError as e:
                 raise RerunError(f"trajectory: {e}") from None
+            traj = reference.soft_start(traj, ramp_s)
             if isinstance(msg.get("heading0"), float):
                 stack.est.set_heading(msg["heading0"])
             stack.start(traj, inp.t)

@@ -78,3 +78,36 @@ def test_malformed_csv_names_the_problem(tmp_path, text, needle):
 def test_unknown_name():
     with pytest.raises(reference.TrajectoryError, match="unknown trajectory"):
         reference.make("spiral")
+
+
+# ---------------------------------------------------------------- soft start (issue 12)
+@pytest.mark.parametrize("inner", [reference.Figure8(), reference.Circle(2.0, 1.0),
+                                   reference.Line(1.0, 30.0)])
+def test_soft_start_leaves_standstill_without_a_step(inner):
+    T = 2.0
+    tr = reference.soft_start(inner, T)
+    assert tr.name == inner.name and tr.duration == pytest.approx(inner.duration + T / 2)
+    x0, y0, phi0, v0, w0, dv0, dw0 = tr.sample(0.0)
+    assert (x0, y0, phi0) == pytest.approx(inner.sample(0.0)[:3])
+    assert (v0, w0, dv0, dw0) == (0.0, 0.0, 0.0, 0.0)
+    dt = 1e-3
+    ts = [k * dt for k in range(int(3 * T / dt))]
+    rows = [tr.sample(t) for t in ts]
+    for i in (0, 1, 3, 4, 5, 6):  # x, y, v, w, v', w' continuous: no jump between samples
+        col = [r[i] for r in rows]
+        assert max(abs(b - a) for a, b in zip(col, col[1:], strict=False)) < 0.01
+    # v' is v's derivative (consistently scaled feed-forward), through and after the ramp
+    for k in range(10, len(ts) - 10, 97):
+        dv_num = (rows[k + 1][3] - rows[k - 1][3]) / (2 * dt)
+        assert rows[k][5] == pytest.approx(dv_num, abs=1e-3)
+        dw_num = (rows[k + 1][4] - rows[k - 1][4]) / (2 * dt)
+        assert rows[k][6] == pytest.approx(dw_num, abs=2e-3)
+        # the position moves at v along phi
+        vx = (rows[k + 1][0] - rows[k - 1][0]) / (2 * dt)
+        vy = (rows[k + 1][1] - rows[k - 1][1]) / (2 * dt)
+        assert math.hypot(vx, vy) == pytest.approx(rows[k][3], abs=1e-3)
+    # after the ramp: the path at full speed, T/2 behind
+    assert tr.sample(T + 1.0) == pytest.approx(inner.sample(T / 2 + 1.0))
+    assert reference.soft_start(inner, 0.0) is inner
+    with pytest.raises(reference.TrajectoryError):
+        reference.SoftStart(inner, math.nan)

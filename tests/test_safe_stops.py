@@ -28,7 +28,7 @@ def lockstep(tmp_path_factory):
             cfg = config.load(overrides=list(sets))
             m = run_demo(cfg, out, True, [], list(sets), quiet=True)
             summ = json.loads((out / "hil" / "service_summary.json").read_text())
-            ticks = [(msg["t"], msg["T_l"], msg["T_r"]) for _tp, _s, _t, msg in
+            ticks = [(msg["t"], msg["T_l"], msg["T_r"], msg["flags"]) for _tp, _s, _t, msg in
                      iter_messages(sorted((out / "logs").glob("*.mcap")), topics=["/tick"])]
             _RUNS[sets] = {"cfg": cfg, "m": m, "summ": summ, "out": Path(out),
                            "truth": dict(np.load(out / "hil" / "truth.npz")),
@@ -53,11 +53,14 @@ def event(run: dict[str, Any], frm: str, to: str, starts: str = "") -> dict[str,
 
 
 # a half lap ends where a whole one does: at the figure-8's crossing, at its top speed
-HALF_LAP = f"sim.duration={5 * math.pi}"
+# (the soft start puts the path ramp_s / 2 behind); the robot placed on the path's start
+# (no initial offset), as a soft start from standstill wants
+RAMP = config.load()["trajectory"]["ramp_s"]
+HALF_LAP = (f"sim.duration={5 * math.pi + RAMP / 2}", "sim.initial_offset=[0.0, 0.0, 0.0]")
 
 
 def test_the_controlled_stop_at_the_end_of_the_figure8_stops_brakes_and_disables(lockstep):
-    run = lockstep(HALF_LAP)
+    run = lockstep(*HALF_LAP)
     decel = run["cfg"]["safety"]["controlled_stop_decel"]
     tr = run["truth"]
     t, v = tr["t"], hull_speed(tr)
@@ -88,7 +91,7 @@ def test_the_controlled_stop_at_the_end_of_the_figure8_stops_brakes_and_disables
     # no torque commanded after disable, none delivered by the drives soon after
     tk = run["ticks"]
     after = tk[tk[:, 0] >= t_off]
-    assert len(after) > 500 and np.all(after[:, 1:] == 0.0)
+    assert len(after) > 500 and np.all(after[:, 1:3] == 0.0)
     w = t >= t_off + 0.05
     assert np.abs(tr["T_l"][w]).max() < 1e-3 and np.abs(tr["T_r"][w]).max() < 1e-3
     # and it stays put, brakes holding
@@ -108,3 +111,20 @@ def test_armed_and_idle_on_a_10_percent_slope_drifts_at_most_1cm_in_10s(lockstep
     drift = math.hypot(tr["x"][i1] - tr["x"][i0], tr["y"][i1] - tr["y"][i0])
     print(f"\nARMED on 10 %: drift {1000 * drift:.2f} mm in 10 s")
     assert drift <= 0.01
+
+
+def test_the_soft_start_reaches_the_paths_speed_without_hitting_the_torque_limit(lockstep):
+    run = lockstep(*HALF_LAP)
+    cfg, m = run["cfg"], run["m"]
+    assert cfg["trajectory"]["ramp_s"] > 0.0  # the service's default
+    t_go = event(run, "ARMED", "RUNNING")["t"]
+    tk = run["ticks"]
+    first = tk[(tk[:, 0] >= t_go) & (tk[:, 0] < t_go + 2.0)]
+    assert len(first) >= 990
+    tmax = cfg["robot"]["torque_max"]
+    peak = float(np.abs(first[:, 1:3]).max())
+    sat = int(((first[:, 3].astype(int) & 1) > 0).sum())
+    print(f"\nsoft start: first 2 s peak torque {peak:.2f} N m (limit {tmax}), {sat} saturated "
+          f"ticks; e_max {100 * m['e_max']:.1f} cm, ss_max {100 * m['ss_max']:.1f} cm")
+    assert sat == 0 and peak < 0.999 * tmax
+    assert m["e_max"] <= m["ss_max"] + 0.02
