@@ -35,7 +35,7 @@ STALE_TICKS = CFG["safety"]["encoder_stale_ticks"]
 GNSS_TIMEOUT = CFG["safety"]["gnss_degraded_timeout"]
 GNSS_MAX_AGE = SafetyLimits().gnss_max_age_s
 GNSS_LATENCY = CFG["sensors"]["gnss_latency"]
-STOP_RAMP = CFG["safety"]["stop_ramp"]
+STOP_DECEL = CFG["safety"]["controlled_stop_decel"]
 WATCHDOG = CFG["plc"]["watchdog"]
 LINK_GRACE = CFG["plc"]["link_grace"]
 CODE_STATE = {v: k for k, v in STATE_CODE.items()}
@@ -68,8 +68,8 @@ class Run:
         return t_svc + self.offset
 
     def to(self, state: str) -> list[dict[str, Any]]:
-        """The transitions into ``state``."""
-        return [e for e in self.events if e["to"] == state]
+        """The transitions into ``state`` (not the phases of a controlled stop)."""
+        return [e for e in self.events if e["to"] == state and e["from"] != state]
 
     def stopped_before(self, t_bench: float) -> bool:
         """A stop (other than the lap's end) before bench time ``t_bench``."""
@@ -189,7 +189,8 @@ def assert_no_standing_torque_and_complete_log(run: Run) -> None:
 
 def normal_end(run: Run) -> None:
     """The lap ran to its end: no stop but the trajectory's own."""
-    stops = [e for e in run.events if e["to"] in ("CONTROLLED_STOP", "SAFE_STOP", "FAULT")]
+    stops = [e for e in run.events if e["to"] in ("CONTROLLED_STOP", "SAFE_STOP", "FAULT")
+             and e["from"] != e["to"]]  # not the phases of a controlled stop
     assert [e["reason"] for e in stops] == ["trajectory done"], stops
     assert run.final_state() is State.ARMED
     assert not run.m["diverged"]
@@ -207,6 +208,14 @@ def degraded_spells(run: Run) -> list[tuple[float, float]]:
     if start is not None:
         out.append((start, math.inf))
     return out
+
+
+def cs_speed(run: Run, cs: dict[str, Any]) -> float:
+    """True hull speed (m/s) at a controlled stop's start."""
+    tr = run.truth
+    i = int(np.searchsorted(tr["t"], run.bench_t(cs["t"])))
+    return math.hypot(tr["x"][i + 1] - tr["x"][i], tr["y"][i + 1] - tr["y"][i]) / (
+        tr["t"][i + 1] - tr["t"][i])
 
 
 # --------------------------------------------------------------------------- GNSS
@@ -233,12 +242,13 @@ def test_gnss_silence_of_5s_ends_in_a_controlled_stop_after_the_degraded_timeout
     # on odometry for exactly the configured time, not a tick more
     assert GNSS_TIMEOUT - 1e-6 <= d1 - d0 <= GNSS_TIMEOUT + PERIOD + 1e-6
     assert run.bench_t(cs["t"]) == pytest.approx(d1)
-    # the torque ramps down over stop_ramp, then the robot stays disarmed: GNSS returning
-    # at 9 s does not restart it (resume only when re-armed)
+    # decelerating to standstill, brakes, disabled; then the robot stays disarmed: GNSS
+    # returning at 9 s does not restart it (resume only when re-armed)
     (dis,) = run.to("DISARMED")[1:]
     assert dis["from"] == "CONTROLLED_STOP"
-    assert dis["t"] - cs["t"] == pytest.approx(STOP_RAMP, abs=PERIOD + 1e-6)
-    assert run.summ["stops"][0]["latency_s"] == pytest.approx(STOP_RAMP, abs=PERIOD + 1e-6)
+    v0 = float(cs_speed(run, cs))
+    assert 0.3 < dis["t"] - cs["t"] <= v0 / STOP_DECEL + 0.3
+    assert run.summ["stops"][0]["latency_s"] == pytest.approx(dis["t"] - cs["t"], abs=1e-9)
     assert run.events[-1] == dis and run.final_state() is State.DISARMED
     assert run.truth["t"][-1] > T_FAULT + 5.5  # the bench ran past the GNSS's return
     # odometry + gyro keep the robot near the path for those 2.5 s (measured 8 cm)
@@ -336,9 +346,11 @@ def test_plc_answering_slowly_real_time_faults_and_the_watchdog_cuts_torque(benc
     assert T_FAULT <= t_f <= T_FAULT + LINK_GRACE + RT_MARGIN_S
     # each timed-out request holds the loop for plc.timeout (10 ms); with a VM stall on
     # top the encoder data can go stale first (seen once in a CI run): a safe stop for
-    # stale encoders just before, inside the fault, is the only other reaction allowed
+    # stale encoders (or for a loop stall beyond safety.loop_stall_limit) just before,
+    # inside the fault, is the only other reaction allowed
     for e in stops[:stops.index(first)]:
-        assert e["to"] == "SAFE_STOP" and "encoder data stale" in e["reason"], e
+        assert e["to"] == "SAFE_STOP" and ("encoder data stale" in e["reason"]
+                                           or "loop stall" in e["reason"]), e
         assert T_FAULT <= run.bench_t(e["t"]) <= t_f
     t_b, torque = run.truth_torque()
     assert torque[(t_b > T_FAULT - 0.1) & (t_b < T_FAULT)].max() > 0.1

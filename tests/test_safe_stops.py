@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -128,3 +129,48 @@ def test_the_soft_start_reaches_the_paths_speed_without_hitting_the_torque_limit
           f"ticks; e_max {100 * m['e_max']:.1f} cm, ss_max {100 * m['ss_max']:.1f} cm")
     assert sat == 0 and peak < 0.999 * tmax
     assert m["e_max"] <= m["ss_max"] + 0.02
+
+
+def test_sigterm_while_running_brings_the_robot_to_rest_before_exit(tmp_path):
+    """Real time: the operator starts the figure-8, systemd stops the service mid-run."""
+    from tmrctl.hil.missions import BenchAndService, hull_speed
+
+    rig = BenchAndService(tmp_path, [], bench_s=60.0)
+    try:
+        rig.start()
+        rig.wait(lambda st: st["supervisor"]["state"] == "DISARMED"
+                 and st["devices"].get("gnss") == "OK", 20.0, "DISARMED with GNSS")
+        assert rig.request("arm")["ok"]
+        rig.wait_state("ARMED")
+        r = rig.request("start", trajectory="figure8")
+        assert r["ok"], r
+        rig.wait_state("RUNNING")
+        time.sleep(3.0)  # soft start (4 s ramp): about 1.3 m/s by now
+        st = rig.status()
+        assert st["supervisor"]["state"] == "RUNNING", st
+        rc, took = rig.stop_service()
+        assert rc == 0, rig.service_stderr[-2000:]
+        rig.close()
+        summ, tr = rig.summary(), rig.truth()
+        decel = config.load()["safety"]["controlled_stop_decel"]
+        ev = summ["events"]
+        (cs,) = [e for e in ev if e["to"] == "CONTROLLED_STOP" and e["from"] != e["to"]]
+        assert cs["reason"] == "shutdown requested"
+        assert [e["reason"].split(" ")[0] for e in ev if e["t"] >= cs["t"]
+                and e["from"] == "CONTROLLED_STOP"] == ["decelerating", "standstill", "brakes",
+                                                       "controlled"]
+        assert ev[-1]["to"] == "DISARMED" and "shutdown" in ev[-1]["reason"]
+        t, v = tr["t"], hull_speed(tr)
+        t_stop = rig.bench_time(cs["t"], tr, summ)
+        t_exit = rig.bench_time(summ["t"], tr, summ)
+        v0 = float(v[int(np.searchsorted(t, t_stop))])
+        assert v0 > 0.8  # it was driving
+        # at rest when the service exits, and the brakes (the bench's, at the PLC) held it
+        i_exit = int(np.searchsorted(t, t_exit))
+        assert float(v[max(0, i_exit - 5):i_exit + 1].max()) < 0.02
+        assert float(v[i_exit:].max()) < 0.02
+        # bounded: the stop's own time plus its timeout (and the exit's housekeeping)
+        assert took < v0 / decel + 1.0 + 5.0
+        assert t_exit - t_stop < v0 / decel + 1.0
+    finally:
+        rig.close()
