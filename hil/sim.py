@@ -72,6 +72,7 @@ def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
                               tr["line_length"])
     except reference.TrajectoryError as e:
         raise ScenarioError(str(e)) from None
+    traj = reference.soft_start(traj, tr["ramp_s"] if sim["soft_start"] else 0.0)
     try:
         ter = terrain_mod.load(sim["terrain"])
     except terrain_mod.TerrainError as e:
@@ -90,6 +91,7 @@ def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
         kappa = cfg["observer"]["kappa_prescribed"]
     else:
         plant = TerrainPlant(p, ter, sim["sigma"], x0, y0, phi0)
+        plant.brake_torque = sim["brake_torque"]
     stack = ControlStack(cfg, x0, y0, phi0, traj, kappa)
     sensors = None
     if sim["sensing"] == "rtk":

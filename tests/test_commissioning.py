@@ -17,9 +17,11 @@ from tmrctl.hil.fakeclock import FakeClockService
 RATE = 500.0
 
 
-# a PLC watchdog long enough that a stall of this shared VM between two fake-clock ticks
-# (the rig runs as fast as it can) does not trip it mid-test; the service is told the same
+# The rig runs as fast as it can on a fake clock: a stall of this shared VM must neither
+# trip the PLC's watchdog nor time an exchange out (a reconnect would take many fake ticks
+# and end in FAULT), so both are long here, as in lockstep; the service is told the same
 WATCHDOG_S = 1.0
+PLC_TIMEOUT_S = 0.5
 
 
 @pytest.fixture
@@ -31,7 +33,7 @@ def s7_peer():
 
 def armed(peer, sections: dict | None = None, **kw) -> FakeClockService:
     sections = dict(sections or {})
-    sections["plc"] = {"watchdog": WATCHDOG_S, "link_grace": 0.5}
+    sections["plc"] = {"watchdog": WATCHDOG_S, "timeout": PLC_TIMEOUT_S, "link_grace": 0.5}
     m = FakeClockService(peer.port, peer=peer, sections=sections, **kw)
     deadline = time.monotonic() + 15
     while m.state() != "DISARMED":
@@ -123,8 +125,9 @@ def test_encoder_check_finds_a_backwards_left_encoder(s7_peer, sign_l):
     try:
         assert commission(m, "encoders")["ok"]
         rep = run_until_report(m)
+        assert "aborted" not in rep, m.svc.sup.status()["reason"]
         ch = rep["checks"]
-        assert ch["right"]["encoder_sign"] == "right"
+        assert ch["right"]["encoder_sign"] == "right", rep
         assert ch["right"]["torque_sign"] == "right"
         assert ch["right"]["counts_per_rev"] == "right"
         if sign_l == 1:
@@ -136,7 +139,8 @@ def test_encoder_check_finds_a_backwards_left_encoder(s7_peer, sign_l):
             assert any(f.startswith('encoder.left_direction = "reversed"')
                        for f in rep["fixes"]), rep["fixes"]
             assert not rep["all_right"]
-        assert m.state() == "ARMED" and not rep["last_command"].brake_release
+        assert m.state() == "ARMED" and not rep["last_command"].brake_release, \
+            m.svc.sup.status()["reason"]
     finally:
         m.close()
 
@@ -160,6 +164,7 @@ def test_torque_test_on_lifted_tracks_estimates_J_and_friction(s7_peer):
     try:
         assert commission(m, "torque")["ok"]
         rep = run_until_report(m)
+        assert "aborted" not in rep and "error" not in rep, (rep, m.svc.sup.status())
         for side in ("left", "right"):
             assert rep[side]["J"] == pytest.approx(J_true, rel=0.15), rep
             # the rig's drag is viscous 0.05 N m s plus a Coulomb 0.3 N m: both found
