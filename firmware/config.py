@@ -271,47 +271,77 @@ def _coerce(section: str, key: str, spec: Key, value: Any, problems: list[str]) 
     if want is bool:
         if isinstance(value, bool):
             return value
-        problems.append(f"{name}: got {value!r}; allowed: {spec.allowed()}")
+        problems.append(f"{name}: got {_show(value)}; allowed: {spec.allowed()}")
         return spec.default
     if want is list:
         ok = (isinstance(value, list) and len(value) == spec.length
               and all(isinstance(x, int | float) and not isinstance(x, bool)
                       and math.isfinite(x) for x in value))
         if not ok:
-            problems.append(f"{name}: got {value!r}; allowed: {spec.allowed()}")
+            problems.append(f"{name}: got {_show(value)}; allowed: {spec.allowed()}")
             return list(spec.default)
         return [float(x) for x in value]
     if want is str:
         if not isinstance(value, str):
-            problems.append(f"{name}: got {value!r}; allowed: {spec.allowed()}")
+            problems.append(f"{name}: got {_show(value)}; allowed: {spec.allowed()}")
             return spec.default
         if spec.choices is not None and value not in spec.choices:
-            problems.append(f"{name}: got {value!r}; allowed: {spec.allowed()}")
+            problems.append(f"{name}: got {_show(value)}; allowed: {spec.allowed()}")
             return spec.default
         return value
     # numbers
     if isinstance(value, bool) or not isinstance(value, int | float):
-        problems.append(f"{name}: got {value!r}; allowed: {spec.allowed()}")
+        problems.append(f"{name}: got {_show(value)}; allowed: {spec.allowed()}")
         return spec.default
     if want is int and isinstance(value, float):
         if not value.is_integer():
-            problems.append(f"{name}: got {value!r}; allowed: {spec.allowed()}")
+            problems.append(f"{name}: got {_show(value)}; allowed: {spec.allowed()}")
             return spec.default
         value = int(value)
     if isinstance(value, float) and not math.isfinite(value):
-        problems.append(f"{name}: got {value!r} (not a finite number); allowed: {spec.allowed()}")
+        problems.append(f"{name}: got {_show(value)} (not a finite number); allowed: "
+                        f"{spec.allowed()}")
         return spec.default
     if (spec.lo is not None and value < spec.lo) or (spec.hi is not None and value > spec.hi):
-        problems.append(f"{name}: got {value!r}; allowed: {spec.allowed()}")
+        problems.append(f"{name}: got {_show(value)}; allowed: {spec.allowed()}")
         return spec.default
     return float(value) if want is float else int(value)
+
+
+MAX_TOML_BYTES = 1 << 20  # a config is a few kB; this bounds the parser's work
+
+
+def parse_toml(data: bytes, origin: str) -> dict[str, Any]:
+    """A TOML document from bytes; any malformed input raises ValueError with one line
+    naming ``origin`` and the problem (never the parser's traceback)."""
+    if len(data) > MAX_TOML_BYTES:
+        raise ValueError(f"{origin}: {len(data)} bytes; a TOML file of at most "
+                         f"{MAX_TOML_BYTES} bytes is allowed")
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{origin}: not a UTF-8 text file (byte {e.start})") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{origin}: cannot read TOML: {e}") from None
+    except RecursionError:
+        raise ValueError(f"{origin}: cannot read TOML: nested too deeply") from None
+    except ValueError as e:  # e.g. an integer of more than 4300 digits
+        raise ValueError(f"{origin}: cannot read TOML: {str(e).split(';')[0]}") from None
+
+
+def _show(value: Any) -> str:
+    """repr(value), cut short: a problem line never carries a whole hostile value."""
+    r = repr(value)
+    return r if len(r) <= 80 else r[:60] + f"... ({len(r)} characters)"
 
 
 def parse_value(text: str) -> Any:
     """Parse the right-hand side of ``--set key=value`` as a TOML value (bare words: strings)."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
+    except (ValueError, RecursionError):  # TOMLDecodeError, or a 4300+ digit integer
         return text
 
 
@@ -340,11 +370,14 @@ def read_toml(path: str | Path, problems: list[str]) -> dict[str, Any]:
     """Read a TOML file; a missing or malformed file becomes a problem line."""
     try:
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            data = f.read(MAX_TOML_BYTES + 1)
+        return parse_toml(data, str(path))
     except FileNotFoundError:
         problems.append(f"{path}: no such file")
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        problems.append(f"{path}: cannot read TOML: {e}")
+    except OSError as e:
+        problems.append(f"{path}: cannot read: {e.strerror or e}")
+    except ValueError as e:
+        problems.append(str(e))
     return {}
 
 
@@ -359,6 +392,18 @@ def apply_set(cfg: dict[str, dict[str, Any]], assignment: str, problems: list[st
         return
     section, key = path.strip().split(".", 1)
     merge(cfg, {section: {key: parse_value(text.strip())}}, "--set", problems)
+
+
+def address_problems(cfg: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """Values that are strings to the schema but have a form the service parses later:
+    refused here so that ``config check`` refuses what ``run`` would."""
+    udp = cfg["service"]["telemetry_udp"]
+    if udp:
+        host, sep, port = udp.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            return [f"service.telemetry_udp: got {_show(udp)}; allowed: HOST:PORT with a "
+                    "port in [1, 65535], or \"\" for none"]
+    return []
 
 
 def load(config_file: str | Path | None = None, robot_file: str | Path | None = None,
@@ -394,6 +439,7 @@ def load(config_file: str | Path | None = None, robot_file: str | Path | None = 
     o = cfg["observer"]
     if o["s_min"] >= o["s_max"]:
         problems.append("observer.s_min must be below observer.s_max")
+    problems += address_problems(cfg)
     if problems:
         raise ConfigError(problems)
     return cfg

@@ -8,7 +8,10 @@ feed-forward derivatives v_d', w_d'. World frame ENU, radians.
 from __future__ import annotations
 
 import csv
+import itertools
 import math
+import os
+import stat
 from abc import ABC, abstractmethod
 from pathlib import Path
 
@@ -133,18 +136,49 @@ class SampledTrajectory(Trajectory):
         return x, y, math.atan2(math.sin(p), math.cos(p)), v, w, dv, dw
 
 
+MAX_CSV_BYTES = 64 << 20  # a 10^6-row t,x,y file is ~25 MiB
+MAX_CSV_ROWS = 1_000_000
+MAX_SPAN_S = 3600.0  # the path is tabulated every 10 ms: one hour is ~100 MB in memory
+MAX_PATH_M = 20_000.0  # waypoints are densified every 1 cm
+MAX_COORD_M = 1e6  # x, y in the local ENU frame
+MAX_SPEED = 100.0  # m/s, far above any tracked robot: a bound on the derivatives
+MIN_STEP_S = 1e-4  # spacing of the t column
+
+
 def _read_csv(path: Path) -> tuple[list[str], list[list[float]]]:
+    """Header and rows of a trajectory CSV. Any file is hostile here: its size, encoding,
+    row count and values are bounded, and a problem is named by line, never by echoing
+    the file's content. A UTF-8 BOM is accepted."""
     try:
-        text = path.read_text()
+        # O_NONBLOCK: a FIFO or a device does not block the open; only regular files
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+        with os.fdopen(fd, "rb") as f:
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                raise TrajectoryError(f"{path}: not a regular file")
+            raw = f.read(MAX_CSV_BYTES + 1)
     except OSError as e:
         raise TrajectoryError(f"{path}: cannot read: {e.strerror or e}") from None
-    rows = [r for r in csv.reader(text.splitlines()) if r and not r[0].lstrip().startswith("#")]
+    if len(raw) > MAX_CSV_BYTES:
+        raise TrajectoryError(f"{path}: larger than {MAX_CSV_BYTES >> 20} MiB")
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise TrajectoryError(f"{path}: not a UTF-8 text file (byte {e.start})") from None
+    if "\0" in text:
+        raise TrajectoryError(f"{path}: not a text file (NUL byte)")
+    try:
+        rows = [r for r in csv.reader(text.splitlines())
+                if r and not r[0].lstrip().startswith("#")]
+    except csv.Error as e:
+        raise TrajectoryError(f"{path}: not a CSV file: {e}") from None
     if not rows:
         raise TrajectoryError(f"{path}: empty file")
+    if len(rows) - 1 > MAX_CSV_ROWS:
+        raise TrajectoryError(f"{path}: {len(rows) - 1} rows; allowed at most {MAX_CSV_ROWS}")
     header = [h.strip().lower() for h in rows[0]]
     if not {"x", "y"} <= set(header):
         raise TrajectoryError(f"{path}: line 1: expected a header naming columns t,x,y "
-                              f"or x,y[,v]; got {','.join(rows[0])}")
+                              "or x,y[,v]")
     data: list[list[float]] = []
     for n, row in enumerate(rows[1:], start=2):
         if len(row) != len(header):
@@ -153,11 +187,49 @@ def _read_csv(path: Path) -> tuple[list[str], list[list[float]]]:
         try:
             vals = [float(c) for c in row]
         except ValueError:
-            raise TrajectoryError(f"{path}: line {n}: not a number in {','.join(row)}") from None
+            raise TrajectoryError(f"{path}: line {n}: not a number") from None
         if not all(math.isfinite(v) for v in vals):
             raise TrajectoryError(f"{path}: line {n}: non-finite value")
         data.append(vals)
+    _check_extent(path, header, data)
     return header, data
+
+
+def _check_extent(path: Path, header: list[str], data: list[list[float]]) -> None:
+    """Refuse values whose derivatives or tabulation would overflow or not fit in memory."""
+    col = {h: i for i, h in enumerate(header)}
+    ix, iy = col["x"], col["y"]
+    for n, row in enumerate(data, start=2):
+        if abs(row[ix]) > MAX_COORD_M or abs(row[iy]) > MAX_COORD_M:
+            raise TrajectoryError(f"{path}: line {n}: x, y beyond {MAX_COORD_M:g} m")
+        if "v" in col and not 0.0 < row[col["v"]] <= MAX_SPEED:
+            raise TrajectoryError(f"{path}: line {n}: v must be in (0, {MAX_SPEED:g}] m/s")
+    if "t" in col and len(data) >= 2:
+        it = col["t"]
+        span = data[-1][it] - data[0][it]
+        if span > MAX_SPAN_S:
+            raise TrajectoryError(f"{path}: column t spans {span:g} s; allowed at most "
+                                  f"{MAX_SPAN_S:g} s")
+        for n in range(1, len(data)):
+            a, b = data[n - 1], data[n]
+            dt = b[it] - a[it]
+            if dt <= 0.0:
+                continue  # the caller names a t that does not increase
+            if dt < MIN_STEP_S or math.hypot(b[ix] - a[ix], b[iy] - a[iy]) > MAX_SPEED * dt:
+                raise TrajectoryError(f"{path}: lines {n + 1}-{n + 2}: faster than "
+                                      f"{MAX_SPEED:g} m/s or t steps below {MIN_STEP_S:g} s")
+    elif "t" not in col:
+        length = sum(math.hypot(b[ix] - a[ix], b[iy] - a[iy]) for a, b in itertools.pairwise(data))
+        if length > MAX_PATH_M:
+            raise TrajectoryError(f"{path}: the waypoints span {length:g} m; allowed at "
+                                  f"most {MAX_PATH_M:g} m")
+        if "v" in col:
+            iv = col["v"]
+            time_ = sum(math.hypot(b[ix] - a[ix], b[iy] - a[iy]) / min(a[iv], b[iv])
+                        for a, b in itertools.pairwise(data))
+            if time_ > MAX_SPAN_S:
+                raise TrajectoryError(f"{path}: the waypoints take {time_:g} s at their "
+                                      f"speeds; allowed at most {MAX_SPAN_S:g} s")
 
 
 def from_csv(path: str | Path, speed: float = 1.0) -> SampledTrajectory:
@@ -175,6 +247,9 @@ def from_csv(path: str | Path, speed: float = 1.0) -> SampledTrajectory:
         return SampledTrajectory(t - t[0], x, y, path.name)
     # waypoints with a speed profile: densify, smooth the corners, time by arc length
     v = arr[:, col["v"]] if "v" in col else np.full(len(x), speed)
+    if np.sum(np.hypot(np.diff(x), np.diff(y))) > MAX_SPAN_S * speed and "v" not in col:
+        raise TrajectoryError(f"{path}: the waypoints take more than {MAX_SPAN_S:g} s "
+                              f"at {speed:g} m/s")
     if len(x) < 2 or np.any(v <= 0):
         raise TrajectoryError(f"{path}: waypoints need at least 2 rows and speeds v > 0")
     seg = np.hypot(np.diff(x), np.diff(y))

@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable
 
 from tmrctl.firmware.robot import G, RobotParams, icr_offset
+from tmrctl.hil.slipexpr import SlipFunction, slip_function  # noqa: F401 (re-exported)
 from tmrctl.hil.terrain import Terrain
 
 V_ROLL = 0.02  # m/s, regularisation of the rolling resistance sign
@@ -136,33 +136,6 @@ class TerrainPlant(Plant):
         self.z_r = (self.z_r + dt * (ur - v_r)) / (1.0 + dt * max(abs(ur), abs(v_r)) / sg)
         self._slip(v_l, v_r)
         self._pose(dt)
-
-
-SlipFunction = Callable[[float], float]
-
-
-def slip_function(expr: str) -> SlipFunction:
-    """Compile a slip expression of t (e.g. '0.2*cos(t)') using only math functions."""
-    names = {k: getattr(math, k) for k in dir(math) if not k.startswith("_")}
-    try:
-        code = compile(expr, "<slip>", "eval")
-    except SyntaxError as e:
-        raise ValueError(f"slip expression {expr!r}: {e.msg}") from None
-    for n in code.co_names:
-        if n not in names and n != "t":
-            raise ValueError(f"slip expression {expr!r}: unknown name {n!r}")
-
-    def f(t: float) -> float:
-        return float(eval(code, {"__builtins__": {}}, {**names, "t": t}))  # noqa: S307
-
-    for t in (0.0, 0.5, 1.0, 2.0):
-        try:
-            v = f(t)
-        except Exception as e:  # noqa: BLE001 - report any evaluation problem
-            raise ValueError(f"slip expression {expr!r} fails at t={t}: {e}") from None
-        if not math.isfinite(v) or not -1.0 < v < 1.0:
-            raise ValueError(f"slip expression {expr!r} gives {v} at t={t}; allowed (-1, 1)")
-    return f
 
 
 class PrescribedSlipPlant(Plant):

@@ -83,7 +83,12 @@ def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
     kappa = None
     if sim["plant"] == "prescribed":
         try:
-            fl, fr = slip_function(sim["slip_left"]), slip_function(sim["slip_right"])
+            # checked over every time the plant will sample, before anything runs
+            t_end = min(sim["duration"], traj.duration)
+            rate = cfg["controller"]["inner_rate"]
+            dtp = 1.0 / (rate * max(1, math.ceil(sim["plant_rate"] / rate - 1e-9)))
+            fl = slip_function(sim["slip_left"], t_end, dtp)
+            fr = slip_function(sim["slip_right"], t_end, dtp)
         except ValueError as e:
             raise ScenarioError(f"sim.slip_left/slip_right: {e}") from None
         plant: Plant = PrescribedSlipPlant(p, ter, fl, fr, x0, y0, phi0)

@@ -7,9 +7,10 @@ with a [terrain] table of the same keys.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
+
+from tmrctl.firmware.config import MAX_TOML_BYTES, parse_toml
 
 
 class TerrainError(ValueError):
@@ -48,12 +49,17 @@ def load(name_or_file: str) -> Terrain:
         raise TerrainError(f"unknown terrain {name_or_file!r}; presets: "
                            + ", ".join(PRESETS) + ", or a .toml file")
     try:
-        data = tomllib.loads(path.read_text())
+        with open(path, "rb") as f:
+            data = parse_toml(f.read(MAX_TOML_BYTES + 1), str(path))
     except FileNotFoundError:
         raise TerrainError(f"{path}: no such terrain file") from None
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise TerrainError(f"{path}: cannot read TOML: {e}") from None
+    except OSError as e:
+        raise TerrainError(f"{path}: cannot read: {e.strerror or e}") from None
+    except ValueError as e:  # not UTF-8, not TOML, too deep, too large
+        raise TerrainError(str(e)) from None
     body = data.get("terrain", data)
+    if not isinstance(body, dict):
+        raise TerrainError(f"{path}: [terrain] must be a table")
     problems = []
     vals: dict[str, float] = {}
     for f in fields(Terrain):

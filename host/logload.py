@@ -402,6 +402,10 @@ def load(
     notes: list[str] = []
     is_tmrctl = LOG_METADATA in st.metadata or any(
         s.startswith("tmrctl.") for s in st.schemas.values())
+    if not is_tmrctl and not st.schemas and not st.metadata and st.truncated:
+        # empty, header only, or damaged from the start: nothing at all to summarise
+        why = "; ".join(line.split(": ", 1)[-1].split(";")[0] for line in st.truncated[:2])
+        raise LogError(f"{paths[0]}: no messages could be read ({why})")
     if st.schemas.get(TICK_TOPIC) != TICK_SCHEMA:
         if not is_tmrctl and (st.schemas or not st.truncated):
             found = ", ".join(f"{t} ({s or 'no schema'})" for t, s in

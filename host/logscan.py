@@ -378,6 +378,8 @@ def head(path: str | os.PathLike) -> tuple[dict[str, dict[str, str]], int | None
                 if len(head) < 9:
                     return out, None
                 op, n = _REC.unpack(head)
+                if n > MAX_RECORD:  # damaged length: the scan says so
+                    return out, None
                 if op == _OP_METADATA:
                     body = _read(f, n)
                     name, o = _str(body, 0)

@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tmrctl.firmware.cliargs import finite
 from tmrctl.host.logload import LogRun
 from tmrctl.host.toolrun import ToolError, run_tool
 
@@ -31,9 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog=PROG, description="Summary, Table-3 metrics, figures and re-run of a tmrctl MCAP "
         "log (from tmrctl sim, tmrctl record or the robot service).")
     p.add_argument("log", metavar="LOG.mcap", help="the log (rotated segments are followed)")
-    p.add_argument("--from", dest="start", type=float, metavar="S",
+    p.add_argument("--from", dest="start", type=finite, metavar="S",
                    help="window start, s from the log's first message")
-    p.add_argument("--to", dest="end", type=float, metavar="S",
+    p.add_argument("--to", dest="end", type=finite, metavar="S",
                    help="window end, s from the log's first message")
     p.add_argument("--json", metavar="FILE", help="write summary, metrics and re-run as JSON")
     p.add_argument("--out", metavar="DIR", help="write the figures (and CSV files) here")

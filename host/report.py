@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from tmrctl.firmware.cliargs import finite
 from tmrctl.host.toolrun import ToolError, run_tool
 
 PROG = "tmrctl report"
@@ -52,9 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("runs", nargs="+", metavar="RUN",
                    help="an MCAP log, a metrics.json, or a directory holding them")
     p.add_argument("--names", metavar="A,B,...", help="column names, one per run")
-    p.add_argument("--from", dest="start", type=float, metavar="S",
+    p.add_argument("--from", dest="start", type=finite, metavar="S",
                    help="window start for logs, s from each log's first message")
-    p.add_argument("--to", dest="end", type=float, metavar="S", help="window end for logs")
+    p.add_argument("--to", dest="end", type=finite, metavar="S", help="window end for logs")
     p.add_argument("--md", metavar="FILE", help="also write the Markdown table here")
     p.add_argument("--html", metavar="FILE", help="write one HTML page with table and figures")
     p.add_argument("--json", metavar="FILE", help="write the metrics by run as JSON")
@@ -157,12 +158,26 @@ def from_metrics(path: Path) -> list[Run]:
         if data.get("valid") is False:  # a demo run that measured the bench, not the robot
             name += " (INVALID)"
             notes.append(f"RUN INVALID, not the controller's result: {data.get('invalid_reason')}")
-        return [Run(name=name, source=path, metrics=data, notes=notes)]
-    runs = [Run(name=str(k), source=path, metrics=v) for k, v in data.items()
-            if isinstance(v, dict) and "e_max" in v]
+        runs = [Run(name=name, source=path, metrics=data, notes=notes)]
+    else:
+        runs = [Run(name=str(k), source=path, metrics=v) for k, v in data.items()
+                if isinstance(v, dict) and "e_max" in v]
     if not runs:
         raise ToolError(f"{path}: no metrics in it (expected the metrics.json of tmrctl sim)")
+    for r in runs:
+        _check_metrics(path, r.metrics)
     return runs
+
+
+def _check_metrics(path: Path, m: dict[str, Any]) -> None:
+    """Every metric the table shows is a number, true/false or null (JSON from a file)."""
+    from tmrctl.host.table import ROWS
+
+    for key, *_ in ROWS:
+        v = m.get(key)
+        if v is not None and not isinstance(v, int | float):
+            raise ToolError(f"{path}: metric {key} is {type(v).__name__} {str(v)[:40]!r}; "
+                            "expected a number")
 
 
 def _unique_names(runs: list[Run]) -> None:

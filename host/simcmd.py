@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from tmrctl.firmware import config, metrics
+from tmrctl.firmware.cliargs import output_file_problem
 from tmrctl.hil import sim
 
 HELP = "run the hierarchical controller on the simulated robot (one figure-8 lap by default)"
@@ -113,6 +114,10 @@ def main(a: argparse.Namespace) -> int:
             print(f"tmrctl sim: error: {line}", file=sys.stderr)
         return 2
     out = Path(a.out) if a.out else Path("runs") / time.strftime("sim-%Y%m%d-%H%M%S")
+    bad = output_file_problem(a.json) if a.json else None
+    if bad:  # said now, not after the run
+        print(f"tmrctl sim: error: --json {bad}", file=sys.stderr)
+        return 2
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:

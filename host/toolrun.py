@@ -24,18 +24,23 @@ def run_tool(prog: str, body: Callable[[argparse.Namespace], int], args: argpars
     """``body(args)``'s exit code; a LogError or ToolError becomes ``prog: error: ...``
     lines and its code (2 for a LogError). Warnings are printed afterwards, once each,
     except those containing ``already_said`` (reported by the body itself)."""
+    error = ""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
             code = body(args)
         except (LogError, ToolError) as e:
-            for line in str(e).splitlines():
+            error = str(e)
+            for line in error.splitlines():
                 print(f"{prog}: error: {line}", file=sys.stderr)
             code = e.code if isinstance(e, ToolError) else 2
         except KeyboardInterrupt:
             print(f"{prog}: interrupted", file=sys.stderr)
             code = 130
     for text in dict.fromkeys(str(w.message) for w in caught):
-        if already_said is None or already_said not in text:
-            print(f"{prog}: warning: {text}", file=sys.stderr)
+        if already_said is not None and already_said in text:
+            continue
+        if error and text.split(": ", 1)[0] in error:
+            continue  # a warning about the file the error already names
+        print(f"{prog}: warning: {text}", file=sys.stderr)
     return code

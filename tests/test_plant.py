@@ -89,7 +89,9 @@ def test_prescribed_plant_holds_the_slip_constraint():
 
 
 @pytest.mark.parametrize("expr, needle", [("0.2*cos(", "0.2*cos("), ("foo(t)", "unknown name"),
-                                          ("2.0", "allowed (-1, 1)"), ("0.1/(t-1)", "fails")])
+                                          ("2.0", "allowed (-1, 1)"),
+                                          ("0.1/(t-1)", "at t=0.9 s; allowed (-1, 1)"),
+                                          ("0.1*sqrt(1-t)", "fails at t=1.0001 s")])
 def test_bad_slip_expression(expr, needle):
     with pytest.raises(ValueError, match=re.escape(needle)):
         slip_function(expr)
