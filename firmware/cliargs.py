@@ -56,6 +56,17 @@ def positive(text: str) -> float:
     return v
 
 
+def port(text: str) -> int:
+    """A TCP/UDP port number, 0 (any free port) to 65535."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text[:40]!r} is not a port number") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"{v} is not a port; allowed: 0 to 65535")
+    return v
+
+
 def output_file_problem(path: str | Path) -> str | None:
     """Why a file cannot be written at ``path`` (checked before a run, so the run is not
     lost at its end), or None. Nothing is created."""

@@ -24,6 +24,8 @@ import sys
 import time
 from typing import Any
 
+from tmrctl.firmware.cliargs import seconds
+
 __all__ = [
     "DEFAULT_SOCKET",
     "ControlConnectionError",
@@ -127,7 +129,7 @@ def _parser() -> argparse.ArgumentParser:
         metavar="PATH",
         help=f"control socket (default {default_socket}; env TMRCTL_CTL_SOCKET)",
     )
-    p.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for the reply")
+    p.add_argument("--timeout", type=seconds, default=2.0, help="seconds to wait for the reply")
     p.add_argument("--json", action="store_true", help="print the raw reply as JSON")
     sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
     sub.add_parser("status", help="print the supervisor and service status")

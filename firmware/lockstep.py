@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import socket
+import stat
 import struct
 import time
 
@@ -65,14 +66,37 @@ def parse(data: bytes) -> tuple[int, tuple]:
     raise LockstepError(f"bad lockstep datagram type {kind} / length {len(data)}")
 
 
+def stale_socket_problem(path: str, what: str) -> str | None:
+    """Why ``path`` cannot be bound as a lockstep socket, or None. Only a socket left by
+    an earlier run is ever removed: any other file there is refused, never deleted."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        return f"{what} {path!r}: {e.strerror}"
+    if not stat.S_ISSOCK(st.st_mode):
+        return f"{what} {path!r}: exists and is not a socket; refusing to replace it"
+    return None
+
+
+def _remove_stale_socket(path: str, what: str) -> None:
+    problem = stale_socket_problem(path, what)
+    if problem:
+        raise LockstepError(problem)
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
 class SocketLockstepClock(LoopClock):
     """The service's clock in lockstep: each wait() acknowledges the previous tick, then
     blocks until the bench sends the next one. ``now`` is simulated time."""
 
     def __init__(self, path: str, period_s: float, timeout_s: float = 30.0) -> None:
         super().__init__(period_s)
-        if os.path.exists(path):
-            os.unlink(path)
+        _remove_stale_socket(path, "service.lockstep_socket")
         self.path = path
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(path)
@@ -141,8 +165,7 @@ class BenchLockstep:
     """The bench's side: send TICK k and wait for ACK k."""
 
     def __init__(self, service_path: str, own_path: str, timeout_s: float = 10.0) -> None:
-        if os.path.exists(own_path):
-            os.unlink(own_path)
+        _remove_stale_socket(own_path, "bench lockstep socket")
         self.own_path = own_path
         self.service_path = service_path
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)

@@ -34,10 +34,11 @@ from typing import Any
 
 from tmrctl.firmware import config as config_mod
 from tmrctl.firmware import reference
+from tmrctl.firmware.cliargs import seconds
 from tmrctl.firmware.commissioning import TASKS, CommissionError, Commissioning, CommissionLimits
 from tmrctl.firmware.ctlsock import ControlSocketServer
 from tmrctl.firmware.devices.base import DeviceError, Health, create
-from tmrctl.firmware.lockstep import SocketLockstepClock
+from tmrctl.firmware.lockstep import SocketLockstepClock, stale_socket_problem
 from tmrctl.firmware.recorder_monitor import RecorderMonitor
 from tmrctl.firmware.rt import die_with_parent, freeze_gc, pin_to_cpu, setup_realtime
 from tmrctl.firmware.sdnotify import SdNotifier
@@ -783,13 +784,17 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="tmrctl run", description="the robot-side loop service")
     ap.add_argument("--config", required=True, metavar="FILE.toml")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--duration", type=float, help="stop after this many seconds")
+    ap.add_argument("--duration", type=seconds, help="stop after this many seconds")
     a = ap.parse_args(argv)
     try:
         cfg = config_mod.load(a.config, overrides=a.set)
     except config_mod.ConfigError as e:
         for line in e.problems:
             print(f"tmrctl run: config error: {line}", file=sys.stderr)
+        return 2
+    bad = stale_socket_problem(cfg["service"]["lockstep_socket"], "service.lockstep_socket")
+    if bad:  # before any device starts
+        print(f"tmrctl run: config error: {bad}", file=sys.stderr)
         return 2
     logging.basicConfig(level=cfg["service"]["log_level"].upper(), stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")

@@ -37,6 +37,7 @@ from typing import Any
 import can
 
 from tmrctl.firmware import config as config_mod
+from tmrctl.firmware.cliargs import output_dir_problem, output_file_problem, seconds
 from tmrctl.firmware.devices.gnss import Quality
 from tmrctl.firmware.geodesy import LocalTangentPlane
 from tmrctl.firmware.lockstep import BenchLockstep
@@ -95,6 +96,18 @@ class Fault:
 
     def active(self, t: float) -> bool:
         return self.t <= t < self.t + self.duration
+
+
+# faults that cannot act in lockstep, and why: such a run would test nothing
+LOCKSTEP_INERT = {"plc-slow": "in lockstep the service's PLC timeout is raised to 0.5 s, "
+                  "so a 30 ms late answer trips nothing; run it in real time"}
+
+
+def check_faults(faults: list[Fault], lockstep: bool) -> None:
+    """Refuse a fault that cannot act in the chosen mode (BenchError)."""
+    for f in faults:
+        if lockstep and f.name in LOCKSTEP_INERT:
+            raise BenchError(f"--fault {f.name}: {LOCKSTEP_INERT[f.name]}")
 
 
 def free_udp_port() -> int:
@@ -425,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="tmrctl hil", description="the HIL bench")
     ap.add_argument("--config", metavar="FILE.toml", help="bench + service config")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--duration", type=float, default=None, help="seconds (default one lap "
+    ap.add_argument("--duration", type=seconds, default=None, help="seconds (default one lap "
                     "plus 5 s)")
     ap.add_argument("--lockstep", action="store_true", help="drive the service tick by tick")
     ap.add_argument("--fault", action="append", default=[], metavar="NAME@T[:DURATION]")
@@ -442,21 +455,30 @@ def main(argv: list[str] | None = None) -> int:
 
         print(f"tmrctl hil: {pin_to_cpu(a.cpu)}", file=sys.stderr)
     try:
+        bad = [f"--workdir {output_dir_problem(a.workdir)}"] if a.workdir and \
+            output_dir_problem(a.workdir) else []
+        if a.truth and output_file_problem(a.truth):
+            bad.append(f"--truth {output_file_problem(a.truth)}")
+        if bad:  # said now, not after the run
+            raise BenchError("\n".join(bad))
         cfg = config_mod.load(a.config, overrides=a.set)
         faults = [Fault.parse(f) for f in a.fault]
+        check_faults(faults, a.lockstep)
         bench = Bench(cfg, faults, a.lockstep, a.workdir)
         if a.rt_priority is not None:
             bench.rt_priority = a.rt_priority
+        duration = a.duration if a.duration is not None else bench.scenario.duration + 5.0
+        if cfg["sim"]["plant"] == "prescribed":  # the bench may run past the scenario's end
+            sim.check_slip(cfg, duration)
         if a.truth:
             bench.stream_truth(Path(a.truth))
     except OSError as e:
         print(f"tmrctl hil: error: --truth {a.truth}: {e.strerror or e}", file=sys.stderr)
         return 2
-    except (config_mod.ConfigError, BenchError) as e:
+    except (config_mod.ConfigError, BenchError, sim.ScenarioError) as e:
         for line in str(e).splitlines():
             print(f"tmrctl hil: error: {line}", file=sys.stderr)
         return 2
-    duration = a.duration if a.duration is not None else bench.scenario.duration + 5.0
 
     def on_signal(signum: int, frame: Any) -> None:
         bench.running = False

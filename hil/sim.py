@@ -20,8 +20,9 @@ from tmrctl.firmware import reference
 from tmrctl.firmware.robot import RobotParams
 from tmrctl.firmware.stack import ControlStack, StepInput
 from tmrctl.hil import terrain as terrain_mod
-from tmrctl.hil.plant import Plant, PrescribedSlipPlant, TerrainPlant, slip_function
+from tmrctl.hil.plant import Plant, PrescribedSlipPlant, TerrainPlant
 from tmrctl.hil.sensors import SimSensors
+from tmrctl.hil.slipexpr import SlipFunction, slip_function
 
 SIGNALS = ("t", "x", "y", "phi", "x_hat", "y_hat", "phi_hat", "x_d", "y_d", "phi_d",
            "v_d", "w_d", "e_x", "e_y", "e_phi", "w_l", "w_r", "w_l_hat", "w_r_hat",
@@ -62,6 +63,22 @@ class Scenario:
     start: dict[str, Any] = field(default_factory=dict)
 
 
+def check_slip(cfg: dict[str, dict[str, Any]], t_end: float
+               ) -> tuple[SlipFunction, SlipFunction]:
+    """The prescribed slips s_l(t), s_r(t), checked over every time the plant samples in
+    [0, t_end] before anything runs; raises ScenarioError naming the key and the t."""
+    sim = cfg["sim"]
+    rate = cfg["controller"]["inner_rate"]
+    dtp = 1.0 / (rate * max(1, math.ceil(sim["plant_rate"] / rate - 1e-9)))
+    out = []
+    for key in ("slip_left", "slip_right"):
+        try:
+            out.append(slip_function(sim[key], t_end, dtp))
+        except ValueError as e:
+            raise ScenarioError(f"sim.{key}: {e}") from None
+    return out[0], out[1]
+
+
 def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
     """Build a scenario; raises ScenarioError naming what is wrong."""
     sim = cfg["sim"]
@@ -82,15 +99,7 @@ def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
     x0, y0, phi0 = x0 + c * dx - s * dy, y0 + s * dx + c * dy, phi0 + dphi
     kappa = None
     if sim["plant"] == "prescribed":
-        try:
-            # checked over every time the plant will sample, before anything runs
-            t_end = min(sim["duration"], traj.duration)
-            rate = cfg["controller"]["inner_rate"]
-            dtp = 1.0 / (rate * max(1, math.ceil(sim["plant_rate"] / rate - 1e-9)))
-            fl = slip_function(sim["slip_left"], t_end, dtp)
-            fr = slip_function(sim["slip_right"], t_end, dtp)
-        except ValueError as e:
-            raise ScenarioError(f"sim.slip_left/slip_right: {e}") from None
+        fl, fr = check_slip(cfg, min(sim["duration"], traj.duration))
         plant: Plant = PrescribedSlipPlant(p, ter, fl, fr, x0, y0, phi0)
         kappa = cfg["observer"]["kappa_prescribed"]
     else:

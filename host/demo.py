@@ -31,7 +31,8 @@ import numpy as np
 
 from tmrctl.firmware import config, metrics
 from tmrctl.firmware.rt import die_with_parent
-from tmrctl.hil.bench import FAULTS, BenchError, Fault, service_overrides
+from tmrctl.hil import sim
+from tmrctl.hil.bench import FAULTS, BenchError, Fault, check_faults, service_overrides
 from tmrctl.host.mcaplog import iter_messages
 
 FAULT_STATES = ("DEGRADED", "SAFE_STOP", "CONTROLLED_STOP", "FAULT")
@@ -103,14 +104,16 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
         lockstep_sets.append("plc.one_exchange=true")
     # own sessions (a Ctrl-C reaches the demo, which stops them in order), but they
     # end with the demo if it is killed
-    bench = subprocess.Popen(bench_cmd, stdout=subprocess.PIPE, text=True,
-                             start_new_session=True, preexec_fn=die_with_parent())
+    bench_err = work / "bench_stderr.log"
+    with open(bench_err, "w") as err_file:  # passed on if the bench fails
+        bench = subprocess.Popen(bench_cmd, stdout=subprocess.PIPE, stderr=err_file, text=True,
+                                 start_new_session=True, preexec_fn=die_with_parent())
     svc: subprocess.Popen[str] | None = None
     bench_out = ""
     try:
         line = bench.stdout.readline() if bench.stdout else ""
         if not line:
-            raise BenchError(f"the bench did not start (exit {bench.wait()})")
+            raise _failed("the bench did not start", bench.wait(), bench_err)
         ep = json.loads(line)["endpoints"]
         svc_sets = [*base_sets, *service_overrides(ep),
                     f'service.control_socket="{work / "ctl.sock"}"',
@@ -140,7 +143,7 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
             print(f"tmrctl demo: cannot keep the service's stderr: {e.strerror or e}",
                   file=sys.stderr)
         if svc.returncode != 0:
-            raise BenchError(f"the service exited {svc.returncode}: {err[-2000:]}")
+            raise _failed("the service failed", svc.returncode, text=err or "")
     finally:
         for p in (svc, bench):
             if p is not None and p.poll() is None:
@@ -156,6 +159,21 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
         # simulated seconds per wall second of the lockstep loop (start-up excluded)
         m["lockstep_speed"] = ticks / cfg["controller"]["inner_rate"] / wall if wall > 0 else 0.0
     return m
+
+
+def _failed(what: str, code: int, err_path: Path | None = None, text: str = ""
+            ) -> BenchError:
+    """A BenchError carrying a child's exit code and its last error lines."""
+    if err_path is not None:
+        try:
+            text = err_path.read_text(errors="replace")
+        except OSError:
+            text = ""
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    said = [ln for ln in lines if "error" in ln.lower()] or lines
+    e = BenchError(f"{what} (exit {code})" + "".join(f"\n{ln}" for ln in said[-5:]))
+    e.code = code if code and code > 0 else 1  # type: ignore[attr-defined]
+    return e
 
 
 def _last_json(text: str) -> dict[str, Any]:
@@ -342,9 +360,9 @@ def main(argv: list[str] | None = None) -> int:
     sets += a.set
     try:
         cfg = config.load(a.config, overrides=sets)
-        for f in a.fault:
-            Fault.parse(f)
-    except (config.ConfigError, BenchError) as e:
+        check_faults([Fault.parse(f) for f in a.fault], a.lockstep)
+        sim.build(cfg)  # trajectory, terrain, slip: refused here, not by the bench
+    except (config.ConfigError, BenchError, sim.ScenarioError) as e:
         for line in str(e).splitlines():
             print(f"tmrctl demo: error: {line}", file=sys.stderr)
         return 2
@@ -365,8 +383,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  finding: {line}", file=sys.stderr)
         return 1
     except (BenchError, subprocess.TimeoutExpired, FileNotFoundError, OSError) as e:
-        print(f"tmrctl demo: error: {e}", file=sys.stderr)
-        return 1
+        for line in str(e).splitlines():
+            print(f"tmrctl demo: error: {line}", file=sys.stderr)
+        return getattr(e, "code", 1)  # the bench's or the service's own exit code
     except KeyboardInterrupt:
         print("tmrctl demo: interrupted; bench and service stopped", file=sys.stderr)
         return 130

@@ -57,6 +57,7 @@ from pathlib import Path
 from typing import Any
 
 from tmrctl.firmware import telemetry as tm
+from tmrctl.firmware.cliargs import non_negative, port, positive, seconds
 from tmrctl.firmware.devices.base import DeviceError
 from tmrctl.host import schemas
 from tmrctl.host.mcaplog import McapLog
@@ -490,8 +491,11 @@ def _udp_address(text: str) -> tuple[str, int]:
 def _load_metadata(path: str) -> dict[str, dict[str, Any]]:
     """A JSON object of name -> object (each one MCAP metadata record); other top-level
     values are gathered in a record named "config"."""
-    with open(path, encoding="utf-8") as f:
-        data = json.load(f)
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise ValueError(f"{path}: not a JSON file ({type(e).__name__})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
     records = {k: v for k, v in data.items() if isinstance(v, dict)}
@@ -508,17 +512,17 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--socket", metavar="PATH", help="Unix datagram socket to bind")
     src.add_argument("--udp", metavar="HOST:PORT", type=_udp_address, help="UDP address to bind")
     p.add_argument("--out", metavar="DIR", required=True, help="output directory (or FILE.mcap)")
-    p.add_argument("--rotate-mb", type=float, metavar="N", help="start a new file every N MiB")
+    p.add_argument("--rotate-mb", type=positive, metavar="N", help="start a new file every N MiB")
     p.add_argument("--metadata", metavar="FILE.json", help="run config to store as metadata")
-    p.add_argument("--flush-s", type=float, default=1.0, help="flush interval, s (default 1)")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.add_argument("--min-free-mb", type=float, default=0.0, metavar="N",
+    p.add_argument("--flush-s", type=seconds, default=1.0, help="flush interval, s (default 1)")
+    p.add_argument("--duration", type=seconds, help="stop after this many seconds")
+    p.add_argument("--min-free-mb", type=non_negative, default=0.0, metavar="N",
                    help="keep N MiB of the disk free: close the log and stop below it")
-    p.add_argument("--keep-mb", type=float, default=0.0, metavar="N",
+    p.add_argument("--keep-mb", type=non_negative, default=0.0, metavar="N",
                    help="delete the oldest logs of the directory beyond N MiB in all")
     p.add_argument("--status-fd", type=int, metavar="FD",
                    help="write JSON status lines (recording, stopped + reason) to FD")
-    p.add_argument("--live", type=int, nargs="?", const=LIVE_PORT, metavar="PORT",
+    p.add_argument("--live", type=port, nargs="?", const=LIVE_PORT, metavar="PORT",
                    help="also serve the stream to Foxglove on ws://127.0.0.1:PORT "
                    f"(default {LIVE_PORT}; 0: a free port); needs foxglove-sdk")
     return p
@@ -543,12 +547,14 @@ def main(argv: list[str] | None = None) -> int:
             keep_bytes=int(args.keep_mb * MIB),
             status_fd=args.status_fd,
         )
-    except (OSError, ValueError, DeviceError) as exc:
+    except (OSError, ValueError, RecursionError, DeviceError) as exc:  # usage: nothing recorded
         if "live" in locals() and live is not None:
             live.close()
         _say_fd(args.status_fd, "stopped", str(exc))
-        print(f"tmrctl record: {exc}", file=sys.stderr)
-        return 1
+        msg = f"{exc.filename}: {exc.strerror}" if isinstance(exc, OSError) and \
+            exc.filename and exc.strerror else str(exc)
+        print(f"tmrctl record: error: {msg}", file=sys.stderr)
+        return 2
 
     def on_signal(signum: int, frame: object) -> None:
         rec.stop()
