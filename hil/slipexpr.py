@@ -25,7 +25,7 @@ import numpy as np
 
 MAX_CHARS = 256  # the paper's expressions are ~15 characters
 MAX_NODES = 128
-MAX_GRID = 10_000_000  # sample times checked before a run (chunked)
+MAX_GRID = 4_000_000  # sample times checked before a run (chunked; ~1 s of numpy)
 
 SlipFunction = Callable[[float], float]
 
@@ -54,6 +54,8 @@ CONSTANTS = {"pi": math.pi, "e": math.e}
 # a node of the checked tree: ("t",) | ("num", v) | ("neg", a) | (op, a, b) | ("call", f, args)
 Node = tuple[Any, ...]
 _BINOPS = {ast.Add: "+", ast.Sub: "-", ast.Mult: "*", ast.Div: "/", ast.Pow: "**"}
+_REFUSED_OPS = {ast.Mod: "%", ast.FloorDiv: "//", ast.MatMult: "@", ast.LShift: "<<",
+                ast.RShift: ">>", ast.BitOr: "|", ast.BitXor: "^", ast.BitAnd: "&"}
 
 
 def _scalar(op: str, a: float, b: float) -> float:
@@ -126,7 +128,9 @@ def _check(n: ast.AST, expr: str) -> Node:
     if isinstance(n, ast.UnaryOp) and isinstance(n.op, ast.USub | ast.UAdd):
         a = _check(n.operand, expr)
         return ("neg", a) if isinstance(n.op, ast.USub) else a
-    if isinstance(n, ast.BinOp) and type(n.op) in _BINOPS:
+    if isinstance(n, ast.BinOp):
+        if type(n.op) not in _BINOPS:
+            raise bad(f"the operator {_REFUSED_OPS.get(type(n.op), type(n.op).__name__)}")
         return (_BINOPS[type(n.op)], _check(n.left, expr), _check(n.right, expr))
     if isinstance(n, ast.Call):
         if not isinstance(n.func, ast.Name) or n.func.id not in FUNCTIONS:
@@ -158,27 +162,42 @@ def _fold(node: Node, expr: str) -> Node:
         kids = (_fold(node[1], expr), _fold(node[2], expr))
         rebuilt = (kind, *kids)
     if all(k[0] == "num" for k in kids):
-        try:
-            v = _compile(rebuilt)(0.0)
-        except (ValueError, ZeroDivisionError, OverflowError) as e:
-            raise SlipExpressionError(f"slip expression {expr!r}: {_reason(e)} in its "
-                                      "constant part") from None
+        v = _compile(rebuilt)(0.0)
         if not math.isfinite(v):
-            raise SlipExpressionError(f"slip expression {expr!r}: its constant part is {v}")
+            raise SlipExpressionError(f"slip expression {expr!r}: its constant part "
+                                      f"{_text(rebuilt)} is {v} (overflow, division by "
+                                      "zero or a domain error)")
         return ("num", v)
     return rebuilt
 
 
-def _reason(e: Exception) -> str:
-    if isinstance(e, ZeroDivisionError):
-        return "division by zero"
-    if isinstance(e, OverflowError):
-        return "overflow"
-    return str(e) or type(e).__name__
+def _text(node: Node) -> str:
+    """The node written back, short (for messages)."""
+    kind = node[0]
+    if kind == "t":
+        out = "t"
+    elif kind == "num":
+        out = f"{node[1]:g}"
+    elif kind == "neg":
+        out = f"-({_text(node[1])})"
+    elif kind == "call":
+        out = f"{node[1]}({', '.join(_text(a) for a in node[2])})"
+    else:
+        a, b = (_text(x) if x[0] in ("t", "num") else f"({_text(x)})" for x in node[1:])
+        out = f"{a}{kind}{b}"
+    return out if len(out) <= 60 else out[:57] + "..."
+
+
+def _ieee(np_fn: Callable[..., Any], *args: float) -> float:
+    """What numpy gives where a math function raises (inf, nan): the per-step value is
+    then the very value check_grid saw, and stepping never raises."""
+    with np.errstate(all="ignore"):
+        return float(np_fn(*(np.float64(a) for a in args)))
 
 
 def _compile(node: Node) -> SlipFunction:
-    """Closures over floats for the per-step evaluation (no code object is made)."""
+    """Closures over floats for the per-step evaluation (no code object is made). Plain
+    float arithmetic on the fast path; IEEE results (as numpy's) where math raises."""
     kind = node[0]
     if kind == "t":
         return lambda t: t
@@ -189,13 +208,27 @@ def _compile(node: Node) -> SlipFunction:
         a = _compile(node[1])
         return lambda t: -a(t)
     if kind == "call":
-        fn = FUNCTIONS[node[1]][0]
+        fn, np_fn, _ = FUNCTIONS[node[1]]
         args = [_compile(a) for a in node[2]]
         if len(args) == 1:
             a0 = args[0]
-            return lambda t: float(fn(a0(t)))
+
+            def call1(t: float) -> float:
+                x = a0(t)
+                try:
+                    return float(fn(x))
+                except (ValueError, OverflowError):
+                    return _ieee(np_fn, x)
+            return call1
         a0, a1 = args
-        return lambda t: float(fn(a0(t), a1(t)))
+
+        def call2(t: float) -> float:
+            x, y = a0(t), a1(t)
+            try:
+                return float(fn(x, y))
+            except (ValueError, OverflowError):
+                return _ieee(np_fn, x, y)
+        return call2
     op = kind
     a, b = _compile(node[1]), _compile(node[2])
     if op == "+":
@@ -204,7 +237,15 @@ def _compile(node: Node) -> SlipFunction:
         return lambda t: a(t) - b(t)
     if op == "*":
         return lambda t: a(t) * b(t)
-    return lambda t: _scalar(op, a(t), b(t))
+    np_op = np.divide if op == "/" else np.power
+
+    def binop(t: float) -> float:
+        x, y = a(t), b(t)
+        try:
+            return _scalar(op, x, y)
+        except (ValueError, ZeroDivisionError, OverflowError):
+            return _ieee(np_op, x, y)
+    return binop
 
 
 def _evaluate(node: Node, t: np.ndarray) -> np.ndarray:

@@ -295,7 +295,7 @@ def decode_metadata(raw: dict[str, dict[str, str]]) -> dict[str, dict[str, Any]]
         for k, v in rec.items():
             try:
                 d[k] = json.loads(v)
-            except ValueError:
+            except (ValueError, RecursionError):
                 d[k] = v
         out[name] = d
     return out

@@ -341,7 +341,7 @@ def _chunk_messages(data: bytes, lookup: dict[int, tuple[str, str, bool]],
                 if decode:
                     try:
                         value = dec(raw)
-                    except ValueError:
+                    except (ValueError, RecursionError):  # json: too deep
                         st.bad_json += 1
                         continue
                     yield topic, schema, t, value

@@ -150,6 +150,8 @@ def from_metrics(path: Path) -> list[Run]:
         raise ToolError(f"{path}: cannot read: {e.strerror or e}") from None
     except ValueError as e:
         raise ToolError(f"{path}: not valid JSON: {e}") from None
+    except RecursionError:
+        raise ToolError(f"{path}: not valid JSON: nested too deeply") from None
     if not isinstance(data, dict):
         raise ToolError(f"{path}: expected a JSON object of metrics")
     if "e_max" in data:
