@@ -331,6 +331,8 @@ def resolve(path: str | os.PathLike) -> list[Path]:
         raise LogError(f"{p}: no such file")
     if p.is_dir():
         raise LogError(f"{p}: is a directory, not an MCAP log")
+    if not p.is_file():  # a FIFO or a device would block the read or never end
+        raise LogError(f"{p}: not a regular file, not an MCAP log")
     return segment_paths(p)
 
 

@@ -79,6 +79,8 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     put("bom.csv", "\ufefft,x,y\n" + "".join(f"{0.1 * i:.1f},{0.1 * i:.2f},0\n"
                                               for i in range(40)))
     f["dir"] = d
+    f["fifo"] = d / "fifo.csv"
+    os.mkfifo(f["fifo"])  # nothing ever writes to it: a read would block forever
     return f
 
 
@@ -114,6 +116,9 @@ INPROC = [
     ("replay empty", ["replay", "{empty.mcap}"], "empty.mcap"),
     ("replay header only", ["replay", "{header.mcap}"], "header.mcap"),
     ("replay /dev/null", ["replay", "/dev/null"], "/dev/null"),
+    ("replay fifo", ["replay", "{fifo}"], "not a regular file"),
+    ("sim csv fifo", ["sim", "--trajectory", "{fifo}"], "not a regular file"),
+    ("replay /dev/zero", ["replay", "/dev/zero"], "/dev/zero"),
     ("report junk", ["report", "{junk.mcap}"], "junk.mcap"),
     ("report empty", ["report", "{empty.mcap}"], "empty.mcap"),
     ("report header only", ["report", "{header.mcap}"], "header.mcap"),
@@ -170,6 +175,14 @@ PROC = [
     ("demo lockstep plc-slow", ["demo", "--lockstep", "--fault", "plc-slow@2:1", "--out",
                                 "{tmp}/d"], "plc-slow"),
     ("demo --duration nan", ["demo", "--duration", "nan", "--out", "{tmp}/d"], "duration"),
+    # valid over the 2 s lap, not over the bench's 3 s more: the bench refuses, the demo
+    # passes its exit code and its line on
+    ("demo passes the bench's refusal on", ["demo", "--lockstep", "--duration", "2", "--set",
+                                            "sim.plant=prescribed", "--set",
+                                            'sim.slip_left="0.1*sqrt(3-t)"', "--out",
+                                            "{tmp}/d"], "t=3.0001"),
+    ("hil --lockstep plc-slow", ["hil", "--lockstep", "--fault", "plc-slow@2:1", "--workdir",
+                                 "{tmp}/w"], "plc-slow"),
     ("ctl --timeout -1", ["ctl", "--socket", "{tmp}/ctl.sock", "--timeout", "-1", "status"],
      "--timeout"),
     ("ctl --timeout nan", ["ctl", "--socket", "{tmp}/ctl.sock", "--timeout", "nan", "status"],

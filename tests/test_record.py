@@ -238,10 +238,10 @@ def test_bad_command_lines(tmp_path, capsys):
         record.main(["--udp", "nowhere", "--out", str(tmp_path)])
     plain = tmp_path / "file"
     plain.write_text("x")
-    assert record.main(["--socket", str(plain), "--out", str(tmp_path)]) == 1
+    assert record.main(["--socket", str(plain), "--out", str(tmp_path)]) == 2
     assert "cannot bind" in capsys.readouterr().err
     bad_meta = tmp_path / "meta.json"
     bad_meta.write_text("[1, 2]")
     args = ["--socket", str(tmp_path / "s"), "--out", str(tmp_path), "--metadata", str(bad_meta)]
-    assert record.main(args) == 1
+    assert record.main(args) == 2
     assert os.path.exists(plain)
