@@ -295,7 +295,7 @@ def decode_metadata(raw: dict[str, dict[str, str]]) -> dict[str, dict[str, Any]]
         for k, v in rec.items():
             try:
                 d[k] = json.loads(v)
-            except ValueError:
+            except (ValueError, RecursionError):
                 d[k] = v
         out[name] = d
     return out
@@ -331,6 +331,8 @@ def resolve(path: str | os.PathLike) -> list[Path]:
         raise LogError(f"{p}: no such file")
     if p.is_dir():
         raise LogError(f"{p}: is a directory, not an MCAP log")
+    if not p.is_file():  # a FIFO or a device would block the read or never end
+        raise LogError(f"{p}: not a regular file, not an MCAP log")
     return segment_paths(p)
 
 
@@ -402,6 +404,10 @@ def load(
     notes: list[str] = []
     is_tmrctl = LOG_METADATA in st.metadata or any(
         s.startswith("tmrctl.") for s in st.schemas.values())
+    if not is_tmrctl and not st.schemas and not st.metadata and st.truncated:
+        # empty, header only, or damaged from the start: nothing at all to summarise
+        why = "; ".join(line.split(": ", 1)[-1].split(";")[0] for line in st.truncated[:2])
+        raise LogError(f"{paths[0]}: no messages could be read ({why})")
     if st.schemas.get(TICK_TOPIC) != TICK_SCHEMA:
         if not is_tmrctl and (st.schemas or not st.truncated):
             found = ", ".join(f"{t} ({s or 'no schema'})" for t, s in

@@ -341,7 +341,7 @@ def _chunk_messages(data: bytes, lookup: dict[int, tuple[str, str, bool]],
                 if decode:
                     try:
                         value = dec(raw)
-                    except ValueError:
+                    except (ValueError, RecursionError):  # json: too deep
                         st.bad_json += 1
                         continue
                     yield topic, schema, t, value
@@ -378,6 +378,8 @@ def head(path: str | os.PathLike) -> tuple[dict[str, dict[str, str]], int | None
                 if len(head) < 9:
                     return out, None
                 op, n = _REC.unpack(head)
+                if n > MAX_RECORD:  # damaged length: the scan says so
+                    return out, None
                 if op == _OP_METADATA:
                     body = _read(f, n)
                     name, o = _str(body, 0)
