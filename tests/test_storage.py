@@ -194,20 +194,27 @@ def test_keep_mb_rotates_and_deletes_the_oldest_segments(tmp_path):
     old = out / "tmrctl_20000101-000000.mcap"  # an earlier run's log: oldest of all
     old.write_bytes(mcaplog.MAGIC + bytes(300_000))
     os.utime(old, (1, 1))
-    keep = 1.0
+    keep = 0.5
     proc, fd = start_recorder(out, sock, "--keep-mb", str(keep), "--min-free-mb", "0")
     pub = tm.TelemetryPublisher(sock, batch_bytes=60000, max_delay_s=0.05)
     n = 0
     sizes = []
-    t_end = time.monotonic() + 8.0
-    while time.monotonic() < t_end:
+    seen: dict[str, int] = {}  # each file's largest size: what was written in all
+    t_end = time.monotonic() + 90.0
+    while time.monotonic() < t_end and sum(seen.values()) < 4 * keep * MIB:
         for _ in range(200):
             v = (n * 2654435761 % 1000003) / 1000003.0
             pub.publish_tick(**{**TICK, "t": 1.0 + n * 0.002, "x": v, "y": v * 3.1})
             n += 1
         pub.flush()
         time.sleep(0.01)
-        sizes.append(sum(p.stat().st_size for p in out.glob("*.mcap")))
+        total = 0
+        for p in out.glob("*.mcap"):
+            with contextlib.suppress(OSError):
+                size = p.stat().st_size
+                total += size
+                seen[p.name] = max(size, seen.get(p.name, 0))
+        sizes.append(total)
     pub.close()
     proc.terminate()
     _, err = proc.communicate(timeout=20)
@@ -216,8 +223,7 @@ def test_keep_mb_rotates_and_deletes_the_oldest_segments(tmp_path):
     logs = sorted(out.glob("*.mcap"))
     assert not old.exists()  # the oldest went first
     total = sum(p.stat().st_size for p in logs)
-    written = n * 150  # ~150 B a tick compressed: several times the budget
-    assert written > 3 * keep * MIB
+    assert sum(seen.values()) > 3 * keep * MIB  # several times the budget was written
     # bounded: the budget plus the segment being written (a quarter of it) and a second
     assert total <= 1.3 * keep * MIB and max(sizes) <= 1.6 * keep * MIB, (total, max(sizes))
     newest = logs[-1]
