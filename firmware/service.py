@@ -346,8 +346,13 @@ class Service:
 
     def _check_recorder(self) -> None:
         """Report at once a recorder that stopped (log, event, sd_notify STATUS)."""
-        reason = self.recmon.poll(self.t)
+        tel = self.telemetry
+        reason = self.recmon.poll(self.t, tel.sent, tel.records)
         if not reason:
+            return
+        if self.recmon.recording:  # a stalled recorder got going again
+            log.warning("%s", reason)
+            self.telemetry.publish_event(self.t, "recorder", reason)
             return
         log.error("%s; the loop goes on without a log", reason)
         st = self.sup.state

@@ -402,3 +402,35 @@ def test_demo_with_an_empty_service_summary_reports_a_finding(tmp_path):
         evaluate(config.load(), tmp_path, tmp_path / "truth.npz", summ)
     assert any("empty or cut short" in f for f in e.value.findings)
     assert any("truth" in f for f in e.value.findings)
+
+
+def test_service_reports_a_hung_recorder_and_its_recovery(rig, tmp_path):
+    import signal
+
+    rig.start_service()
+    rig.wait_state("DISARMED")
+    pid = int(subprocess.run(["pgrep", "-f", f"tmrctl.host.record --socket {tmp_path}"],
+                             capture_output=True, text=True).stdout.split()[0])
+    os.kill(pid, signal.SIGSTOP)  # alive, but nothing it receives is taken off the socket
+    try:
+        deadline = time.monotonic() + 15
+        st = {}
+        while time.monotonic() < deadline:
+            st = rig.request("status")["status"]
+            if not st["recorder"]["recording"]:
+                break
+            time.sleep(0.1)
+        assert "no telemetry reached it for 3 s" in st["recorder"]["reason"], st["recorder"]
+        r = rig.request("arm")
+        assert not r["ok"] and "no telemetry reached it" in r["error"]
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and not st["recorder"]["recording"]:
+        st = rig.request("status")["status"]
+        time.sleep(0.1)
+    assert st["recorder"]["recording"] is True  # it receives again: a run may start
+    assert rig.request("arm")["ok"]
+    code, _, err = rig.stop_service()
+    assert code == 0
+    assert "recorder receives again" in err
