@@ -580,7 +580,10 @@ def main(argv: list[str] | None = None) -> int:
     s = rec.stats()
     print(
         f"done: {s['received']} records, {s['sender_dropped']} dropped by sender, "
-        f"{s['gaps']} lost in transit, {s['bad']} bad -> {', '.join(map(str, rec.log.paths))}",
+        f"{s['gaps']} lost in transit, {s['bad']} bad -> "
+        + ", ".join(str(p) for p in rec.log.paths if p.exists())
+        + (f" ({len(rec.guard.deleted)} oldest deleted by --keep-mb)" if rec.guard.deleted
+           else ""),
         flush=True,
     )
     return 0
