@@ -133,3 +133,38 @@ def test_report_marks_an_invalid_demo_run(tmp_path):
     p.write_text(json.dumps({"e_max": 0.1, "controller": "smc", "valid": True}))
     (run,) = from_metrics(p)
     assert run.name == "SMC" and run.notes == []
+
+
+def test_bench_threads_run_below_the_service_priority(tmp_path):
+    """Plant loop and PLC peer at SCHED_FIFO below service.rt_priority (here 50)."""
+    p = subprocess.Popen([sys.executable, "-m", "tmrctl.host.cli", "hil", "--workdir",
+                          str(tmp_path), "--duration", "3", "--set", "service.rt_priority=50"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    import socket
+
+    try:
+        ep = json.loads(p.stdout.readline())["endpoints"]
+        # a client: the PLC peer answers it from its own thread
+        client = socket.create_connection(("127.0.0.1", ep["plc"]["port"]), timeout=5)
+        time.sleep(1.0)
+        prios = {}
+        for task in os.listdir(f"/proc/{p.pid}/task"):
+            with open(f"/proc/{p.pid}/task/{task}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            prios[int(task)] = (int(fields[37]), int(fields[38]))  # rt_priority, policy
+        client.close()
+        out, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    end = json.loads(out.strip().splitlines()[-1])
+    rt = end["bench_timing"]["rt"]
+    if os.geteuid() == 0:
+        assert prios[p.pid] == (40, 1)  # the plant loop: SCHED_FIFO 40
+        # the PLC's scan thread and its client thread: 45, below the service's 50
+        assert sorted(pr for pr, _ in prios.values()).count(45) >= 2
+        assert max(pr for pr, _ in prios.values()) == 45
+        assert "SCHED_FIFO 40" in rt
+    else:  # no privileges: the bench says so and runs anyway
+        assert "refused" in rt and all(pol == 0 for _, pol in prios.values())

@@ -312,6 +312,7 @@ class PlcCycle:
         self._st_buf = bytearray(STATUS_SIZE)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self.rt_priority = 0  # > 0: scan from a SCHED_FIFO thread (the real-time HIL bench)
 
     @property
     def frozen(self) -> bool:
@@ -349,6 +350,11 @@ class PlcCycle:
         self._io_out(self._st_buf)
 
     def _run(self) -> None:
+        if self.rt_priority > 0:  # a PLC scans on time whatever the host's load
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
+            except (OSError, AttributeError):
+                pass
         next_t = time.monotonic()
         while not self._stop.is_set():
             if not self._running.is_set():  # frozen: sleep until thawed, no polling
@@ -431,6 +437,7 @@ class S7Peer(PeerHooks):
         self.port = srv.server_socket.getsockname()[1]
         self._server = srv
         self._cycle.scan_once(time.monotonic())  # a valid STATUS before the first client
+        self._cycle.rt_priority = self.rt_priority
         self._cycle.start()
         return self
 
