@@ -207,6 +207,7 @@ torque_saturation_limit = 60.0
 control_socket = "{ctl}"
 telemetry_socket = ""
 record = false
+require_recording = false
 log_dir = "{run_dir / 'logs'}"
 log_level = "warning"
 """)
