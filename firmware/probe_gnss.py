@@ -19,7 +19,7 @@ import time
 from typing import TextIO
 
 from tmrctl.firmware.config import GNSS_BAUD_RATES
-from tmrctl.firmware.devices.gnss import GnssFix, NmeaParser
+from tmrctl.firmware.devices.gnss import IMPLAUSIBLE_REASONS, GnssFix, NmeaParser
 
 EXIT_OK = 0
 EXIT_ERROR = 2
@@ -103,10 +103,14 @@ def format_counts(parser: NmeaParser) -> list[str]:
     c = parser.counts
     lines = [
         f"accepted: sentences_ok={c['sentences_ok']} fixes={c['fixes']}",
-        f"skipped: ignored={c['ignored']} unknown={c['unknown']} ubx={c['ubx']}",
+        f"skipped: ignored={c['ignored']} unknown={c['unknown']} ubx={c['ubx']} "
+        f"rtcm={c['rtcm']}",
         f"rejected: empty={c['empty']} bad_checksum={c['bad_checksum']} "
         f"truncated={c['truncated']} parse_errors={c['parse_errors']} "
-        f"garbage={c['garbage']} ({c['garbage_bytes']} bytes)",
+        f"garbage={c['garbage']} ({c['garbage_bytes']} bytes) over_budget={c['over_budget']}",
+        "implausible: " + " ".join(
+            [f"total={c['implausible']}"]
+            + [f"{k}={c[k]}" for k in (*IMPLAUSIBLE_REASONS, "time_reset") if c[k]]),
     ]
     if parser.types:
         lines.append(

@@ -398,6 +398,15 @@ def test_probe_refuses_bad_duration_and_baud(argv, needle, capsys):
     assert len(err.strip().splitlines()) == 1 and needle in err and "Traceback" not in err
 
 
+def test_probe_reports_implausible_values_by_reason(tmp_path, capsys):
+    path = tmp_path / "bad.log"
+    path.write_bytes(sentence(GOOD_GGA) + sentence(IMPLAUSIBLE["bad_lat"])
+                     + sentence(IMPLAUSIBLE["bad_hdop"]))
+    assert probe_gnss.main(["--replay", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "implausible: total=2 bad_lat=1 bad_hdop=1" in out and "fixes=1" in out
+
+
 def test_probe_replays_the_issue_junk(tmp_path, capsys):
     """1.2 MB of b5 62 01 07 00 10 (issue 11: did not finish in 120 s), then a fix."""
     path = tmp_path / "junk.log"
