@@ -378,6 +378,18 @@ def test_sentences_with_any_field_values_never_give_a_non_finite_fix(fields, kin
         assert fix.hdop is None or fix.hdop >= 0.0
 
 
+@pytest.mark.parametrize("length", [1, 60, 122, 123, 700, 1000])
+def test_long_and_short_lines_have_the_nmea_checksum(length):
+    body = "GNTXT," + "".join(chr(0x20 + (k * 7) % 90) for k in range(length))
+    body = body.replace("$", "#").replace("*", "+")
+    good = nmea_sentence(body.split(",", 1)[0], body.split(",")[1:])
+    _, p = parse_stream(good)
+    assert p.counts["ignored"] == 1 and p.counts["bad_checksum"] == 0
+    bad = good[:-4] + b"%02X\r\n" % (int(good[-4:-2], 16) ^ 1)
+    _, p = parse_stream(bad)
+    assert p.counts["bad_checksum"] == 1
+
+
 def test_pynmeagps_reads_what_nmea_sentence_writes():
     """The property tests' sentences are real NMEA (a check of the test's own tool)."""
     msg = NMEAReader.parse(sentence(GOOD_GGA))

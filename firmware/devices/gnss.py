@@ -184,9 +184,17 @@ def _num(value: object) -> float | None:
 
 
 def _checksum_ok(content: bytes, given: bytes) -> bool:
-    cs = 0
-    for b in content:
-        cs ^= b
+    n = len(content)
+    if n <= 128:
+        cs = 0
+        for b in content:
+            cs ^= b
+    else:  # long (junk) lines: fold the bytes as one integer, log2(n) C-speed steps
+        cs = int.from_bytes(content, "little")
+        while n > 1:
+            h = (n + 1) >> 1
+            cs = (cs & ((1 << (h << 3)) - 1)) ^ (cs >> (h << 3))
+            n = h
     return cs == int(given, 16)
 
 
@@ -271,7 +279,23 @@ class UbxFrame(NamedTuple):
 _LINE = re.compile(rb"\$[\x20-\x23\x25-\x7e]*")
 _SENTENCE = re.compile(rb"\$([^*]*)\*([0-9A-Fa-f]{2})")
 _ADDRESS = re.compile(r"[A-Z0-9]{2,16}")
-_FRAME_START = re.compile(rb"[$\r\n\xd3]|\xb5b")
+
+
+def _frame_start_pattern() -> re.Pattern[bytes]:
+    """Where the next frame may start: '$', CR/LF, an RTCM3 preamble, or a UBX sync that
+    is not followed by a header the framer refuses at once (a class u-blox does not
+    define, a fixed-size message with another length). Skipping those inside the C
+    regex search makes runs of issue 11's fake headers cost what random bytes cost."""
+    esc = lambda v: re.escape(bytes(v))  # noqa: E731 - local helper
+    classes = b"".join(esc((c,)) for c in sorted(UBX_CLASSES))
+    refused = [rb"[^" + classes + rb"]"]
+    for (cls, mid), lengths in UBX_FIXED_LENGTHS.items():
+        ok = b"|".join(esc((n & 0xFF, n >> 8)) for n in lengths)
+        refused.append(esc((cls, mid)) + rb"(?=..)(?!" + ok + rb")")
+    return re.compile(rb"(?s)[$\r\n\xd3]|\xb5b(?!" + b"|".join(refused) + rb")")
+
+
+_FRAME_START = _frame_start_pattern()
 _EOL = re.compile(rb"[\r\n]+")
 _COMPLETE_LINE = re.compile(rb"\$[\x20-\x23\x25-\x7e]*[\r\n]")
 
