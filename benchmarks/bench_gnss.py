@@ -248,7 +248,9 @@ log_level = "warning"
                 print(f"  window {i + 1} {kind:5}: ticks {ticks}, missed {100 * share:.2f} %, "
                       f"junk sent {sent[0] - s0} B, read {g['bytes_read']} B, garbage "
                       f"{g['garbage_bytes']} B, fixes {g['fixes']}, state "
-                      f"{b['supervisor']['state']}", flush=True)
+                      f"{b['supervisor']['state']}"
+                      + ("" if b["supervisor"]["state"] == "RUNNING"
+                         else f" ({b['supervisor'].get('reason', '')})"), flush=True)
     finally:
         stop.set()
         th.join(2)
