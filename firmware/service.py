@@ -13,7 +13,7 @@ is a separate process (``tmrctl record``) started as a companion; serialising lo
 this process would cost the loop milliseconds through the GIL.
 
 Real-time set-up (SCHED_FIFO for this thread only, mlockall, timer slack, gc.freeze) is
-tried and reported at start; the service runs without it. Device threads (GNSS reader,
+tried and reported at start; the service runs without it. Device threads (GNSS port keeper,
 PLC reconnector) are started before SCHED_FIFO is set, so they do not inherit it.
 """
 
