@@ -508,8 +508,10 @@ class NmeaParser:
                 self._line(bytes(buf[a:t]))
                 self._peeked[base + a] = base + t
             last = m.end()
-        partial = buf.rfind(b"$", last, n)  # an unfinished line: read it next time
-        self._peek_to = base + (partial if partial >= 0 else n)
+        partial = buf.rfind(b"$", last, n)  # an unfinished line: read it next time,
+        if partial < 0 or n - partial > MAX_LINE:  # unless it is too long to be one
+            partial = n
+        self._peek_to = base + partial
 
     def _deliver(self, hook: Callable[[Any], None], item: object) -> None:
         """Hand a frame to a consumer; its failure never stops the stream."""
