@@ -12,6 +12,16 @@ import argparse
 import math
 import os
 from pathlib import Path
+from typing import NoReturn
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse's parser, but a usage error is one line (``prog: error: ...``, exit 2);
+    the usage text stays available with ``--help``."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
 
 MAX_SECONDS = 1e9  # ~31 years: beyond any run, below what time.sleep/settimeout accept
 

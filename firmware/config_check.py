@@ -3,14 +3,13 @@ problem (naming the key and the allowed range) and exit 2."""
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-from tmrctl.firmware import config
+from tmrctl.firmware import cliargs, config
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="tmrctl config", description=__doc__.splitlines()[0])
+    ap = cliargs.ArgumentParser(prog="tmrctl config", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     chk = sub.add_parser("check", help="validate a config file")
     chk.add_argument("file")

@@ -24,6 +24,7 @@ import sys
 import time
 from typing import Any
 
+from tmrctl.firmware import cliargs
 from tmrctl.firmware.cliargs import seconds
 
 __all__ = [
@@ -118,7 +119,7 @@ def request(path: str, cmd: str, timeout: float = 2.0, **args: Any) -> dict[str,
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = cliargs.ArgumentParser(
         prog="tmrctl ctl",
         description="Send an operator command to the running loop service.",
     )

@@ -19,7 +19,6 @@ PLC reconnector) are started before SCHED_FIFO is set, so they do not inherit it
 
 from __future__ import annotations
 
-import argparse
 import collections
 import json
 import logging
@@ -32,8 +31,8 @@ import tempfile
 import time
 from typing import Any
 
+from tmrctl.firmware import cliargs, reference
 from tmrctl.firmware import config as config_mod
-from tmrctl.firmware import reference
 from tmrctl.firmware.cliargs import seconds
 from tmrctl.firmware.commissioning import TASKS, CommissionError, Commissioning, CommissionLimits
 from tmrctl.firmware.ctlsock import ControlSocketServer
@@ -862,7 +861,7 @@ def _shout(reason: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="tmrctl run", description="the robot-side loop service")
+    ap = cliargs.ArgumentParser(prog="tmrctl run", description="the robot-side loop service")
     ap.add_argument("--config", required=True, metavar="FILE.toml")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--duration", type=seconds, help="stop after this many seconds")

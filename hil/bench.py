@@ -36,6 +36,7 @@ from typing import Any
 
 import can
 
+from tmrctl.firmware import cliargs
 from tmrctl.firmware import config as config_mod
 from tmrctl.firmware.cliargs import output_dir_problem, output_file_problem, seconds
 from tmrctl.firmware.devices.gnss import Quality
@@ -437,7 +438,7 @@ def _rt_priority(text: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="tmrctl hil", description="the HIL bench")
+    ap = cliargs.ArgumentParser(prog="tmrctl hil", description="the HIL bench")
     ap.add_argument("--config", metavar="FILE.toml", help="bench + service config")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--duration", type=seconds, default=None, help="seconds (default one lap "

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
+
+from tmrctl.firmware import cliargs
 
 
 def _delegate(module: str, argv: list[str]) -> int:
@@ -32,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from tmrctl.host import simcmd
 
-    parser = argparse.ArgumentParser(
+    parser = cliargs.ArgumentParser(
         prog="tmrctl", description="Control software for a slip-aware tracked mobile robot.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     p_sim = sub.add_parser("sim", help=simcmd.HELP, description=simcmd.HELP)

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from tmrctl.firmware import config, metrics
+from tmrctl.firmware import cliargs, config, metrics
 from tmrctl.firmware.rt import die_with_parent
 from tmrctl.hil import sim
 from tmrctl.hil.bench import FAULTS, BenchError, Fault, check_faults, service_overrides
@@ -348,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
     from tmrctl.host import figures
     from tmrctl.host.table import format_table
 
-    ap = argparse.ArgumentParser(prog="tmrctl demo", description=__doc__.splitlines()[0])
+    ap = cliargs.ArgumentParser(prog="tmrctl demo", description=__doc__.splitlines()[0])
     add_arguments(ap)
     a = ap.parse_args(argv)
     sets = []

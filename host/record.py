@@ -56,6 +56,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tmrctl.firmware import cliargs
 from tmrctl.firmware import telemetry as tm
 from tmrctl.firmware.cliargs import non_negative, port, positive, seconds
 from tmrctl.firmware.devices.base import DeviceError
@@ -507,7 +508,7 @@ def _load_metadata(path: str) -> dict[str, dict[str, Any]]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``tmrctl record`` argument parser."""
-    p = argparse.ArgumentParser(prog="tmrctl record", description=__doc__.splitlines()[0])
+    p = cliargs.ArgumentParser(prog="tmrctl record", description=__doc__.splitlines()[0])
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--socket", metavar="PATH", help="Unix datagram socket to bind")
     src.add_argument("--udp", metavar="HOST:PORT", type=_udp_address, help="UDP address to bind")

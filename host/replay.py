@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tmrctl.firmware import cliargs
 from tmrctl.firmware.cliargs import finite
 from tmrctl.host.logload import LogRun
 from tmrctl.host.toolrun import ToolError, run_tool
@@ -28,7 +29,7 @@ PROG = "tmrctl replay"
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``tmrctl replay`` argument parser."""
-    p = argparse.ArgumentParser(
+    p = cliargs.ArgumentParser(
         prog=PROG, description="Summary, Table-3 metrics, figures and re-run of a tmrctl MCAP "
         "log (from tmrctl sim, tmrctl record or the robot service).")
     p.add_argument("log", metavar="LOG.mcap", help="the log (rotated segments are followed)")

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from tmrctl.firmware import cliargs
 from tmrctl.firmware.cliargs import finite
 from tmrctl.host.toolrun import ToolError, run_tool
 
@@ -48,7 +49,7 @@ class Run:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``tmrctl report`` argument parser."""
-    p = argparse.ArgumentParser(prog=PROG, description="Compare runs (MCAP logs or "
+    p = cliargs.ArgumentParser(prog=PROG, description="Compare runs (MCAP logs or "
                                 "metrics.json files) side by side, as in the paper's Table 3.")
     p.add_argument("runs", nargs="+", metavar="RUN",
                    help="an MCAP log, a metrics.json, or a directory holding them")

@@ -24,28 +24,31 @@ from tmrctl.host.mcaplog import MAGIC
 BINARY = bytes(random.Random(11).randrange(256) for _ in range(600))
 
 
-def run_proc(*args: str, timeout: float = 60.0) -> tuple[int, str]:
-    """``tmrctl ARGS`` in a subprocess; (exit code, stderr)."""
+def run_proc(*args: str, timeout: float = 60.0) -> tuple[int, str, str]:
+    """``tmrctl ARGS`` in a subprocess; (exit code, stderr, stdout)."""
     p = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", *args], capture_output=True,
                        text=True, timeout=timeout, stdin=subprocess.DEVNULL)
-    return p.returncode, p.stderr + p.stdout
+    return p.returncode, p.stderr, p.stdout
 
 
-def run_inproc(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
-    """``tmrctl ARGS`` through cli.main; (exit code, stderr)."""
+def run_inproc(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
+    """``tmrctl ARGS`` through cli.main; (exit code, stderr, stdout)."""
     try:
         code = cli.main(list(args))
     except SystemExit as e:  # argparse errors
         code = e.code if isinstance(e.code, int) else 2
     out = capsys.readouterr()
-    return code, out.err + out.out
+    return code, out.err, out.out
 
 
-def assert_refused(code: int, text: str, needle: str) -> None:
+def assert_refused(code: int, err: str, out: str, needle: str, max_lines: int = 1) -> None:
+    """Exit 2, no traceback, and stderr is at most ``max_lines`` lines, one naming it."""
+    text = err + out
     assert "Traceback" not in text, text
     assert code == 2, text
-    lines = [ln for ln in text.splitlines() if needle.lower() in ln.lower()]
-    assert lines, f"no line names {needle!r}:\n{text}"
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert any(needle.lower() in ln.lower() for ln in lines), f"no line names {needle!r}:\n{text}"
+    assert len(lines) <= max_lines, f"{len(lines)} lines on stderr:\n{err}"
 
 
 # ------------------------------------------------------------------ files to feed the tools
@@ -139,8 +142,9 @@ def _fill(args: list[str], names: dict[str, Path | str]) -> list[str]:
 @pytest.mark.parametrize("args, needle", [c[1:] for c in INPROC], ids=[c[0] for c in INPROC])
 def test_refused_in_process(files, capsys, monkeypatch, tmp_path, args, needle):
     monkeypatch.chdir(tmp_path)  # sim writes runs/ here if it ever got that far
-    code, text = run_inproc(capsys, *_fill(args, files))
-    assert_refused(code, text, needle)
+    code, err, out = run_inproc(capsys, *_fill(args, files))
+    # config check lists every problem, then a count
+    assert_refused(code, err, out, needle, 2 if args[0] == "config" else 1)
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
 
 
@@ -206,17 +210,19 @@ PROC = [
 
 @pytest.mark.parametrize("args, needle", [c[1:] for c in PROC], ids=[c[0] for c in PROC])
 def test_refused_in_a_subprocess(files, tmp_path, args, needle):
-    code, text = run_proc(*_fill(args, {**files, "tmp": tmp_path}))
-    assert_refused(code, text, needle)
+    code, err, out = run_proc(*_fill(args, {**files, "tmp": tmp_path}))
+    # the demo says that the bench failed, then passes the bench's own line on
+    assert_refused(code, err, out, needle, 2 if "passes" in needle or needle == "t=3.0001"
+                   else 1)
     assert files["notasocket"].read_text() == "keep me\n"
 
 
 def test_lockstep_socket_path_holding_a_file_is_refused_not_deleted(files, tmp_path):
-    code, text = run_proc("run", "--config", "/dev/null", "--set",
-                          f'service.lockstep_socket="{files["notasocket"]}"', "--set",
-                          f'service.control_socket="{tmp_path}/ctl.sock"', "--set",
-                          "service.record=false", "--duration", "1", timeout=60)
-    assert_refused(code, text, "lockstep_socket")
+    code, err, out = run_proc("run", "--config", "/dev/null", "--set",
+                              f'service.lockstep_socket="{files["notasocket"]}"', "--set",
+                              f'service.control_socket="{tmp_path}/ctl.sock"', "--set",
+                              "service.record=false", "--duration", "1", timeout=60)
+    assert_refused(code, err, out, "lockstep_socket")
     assert files["notasocket"].read_text() == "keep me\n"
 
 
