@@ -246,7 +246,7 @@ def _load_truth(path: Path, bench_end: dict[str, Any]) -> tuple[Any, str]:
     from tmrctl.hil.truthlog import load_part
 
     try:
-        return np.load(path), ""
+        return np.load(path, allow_pickle=False), ""  # data only, never objects
     except (OSError, ValueError) as e:
         why = f"the bench's truth {path}: {getattr(e, 'strerror', '') or e}"
     part = path.with_name(path.name + ".part")
