@@ -6,6 +6,7 @@ from __future__ import annotations
 import sys
 
 from tmrctl.firmware import cliargs, config
+from tmrctl.firmware.lockstep import stale_socket_problem
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -23,7 +24,11 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {name} = {spec.default!r:28}  # {spec.allowed()}; {spec.doc}")
         return 0
     try:
-        config.load(a.file, overrides=a.set)
+        cfg = config.load(a.file, overrides=a.set)
+        # what `tmrctl run` refuses before it starts, on this machine
+        bad = stale_socket_problem(cfg["service"]["lockstep_socket"], "service.lockstep_socket")
+        if bad:
+            raise config.ConfigError([bad])
     except config.ConfigError as e:
         for line in e.problems:
             print(f"{line}", file=sys.stderr)
