@@ -8,7 +8,10 @@ reported together as a :class:`ConfigError` whose lines name the key and what is
 
 from __future__ import annotations
 
+import errno
 import math
+import os
+import stat
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -349,6 +352,19 @@ def parse_toml(data: bytes, origin: str) -> dict[str, Any]:
         raise ValueError(f"{origin}: cannot read TOML: {str(e).split(';')[0]}") from None
 
 
+def read_bounded(path: str | Path, limit: int) -> bytes:
+    """At most ``limit`` bytes of ``path``. A FIFO or a socket is refused (OSError) rather
+    than waited on: it is opened without blocking; a device such as /dev/null is read."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    with os.fdopen(fd, "rb") as f:
+        mode = os.fstat(f.fileno()).st_mode
+        if stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode):
+            raise OSError(errno.EINVAL, "not a regular file", str(path))
+        if stat.S_ISDIR(mode):
+            raise OSError(errno.EISDIR, "is a directory", str(path))
+        return f.read(limit)
+
+
 def _show(value: Any) -> str:
     """repr(value), cut short: a problem line never carries a whole hostile value."""
     r = repr(value)
@@ -387,9 +403,7 @@ def merge(cfg: dict[str, dict[str, Any]], data: Mapping[str, Any], origin: str,
 def read_toml(path: str | Path, problems: list[str]) -> dict[str, Any]:
     """Read a TOML file; a missing or malformed file becomes a problem line."""
     try:
-        with open(path, "rb") as f:
-            data = f.read(MAX_TOML_BYTES + 1)
-        return parse_toml(data, str(path))
+        return parse_toml(read_bounded(path, MAX_TOML_BYTES + 1), str(path))
     except FileNotFoundError:
         problems.append(f"{path}: no such file")
     except OSError as e:

@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from tmrctl.firmware.config import MAX_TOML_BYTES, parse_toml
+from tmrctl.firmware.config import MAX_TOML_BYTES, parse_toml, read_bounded
 
 
 class TerrainError(ValueError):
@@ -56,8 +56,7 @@ def load(name_or_file: str) -> Terrain:
         raise TerrainError(f"unknown terrain {name_or_file!r}; presets: "
                            + ", ".join(PRESETS) + ", or a .toml file")
     try:
-        with open(path, "rb") as f:
-            data = parse_toml(f.read(MAX_TOML_BYTES + 1), str(path))
+        data = parse_toml(read_bounded(path, MAX_TOML_BYTES + 1), str(path))
     except FileNotFoundError:
         raise TerrainError(f"{path}: no such terrain file") from None
     except OSError as e:

@@ -84,6 +84,8 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     f["dir"] = d
     f["fifo"] = d / "fifo.csv"
     os.mkfifo(f["fifo"])  # nothing ever writes to it: a read would block forever
+    f["fifo.toml"] = d / "fifo.toml"
+    os.mkfifo(f["fifo.toml"])
     return f
 
 
@@ -103,6 +105,9 @@ INPROC = [
     ("config check lockstep_socket", ["config", "check", "/dev/null", "--set",
                                       'service.lockstep_socket="{notasocket}"'],
      "not a socket"),
+    ("config check fifo", ["config", "check", "{fifo.toml}"], "not a regular file"),
+    ("sim --terrain fifo", ["sim", "--terrain", "{fifo.toml}"], "not a regular file"),
+    ("config check /dev/zero", ["config", "check", "/dev/zero"], "bytes"),
     ("sim --config binary", ["sim", "--config", "{binary.toml}"], "binary.toml"),
     ("sim --robot binary", ["sim", "--robot", "{binary.toml}"], "binary.toml"),
     ("sim --terrain binary", ["sim", "--terrain", "{binary.toml}"], "binary.toml"),
