@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from tmrctl.firmware import cliargs
-from tmrctl.firmware.cliargs import finite
+from tmrctl.firmware.cliargs import finite, output_dir_problem, output_file_problem
 from tmrctl.host.logload import LogRun
 from tmrctl.host.toolrun import ToolError, run_tool
 
@@ -70,6 +70,13 @@ def _replay(args: argparse.Namespace) -> int:
     from tmrctl.host.csvexport import CsvExport
     from tmrctl.host.table import format_table
 
+    # output paths are checked before the log is read, not found wrong at the end
+    bad = [f"--json {output_file_problem(args.json)}"] if args.json and \
+        output_file_problem(args.json) else []
+    if args.out and output_dir_problem(args.out):
+        bad.append(f"--out {output_dir_problem(args.out)}")
+    if bad:
+        raise ToolError("\n".join(bad))
     export = None
     if args.csv:
         topics = [t.strip() for t in args.csv.split(",") if t.strip()]
