@@ -3,14 +3,14 @@ problem (naming the key and the allowed range) and exit 2."""
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-from tmrctl.firmware import config
+from tmrctl.firmware import cliargs, config
+from tmrctl.firmware.lockstep import stale_socket_problem
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="tmrctl config", description=__doc__.splitlines()[0])
+    ap = cliargs.ArgumentParser(prog="tmrctl config", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     chk = sub.add_parser("check", help="validate a config file")
     chk.add_argument("file")
@@ -24,7 +24,11 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {name} = {spec.default!r:28}  # {spec.allowed()}; {spec.doc}")
         return 0
     try:
-        config.load(a.file, overrides=a.set)
+        cfg = config.load(a.file, overrides=a.set)
+        # what `tmrctl run` refuses before it starts, on this machine
+        bad = stale_socket_problem(cfg["service"]["lockstep_socket"], "service.lockstep_socket")
+        if bad:
+            raise config.ConfigError([bad])
     except config.ConfigError as e:
         for line in e.problems:
             print(f"{line}", file=sys.stderr)

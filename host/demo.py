@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from tmrctl.firmware import config, metrics
+from tmrctl.firmware import cliargs, config, metrics
 from tmrctl.firmware.rt import die_with_parent
 from tmrctl.hil import sim
 from tmrctl.hil.bench import FAULTS, BenchError, Fault, check_faults, service_overrides
@@ -246,7 +246,7 @@ def _load_truth(path: Path, bench_end: dict[str, Any]) -> tuple[Any, str]:
     from tmrctl.hil.truthlog import load_part
 
     try:
-        return np.load(path), ""
+        return np.load(path, allow_pickle=False), ""  # data only, never objects
     except (OSError, ValueError) as e:
         why = f"the bench's truth {path}: {getattr(e, 'strerror', '') or e}"
     part = path.with_name(path.name + ".part")
@@ -348,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
     from tmrctl.host import figures
     from tmrctl.host.table import format_table
 
-    ap = argparse.ArgumentParser(prog="tmrctl demo", description=__doc__.splitlines()[0])
+    ap = cliargs.ArgumentParser(prog="tmrctl demo", description=__doc__.splitlines()[0])
     add_arguments(ap)
     a = ap.parse_args(argv)
     sets = []

@@ -19,7 +19,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from tmrctl.firmware.cliargs import finite
+from tmrctl.firmware import cliargs
+from tmrctl.firmware.cliargs import finite, output_dir_problem, output_file_problem
 from tmrctl.host.logload import LogRun
 from tmrctl.host.toolrun import ToolError, run_tool
 
@@ -28,7 +29,7 @@ PROG = "tmrctl replay"
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``tmrctl replay`` argument parser."""
-    p = argparse.ArgumentParser(
+    p = cliargs.ArgumentParser(
         prog=PROG, description="Summary, Table-3 metrics, figures and re-run of a tmrctl MCAP "
         "log (from tmrctl sim, tmrctl record or the robot service).")
     p.add_argument("log", metavar="LOG.mcap", help="the log (rotated segments are followed)")
@@ -69,6 +70,13 @@ def _replay(args: argparse.Namespace) -> int:
     from tmrctl.host.csvexport import CsvExport
     from tmrctl.host.table import format_table
 
+    # output paths are checked before the log is read, not found wrong at the end
+    bad = [f"--json {output_file_problem(args.json)}"] if args.json and \
+        output_file_problem(args.json) else []
+    if args.out and output_dir_problem(args.out):
+        bad.append(f"--out {output_dir_problem(args.out)}")
+    if bad:
+        raise ToolError("\n".join(bad))
     export = None
     if args.csv:
         topics = [t.strip() for t in args.csv.split(",") if t.strip()]
