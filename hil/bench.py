@@ -38,6 +38,7 @@ import can
 
 from tmrctl.firmware import config as config_mod
 from tmrctl.firmware.cliargs import output_dir_problem, output_file_problem, seconds
+from tmrctl.firmware.devices.can_frames import open_bus
 from tmrctl.firmware.devices.gnss import Quality
 from tmrctl.firmware.geodesy import LocalTangentPlane
 from tmrctl.firmware.lockstep import BenchLockstep
@@ -189,8 +190,8 @@ class Bench:
         if self.lockstep:
             self.peer.frozen = True
         self.can_port = free_udp_port()
-        self.bus = can.Bus(interface="udp_multicast", channel=CAN_GROUP, port=self.can_port,
-                           fd=False, hop_limit=0)
+        # confined to loopback: the group joined on lo, TTL 0 (can_frames.open_bus)
+        self.bus = open_bus("udp_multicast", CAN_GROUP, {"port": self.can_port})
         wrap = any(f.name == "counter-wrap" for f in self.faults)
         rev = self.cfg["sim"]["encoder_reversed"]  # a miswired encoder, for tmrctl commission
         self.emu = EncoderCardEmulator(self.bus, counts_offset=(2**31 - 2000) if wrap else 0,

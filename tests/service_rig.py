@@ -13,6 +13,7 @@ from pathlib import Path
 import can
 
 from tmrctl.firmware import ctl_client
+from tmrctl.firmware.devices.can_frames import open_bus
 from tmrctl.firmware.devices.plc_blocks import PlcCommand, unpack_command_into
 from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
 from tmrctl.hil.devices.gnss_pty import PtyGnss
@@ -38,8 +39,7 @@ class Rig:
 
             self.peer = S7Peer().start()
             self.plc_port = self.peer.port
-        self.bus = can.Bus(interface="udp_multicast", channel="239.74.163.9",
-                           port=self.can_port, fd=False, hop_limit=0)
+        self.bus = open_bus("udp_multicast", "239.74.163.9", {"port": self.can_port})
         self.emu = EncoderCardEmulator(self.bus)
         self.theta = 0.0
         self.enc_silent = False

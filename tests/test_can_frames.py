@@ -27,6 +27,7 @@ from tmrctl.firmware.devices.can_frames import (
     UdpMulticastFrameWriter,
     frame_reader,
     frame_writer,
+    open_bus,
 )
 from tmrctl.firmware.devices.encoder_can import EncoderCard
 from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
@@ -49,8 +50,7 @@ def free_udp_port() -> int:
 
 
 def udp_bus(port: int) -> can.BusABC:
-    return can.Bus(interface="udp_multicast", channel=GROUP, port=port, fd=False,
-                   hop_limit=0)
+    return open_bus("udp_multicast", GROUP, {"port": port})
 
 
 def wait_readable(sock_owner: can.BusABC, timeout: float = 2.0) -> None:
@@ -78,8 +78,8 @@ def test_readers_are_chosen_by_bus():
     port = free_udp_port()
     bus = udp_bus(port)
     virt = can.Bus(interface="virtual", channel="frames-choice")
-    filtered = can.Bus(interface="udp_multicast", channel=GROUP, port=port, fd=False,
-                       hop_limit=0, can_filters=[{"can_id": 0x181, "can_mask": 0x7FF}])
+    filtered = open_bus("udp_multicast", GROUP,
+                        {"port": port, "can_filters": [{"can_id": 0x181, "can_mask": 0x7FF}]})
     try:
         readers = [frame_reader(bus), frame_reader(bus, direct=False), frame_reader(virt),
                    frame_reader(filtered)]
@@ -130,6 +130,9 @@ def test_udp_multicast_garbage_is_one_bad_frame_not_an_error(buses):
     try:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
             raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+            # the bus is confined to lo: only what is sent through lo reaches it
+            raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF,
+                           socket.inet_aton("127.0.0.1"))
             raw.sendto(b"\xc1garbage", (GROUP, port))  # 0xc1 is never valid msgpack
             raw.sendto(msgpack.packb({"arbitration_id": 5}), (GROUP, port))  # fields missing
             raw.sendto(msgpack.packb([1, 2, 3]), (GROUP, port))  # not a map

@@ -21,6 +21,11 @@ pending, else ``(can_id, data)`` with ``can_id`` in SocketCAN form (11/29-bit id
 that does not decode as a frame is returned as ``(BAD_FRAME, raw)`` so that the caller
 counts it; a broken socket raises ``OSError`` (the caller reopens the bus).
 
+``open_bus`` is how every part of tmrctl opens a bus: on udp_multicast it confines
+python-can's socket to this machine (``confine_to_loopback``), because python-can binds
+``0.0.0.0:<port>`` and joins the group on the default (external) interface, so that any
+host on the LAN could put frames on the stand-in bus.
+
 The sending side (``frame_writer``, used by the HIL bench's card emulator) is the same
 idea: on udp_multicast the datagram python-can's ``send`` would build (a test checks
 the bytes), sent on python-can's socket; ``bus.send`` otherwise.
@@ -31,6 +36,7 @@ from __future__ import annotations
 import os
 import socket
 import struct
+from collections.abc import Mapping
 from abc import ABC, abstractmethod
 from typing import Any
 
@@ -152,10 +158,113 @@ class UdpMulticastFrameReader(_SocketFrameReader):
                 aid, ext, data = d["arbitration_id"], d["is_extended_id"], d["data"]
                 if not 0 <= aid <= (CAN_EFF_MASK if ext else 0x7FF):
                     return (BAD_FRAME, bytes(self._view[:n]))  # python-can's check refuses it
+                if type(data) is not bytes:
+                    # bytes(N) of an int N would be N zero bytes: only a byte string or a
+                    # list of byte values (what pack_message may carry) is a payload
+                    if type(data) is not list or len(data) > 64:
+                        return (BAD_FRAME, bytes(self._view[:n]))
+                    data = bytes(data)  # ValueError/TypeError unless all are 0..255 ints
+                if len(data) > 64:
+                    return (BAD_FRAME, bytes(self._view[:n]))
                 return (socketcan_id(aid, ext, d["is_remote_frame"], d["is_error_frame"]),
-                        data if type(data) is bytes else bytes(data))
+                        data)
             except Exception:  # noqa: BLE001 - any undecodable datagram is one bad frame
                 return (BAD_FRAME, bytes(self._view[:n]))
+
+
+# Linux socket options the socket module does not name (linux/in.h, linux/in6.h).
+IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
+IPV6_MULTICAST_ALL = getattr(socket, "IPV6_MULTICAST_ALL", 29)
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+
+
+def loopback_multicast_socket(group: str, port: int) -> socket.socket:
+    """A UDP socket on multicast ``group``:``port`` that only this machine can reach.
+
+    python-can's ``GeneralPurposeUdpMulticastBus`` takes no interface: it binds
+    ``("", port)`` (so unicast datagrams to any address of the host are delivered too) and
+    joins the group with ``INADDR_ANY`` (the kernel picks the external interface). Here,
+    with the same options python-can sets otherwise (SO_REUSEADDR/PORT, SO_TIMESTAMPNS):
+
+    * bound to the *group* address, so that only datagrams addressed to the group reach
+      the socket, never unicast to one of the host's addresses;
+    * the group joined on ``lo`` only (interface 127.0.0.1 / the index of ``lo``), with
+      ``IP_MULTICAST_ALL`` off, so that the group's datagrams arriving on any other
+      interface are not delivered to this socket even when another program on the host
+      has joined the group there;
+    * ``IP_MULTICAST_IF`` 127.0.0.1 and TTL (hop limit) 0: what it sends leaves through
+      ``lo`` and is never put on a wire; multicast loop stays on, so the kernel still
+      delivers it to the other members on this machine.
+
+    Raises OSError when the host cannot do this (e.g. IPv6 multicast on a ``lo``
+    without the MULTICAST flag): refusing is safer than falling back to the LAN."""
+    infos = socket.getaddrinfo(group, port, type=socket.SOCK_DGRAM)
+    if not infos:
+        raise OSError(f"cannot resolve multicast group {group!r}")
+    family = infos[0][0]
+    sock = socket.socket(family, socket.SOCK_DGRAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if hasattr(socket, "SO_REUSEPORT"):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        packed = socket.inet_pton(family, group)
+        if family == socket.AF_INET:
+            lo = socket.inet_aton("127.0.0.1")
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, lo)
+            sock.bind((group, port))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, packed + lo)
+            sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
+        else:
+            lo_index = socket.if_nametoindex("lo")
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, 0)
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_LOOP, 1)
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_IF, lo_index)
+            sock.bind((group, port, 0, lo_index))
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_JOIN_GROUP,
+                            packed + struct.pack("@I", lo_index))
+            sock.setsockopt(socket.IPPROTO_IPV6, IPV6_MULTICAST_ALL, 0)
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
+def confine_to_loopback(bus: can.BusABC) -> None:
+    """Replace the socket of python-can's udp_multicast ``bus`` by one that only this
+    machine can reach (``loopback_multicast_socket``). A socket cannot be rebound, so a
+    new one takes the place of python-can's, which is closed. Raises OSError (also when
+    python-can's internals are not what this was written for: python-can 4.x)."""
+    mc = getattr(bus, "_multicast", None)
+    old = getattr(mc, "_socket", None)
+    if not isinstance(old, socket.socket) or not hasattr(mc, "group"):
+        raise OSError("udp_multicast bus without the python-can 4.x socket layout")
+    new = loopback_multicast_socket(mc.group, mc.port)
+    mc._socket = new
+    mc.timestamp_nanosecond = True
+    mc.received_ancillary_buffer_size = socket.CMSG_SPACE(mc.received_timestamp_struct_size)
+    mc._last_send_timeout = None
+    old.close()
+
+
+def open_bus(interface: str, channel: str | int,
+             kwargs: Mapping[str, Any] | None = None) -> can.BusABC:
+    """``can.Bus`` as tmrctl opens it. udp_multicast: no FD (platform.md), hop limit 0,
+    and confined to this machine (``confine_to_loopback``)."""
+    kw = dict(kwargs or {})
+    if interface != "udp_multicast":
+        return can.Bus(interface=interface, channel=channel, **kw)
+    kw.setdefault("fd", False)
+    kw["hop_limit"] = 0
+    bus = can.Bus(interface=interface, channel=channel, **kw)
+    try:
+        confine_to_loopback(bus)
+    except OSError:
+        bus.shutdown()
+        raise
+    return bus
 
 
 def frame_reader(bus: can.BusABC, direct: bool = True) -> FrameReader:

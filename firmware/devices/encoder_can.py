@@ -40,6 +40,7 @@ from tmrctl.firmware.devices.can_frames import (
     CAN_RTR_FLAG,
     FrameReader,
     frame_reader,
+    open_bus,
 )
 
 DBC_PATH = Path(__file__).resolve().parent.parent / "data" / "tmr_can.dbc"
@@ -254,13 +255,6 @@ class EncoderCard(HardwareComponent):
         """The python-can bus in use (None while closed)."""
         return self._bus
 
-    def _bus_params(self) -> dict[str, Any]:
-        kwargs = dict(self.bus_kwargs)
-        if self.interface == "udp_multicast":  # platform.md: no FD, stay on this host
-            kwargs.setdefault("fd", False)
-            kwargs.setdefault("hop_limit", 0)
-        return kwargs
-
     def _open_bus(self) -> can.BusABC:
         if self.interface not in can.VALID_INTERFACES:
             raise DeviceError(
@@ -268,7 +262,8 @@ class EncoderCard(HardwareComponent):
                 f"(channel {self.channel!r}); valid: {', '.join(sorted(can.VALID_INTERFACES))}"
             )
         try:
-            return can.Bus(interface=self.interface, channel=self.channel, **self._bus_params())
+            # udp_multicast: no FD, confined to this machine (can_frames.open_bus)
+            return open_bus(self.interface, self.channel, self.bus_kwargs)
         except Exception as exc:  # noqa: BLE001 - any driver failure is a configure error
             raise DeviceError(
                 f"encoder card: cannot open CAN interface {self.interface!r} channel "

@@ -24,7 +24,7 @@ from typing import Any
 
 import can
 
-from tmrctl.firmware.devices.can_frames import frame_writer
+from tmrctl.firmware.devices.can_frames import frame_writer, open_bus
 from tmrctl.firmware.devices.encoder_can import (
     CARD_RESET,
     COUNTS_FRAME,
@@ -72,11 +72,8 @@ class EncoderCardEmulator:
         if bus is None:
             if interface is None:
                 raise ValueError("EncoderCardEmulator needs a bus or an interface")
-            kwargs = dict(bus_kwargs or {})
-            if interface == "udp_multicast":  # platform.md
-                kwargs.setdefault("fd", False)
-                kwargs.setdefault("hop_limit", 0)
-            bus = can.Bus(interface=interface, channel=channel, **kwargs)
+            # udp_multicast: no FD, confined to this machine (can_frames.open_bus)
+            bus = open_bus(interface, channel, bus_kwargs)
             self._owns_bus = True
         else:
             self._owns_bus = False
