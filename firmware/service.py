@@ -91,7 +91,8 @@ def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
                  stale_after_s=e["stale_after"], direct_socket=e["direct_socket"],
                  sign_l=-1 if e["left_direction"] == "reversed" else 1,
                  sign_r=-1 if e["right_direction"] == "reversed" else 1,
-                 gyro_sign=-1 if e["gyro_direction"] == "reversed" else 1)
+                 gyro_sign=-1 if e["gyro_direction"] == "reversed" else 1,
+                 max_wheel_speed=cfg["robot"]["wheel_speed_max"])
     devices = {"plc": plc, "encoder": enc}
     if g["enabled"]:
         devices["gnss"] = create("gnss", "nmea_serial", port=g["port"], baudrate=g["baudrate"],
@@ -805,8 +806,11 @@ class Service:
                                       "connects", "connect_failures", "last_error")),
                "encoder": pick(self.enc, ("frames", "samples", "lost", "duplicates",
                                           "unpaired", "bad_frames", "card_resets",
-                                          "bus_errors")),
+                                          "bus_errors", "resyncs", "bad_bursts",
+                                          "drain_limited")),
                "estimator": {"fixes": est.fixes, "rejected": est.rejected}}
+        if isinstance(getattr(self.enc, "bad_by_reason", None), dict):
+            out["encoder"]["bad_by_reason"] = dict(self.enc.bad_by_reason)
         counters = getattr(self.gnss, "counters", None)
         if isinstance(counters, dict):
             out["gnss"] = dict(counters)

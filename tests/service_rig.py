@@ -10,8 +10,6 @@ import threading
 import time
 from pathlib import Path
 
-import can
-
 from tmrctl.firmware import ctl_client
 from tmrctl.firmware.devices.can_frames import open_bus
 from tmrctl.firmware.devices.plc_blocks import PlcCommand, unpack_command_into

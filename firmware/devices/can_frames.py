@@ -36,8 +36,8 @@ from __future__ import annotations
 import os
 import socket
 import struct
-from collections.abc import Mapping
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from typing import Any
 
 import can

@@ -15,6 +15,25 @@ reader pairs a STATUS with the COUNTS received just before it and accepts the pa
 when the CRC matches. Counters are absolute, so a duplicated frame can never add motion;
 duplicated cycles (same Seq and Timestamp) are counted and ignored.
 
+Plausibility (defence in depth, on any bus: a CRC is no authentication). A CRC-valid
+sample is still refused, counted as a bad frame by reason (``bad_by_reason``), and
+leaves the counters and the card clock where they were, when
+
+* ``speed``: a count step implies a sprocket speed beyond ``speed_margin`` times the
+  robot's physical limit ``max_wheel_speed`` over the card-clock step;
+* ``time_backwards``: the card clock steps back without the card's CardReset edge;
+* ``clock_ahead``: the card clock ran ahead of the host's clock since the first sample
+  by more than ``CLOCK_SLACK_S`` (+0.1 %), so a forged timestamp cannot buy the
+  time that a huge count step would need;
+* ``malformed``: a datagram that is no frame, or a frame of ours without 8 bytes.
+
+Forged samples can therefore move the odometry no faster than the robot can move. A
+burst (``bad_burst`` bad frames within ``bad_window_s``) makes the card DEGRADED for
+``bad_window_s``, as stale data does; when only refused samples arrive, the data goes
+stale and the supervisor stops as for a silent card. After ``lost_after_s`` without an
+accepted sample, the next CRC-valid sample re-anchors the counters (``resyncs``)
+without adding motion, so a real card that restarted unnoticed is followed again.
+
 Everything on the per-tick path (``read``) is plain ints/floats and ``struct``; the
 frames come from a ``FrameReader`` (``can_frames.py``), which for socketcan and
 udp_multicast reads python-can's socket directly instead of building ``can.Message``s.
@@ -62,6 +81,9 @@ ENCODER_FAULTS = LEFT_FAULT | RIGHT_FAULT
 
 YAW_RATE_SCALE = 1e-6  # rad/s per LSB
 TIMESTAMP_SCALE = 1e-6  # s per LSB
+
+CLOCK_SLACK_S = 0.1  # card clock may lead the host's by this much (plus 0.1 % drift)
+BAD_REASONS = ("malformed", "speed", "time_backwards", "clock_ahead")
 
 _DBC_NAMES = {"counts": "ENCODER_COUNTS", "status": "ENCODER_STATUS", "gyro": "GYRO"}
 _M32 = 0xFFFFFFFF
@@ -120,12 +142,17 @@ class EncoderCard(HardwareComponent):
     ``frames``, ``samples``, ``lost``, ``duplicates``, ``unpaired``, ``bad_frames``,
     ``foreign_frames``, ``error_frames``, ``gyro_frames``, ``gyro_lost``,
     ``gyro_duplicates``, ``card_resets``, ``quad_errors``, ``bus_errors``, ``reopens``,
-    ``reopen_failures``, ``drain_limited``.
+    ``reopen_failures``, ``drain_limited``, ``resyncs``, ``bad_bursts`` and
+    ``bad_by_reason`` (``BAD_REASONS`` -> count; their sum is ``bad_frames``).
+
+    ``max_wheel_speed`` (rad/s, the robot's physical sprocket limit; None: no speed
+    rule) and ``speed_margin`` set the plausibility limit of a count step (module doc).
 
     Health: OK with fresh samples; DEGRADED when the last sample is older than
     ``stale_after_s`` or the card flags an encoder fault; LOST before the first sample,
     after ``lost_after_s`` without samples, or while the bus is in error (the reader then
-    reopens it with exponential backoff from inside ``read``).
+    reopens it with exponential backoff from inside ``read``). DEGRADED also for
+    ``bad_window_s`` after a burst of ``bad_burst`` bad frames.
     """
 
     name = "encoder_can_card"
@@ -147,8 +174,19 @@ class EncoderCard(HardwareComponent):
         reopen_backoff_max_s: float = 2.0,
         bus: can.BusABC | None = None,
         direct_socket: bool = True,
+        max_wheel_speed: float | None = None,
+        speed_margin: float = 2.0,
+        bad_burst: int = 8,
+        bad_window_s: float = 0.1,
     ) -> None:
         super().__init__()
+        if max_wheel_speed is not None and not (0 < max_wheel_speed < math.inf):
+            raise DeviceError(f"encoder card: max_wheel_speed must be > 0 rad/s, got "
+                              f"{max_wheel_speed!r}")
+        if not (1.0 <= speed_margin < math.inf):
+            raise DeviceError(f"encoder card: speed_margin must be >= 1, got {speed_margin!r}")
+        if not (isinstance(bad_burst, int) and bad_burst >= 1 and 0 < bad_window_s < math.inf):
+            raise DeviceError("encoder card: need bad_burst >= 1 and bad_window_s > 0")
         if not isinstance(counts_per_rev, int) or isinstance(counts_per_rev, bool):
             raise DeviceError(
                 f"encoder card: counts_per_rev must be an int, got {counts_per_rev!r}"
@@ -199,6 +237,14 @@ class EncoderCard(HardwareComponent):
         self._bus: can.BusABC | None = bus
         self._owns_bus = bus is None
         self.direct_socket = bool(direct_socket)
+        self.max_wheel_speed = max_wheel_speed
+        self.speed_margin = float(speed_margin)
+        # counts per us of card clock at the plausibility limit (None: not checked)
+        self._max_counts_per_us = (None if max_wheel_speed is None else
+                                   max_wheel_speed * speed_margin * counts_per_rev
+                                   / math.tau * 1e-6)
+        self.bad_burst = bad_burst
+        self.bad_window_s = float(bad_window_s)
         self._reader: FrameReader | None = None
         self._retry_at: float | None = None  # set while the bus is in error
         self._backoff = self.reopen_backoff_s
@@ -242,6 +288,14 @@ class EncoderCard(HardwareComponent):
         self.reopens = 0
         self.reopen_failures = 0
         self.drain_limited = 0
+        self.resyncs = 0
+        self.bad_bursts = 0
+        self.bad_by_reason = dict.fromkeys(BAD_REASONS, 0)
+        self._bad_window_t = -math.inf
+        self._bad_window_n = 0
+        self._distrust_until = -math.inf
+        self._anchor_host = 0.0
+        self._anchor_card_us = 0
         self._pending: bytes | None = None
         self._have_sample = False
         self._have_status = False
@@ -373,7 +427,8 @@ class EncoderCard(HardwareComponent):
         age = now - self.arrival
         if age > self.lost_after_s:
             self.health = Health.LOST
-        elif age > self.stale_after_s or self.status & ENCODER_FAULTS:
+        elif (age > self.stale_after_s or self.status & ENCODER_FAULTS
+              or now < self._distrust_until):
             self.health = Health.DEGRADED
         else:
             self.health = Health.OK
@@ -423,7 +478,7 @@ class EncoderCard(HardwareComponent):
         if tap is not None:  # raw traffic for the log (the loop drains it)
             tap.append((can_id & CAN_EFF_MASK, data))
         if can_id == BAD_FRAME:
-            self.bad_frames += 1
+            self._bad("malformed", now)
             return
         if can_id & CAN_ERR_FLAG:
             self.error_frames += 1
@@ -442,7 +497,7 @@ class EncoderCard(HardwareComponent):
             self.foreign_frames += 1
             return
         if len(data) != 8:
-            self.bad_frames += 1
+            self._bad("malformed", now)
             return
         self.frames += 1
         if kind == 0:
@@ -488,17 +543,33 @@ class EncoderCard(HardwareComponent):
             self.count_r = self.sign_r * raw_r
             self.card_time_us = ts
             self._have_sample = True
+            self._anchor_host = now
+            self._anchor_card_us = ts
         else:
             dts = _signed32(ts - self._raw_ts)
-            if (reset_now and not self._reset_flag) or dts < 0:
+            if reset_now and not self._reset_flag:
                 # The card restarted: keep the counts continuous, bridge the clock with
                 # the host's arrival times.
                 self.card_resets += 1
                 self.card_time_us += max(1, round((now - self.arrival) * 1e6))
             else:
-                self.count_l += self.sign_l * _signed32(raw_l - self.raw_l)
-                self.count_r += self.sign_r * _signed32(raw_r - self.raw_r)
-                self.card_time_us += dts
+                dl = _signed32(raw_l - self.raw_l)
+                dr = _signed32(raw_r - self.raw_r)
+                why = self._implausible(dts, dl, dr, now)
+                if why is None:
+                    self.count_l += self.sign_l * dl
+                    self.count_r += self.sign_r * dr
+                    self.card_time_us += dts
+                elif now - self.arrival > self.lost_after_s:
+                    # nothing accepted for lost_after_s: follow this stream from here on,
+                    # without motion from the step, bridging the clock with host time
+                    self.resyncs += 1
+                    self.card_time_us += max(1, round((now - self.arrival) * 1e6))
+                    self._anchor_host = now
+                    self._anchor_card_us = self.card_time_us
+                else:
+                    self._bad(why, now)  # nothing of this sample is taken
+                    return
         self._reset_flag = reset_now
         self.raw_l = raw_l
         self.raw_r = raw_r
@@ -509,6 +580,35 @@ class EncoderCard(HardwareComponent):
         self.card_time = self.card_time_us * TIMESTAMP_SCALE
         self.arrival = now
         self.samples += 1
+
+    def _implausible(self, dts: int, dl: int, dr: int, now: float) -> str | None:
+        """Why a CRC-valid sample cannot be true (module doc), or None."""
+        if dts < 0:
+            return "time_backwards"
+        k = self._max_counts_per_us
+        if k is not None:
+            limit = k * dts + 2.0  # +2: quantisation of both ends of the step
+            if dl > limit or -dl > limit or dr > limit or -dr > limit:
+                return "speed"
+        host_us = (now - self._anchor_host) * 1.001e6 + CLOCK_SLACK_S * 1e6
+        if self.card_time_us + dts - self._anchor_card_us > host_us:
+            return "clock_ahead"
+        return None
+
+    def _bad(self, reason: str, now: float) -> None:
+        """Count one bad frame by reason; a burst distrusts the card for a while."""
+        self.bad_frames += 1
+        self.bad_by_reason[reason] += 1
+        if now - self._bad_window_t > self.bad_window_s:
+            self._bad_window_t = now
+            self._bad_window_n = 0
+        self._bad_window_n += 1
+        if self._bad_window_n >= self.bad_burst:
+            if now >= self._distrust_until:
+                self.bad_bursts += 1
+            self._distrust_until = now + self.bad_window_s
+            self._bad_window_t = now
+            self._bad_window_n = 0
 
     def _on_gyro(self, data: bytes, now: float) -> None:
         rate, word = GYRO_FRAME.unpack(data)
