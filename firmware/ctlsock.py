@@ -5,7 +5,10 @@ every few ticks); a poll never blocks, does at most ``max_requests_per_poll`` re
 stops starting new work once ``max_work_s`` is spent (one request is always served if
 one is waiting, so a stalled VM cannot starve the socket). Each client has a bounded input
 buffer (``max_line`` bytes per line) and the number of clients is bounded
-(``max_clients``).
+(``max_clients``). Each client has ``line_timeout_s`` to complete a line from its first
+byte (a byte does not reset it, so a slow drip cannot hold a slot), and when all slots
+are taken the client idle the longest (no complete line for the longest time, nothing
+being served) is evicted, so that a new operator connection always gets an answer.
 
 Protocol, version 1
 -------------------
@@ -39,8 +42,11 @@ Errors name the problem: malformed JSON (with the column), not UTF-8, not an obj
 missing/unknown ``cmd``, a missing field, an unknown field, a wrong type, a handler
 exception (``internal error ...``: it never propagates into the loop). A line longer than
 ``max_line`` bytes gets an error reply and the connection is closed. A client that stays
-silent for ``idle_timeout_s`` is sent an error and closed. Beyond ``max_clients`` a new
-connection gets ``{"ok": false, "error": "too many clients ..."}`` and is closed.
+silent for ``idle_timeout_s``, or that leaves a line incomplete for ``line_timeout_s``
+from its first byte, is sent an error and closed. A new connection beyond
+``max_clients`` evicts the longest-idle client (which is sent ``evicted ...``); only when
+every client is being served does it get ``{"ok": false, "error": "too many clients
+..."}`` and is closed.
 Non-finite floats in a reply are written as ``null``.
 
 Example::
@@ -206,13 +212,16 @@ def _error_line(message: str, req_id: Any = None) -> bytes:
 
 
 class _Client:
-    __slots__ = ("sock", "inbuf", "outbuf", "last_active", "eof", "queued", "events")
+    __slots__ = ("sock", "inbuf", "outbuf", "last_active", "eof", "queued", "events",
+                 "line_t0", "last_line")
 
     def __init__(self, sock: socket.socket, now: float) -> None:
         self.sock = sock
         self.inbuf = bytearray()
         self.outbuf = bytearray()
         self.last_active = now
+        self.line_t0 = now  # first byte of the line now in inbuf
+        self.last_line = now  # connect, or the last complete line (eviction order)
         self.eof = False  # the peer shut down its sending side
         self.queued = False  # in the server's queue of clients with complete lines
         self.events = selectors.EVENT_READ
@@ -236,6 +245,7 @@ class ControlSocketServer:
         max_line: int = 4096,
         max_requests_per_poll: int = 4,
         idle_timeout_s: float = 30.0,
+        line_timeout_s: float = 5.0,
         max_outbuf: int = 65536,
         backlog: int = 16,
     ) -> None:
@@ -254,6 +264,8 @@ class ControlSocketServer:
                 raise DeviceError(f"control socket {name} must be an int >= 1, got {value!r}")
         if not (idle_timeout_s > 0.0):
             raise DeviceError(f"control socket idle_timeout_s must be > 0, got {idle_timeout_s!r}")
+        if not (0.0 < line_timeout_s < math.inf):
+            raise DeviceError(f"control socket line_timeout_s must be > 0, got {line_timeout_s!r}")
         self.path = os.fspath(path)
         if len(os.fsencode(self.path)) > _SUN_PATH_MAX:
             raise DeviceError(
@@ -265,6 +277,7 @@ class ControlSocketServer:
         self.max_line = max_line
         self.max_requests_per_poll = max_requests_per_poll
         self.idle_timeout_s = float(idle_timeout_s)
+        self.line_timeout_s = float(line_timeout_s)
         self.max_outbuf = max_outbuf
         # counters
         self.accepted = 0
@@ -274,6 +287,8 @@ class ControlSocketServer:
         self.handler_errors = 0
         self.dropped_oversize = 0
         self.dropped_idle = 0
+        self.dropped_line_timeout = 0
+        self.evicted = 0
         self.dropped_partial = 0
         self.dropped_slow = 0
         self.dropped_broken = 0
@@ -397,7 +412,8 @@ class ControlSocketServer:
             if client.sock.fileno() >= 0:
                 self._after_serve(client)
         if now >= self._next_idle_scan:
-            self._next_idle_scan = now + min(0.1, self.idle_timeout_s / 4.0)
+            self._next_idle_scan = now + min(0.1, self.idle_timeout_s / 4.0,
+                                             self.line_timeout_s / 4.0)
             self._drop_idle(now)
         return served
 
@@ -412,7 +428,7 @@ class ControlSocketServer:
                 self.last_error = f"accept: {exc}"
                 return
             sock.setblocking(False)
-            if len(self._clients) >= self.max_clients:
+            if len(self._clients) >= self.max_clients and not self._evict_one():
                 self.rejected_clients += 1
                 self._send_now(sock, _error_line(f"too many clients (max {self.max_clients})"))
                 sock.close()
@@ -421,6 +437,19 @@ class ControlSocketServer:
             self._clients[sock.fileno()] = client
             self._sel.register(sock, selectors.EVENT_READ, client)
             self.accepted += 1
+
+    def _evict_one(self) -> bool:
+        """Close the client idle the longest (nothing queued or pending for it); False if
+        every client is being served."""
+        idle = [c for c in self._clients.values() if not c.queued and not c.outbuf]
+        if not idle:
+            return False
+        oldest = min(idle, key=lambda c: c.last_line)
+        self.evicted += 1
+        self._reply_and_close(oldest, _error_line(
+            f"evicted: the server is full (max {self.max_clients} clients) and this "
+            "connection was idle the longest"))
+        return True
 
     def _read(self, client: _Client, now: float) -> None:
         try:
@@ -441,6 +470,8 @@ class ControlSocketServer:
             return
         client.last_active = now
         buf = client.inbuf
+        if not buf:
+            client.line_t0 = now  # the deadline of this line runs from its first byte
         buf += data
         nl = buf.find(b"\n")
         if nl < 0:
@@ -481,7 +512,7 @@ class ControlSocketServer:
             return 1  # blank lines are ignored but count as work
         self.requests += 1
         client.outbuf += self._handle_line(line)
-        client.last_active = time.perf_counter()
+        client.last_active = client.last_line = client.line_t0 = time.perf_counter()
         self._flush(client)
         return 1
 
@@ -618,8 +649,13 @@ class ControlSocketServer:
 
     def _drop_idle(self, now: float) -> None:
         limit = self.idle_timeout_s
+        line_limit = self.line_timeout_s
         for client in list(self._clients.values()):
-            if now - client.last_active > limit:
+            if client.inbuf and not client.queued and now - client.line_t0 > line_limit:
+                self.dropped_line_timeout += 1
+                self._reply_and_close(client, _error_line(
+                    f"request line not completed within {line_limit:g} s; closing"))
+            elif now - client.last_active > limit:
                 self.dropped_idle += 1
                 self._reply_and_close(
                     client, _error_line(f"idle for more than {limit:g} s; closing")
@@ -658,6 +694,8 @@ class ControlSocketServer:
             "handler_errors": self.handler_errors,
             "dropped_oversize": self.dropped_oversize,
             "dropped_idle": self.dropped_idle,
+            "dropped_line_timeout": self.dropped_line_timeout,
+            "evicted": self.evicted,
             "dropped_partial": self.dropped_partial,
             "dropped_slow": self.dropped_slow,
             "dropped_broken": self.dropped_broken,

@@ -365,31 +365,103 @@ def test_idle_poll_is_cheap(sock_path):
             c.close()
 
 
-def test_client_limit(sock_path):
+def test_client_limit_evicts_the_longest_idle_client(sock_path):
     with ControlSocketServer(sock_path, handler=lambda c, a: {}, max_clients=8) as srv:
         kept = [connect(sock_path) for _ in range(8)]
         for _ in range(20):
             srv.poll()
         assert srv.client_count == 8
-        extra = [connect(sock_path) for _ in range(2)]
-        for x in extra:
-            data = wait_eof(srv, x)
-            assert "too many clients (max 8)" in json.loads(data.splitlines()[0])["error"]
-        assert srv.rejected_clients == 2 and srv.client_count == 8
-        for c in kept:  # the first eight still work
+        for c in kept[1:]:  # all but the first have completed a request since
             c.sendall(b'{"cmd":"status"}\n')
             (reply,), _ = read_lines(srv, c, 1)
             assert reply["ok"] is True
-        kept.pop().close()
-        deadline = time.monotonic() + 2
-        while srv.client_count == 8 and time.monotonic() < deadline:
-            srv.poll()
-        late = connect(sock_path)
-        late.sendall(b'{"cmd":"status"}\n')
-        (reply,), _ = read_lines(srv, late, 1)
-        assert reply["ok"] is True
-        for c in [*kept, *extra, late]:
+        extra = connect(sock_path)
+        extra.sendall(b'{"cmd":"status"}\n')
+        (reply,), _ = read_lines(srv, extra, 1)
+        assert reply["ok"] is True  # the new connection is answered, not refused
+        data = wait_eof(srv, kept[0])  # the one idle the longest made room
+        assert "evicted" in json.loads(data.splitlines()[0])["error"]
+        assert srv.evicted == 1 and srv.rejected_clients == 0 and srv.client_count == 8
+        for c in kept[1:]:  # the others still work
+            c.sendall(b'{"cmd":"status"}\n')
+            (reply,), _ = read_lines(srv, c, 1)
+            assert reply["ok"] is True
+        for c in [*kept, extra]:
             c.close()
+
+
+def test_a_dripping_client_cannot_hold_its_line_open(sock_path):
+    """One byte at a time does not reset the deadline of a complete line."""
+    with ControlSocketServer(sock_path, handler=lambda c, a: {}, line_timeout_s=0.4,
+                             idle_timeout_s=30.0) as srv:
+        drip = connect(sock_path)
+        t0 = time.monotonic()
+        buf = b""
+        while time.monotonic() - t0 < 3.0:
+            with contextlib.suppress(BlockingIOError, BrokenPipeError, ConnectionError):
+                drip.send(b" ")
+            srv.poll()
+            try:
+                chunk = drip.recv(4096)
+            except BlockingIOError:
+                time.sleep(0.02)
+                continue
+            except ConnectionResetError:
+                break
+            if not chunk:
+                break
+            buf += chunk
+        assert 0.4 <= time.monotonic() - t0 < 2.0
+        assert b"not completed within 0.4 s" in buf and srv.dropped_line_timeout == 1
+        drip.close()
+
+
+def test_slow_and_silent_clients_cannot_lock_the_operator_out(sock_path):
+    """Finding 5: eight slow-drip and eight silent connections; stop and status from a
+    new client are answered promptly, every time."""
+    sup = make_supervisor()
+    with ControlSocketServer(sock_path, handler=service_handler(sup)) as srv, serving(srv):
+        stop_drip = threading.Event()
+        drips = [socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) for _ in range(8)]
+        for d in drips:
+            d.connect(sock_path)
+
+        def dripper():
+            while not stop_drip.wait(0.05):
+                for d in drips:
+                    with contextlib.suppress(OSError):
+                        d.send(b"{")
+
+        th = threading.Thread(target=dripper, daemon=True)
+        th.start()
+        silent = []
+        for _ in range(8):
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.connect(sock_path)
+            silent.append(s)
+        try:
+            time.sleep(0.3)
+            took, errors = [], []
+            for i in range(12):
+                t0 = time.monotonic()
+                try:
+                    reply = ctl_client.request(sock_path, "stop" if i % 2 else "status",
+                                               timeout=2.0)
+                except ctl_client.ControlProtocolError as exc:
+                    errors.append(str(exc))
+                    continue
+                took.append(time.monotonic() - t0)
+                assert "too many clients" not in reply.get("error", "")
+                assert "status" in reply or "message" in reply or "error" in reply
+            assert not errors, errors
+            prompt = sum(x < 0.25 for x in took)
+            assert prompt >= 10, f"answer times {took}"
+            assert srv.evicted >= 8 and srv.rejected_clients == 0
+        finally:
+            stop_drip.set()
+            th.join(2.0)
+            for s in [*drips, *silent]:
+                s.close()
 
 
 def test_socket_file_removed_on_close_and_stale_file_replaced(sock_path, tmp_path):
