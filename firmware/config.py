@@ -223,6 +223,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "loop_stall_limit": K(0.025, 0.004, 1.0, "a tick this long after the previous one "
                               "while torque is produced: SAFE_STOP (loop stall), s"),
         "start_distance": K(0.5, 0.01, 100.0, "start only this close to the path start, m"),
+        "start_heading": K(0.5, 0.01, 3.1416,
+                           "start only this close to the path's start heading (when the "
+                           "heading is known), rad"),
     },
     "service": {
         "control_socket": K("/run/tmrctl/ctl.sock", doc="operator control socket path"),
@@ -241,6 +244,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "lockstep_socket": K("", doc="HIL lockstep: take ticks from this socket"),
         "autostart": K("", doc="arm and start this trajectory by itself (HIL demo); "
                        "the word arm: arm only"),
+        "trajectory_dir": K("/var/lib/tmrctl/trajectories",
+                            doc="start loads trajectory files only from under this "
+                                "directory (empty: built-in paths only)"),
         "log_raw": K(True, doc="log the raw device traffic (PLC blocks, CAN, NMEA)"),
         "summary_file": K("", doc="write timing, stops and events here as JSON at exit"),
         "log_level": K("info", choices=("debug", "info", "warning", "error"),

@@ -117,6 +117,31 @@ def request(path: str, cmd: str, timeout: float = 2.0, **args: Any) -> dict[str,
     return reply
 
 
+LOAD_WAIT_S = 90.0  # a trajectory file is loaded off the loop; the service's own limit is 60 s
+
+
+def wait_for_start(path: str, reply: dict[str, Any], timeout: float = 2.0,
+                   wait_s: float = LOAD_WAIT_S) -> dict[str, Any]:
+    """The final outcome of a ``start`` whose reply says a file is ``loading``: polls
+    ``status`` until the service reports how that load ended (a reply-like dict with
+    ``ok`` and ``message`` or ``error``). Other replies are returned as they are."""
+    seq = reply.get("loading")
+    if not reply.get("ok") or not isinstance(seq, int) or isinstance(seq, bool):
+        return reply
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        status = request(path, "status", timeout=timeout).get("status", {})
+        out = (status.get("trajectory_load") or {}).get("outcome") if isinstance(
+            status, dict) else None
+        if isinstance(out, dict) and out.get("seq") == seq:
+            ok = bool(out.get("ok"))
+            msg = str(out.get("message", ""))
+            return {"ok": ok, "id": reply.get("id"), **({"message": msg} if ok
+                                                        else {"error": msg})}
+        time.sleep(0.1)
+    raise ControlProtocolError(f"the trajectory did not finish loading within {wait_s:g} s")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="tmrctl ctl",
@@ -179,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
         args["trajectory"] = _trajectory_arg(ns.trajectory)
     try:
         reply = request(ns.socket, ns.cmd, timeout=ns.timeout, **args)
+        if ns.cmd == "start":
+            reply = wait_for_start(ns.socket, reply, ns.timeout)
     except (ControlConnectionError, ControlProtocolError) as exc:
         print(f"tmrctl ctl: {exc}", file=sys.stderr)
         return 2

@@ -54,6 +54,7 @@ from tmrctl.firmware.supervisor import (
 )
 from tmrctl.firmware.telemetry import RAW_CAN, RAW_NMEA, RAW_PLC, TelemetryPublisher
 from tmrctl.firmware.timing import FixedRateClock, LoopClock, TimingStats
+from tmrctl.firmware.trajectory_loader import BUILTIN, LoadError, TrajectoryLoader, lexical_check
 
 log = logging.getLogger("tmrctl.run")
 
@@ -174,6 +175,11 @@ class Service:
             cfg["gnss"]["min_quality"]) + 1
         self._fix_t = -math.inf
         self._pending_start: reference.Trajectory | None = None
+        # trajectory files: loaded off the loop thread (firmware/trajectory_loader.py)
+        self.loader = TrajectoryLoader(svc["trajectory_dir"], cfg["trajectory"]["speed"])
+        self._preloaded: dict[str, reference.Trajectory] = {}  # autostart, before the loop
+        self.load_outcome: dict[str, Any] | None = None  # how the last file start ended
+        self._cancel_load = 0  # loads up to this seq were cancelled by stop/disarm
         self.barrier_waits = 0
         self.barrier_timeouts = 0
         self._t_ctl = (0.0, 0.0)
@@ -270,17 +276,23 @@ class Service:
             self._reset_until = self.now + 0.1
             ok, msg = self.sup.arm(t)
         elif cmd == "disarm":
+            self._cancel_load = self.loader.seq  # a file still loading does not start
             ok, msg = self.sup.disarm(t)
             self.stack.stop()
             self.commission.cancel()
         elif cmd == "stop":
+            self._cancel_load = self.loader.seq  # a file still loading does not start
             if self.commission.task is not None:
                 self.commission.task.abort("stop requested by operator")
                 ok, msg = True, f"stopping {self.commission.task.name}"
             else:
                 ok, msg = self.sup.stop(t)
         elif cmd == "start":
+            seq = self.loader.seq
             ok, msg = self.start_trajectory(str(args.get("trajectory", "figure8")))
+            if ok and self.loader.seq != seq:  # a file: the start follows its load
+                self.telemetry.publish_event(t, "operator", f"{cmd}: {msg}")
+                return {"ok": True, "message": msg, "loading": self.loader.seq}
         elif cmd == "commission":
             return self.commission_request(args)
         else:
@@ -361,6 +373,8 @@ class Service:
         self.notifier.status(f"{st.value}; {_shout(reason)}")
 
     def start_trajectory(self, name: str) -> tuple[bool, str]:
+        """Start a built-in path now, or hand a file to the loader (the start follows
+        in ``_poll_loader``; nothing here touches the file system)."""
         ok, msg = self.sup.start_check()
         if not ok:
             return False, msg
@@ -368,17 +382,57 @@ class Service:
         if blocker:
             return False, blocker
         tr = self.cfg["trajectory"]
+        if name in self._preloaded:
+            return self._start_with(self._preloaded[name], name)
+        if name not in BUILTIN:
+            why = lexical_check(name, self.loader.trajectory_dir)
+            if why is not None:
+                return False, f"trajectory {name}: {why}"
+            if self.loader.busy:
+                return False, "a trajectory file is still loading; try again"
+            self.loader.submit(name)
+            return True, f"loading {name}; the start follows (see status trajectory_load)"
         try:
             traj = reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"])
         except reference.TrajectoryError as e:
             return False, str(e)
-        traj = reference.soft_start(traj, tr["ramp_s"])  # from standstill, without a step
-        x0, y0 = traj.sample(0.0)[:2]
+        return self._start_with(traj, name)
+
+    def _poll_loader(self) -> None:
+        """A finished file load (from the loop, never blocking): start it, or say why not."""
+        res = self.loader.poll()
+        if res is None:
+            return
+        if res.trajectory is None:
+            ok, msg = False, res.error
+        elif res.seq <= self._cancel_load:
+            ok, msg = False, f"{res.name} loaded after a stop or disarm: not started"
+        elif not self.sup.start_check()[0]:
+            ok, msg = False, f"{self.sup.start_check()[1]} (when {res.name} loaded)"
+        else:
+            ok, msg = self._start_with(res.trajectory, res.name)
+        self.load_outcome = {"seq": res.seq, "ok": ok, "message": msg,
+                             "load_s": round(res.seconds, 3)}
+        if ok:
+            self.telemetry.publish_event(self.t, "operator", f"start: {msg}")
+        else:
+            log.warning("start %s refused: %s", res.name, msg)
+
+    def _start_with(self, traj: reference.Trajectory, name: str) -> tuple[bool, str]:
+        # from standstill, without a step
+        traj = reference.soft_start(traj, self.cfg["trajectory"]["ramp_s"])
+        x0, y0, h0 = traj.sample(0.0)[:3]
         d = math.hypot(self.stack.x - x0, self.stack.y - y0)
         limit = self.cfg["safety"]["start_distance"]
         if d > limit:
             return False, (f"robot is {d:.2f} m from the start of {traj.name} "
                            f"(allowed {limit:.2f} m)")
+        hlim = self.cfg["safety"]["start_heading"]
+        dh = abs(math.remainder(self.stack.phi - h0, math.tau))
+        if self.stack.est.heading_known and dh > hlim:
+            return False, (f"robot heading {self.stack.phi:.2f} rad differs from the start "
+                           f"heading of {traj.name}, {h0:.2f} rad, by {dh:.2f} rad "
+                           f"(allowed {hlim:.2f} rad)")
         ok, msg = self.sup.start(self.t)
         if ok:
             # the controller is attached at the start of the next tick (the "start" input
@@ -412,6 +466,7 @@ class Service:
             # the GNSS adapter's counters: sentences, frames, refusals by reason
             "gnss": dict(getattr(self.gnss, "counters", None) or {}),
             "recorder": self.recmon.status(),
+            "trajectory_load": {**self.loader.status(), "outcome": self.load_outcome},
         }
 
     # ------------------------------------------------------------------ the tick
@@ -710,6 +765,11 @@ class Service:
         self._cpus = os.sched_getaffinity(0)  # before pinning: the recorder's choice
         self.cpu_report = pin_to_cpu(self.cfg["service"]["cpu"])
         log.info("service: %s", self.cpu_report)
+        if self.autostart and self.autostart not in (*BUILTIN, "arm"):
+            try:  # before the loop runs: the only load that may wait
+                self._preloaded[self.autostart] = self.loader.load_now(self.autostart)
+            except LoadError as e:
+                raise DeviceError(f"service.autostart: {e}") from None
         self.start_devices()
         self.start_recorder()
         if self.clock is None:  # bind only now: the bench starts stepping when we exist
@@ -763,6 +823,7 @@ class Service:
                 self._drain_events()
             if self.ctl is not None and n % 5 == 0:
                 self.ctl.poll()
+                self._poll_loader()
             if n % 50 == 25:
                 self._check_recorder()
             if n % self._status_every == 0:
@@ -848,6 +909,7 @@ class Service:
                 log.error("device shutdown: %s", e)
         if self.ctl is not None:
             self.ctl.close()
+        self.loader.close()
         self.telemetry.close()
         if self.recorder is not None:
             self.recorder.send_signal(signal.SIGTERM)

@@ -68,6 +68,16 @@ def _tmrctl(*args: str) -> list[str]:
     return [sys.executable, "-m", "tmrctl.host.cli", *args]
 
 
+def _autostart_sets(trajectory: str) -> list[str]:
+    """The service starts ``trajectory`` by itself; a file is loaded only from under
+    ``service.trajectory_dir``, so that is set to the file's directory."""
+    if trajectory in ("figure8", "circle", "line", "arm"):  # "arm": arm only
+        return [f'service.autostart="{trajectory}"']
+    path = os.path.abspath(trajectory)
+    return [f'service.autostart="{path}"',
+            f'service.trajectory_dir="{os.path.dirname(path)}"']
+
+
 def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: list[str],
              sets: list[str], quiet: bool = False) -> dict[str, Any]:
     """Run bench + service; returns the metrics (raises BenchError on a failed start)."""
@@ -120,7 +130,7 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
                     f'service.control_socket="{work / "ctl.sock"}"',
                     f'service.telemetry_socket="{work / "tel.sock"}"',
                     f'service.log_dir="{logs}"', f'service.summary_file="{summary}"',
-                    f'service.autostart="{auto}"',
+                    *_autostart_sets(auto),
                     "service.status_period=0.5", *lockstep_sets]
         if not lockstep:
             # the bench is a Python process on a shared VM: a frame can be 10 ms late

@@ -116,7 +116,10 @@ status_period = 0.2
             env={**os.environ, **(env or {})}, start_new_session=True)
 
     def request(self, cmd: str, **args: object) -> dict:
-        return ctl_client.request(self.ctl, cmd, **args)
+        reply = ctl_client.request(self.ctl, cmd, **args)
+        if cmd == "start":  # a file: the outcome once it is loaded
+            reply = ctl_client.wait_for_start(self.ctl, reply)
+        return reply
 
     def wait_state(self, want: str, timeout: float = 10.0) -> dict:
         deadline = time.monotonic() + timeout

@@ -22,9 +22,11 @@ leaves the counters and the card clock where they were, when
 * ``speed``: a count step implies a sprocket speed beyond ``speed_margin`` times the
   robot's physical limit ``max_wheel_speed`` over the card-clock step;
 * ``time_backwards``: the card clock steps back without the card's CardReset edge;
-* ``clock_ahead``: the card clock ran ahead of the host's clock since the first sample
-  by more than ``CLOCK_SLACK_S`` (+0.1 %), so a forged timestamp cannot buy the
-  time that a huge count step would need;
+* ``clock_ahead``: the card clock ran ahead of the host's clock since the anchor by
+  more than ``CLOCK_SLACK_S`` (+0.1 %), so a forged timestamp cannot buy the time that
+  a huge count step would need. The anchor is the newest sample when the queue is
+  first empty (frames queued before the loop ran are old); until then the slack is
+  ``STARTUP_SLACK_S``;
 * ``malformed``: a datagram that is no frame, or a frame of ours without 8 bytes.
 
 Forged samples can therefore move the odometry no faster than the robot can move. A
@@ -83,6 +85,7 @@ YAW_RATE_SCALE = 1e-6  # rad/s per LSB
 TIMESTAMP_SCALE = 1e-6  # s per LSB
 
 CLOCK_SLACK_S = 0.1  # card clock may lead the host's by this much (plus 0.1 % drift)
+STARTUP_SLACK_S = 1.0  # ... until the frames queued before the loop ran are read
 BAD_REASONS = ("malformed", "speed", "time_backwards", "clock_ahead")
 
 _DBC_NAMES = {"counts": "ENCODER_COUNTS", "status": "ENCODER_STATUS", "gyro": "GYRO"}
@@ -296,6 +299,7 @@ class EncoderCard(HardwareComponent):
         self._distrust_until = -math.inf
         self._anchor_host = 0.0
         self._anchor_card_us = 0
+        self._caught_up = False
         self._pending: bytes | None = None
         self._have_sample = False
         self._have_status = False
@@ -413,6 +417,8 @@ class EncoderCard(HardwareComponent):
             for _ in range(self.max_frames_per_read):
                 frame = recv()
                 if frame is None:
+                    if not self._caught_up and self._have_sample:
+                        self._catch_up(now)
                     break
                 self._on_frame(frame[0], frame[1], now)
             else:
@@ -581,6 +587,13 @@ class EncoderCard(HardwareComponent):
         self.arrival = now
         self.samples += 1
 
+    def _catch_up(self, now: float) -> None:
+        """The first time the queue is empty after samples: what queued before the loop
+        ran is read, so the newest sample anchors the card clock to the host's."""
+        self._caught_up = True
+        self._anchor_host = now
+        self._anchor_card_us = self.card_time_us
+
     def _implausible(self, dts: int, dl: int, dr: int, now: float) -> str | None:
         """Why a CRC-valid sample cannot be true (module doc), or None."""
         if dts < 0:
@@ -590,7 +603,8 @@ class EncoderCard(HardwareComponent):
             limit = k * dts + 2.0  # +2: quantisation of both ends of the step
             if dl > limit or -dl > limit or dr > limit or -dr > limit:
                 return "speed"
-        host_us = (now - self._anchor_host) * 1.001e6 + CLOCK_SLACK_S * 1e6
+        slack = CLOCK_SLACK_S if self._caught_up else STARTUP_SLACK_S
+        host_us = (now - self._anchor_host) * 1.001e6 + slack * 1e6
         if self.card_time_us + dts - self._anchor_card_us > host_us:
             return "clock_ahead"
         return None
