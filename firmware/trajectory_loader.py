@@ -13,9 +13,11 @@ first line quoted back. Here:
   directories and sockets are refused), and the path the descriptor really names
   (``/proc/self/fd``) is checked again, so a rename in between cannot escape;
 * the parsing itself runs in a worker *process* (``python -m
-  tmrctl.firmware.trajectory_loader``) under ``nice``, an address-space limit and a
-  CPU-time limit, because a parse in a thread of the control process would hold the GIL
-  for milliseconds at a time and make the loop late. The worker reads the already opened
+  tmrctl.firmware.trajectory_loader``) under ``SCHED_IDLE`` (only CPU time nobody else
+  wants: a nice-19 worker still delayed the bench's PLC peer enough to make the loop
+  skip ticks on the loaded CI VM), an address-space limit and a CPU-time limit, because
+  a parse in a thread of the control process would hold the GIL for milliseconds at a
+  time and make the loop late. The worker reads the already opened
   descriptor (inherited; no path is opened twice), builds the trajectory with
   ``reference.make`` (the one CSV implementation) and sends it back as a table on the
   uniform 10 ms grid: a JSON header line and the float64 rows. The thread gives up
@@ -37,7 +39,6 @@ import queue
 import re
 import selectors
 import stat
-import subprocess
 import sys
 import threading
 import time
@@ -51,7 +52,7 @@ from tmrctl.firmware import reference
 BUILTIN = ("figure8", "circle", "line")
 MAX_BYTES = 128 * 1024 * 1024  # a 10^6-row t,x,y CSV is ~30 MB
 MAX_ROWS = 4_000_000  # grid rows (10 ms): 11 h of path, 224 MB of table
-TIMEOUT_S = 60.0  # the 10^6-row CSV took 21 s at nice 19 on the shared 2-core VM
+TIMEOUT_S = 60.0  # a 10^6-row CSV: 6.5 s of CPU (21 s at nice 19 on the loaded CI VM)
 WORKER_MEMORY = 3 * 1024**3  # address space of the worker process, bytes
 GRID_DT = 0.01  # s, the grid the worker sends (reference.SampledTrajectory's)
 
@@ -202,6 +203,7 @@ class TrajectoryLoader:
         self.failures = 0
         self.last: LoadResult | None = None
         self._done: LoadResult | None = None
+        self._proc: _Worker | None = None
         self._q: queue.SimpleQueue[tuple[int, str] | None] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._serve, name="trajectory-loader",
                                         daemon=True)
@@ -240,8 +242,14 @@ class TrajectoryLoader:
         return result.trajectory
 
     def close(self) -> None:
-        """Stop the loader thread (a running worker is killed at its timeout)."""
+        """Stop the loader thread and kill a running worker."""
         self._q.put(None)
+        proc = self._proc
+        if proc is not None and proc.poll() is None:
+            try:
+                proc.kill()
+            except OSError:
+                pass
 
     # ---------------------------------------------------------------- loader thread
     def _serve(self) -> None:
@@ -276,27 +284,27 @@ class TrajectoryLoader:
                    if k in ("PATH", "PYTHONPATH", "VIRTUAL_ENV", "HOME", "LANG")}
             env |= {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
                     "MKL_NUM_THREADS": "1"}
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "tmrctl.firmware.trajectory_loader", "--fd", str(fd),
+            proc = _Worker(
+                [sys.executable, "-m", "tmrctl.firmware.trajectory_loader", "--fd", "0",
+                 "--parent", str(os.getpid()),
                  "--name", os.path.basename(real), "--speed", repr(self.speed),
                  "--max-rows", str(self.max_rows), "--cpu-s", str(math.ceil(self.timeout_s))],
-                stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                pass_fds=(fd,), env=env, close_fds=True)
+                env, fd)
         finally:
             os.close(fd)
+        self._proc = proc
         try:
             return self._receive(proc, name, real, deadline)
         finally:
+            self._proc = None
             if proc.poll() is None:
                 proc.kill()
-            proc.wait()
-            if proc.stdout is not None:
-                proc.stdout.close()
+            proc.wait(5.0)
+            proc.close()
 
-    def _receive(self, proc: subprocess.Popen[bytes], name: str, real: str,
+    def _receive(self, proc: _Worker, name: str, real: str,
                  deadline: float) -> reference.Trajectory:
-        assert proc.stdout is not None
-        out = proc.stdout.fileno()
+        out = proc.stdout
         sel = selectors.DefaultSelector()
         sel.register(out, selectors.EVENT_READ)
         try:
@@ -356,15 +364,69 @@ class TrajectoryLoader:
         return os.readv(fd, [view])
 
     @staticmethod
-    def _exit_reason(proc: subprocess.Popen[bytes]) -> str:
-        try:
-            rc = proc.wait(timeout=1.0)
-        except subprocess.TimeoutExpired:
+    def _exit_reason(proc: _Worker) -> str:
+        rc = proc.wait(1.0)
+        if rc is None:
             return "still running"
         if rc < 0:
             return {9: "killed: memory or CPU limit", 24: "CPU time limit"}.get(
                 -rc, f"signal {-rc}")
         return f"exit {rc}"
+
+
+class _Worker:
+    """The worker process: ``posix_spawn`` (the service is not forked, so the loop's
+    pages are not made copy-on-write) with SCHED_IDLE from its first instruction, the
+    trajectory file as its stdin, a pipe as its stdout, stderr to /dev/null."""
+
+    def __init__(self, argv: list[str], env: dict[str, str], file_fd: int) -> None:
+        r, w = os.pipe()
+        devnull = os.open(os.devnull, os.O_WRONLY | os.O_CLOEXEC)
+        actions = [(os.POSIX_SPAWN_DUP2, file_fd, 0), (os.POSIX_SPAWN_DUP2, w, 1),
+                   (os.POSIX_SPAWN_DUP2, devnull, 2)]
+        try:
+            try:
+                self.pid = os.posix_spawn(argv[0], argv, env, file_actions=actions,
+                                          scheduler=(os.SCHED_IDLE, os.sched_param(0)))
+            except OSError:  # no SCHED_IDLE here: the worker lowers itself (nice 19)
+                self.pid = os.posix_spawn(argv[0], argv, env, file_actions=actions)
+        except BaseException:
+            os.close(r)
+            raise
+        finally:
+            os.close(w)
+            os.close(devnull)
+        self.stdout = r
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            try:
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+            except ChildProcessError:
+                self.returncode = -1
+                return self.returncode
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float) -> int | None:
+        end = time.monotonic() + timeout
+        while self.poll() is None and time.monotonic() < end:
+            time.sleep(0.01)
+        return self.returncode
+
+    def kill(self) -> None:
+        if self.poll() is None:
+            try:
+                os.kill(self.pid, 9)
+            except ProcessLookupError:
+                pass
+
+    def close(self) -> None:
+        if self.stdout >= 0:
+            os.close(self.stdout)
+            self.stdout = -1
 
 
 # -------------------------------------------------------------------- worker process
@@ -376,15 +438,25 @@ def _worker(argv: list[str] | None = None) -> int:
     ap.add_argument("--speed", type=float, default=1.0)
     ap.add_argument("--max-rows", type=int, default=MAX_ROWS)
     ap.add_argument("--cpu-s", type=int, default=int(TIMEOUT_S))
+    ap.add_argument("--parent", type=int, default=0)
     a = ap.parse_args(argv)
     out = sys.stdout.buffer
     try:
+        import ctypes
         import resource
+        import signal
 
-        os.nice(19)
+        # die with the service (set here: a preexec_fn would make the service fork
+        # instead of vfork, and every page the loop then writes would be copied)
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)  # PDEATHSIG
+        if a.parent and os.getppid() != a.parent:
+            return 2
+
+        if os.sched_getscheduler(0) != getattr(os, "SCHED_IDLE", -1):
+            os.nice(19)  # posix_spawn could not set SCHED_IDLE
         resource.setrlimit(resource.RLIMIT_AS, (WORKER_MEMORY, WORKER_MEMORY))
         resource.setrlimit(resource.RLIMIT_CPU, (a.cpu_s, a.cpu_s + 1))
-    except (OSError, ValueError):
+    except (OSError, ValueError, AttributeError):
         pass
     internal = f"/proc/self/fd/{a.fd}"
     try:

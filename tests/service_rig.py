@@ -42,6 +42,7 @@ class Rig:
         self.theta = 0.0
         self.enc_silent = False
         self.gnss_pos = (0.0, 0.0)
+        self.gnss_heading: float | None = None  # dual-antenna heading (HDT) when set
         self.gnss_on = gnss
         self.pty = PtyGnss()
         self._stop = False
@@ -103,15 +104,18 @@ status_period = 0.2
             if self.gnss_on:
                 lat, lon, h = ltp.to_geodetic(self.gnss_pos[0], self.gnss_pos[1], 0.0)
                 try:
-                    self.pty.send(SimFix(t_utc=t_utc, lat_deg=lat, lon_deg=lon, height=h))
+                    self.pty.send(SimFix(t_utc=t_utc, lat_deg=lat, lon_deg=lon, height=h,
+                                         heading_rad=self.gnss_heading))
                 except OSError:
                     pass
             t_utc += 0.1
             time.sleep(0.1)
 
-    def start_service(self, env: dict[str, str] | None = None) -> None:
+    def start_service(self, env: dict[str, str] | None = None,
+                      sets: tuple[str, ...] = ()) -> None:
         self.svc = subprocess.Popen(
-            [sys.executable, "-m", "tmrctl.host.cli", "run", "--config", str(self.cfg_path)],
+            [sys.executable, "-m", "tmrctl.host.cli", "run", "--config", str(self.cfg_path),
+             *sum((["--set", x] for x in sets), [])],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             env={**os.environ, **(env or {})}, start_new_session=True)
 

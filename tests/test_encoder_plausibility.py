@@ -18,8 +18,7 @@ from tmrctl.firmware.devices.base import Health
 from tmrctl.firmware.devices.can_frames import BAD_FRAME
 from tmrctl.firmware.devices.encoder_can import (
     BAD_REASONS,
-    CLOCK_SLACK_S,
-    STARTUP_SLACK_S,
+    BUDGET_S,
     COUNTS_FRAME,
     STATUS_FRAME,
     EncoderCard,
@@ -95,10 +94,11 @@ def test_count_step_beyond_the_physical_limit_is_refused(rig):
 def test_forged_timestamp_cannot_buy_time_for_a_jump(rig):
     card, emu, forger = rig
     t = drive(card, emu, 0.0, 10)
-    # 1000 s later on the card's clock makes 10^7 counts "plausible" in speed
+    # 1000 s later on the card's clock makes 10^7 counts "plausible" over the card's
+    # step; but only 2 ms passed here
     forge(forger, pair(round((t + 1000.0) * 1e6), emu.seq, 10**7, 10**7))
     card.read(t + 0.002)
-    assert card.bad_by_reason["clock_ahead"] == 1 and abs(card.count_l) < 10**4
+    assert card.bad_by_reason["speed"] == 1 and abs(card.count_l) < 10**4
 
 
 def test_timestamp_going_backwards_is_refused_but_a_card_reset_is_not(rig):
@@ -191,15 +191,15 @@ def test_property_no_frame_sequence_breaks_the_rules(frames, gaps):
         state = (card.samples, card.count_l, card.count_r, card.card_time_us, now,
                  card.resyncs + card.card_resets)
         if prev is not None and prev[0] >= 1 and state[0] > prev[0] and state[5] == prev[5]:
-            # an accepted step: within the speed limit over the card-clock step, and
-            # the card clock never goes back
+            # an accepted step: within the speed limit over the card-clock step and over
+            # host time (plus the budget), and the card clock never goes back
             dt_us = state[3] - prev[3]
             assert dt_us >= 0
-            lim = COUNTS_PER_S * 1e-6 * dt_us + 2 * (state[0] - prev[0])
-            assert abs(state[1] - prev[1]) <= lim and abs(state[2] - prev[2]) <= lim
-            slack = CLOCK_SLACK_S if card._caught_up else STARTUP_SLACK_S
-            assert state[3] - card._anchor_card_us <= \
-                (now - card._anchor_host) * 1.001e6 + slack * 1e6 + 1
+            k = state[0] - prev[0]
+            lim = COUNTS_PER_S * 1e-6 * dt_us + 2 * k
+            host = COUNTS_PER_S * ((state[4] - prev[4]) + BUDGET_S) + 2 * k
+            for j in (1, 2):
+                assert abs(state[j] - prev[j]) <= min(lim, host)
         if prev is None or state[0] > prev[0] or state[5] != prev[5]:
             prev = state
     assert card.bad_frames == sum(card.bad_by_reason.values())
@@ -313,15 +313,17 @@ def test_a_datagram_flood_neither_starves_the_reader_nor_makes_data_stale():
         card.cleanup()
 
 
-def test_frames_queued_before_the_loop_ran_are_taken_then_the_clock_is_anchored(rig):
-    """At start-up the socket holds old cycles (the loop was not running yet): they are
-    not 'card clock ahead'; once read, the newest anchors the strict clock check."""
+def test_frames_queued_while_the_loop_stalled_are_taken(rig):
+    """Cycles that queued while the loop did not run (start-up, a stall) arrive in one
+    read at full speed: within the host-time budget, they are all taken."""
     card, emu, forger = rig
-    for i in range(300):  # 0.6 s of cycles, all read at one host time
-        emu.publish(i * 0.002, theta_of(i), theta_of(i))
+    speed = 0.9 * VMAX * CPR / math.tau  # counts/s, near the physical limit
+    for i in range(250):  # 0.5 s of cycles, all read at one host time
+        emu.publish(i * 0.002, theta_of(round(speed * i * 0.002)), 0.0)
     for _ in range(12):
-        card.read(0.6)
-    assert card.samples == 300 and card.bad_frames == 0 and card._caught_up
-    forge(forger, pair(round((0.6 + 0.3) * 1e6), emu.seq, 300, 300))  # 0.3 s ahead
-    card.read(0.602)
-    assert card.bad_by_reason["clock_ahead"] == 1
+        card.read(0.5)
+    assert card.samples == 250 and card.bad_frames == 0
+    # the budget is spent: a forged step at once beyond it is refused
+    forge(forger, pair(round(0.5 * 1e6) + 50_000, emu.seq, card.raw_l + 40_000, 0))
+    card.read(0.5)
+    assert card.bad_by_reason["speed"] == 1

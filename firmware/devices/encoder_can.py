@@ -20,13 +20,12 @@ sample is still refused, counted as a bad frame by reason (``bad_by_reason``), a
 leaves the counters and the card clock where they were, when
 
 * ``speed``: a count step implies a sprocket speed beyond ``speed_margin`` times the
-  robot's physical limit ``max_wheel_speed`` over the card-clock step;
+  robot's physical limit ``max_wheel_speed`` over the card-clock step; or the counts
+  moved more than that speed allows in *host* time: a budget of counts refilled at
+  that speed, holding at most ``BUDGET_S`` of it (so a stall of the loop or the card
+  of up to about ``speed_margin * BUDGET_S`` at full speed is caught up), so that a
+  forged timestamp cannot buy the time a huge count step would need;
 * ``time_backwards``: the card clock steps back without the card's CardReset edge;
-* ``clock_ahead``: the card clock ran ahead of the host's clock since the anchor by
-  more than ``CLOCK_SLACK_S`` (+0.1 %), so a forged timestamp cannot buy the time that
-  a huge count step would need. The anchor is the newest sample when the queue is
-  first empty (frames queued before the loop ran are old); until then the slack is
-  ``STARTUP_SLACK_S``;
 * ``malformed``: a datagram that is no frame, or a frame of ours without 8 bytes.
 
 Forged samples can therefore move the odometry no faster than the robot can move. A
@@ -84,9 +83,8 @@ ENCODER_FAULTS = LEFT_FAULT | RIGHT_FAULT
 YAW_RATE_SCALE = 1e-6  # rad/s per LSB
 TIMESTAMP_SCALE = 1e-6  # s per LSB
 
-CLOCK_SLACK_S = 0.1  # card clock may lead the host's by this much (plus 0.1 % drift)
-STARTUP_SLACK_S = 1.0  # ... until the frames queued before the loop ran are read
-BAD_REASONS = ("malformed", "speed", "time_backwards", "clock_ahead")
+BUDGET_S = 0.5  # host-time count budget: at most this long at the plausible speed
+BAD_REASONS = ("malformed", "speed", "time_backwards")
 
 _DBC_NAMES = {"counts": "ENCODER_COUNTS", "status": "ENCODER_STATUS", "gyro": "GYRO"}
 _M32 = 0xFFFFFFFF
@@ -297,9 +295,8 @@ class EncoderCard(HardwareComponent):
         self._bad_window_t = -math.inf
         self._bad_window_n = 0
         self._distrust_until = -math.inf
-        self._anchor_host = 0.0
-        self._anchor_card_us = 0
-        self._caught_up = False
+        self._budget = 0.0  # counts the host-time budget allows now (see _implausible)
+        self._budget_t = 0.0
         self._pending: bytes | None = None
         self._have_sample = False
         self._have_status = False
@@ -417,8 +414,6 @@ class EncoderCard(HardwareComponent):
             for _ in range(self.max_frames_per_read):
                 frame = recv()
                 if frame is None:
-                    if not self._caught_up and self._have_sample:
-                        self._catch_up(now)
                     break
                 self._on_frame(frame[0], frame[1], now)
             else:
@@ -549,8 +544,8 @@ class EncoderCard(HardwareComponent):
             self.count_r = self.sign_r * raw_r
             self.card_time_us = ts
             self._have_sample = True
-            self._anchor_host = now
-            self._anchor_card_us = ts
+            self._budget_t = now
+            self._budget = math.inf  # capped at the first step
         else:
             dts = _signed32(ts - self._raw_ts)
             if reset_now and not self._reset_flag:
@@ -571,8 +566,6 @@ class EncoderCard(HardwareComponent):
                     # without motion from the step, bridging the clock with host time
                     self.resyncs += 1
                     self.card_time_us += max(1, round((now - self.arrival) * 1e6))
-                    self._anchor_host = now
-                    self._anchor_card_us = self.card_time_us
                 else:
                     self._bad(why, now)  # nothing of this sample is taken
                     return
@@ -587,26 +580,23 @@ class EncoderCard(HardwareComponent):
         self.arrival = now
         self.samples += 1
 
-    def _catch_up(self, now: float) -> None:
-        """The first time the queue is empty after samples: what queued before the loop
-        ran is read, so the newest sample anchors the card clock to the host's."""
-        self._caught_up = True
-        self._anchor_host = now
-        self._anchor_card_us = self.card_time_us
-
     def _implausible(self, dts: int, dl: int, dr: int, now: float) -> str | None:
         """Why a CRC-valid sample cannot be true (module doc), or None."""
         if dts < 0:
             return "time_backwards"
         k = self._max_counts_per_us
-        if k is not None:
-            limit = k * dts + 2.0  # +2: quantisation of both ends of the step
-            if dl > limit or -dl > limit or dr > limit or -dr > limit:
-                return "speed"
-        slack = CLOCK_SLACK_S if self._caught_up else STARTUP_SLACK_S
-        host_us = (now - self._anchor_host) * 1.001e6 + slack * 1e6
-        if self.card_time_us + dts - self._anchor_card_us > host_us:
-            return "clock_ahead"
+        if k is None:
+            return None
+        step = max(dl, -dl, dr, -dr)
+        if step > k * dts + 2.0:  # +2: quantisation of both ends of the step
+            return "speed"
+        rate = k * 1e6  # counts per second of host time
+        budget = min(rate * BUDGET_S, self._budget + (now - self._budget_t) * rate)
+        self._budget_t = now
+        if step > budget + 2.0:
+            self._budget = budget
+            return "speed"
+        self._budget = budget - step
         return None
 
     def _bad(self, reason: str, now: float) -> None:
