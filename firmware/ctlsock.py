@@ -132,7 +132,8 @@ def parse_request(line: bytes) -> tuple[str, dict[str, Any], Any]:
     req_id = req.get("id")
     if "v" in req and (req["v"] != PROTOCOL_VERSION or isinstance(req["v"], bool)):
         raise RequestError(
-            f"unsupported protocol version {req['v']!r}; this server speaks {PROTOCOL_VERSION}",
+            f"unsupported protocol version {repr(req['v'])[:40]}; this server speaks "
+            f"{PROTOCOL_VERSION}",
             req_id,
         )
     if "cmd" not in req:
