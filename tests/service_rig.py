@@ -10,9 +10,8 @@ import threading
 import time
 from pathlib import Path
 
-import can
-
 from tmrctl.firmware import ctl_client
+from tmrctl.firmware.devices.can_frames import open_bus
 from tmrctl.firmware.devices.plc_blocks import PlcCommand, unpack_command_into
 from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
 from tmrctl.hil.devices.gnss_pty import PtyGnss
@@ -38,12 +37,12 @@ class Rig:
 
             self.peer = S7Peer().start()
             self.plc_port = self.peer.port
-        self.bus = can.Bus(interface="udp_multicast", channel="239.74.163.9",
-                           port=self.can_port, fd=False, hop_limit=0)
+        self.bus = open_bus("udp_multicast", "239.74.163.9", {"port": self.can_port})
         self.emu = EncoderCardEmulator(self.bus)
         self.theta = 0.0
         self.enc_silent = False
         self.gnss_pos = (0.0, 0.0)
+        self.gnss_heading: float | None = None  # dual-antenna heading (HDT) when set
         self.gnss_on = gnss
         self.pty = PtyGnss()
         self._stop = False
@@ -105,20 +104,26 @@ status_period = 0.2
             if self.gnss_on:
                 lat, lon, h = ltp.to_geodetic(self.gnss_pos[0], self.gnss_pos[1], 0.0)
                 try:
-                    self.pty.send(SimFix(t_utc=t_utc, lat_deg=lat, lon_deg=lon, height=h))
+                    self.pty.send(SimFix(t_utc=t_utc, lat_deg=lat, lon_deg=lon, height=h,
+                                         heading_rad=self.gnss_heading))
                 except OSError:
                     pass
             t_utc += 0.1
             time.sleep(0.1)
 
-    def start_service(self, env: dict[str, str] | None = None) -> None:
+    def start_service(self, env: dict[str, str] | None = None,
+                      sets: tuple[str, ...] = ()) -> None:
         self.svc = subprocess.Popen(
-            [sys.executable, "-m", "tmrctl.host.cli", "run", "--config", str(self.cfg_path)],
+            [sys.executable, "-m", "tmrctl.host.cli", "run", "--config", str(self.cfg_path),
+             *sum((["--set", x] for x in sets), [])],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             env={**os.environ, **(env or {})}, start_new_session=True)
 
     def request(self, cmd: str, **args: object) -> dict:
-        return ctl_client.request(self.ctl, cmd, **args)
+        reply = ctl_client.request(self.ctl, cmd, **args)
+        if cmd == "start":  # a file: the outcome once it is loaded
+            reply = ctl_client.wait_for_start(self.ctl, reply)
+        return reply
 
     def wait_state(self, want: str, timeout: float = 10.0) -> dict:
         deadline = time.monotonic() + timeout
