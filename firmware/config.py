@@ -157,6 +157,20 @@ SCHEMA: dict[str, dict[str, Key]] = {
                         "soft start (default: the paper's step start, as in Table 3)"),
         "brake_torque": K(20.0, 0.0, 1000.0, "bench plant: holding torque of each "
                           "sprocket's spring-applied brake, N m"),
+        "gnss_receiver": K("factory", choices=("factory", "configured"),
+                           doc="bench receiver's state at power-up: the F9P's factory "
+                           "default (1 Hz, 5-decimal NMEA) or as the service sets it"),
+        "gnss_corrections": K("radio", choices=("radio", "ntrip"),
+                              doc="bench receiver's RTCM3: from a base radio on UART2 "
+                              "(always fresh) or what arrives on its port (NTRIP)"),
+        "rtk_float_after": K(3.0, 0.0, 600.0, "bench receiver: RTK fixed -> float this "
+                             "long after the last correction, s"),
+        "rtk_dgps_after": K(20.0, 0.0, 3600.0, "bench receiver: float -> DGPS, s"),
+        "rtk_single_after": K(60.0, 0.0, 3600.0, "bench receiver: DGPS -> single, s"),
+        "ntrip_rate": K(1.0, 0.1, 20.0, "bench caster: epochs of RTCM3 (1005, 3 x MSM7, "
+                        "1230) per second, ~0.7 kB each"),
+        "rtk_converge": K(5.0, 0.0, 600.0, "bench receiver: float -> RTK fixed this long "
+                          "after corrections (re)start, s"),
     },
     "plc": {
         "interface": K("s7", choices=("s7", "modbus"), doc="PLC protocol"),
@@ -204,6 +218,26 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                 "tick at most (the rest waits for the next tick)"),
         "max_speed": K(10.0, 0.1, 1000.0, "fixes with a faster ground speed are refused "
                        "as implausible, m/s"),
+        "configure": K(True, doc="configure the receiver over UBX at start (rate, "
+                       "high-precision NMEA, messages, baud); false: set up by hand"),
+        "config_layers": K("ram", choices=("ram", "ram+bbr", "ram+bbr+flash"),
+                           doc="where the start-up configuration is stored"),
+        "config_timeout": K(1.0, 0.05, 10.0, "wait this long for each ACK-ACK, s"),
+    },
+    "gnss.ntrip": {
+        "enabled": K(False, doc="fetch RTK corrections from an NTRIP caster"),
+        "host": K("", doc="caster host name or address"),
+        "port": K(2101, 1, 65535, "caster port"),
+        "mountpoint": K("", doc="mountpoint (stream) name"),
+        "version": K(2, 1, 2, "NTRIP protocol version (1 or 2)"),
+        "user": K("", doc="caster user name (never logged)"),
+        "password_file": K("", doc="file holding the password (mode 0600 or 0640)"),
+        "tls": K(False, doc="connect with TLS (NTRIP over HTTPS)"),
+        "gga_interval": K(10.0, 0.0, 3600.0, "send the position (GGA) this often for VRS "
+                          "and nearest-base casters, s (0: never)"),
+        "backoff_min": K(1.0, 0.1, 600.0, "first reconnect delay, s (doubles)"),
+        "backoff_max": K(30.0, 0.1, 3600.0, "longest reconnect delay, s"),
+        "timeout": K(10.0, 0.1, 600.0, "connect / header / silent-stream timeout, s"),
     },
     "safety": {
         "encoder_stale_ticks": K(3, 1, 1000, "stale encoder data for this many ticks: stop"),
@@ -223,6 +257,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "loop_stall_limit": K(0.025, 0.004, 1.0, "a tick this long after the previous one "
                               "while torque is produced: SAFE_STOP (loop stall), s"),
         "start_distance": K(0.5, 0.01, 100.0, "start only this close to the path start, m"),
+        "max_correction_age": K(5.0, 0.1, 600.0, "RTK corrections older than this while "
+                                "NTRIP is on: DEGRADED (corrections lost), s"),
     },
     "service": {
         "control_socket": K("/run/tmrctl/ctl.sock", doc="operator control socket path"),
@@ -377,6 +413,9 @@ def merge(cfg: dict[str, dict[str, Any]], data: Mapping[str, Any], origin: str,
             continue
         for key, value in body.items():
             spec = SCHEMA[section].get(key)
+            if spec is None and isinstance(value, Mapping) and f"{section}.{key}" in SCHEMA:
+                merge(cfg, {f"{section}.{key}": value}, origin, problems)  # [gnss.ntrip]
+                continue
             if spec is None:
                 problems.append(f"{origin}: unknown key {section}.{key}; known keys: "
                                 + ", ".join(SCHEMA[section]))
@@ -408,7 +447,7 @@ def apply_set(cfg: dict[str, dict[str, Any]], assignment: str, problems: list[st
     if "." not in path:
         problems.append(f"--set {assignment!r}: expected section.key=value")
         return
-    section, key = path.strip().split(".", 1)
+    section, key = path.strip().rsplit(".", 1)  # gnss.ntrip.host: section gnss.ntrip
     merge(cfg, {section: {key: parse_value(text.strip())}}, "--set", problems)
 
 

@@ -1,6 +1,7 @@
 """``tmrctl probe gnss``: show what a GNSS receiver (or a raw capture) actually sends.
 
     tmrctl probe gnss --port /dev/ttyACM0 [--baud 115200] [--duration 10] [--origin LAT,LON,H]
+                      [--configure [--rate HZ] [--layers ram|ram+bbr|ram+bbr+flash]]
     tmrctl probe gnss --replay capture.log [--origin LAT,LON,H]
 
 Prints one line per epoch (UTC time, quality, ENU and lat/lon/h, speed, course, heading,
@@ -8,6 +9,11 @@ sigmas) and at the end the accepted and rejected sentence counts by reason. Uses
 firmware's own parser (NmeaParser), so a capture is judged exactly as the robot would.
 Without --origin the first fix is the ENU origin. Errors (missing file, port that cannot
 be opened, bad arguments) print one line to stderr and return 2.
+
+``--configure`` first configures the receiver as the service does at start (one
+CFG-VALSET per key, each ACK-ACKed; a NAK or timeout is one line naming the key, exit 2),
+prints each key's answer, then listens and reports whether the fixes match the
+configuration (rate, high-precision NMEA).
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ import argparse
 import math
 import sys
 import time
-from typing import TextIO
+from typing import Any, TextIO
 
 from tmrctl.firmware.config import GNSS_BAUD_RATES
 from tmrctl.firmware.devices.gnss import GnssFix, NmeaParser
@@ -83,13 +89,16 @@ def format_fix(fix: GnssFix) -> str:
 class _Printer:
     """Prints each epoch once it is complete (its refinements after the GGA included)."""
 
-    def __init__(self, out: TextIO) -> None:
+    def __init__(self, out: TextIO, check: Any = None) -> None:
         self.out = out
         self.pending: GnssFix | None = None
+        self.check = check  # a ubx_config.FixCheck after --configure
 
     def __call__(self, fix: GnssFix, new_epoch: bool) -> None:
         if new_epoch:
             self.flush()
+            if self.check is not None:
+                self.check.observe(fix.t_utc, fix.lat_deg, fix.lon_deg)
         self.pending = fix
 
     def flush(self) -> None:
@@ -155,6 +164,11 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--baud", type=int, default=115200)
     ap.add_argument("--duration", type=float, default=10.0, help="s to listen on --port")
     ap.add_argument("--origin", type=_origin, default=None, help="LAT,LON[,H] ENU origin")
+    ap.add_argument("--configure", action="store_true",
+                    help="configure the receiver first (as the service does at start)")
+    ap.add_argument("--rate", type=float, default=10.0, help="navigation rate, Hz")
+    ap.add_argument("--layers", default="ram", choices=("ram", "ram+bbr", "ram+bbr+flash"))
+    ap.add_argument("--ack-timeout", type=float, default=1.0, help="s per ACK-ACK")
     try:
         args = ap.parse_args(argv)
     except _UsageError as exc:
@@ -172,8 +186,37 @@ def main(argv: list[str]) -> int:
               file=sys.stderr)
         return EXIT_ERROR
 
+    check = None
+    if args.configure:
+        if args.port is None:
+            print("tmrctl probe gnss: --configure needs --port", file=sys.stderr)
+            return EXIT_ERROR
+        if not (0.5 <= args.rate <= 40.0 and 0.01 <= args.ack_timeout <= 60.0):
+            print("tmrctl probe gnss: --rate must be in [0.5, 40] Hz and --ack-timeout in "
+                  "[0.01, 60] s", file=sys.stderr)
+            return EXIT_ERROR
+        from tmrctl.firmware.devices.ubx_config import (
+            FixCheck,
+            ReceiverConfigError,
+            configure_receiver,
+            desired_items,
+            layer_mask,
+        )
+
+        items = desired_items({"sensors": {"gnss_rate": args.rate},
+                               "gnss": {"baudrate": args.baud}})
+        try:
+            report = configure_receiver(args.port, items, args.baud,
+                                        layer_mask(args.layers), args.ack_timeout)
+        except ReceiverConfigError as exc:
+            print(f"tmrctl probe gnss: {exc}", file=sys.stderr)
+            return EXIT_ERROR
+        for line in report.lines():
+            print(f"configure: {line}")
+        check = FixCheck(args.rate)
+
     error: str | None = None
-    printer = _Printer(sys.stdout)
+    printer = _Printer(sys.stdout, check)
     parser = NmeaParser(args.origin, printer)
     try:
         if args.replay is not None:
@@ -193,6 +236,13 @@ def main(argv: list[str]) -> int:
     printer.flush()
     for line in format_counts(parser):
         print(line)
+    if check is not None:
+        if check.verdict is None:
+            print("check: too few fixes to judge rate and precision")
+        elif check.verdict:
+            print(f"check: receiver misconfigured: {check.verdict}")
+        else:
+            print(f"check: {args.rate:g} Hz high-precision fixes, as configured")
     if error is not None:
         print(f"tmrctl probe gnss: {error}", file=sys.stderr)
         return EXIT_ERROR

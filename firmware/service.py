@@ -38,6 +38,7 @@ from tmrctl.firmware.cliargs import seconds
 from tmrctl.firmware.commissioning import TASKS, CommissionError, Commissioning, CommissionLimits
 from tmrctl.firmware.ctlsock import ControlSocketServer
 from tmrctl.firmware.devices.base import DeviceError, Health, create
+from tmrctl.firmware.gnss_field import GnssField, check_ntrip_config, configure_at_start
 from tmrctl.firmware.lockstep import SocketLockstepClock, stale_socket_problem
 from tmrctl.firmware.recorder_monitor import RecorderMonitor
 from tmrctl.firmware.rt import die_with_parent, freeze_gc, pin_to_cpu, setup_realtime
@@ -115,7 +116,8 @@ def safety_limits(cfg: dict[str, dict[str, Any]]) -> SafetyLimits:
                         standstill_hold_s=s["standstill_hold"],
                         stop_timeout_s=s["stop_timeout"],
                         brake_confirm_s=s["brake_confirm"],
-                        loop_stall_limit_s=s["loop_stall_limit"])
+                        loop_stall_limit_s=s["loop_stall_limit"],
+                        max_correction_age_s=s["max_correction_age"])
 
 
 class Service:
@@ -132,6 +134,8 @@ class Service:
             clock = FixedRateClock(self.period)
         self.clock: Any = clock  # lockstep: bound in run(), once the devices listen
         self.now = 0.0  # the loop's clock: monotonic, or simulated time in lockstep
+        self._own_devices = devices is None  # configure the receiver only then
+        self.field = GnssField(cfg)  # receiver configuration check, NTRIP corrections
         self.devices = (devices if devices is not None
                         else build_devices(cfg, self._now if self.lockstep else time.monotonic,
                                            self.lockstep))
@@ -209,12 +213,17 @@ class Service:
 
     # ------------------------------------------------------------------ start-up
     def start_devices(self) -> None:
+        if self._own_devices and self.gnss is not None:
+            check_ntrip_config(self.cfg)
+            configure_at_start(self.cfg)  # before the reader opens the port
         for name, dev in self.devices.items():
             try:
                 dev.configure()
                 dev.activate()
             except DeviceError as e:
                 raise DeviceError(f"{name}: {e}") from None
+        if self._own_devices and self.gnss is not None:
+            self.field.start()
 
     def start_recorder(self) -> None:
         svc = self.cfg["service"]
@@ -226,7 +235,8 @@ class Service:
         status_r, status_w = os.pipe()
         os.makedirs(svc["log_dir"], exist_ok=True)
         meta = tempfile.NamedTemporaryFile("w", suffix=".json", delete=False)
-        json.dump({f"config.{k}": {kk: json.dumps(vv) for kk, vv in v.items()}
+        json.dump({f"config.{k}": {kk: json.dumps("***" if k == "gnss.ntrip" and kk == "user"
+                                                  and vv else vv) for kk, vv in v.items()}
                    for k, v in self.cfg.items()}, meta)
         meta.close()
         env = {k: v for k, v in os.environ.items()
@@ -409,7 +419,8 @@ class Service:
                        "loop_stall_max_ms": round(self.loop_stall_max_s * 1e3, 3)},
             "telemetry_dropped": self.telemetry.dropped, "realtime": self.rt_report,
             # the GNSS adapter's counters: sentences, frames, refusals by reason
-            "gnss": dict(getattr(self.gnss, "counters", None) or {}),
+            "gnss": {**dict(getattr(self.gnss, "counters", None) or {}),
+                     **self.field.status(self.t)},
             "recorder": self.recmon.status(),
         }
 
@@ -463,6 +474,8 @@ class Service:
             if fix is not None:
                 sin.gnss_quality = GGA_CODE[fix.quality]
                 if gnss.new_fix:
+                    self.field.on_fix(fix.t_utc, fix.lat_deg, fix.lon_deg,
+                                      getattr(fix, "diff_age", None))
                     # arrival in loop time (in lockstep: this tick, deterministically)
                     self._fix_t = t if self.lockstep else min(t, fix.t_arrival - self.t0_clock)
                     if fix.quality >= self.min_quality:
@@ -492,6 +505,8 @@ class Service:
             # degrades like a silent receiver (DEGRADED, then a controlled stop)
             self._fix_t = fix_t_before
             sin.gnss_age_s = t - fix_t_before
+        if self.field.ntrip:
+            sin.correction_age_s = self.field.age(t)
         st = plc.status
         sin.encoder_age_s = self._encoder_age(now)
         # the link counts as lost when the exchanges failed for link_grace (a reconnect
@@ -608,7 +623,10 @@ class Service:
     def _autostart_step(self, t: float) -> None:
         """Arm, then start ``service.autostart`` once the robot can (HIL demo, tests)."""
         state = self.sup.state
-        if state is State.DISARMED and (self.gnss is None or self._fix_t > -math.inf):
+        rtk_wait = (self.field.ntrip and self.gnss is not None  # RTK expected: wait for it
+                    and (self.gnss.latest is None or self.gnss.latest.quality < 4))
+        if state is State.DISARMED and (self.gnss is None or self._fix_t > -math.inf) \
+                and not rtk_wait:
             self.handle_request("arm", {})
             self._autostart_next = t + 0.2  # let the PLC's reset pulse clear its latches
         elif state is State.ARMED and self.autostart == "arm":  # arm only: stand armed
@@ -688,7 +706,25 @@ class Service:
             log.warning("t=%.3f %s -> %s: %s", ev.t, ev.from_state.value, ev.to_state.value,
                         reason)
 
+    def _poll_field(self) -> None:
+        """The NTRIP companion's news (a non-blocking pipe read) into events."""
+        field = self.field
+        field.poll(self.t)
+        if field.events:
+            self._field_events()
+
+    def _field_events(self) -> None:
+        field = self.field
+        while field.events:
+            kind, text, level = field.events.popleft()
+            self.telemetry.publish_event(self.t, kind, text, level=level)
+
     def _publish_timing(self) -> None:
+        if self.field.events:  # the start-up fix check's verdict, without NTRIP too
+            self._field_events()
+        if self.field.ntrip:  # the correction age etc. into the log every status period
+            self.telemetry.publish_event(self.t, "gnss_corrections",
+                                         self.field.status_line(self.t))
         snap = self.stats.snapshot()
         lat, stg = snap["lateness"], snap["stages"]
         self.telemetry.publish_timing(
@@ -764,6 +800,8 @@ class Service:
                 self.ctl.poll()
             if n % 50 == 25:
                 self._check_recorder()
+            if self.field.ntrip:  # every tick: the age is then right to a tick
+                self._poll_field()
             if n % self._status_every == 0:
                 self._publish_timing()
             # the watchdog is the loop's health, not the robot's state: pinged while the
@@ -793,7 +831,8 @@ class Service:
                 "loop_stalls": self.loop_stalls, "loop_stall_max_s": self.loop_stall_max_s,
                 "barrier_timeouts": self.barrier_timeouts, "realtime": self.rt_report,
                 "cpu": self.cpu_report, "devices": self.device_counters(),
-                "recorder": self.recmon.status()}
+                "recorder": self.recmon.status(),
+                "gnss": self.field.summary()}
 
     def device_counters(self) -> dict[str, dict[str, Any]]:
         """The adapters' and the estimator's counters (copies; for reports, not per tick)."""
@@ -814,6 +853,7 @@ class Service:
 
     def _shutdown(self) -> None:
         self.notifier.stopping()
+        self.field.stop()
         try:
             self.plc.command.make_safe()
             for _ in range(3):

@@ -215,6 +215,7 @@ class SafetyLimits:
     stop_timeout_s: float = 1.0  # no standstill this long past v / decel: brake anyway
     brake_confirm_s: float = 0.2  # the PLC must report the brakes engaged within this
     loop_stall_limit_s: float = 0.025  # a tick this late after the previous: torque cut
+    max_correction_age_s: float = math.inf  # RTK corrections older: DEGRADED (NTRIP on)
 
     def __post_init__(self) -> None:
         if not isinstance(self.encoder_stale_ticks, int) or self.encoder_stale_ticks < 1:
@@ -266,6 +267,7 @@ class SupervisorInputs:
         "track_speed_mps",
         "brake_engaged",
         "loop_gap_s",
+        "correction_age_s",
     )
 
     def __init__(self) -> None:
@@ -283,6 +285,7 @@ class SupervisorInputs:
         self.track_speed_mps = 0.0  # max |r w| of the two tracks, from the encoders
         self.brake_engaged = True  # the PLC status reports the holding brakes applied
         self.loop_gap_s = 0.0  # s from the previous tick to this one (0: unknown)
+        self.correction_age_s = 0.0  # s since RTK corrections last arrived (0: not watched)
 
     def __repr__(self) -> str:
         fields = ", ".join(f"{n}={getattr(self, n)!r}" for n in self.__slots__)
@@ -350,6 +353,7 @@ class Supervisor:
         self._inputs: SupervisorInputs | None = None
         self._degraded_since = _NAN
         self._sat_since = _NAN
+        self._corr_lost_since = _NAN  # DEGRADED by "corrections lost" since
         self._ramp_start = _NAN
         self._after_ramp = State.DISARMED
         self.stop_phase = StopPhase.NONE
@@ -450,8 +454,20 @@ class Supervisor:
             gnss_rank(inputs.gnss_quality) >= self._min_rank
             and inputs.gnss_age_s <= lim.gnss_max_age_s
         )
+        corr_age = inputs.correction_age_s
+        corr_lost = not (corr_age <= lim.max_correction_age_s)
         if state is State.RUNNING:
-            if not gnss_ok:
+            if gnss_ok and corr_lost:
+                # RTK expected but its corrections stopped: the fix will decay; warn now,
+                # the fix-quality rules stop the robot if and when the fix gets too bad
+                self._degraded_since = t
+                self._corr_lost_since = t
+                self._transition(
+                    t, State.DEGRADED,
+                    f"corrections lost: age {corr_age:.3f} s > "
+                    f"{lim.max_correction_age_s:.3f} s",
+                )
+            elif not gnss_ok:
                 self._degraded_since = t
                 self._transition(
                     t,
@@ -460,6 +476,15 @@ class Supervisor:
                     f"{inputs.gnss_age_s:.3f} s): odometry + gyro for up to "
                     f"{lim.gnss_degraded_timeout_s:.1f} s",
                 )
+        elif gnss_ok and corr_lost:
+            self._degraded_since = t  # GNSS itself good enough: its timeout does not run
+        elif gnss_ok and self._corr_lost_since == self._corr_lost_since:
+            self._transition(
+                t, State.RUNNING,
+                f"corrections back (age {corr_age:.1f} s) after "
+                f"{t - self._corr_lost_since:.3f} s",
+            )
+            self._corr_lost_since = _NAN
         elif gnss_ok:
             self._transition(
                 t,

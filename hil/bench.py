@@ -29,6 +29,7 @@ import signal
 import socket
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,15 +47,19 @@ from tmrctl.hil import sim
 from tmrctl.hil.benchtiming import BenchTiming
 from tmrctl.hil.devices import nmea_emitter
 from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
+from tmrctl.hil.devices.f9p import F9pEmulator
 from tmrctl.hil.devices.gnss_pty import PtyGnss
+from tmrctl.hil.devices.ntrip_caster import BenchCaster
 from tmrctl.hil.devices.plc_logic import PlcProgram
+from tmrctl.hil.devices.rtcm_base import BaseStation
 from tmrctl.hil.plant import LiftedPlant
 from tmrctl.hil.sensors import GnssFixSim, SimSensors
 from tmrctl.hil.truthlog import TruthWriter
 
 FAULTS = ("gnss-silence", "gnss-garbage", "gnss-float", "gnss-single", "gnss-jump",
           "plc-kill", "plc-slow", "can-silence", "encoder-loss", "encoder-dup",
-          "counter-wrap", "estop")
+          "counter-wrap", "estop", "ntrip-down", "rtcm-garbage")
+NTRIP_FAULTS = ("ntrip-down", "rtcm-garbage")  # need sim.gnss_corrections = "ntrip"
 CAN_GROUP = "239.74.163.1"
 
 
@@ -72,6 +77,9 @@ class Fault:
     and connections closed) and restarts it, in its power-up state, at the end.
     ``counter-wrap`` ignores T and DURATION: the card's counters start 2000 counts below
     the signed 32-bit wrap, which both tracks cross in the first metres of a run.
+    ``ntrip-down`` stops the bench's NTRIP caster (listener and streams closed, connects
+    refused) and restarts it at the end; ``rtcm-garbage`` makes it send every frame but
+    1005 with a corrupted payload byte (bad CRC). Both need sim.gnss_corrections="ntrip".
     """
 
     name: str
@@ -145,6 +153,19 @@ class Bench:
         self.bus: can.BusABC | None = None
         self.emu: EncoderCardEmulator | None = None
         self.pty: PtyGnss | None = None
+        sm = cfg["sim"]
+        self.f9p = F9pEmulator(
+            corrections="port" if sm["gnss_corrections"] == "ntrip" else "radio",
+            float_after_s=sm["rtk_float_after"], dgps_after_s=sm["rtk_dgps_after"],
+            single_after_s=sm["rtk_single_after"], converge_s=sm["rtk_converge"],
+            factory_default=sm["gnss_receiver"] == "factory", seed=sm["seed"] + 7)
+        self._pty_thread: threading.Thread | None = None
+        self.caster: BenchCaster | None = None
+        if sm["gnss_corrections"] != "ntrip":
+            bad = [f.name for f in self.faults if f.name in NTRIP_FAULTS]
+            if bad:
+                raise BenchError(f"--fault {bad[0]} needs the bench's NTRIP caster: "
+                                 'set sim.gnss_corrections="ntrip"')
         self.can_port = 0
         self.enc_samples = 0
         self._enc_cycles = 0
@@ -197,9 +218,29 @@ class Bench:
                                        sign_l=-1 if rev == "left" else 1,
                                        sign_r=-1 if rev == "right" else 1)
         self.pty = PtyGnss()
+        self._pty_thread = threading.Thread(target=self._serve_pty, name="bench-f9p-rx",
+                                            daemon=True)
+        self._pty_thread.start()
+        if self.cfg["sim"]["gnss_corrections"] == "ntrip":
+            g = self.cfg["gnss"]
+            base = BaseStation(g["origin_lat"], g["origin_lon"], g["origin_h"],
+                               seed=self.cfg["sim"]["seed"])
+            self.caster = BenchCaster(base, rate=self.cfg["sim"]["ntrip_rate"],
+                                      position=(g["origin_lat"], g["origin_lon"]))
         ep = self.endpoints()
         (self.workdir / "endpoints.json").write_text(json.dumps(ep, indent=2) + "\n")
         return ep
+
+    def _serve_pty(self) -> None:
+        """What the service writes to the receiver (UBX configuration, RTCM3), in bench
+        time; answers (ACK/NAK) go back on the same port. Runs until close()."""
+        pty = self.pty
+        while pty is not None and not pty.closed:
+            data = pty.receive(0.05)
+            if data:
+                answer = self.f9p.feed(data, self.t)
+                if answer and not pty.closed:
+                    pty.send_bytes(answer)
 
     def endpoints(self) -> dict[str, Any]:
         return {"plc": {"interface": self.plc_kind, "host": "127.0.0.1",
@@ -207,14 +248,18 @@ class Bench:
                 "encoder": {"interface": "udp_multicast", "channel": CAN_GROUP,
                             "port": self.can_port},
                 "gnss": {"port": self.pty.port if self.pty else ""},
-                "lockstep": str(self.workdir / "bench.sock") if self.lockstep else ""}
+                "lockstep": str(self.workdir / "bench.sock") if self.lockstep else "",
+                **({"ntrip": {"host": "127.0.0.1", "port": self.caster.port,
+                              "mountpoint": self.caster.mountpoint}} if self.caster else {})}
 
     def close(self) -> None:
         """Release every device; safe on every exit path."""
         self.running = False
         for closer in (lambda: self.peer and self.peer.stop(),
                        lambda: self.bus and self.bus.shutdown(),
-                       lambda: self.pty and self.pty.close()):
+                       lambda: self.pty and self.pty.close(),
+                       lambda: self.caster and self.caster.close(),
+                       lambda: self._pty_thread and self._pty_thread.join(1.0)):
             try:
                 closer()
             except Exception:  # noqa: BLE001 - close the rest whatever happens
@@ -256,6 +301,9 @@ class Bench:
                 peer.frozen = True
             self.plc_dead = False
         self.emu.silence = self._faulty("can-silence")
+        if self.caster is not None:
+            self.caster.set_down(self._faulty("ntrip-down"))
+            self.caster.garbage = self._faulty("rtcm-garbage")
 
     def publish_sensors(self) -> None:
         """Encoder (and gyro) frames now; a GNSS epoch when one is delivered."""
@@ -277,6 +325,8 @@ class Bench:
                 self.enc_samples += 1
         elif self._measure:
             self.timing.can_paused()
+        if self.caster is not None:
+            self.caster.tick(self.t)
         fix = self.sensors.gnss(self.t, p)
         if fix is not None:
             self._send_fix(fix)
@@ -284,23 +334,28 @@ class Bench:
     def _send_fix(self, fix: GnssFixSim) -> None:
         if self._faulty("gnss-silence"):
             return
-        e, n = fix.east, fix.north
+        f9p = self.f9p
+        if not f9p.due(fix.t_meas):  # the receiver's own navigation rate
+            return
+        forced = None
+        if self._faulty("gnss-float"):
+            forced = Quality.FLOAT
+        if self._faulty("gnss-single"):
+            forced = Quality.SINGLE
+        sol = f9p.solution(self.t, forced)
+        e, n = fix.east + sol.err_east, fix.north + sol.err_north
         if self._faulty("gnss-jump"):
             e += 1.0
-        q = Quality.FIXED
-        if self._faulty("gnss-float"):
-            q = Quality.FLOAT
-        if self._faulty("gnss-single"):
-            q = Quality.SINGLE
         lat, lon, h = self.ltp.to_geodetic(e, n, 0.0)
         speed = math.hypot(fix.v_east, fix.v_north)
-        noise = self.cfg["sensors"]["gnss_noise"]
+        noise = max(self.cfg["sensors"]["gnss_noise"], sol.sigma)
         sf = nmea_emitter.SimFix(
-            t_utc=self._utc0 + fix.t_meas, lat_deg=lat, lon_deg=lon, height=h, quality=q,
-            std_east=noise, std_north=noise, std_up=2 * noise, speed_mps=speed,
+            t_utc=self._utc0 + fix.t_meas, lat_deg=lat, lon_deg=lon, height=h,
+            quality=sol.quality, std_east=noise, std_north=noise, std_up=2 * noise,
+            speed_mps=speed,
             course_rad=math.atan2(fix.v_north, fix.v_east) if speed > 0.05 else None,
-            heading_rad=fix.heading)
-        lines = nmea_emitter.epoch_sentences(sf)
+            heading_rad=fix.heading, diff_age=sol.diff_age, diff_station=sol.station)
+        lines = f9p.sentences(sf)
         if self._faulty("gnss-garbage"):
             lines = [nmea_emitter.corrupt_checksum(ln) for ln in lines]
             self.pty.send_bytes(nmea_emitter.garbage(64, int(self.t * 1000)))
@@ -405,12 +460,30 @@ class Bench:
         self.truth.finish(self.t0_monotonic)
         return self.truth.error
 
+    def gnss_report(self) -> dict[str, Any]:
+        """The emulated receiver's and caster's story: configuration, quality changes,
+        corrections received (good, corrupt), what the caster sent."""
+        f = self.f9p
+        out: dict[str, Any] = {
+            "acks": f.acks, "naks": f.naks, "rate_ms": f.config["CFG_RATE_MEAS"],
+            "highprec": f.highprec,
+            "quality_log": [[round(t, 3), q.name.lower()] for t, q in f.quality_log],
+            "rtcm_frames": f.corr.frames, "rtcm_corrupt": f.corr.corrupt,
+            "rtcm_returns": [round(t, 4) for t in f.corr.returns],
+            "rtcm_types": {str(k): v for k, v in sorted(f.corr.types.items())}}
+        if self.caster is not None:
+            c = self.caster
+            out["caster"] = {"epochs": c.epochs, "bytes": c.bytes_sent,
+                             "corrupted": c.corrupted, "lost": c.lost}
+        return out
+
     def end_report(self) -> dict[str, Any]:
         """The bench's last stdout line: how it stopped, and its own timing."""
         out = {"stopped": self.stopped_by or "signal", "t": self.t, "ticks": self.ticks,
                "loop_wall_s": self.loop_wall_s, "t0_monotonic": self.t0_monotonic}
         if self._measure:
             out["bench_timing"] = {**self.timing.report(), "rt": self.rt_report}
+        out["gnss"] = self.gnss_report()
         return out
 
 
@@ -421,6 +494,13 @@ def service_overrides(ep: dict[str, Any]) -> list[str]:
             f'encoder.channel="{ep["encoder"]["channel"]}"',
             f'encoder.port={ep["encoder"]["port"]}',
             f'gnss.port="{ep["gnss"]["port"]}"']
+    if ep.get("ntrip"):
+        n = ep["ntrip"]
+        # reconnect quickly: the bench's caster comes back within the lap
+        sets += ["gnss.ntrip.enabled=true", f'gnss.ntrip.host="{n["host"]}"',
+                 f'gnss.ntrip.port={n["port"]}', f'gnss.ntrip.mountpoint="{n["mountpoint"]}"',
+                 "gnss.ntrip.backoff_min=0.2", "gnss.ntrip.backoff_max=0.5",
+                 "gnss.ntrip.timeout=2.0"]
     if ep.get("lockstep"):
         sets.append(f'service.lockstep_socket="{Path(ep["lockstep"]).with_name("svc.sock")}"')
     return sets

@@ -18,6 +18,10 @@ def main(argv: list[str] | None = None) -> int:
     # tools with their own argument parsers
     if argv[:2] == ["probe", "gnss"]:
         return _delegate("tmrctl.firmware.probe_gnss", argv[2:])
+    if argv[:2] == ["probe", "ntrip"]:
+        from tmrctl.firmware.ntrip import probe
+
+        return probe(argv[2:])
     if argv[:1] == ["ctl"]:
         return _delegate("tmrctl.firmware.ctl_client", argv[1:])
     if argv[:1] == ["commission"]:
@@ -37,7 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     p_sim = sub.add_parser("sim", help=simcmd.HELP, description=simcmd.HELP)
     simcmd.add_arguments(p_sim)
-    sub.add_parser("probe", help="probe a device: tmrctl probe gnss --port PORT | --replay F")
+    sub.add_parser("probe", help="probe a device: tmrctl probe gnss --port PORT [--configure] | "
+                   "--replay F; tmrctl probe ntrip --caster HOST:PORT [--mountpoint M]")
     sub.add_parser("ctl", help="talk to the running service: tmrctl ctl status|arm|...")
     sub.add_parser("commission", help="jog, encoder check, torque test (service ARMED)")
     sub.add_parser("record", help="record the loop's telemetry stream to MCAP")

@@ -32,7 +32,14 @@ import numpy as np
 from tmrctl.firmware import config, metrics
 from tmrctl.firmware.rt import die_with_parent
 from tmrctl.hil import sim
-from tmrctl.hil.bench import FAULTS, BenchError, Fault, check_faults, service_overrides
+from tmrctl.hil.bench import (
+    FAULTS,
+    NTRIP_FAULTS,
+    BenchError,
+    Fault,
+    check_faults,
+    service_overrides,
+)
 from tmrctl.host.mcaplog import iter_messages
 
 FAULT_STATES = ("DEGRADED", "SAFE_STOP", "CONTROLLED_STOP", "FAULT")
@@ -80,6 +87,10 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
         old.unlink()
     lap = cfg["sim"]["duration"]
     bench_s = lap + 3.0 if lockstep else lap + 60.0  # real time: stopped by us before
+    ntrip = cfg["sim"]["gnss_corrections"] == "ntrip" or any(
+        f.split("@")[0] in NTRIP_FAULTS for f in faults)
+    if ntrip:  # the service's autostart waits for RTK fixed (the receiver converging)
+        bench_s += cfg["sim"]["rtk_converge"] + 2.0
     truth = work / "truth.npz"
     summary = work / "service_summary.json"
     truth.unlink(missing_ok=True)
@@ -87,6 +98,8 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
     summary.unlink(missing_ok=True)
     (work / "cfg.json").write_text(json.dumps(cfg))
     base_sets = [*sets]
+    if ntrip and cfg["sim"]["gnss_corrections"] != "ntrip":
+        base_sets.append('sim.gnss_corrections="ntrip"')  # the caster the fault acts on
     bench_cmd = _tmrctl("hil", "--workdir", str(work), "--truth", str(truth), "--duration",
                         str(bench_s), *sum((["--set", s] for s in base_sets), []),
                         *sum((["--fault", f] for f in faults), []))
@@ -155,6 +168,7 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
                     os.killpg(p.pid, signal.SIGKILL)
     end = _last_json(bench_out)
     m = evaluate(cfg, out, truth, summary, end, work / "service_stderr.log")
+    m["bench_gnss"] = end.get("gnss", {})
     if lockstep:
         wall, ticks = end.get("loop_wall_s", math.nan), end.get("ticks", 0)
         # simulated seconds per wall second of the lockstep loop (start-up excluded)
@@ -314,6 +328,7 @@ def evaluate(cfg: dict[str, dict[str, Any]], out: Path, truth_path: Path,
                 if e["to"] in FAULT_STATES and e["from"] != e["to"]  # not a stop's phase
                 and not any(w in e["reason"] for w in NORMAL_ENDS)],
         safe_stop_latency_ms=[1000.0 * s["latency_s"] for s in stops],
+        corrections=summ.get("gnss", {}),
         log_dropped=int(summ["telemetry"]["dropped"]) + int(recorder.get("gaps", 0) or 0),
         log_files=[str(p) for p in mcaps], lockstep=summ["lockstep"],
         realtime=summ["realtime"])
@@ -322,8 +337,45 @@ def evaluate(cfg: dict[str, dict[str, Any]], out: Path, truth_path: Path,
     m["findings"] = findings
     if bench_end.get("bench_timing"):
         m["bench_timing"] = bench_end["bench_timing"]
+    m["outage_tracking"] = outage_tracking(sig, t_svc, summ["events"])
     m["_signals"] = sig
     return m
+
+
+def outage_tracking(sig: dict[str, np.ndarray], t_svc: np.ndarray,
+                    events: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Tracking error (true position against the reference) while corrections were
+    lost: one entry per "corrections lost" DEGRADED spell (service time, s; error, m)."""
+    out = []
+    for k, ev in enumerate(events):
+        if not ev["reason"].startswith("corrections lost"):
+            continue
+        t1 = next((e["t"] for e in events[k + 1:] if e["from"] == "DEGRADED"), math.inf)
+        sel = (t_svc >= ev["t"]) & (t_svc <= t1)
+        err = np.hypot(sig["x"][sel] - sig["x_d"][sel], sig["y"][sel] - sig["y_d"][sel])
+        out.append({"t0": ev["t"], "t1": t1 if math.isfinite(t1) else None,
+                    "e_max": float(err.max()) if err.size else None,
+                    "e_rms": float(np.sqrt(np.mean(err ** 2))) if err.size else None})
+    return out
+
+
+def correction_lines(corr: dict[str, Any], bench: dict[str, Any] | None = None) -> list[str]:
+    """The report's GNSS lines: receiver check, correction timeline, frame counts, and
+    (bench runs) the emulated receiver's quality changes."""
+    out = []
+    if corr.get("fix_check"):
+        out.append(f"gnss: receiver misconfigured: {corr['fix_check']}")
+    for ev in corr.get("timeline", []):
+        out.append(f"  t={ev['t']:7.3f} s  corrections {ev['state']}: {ev['message']}")
+    if corr.get("timeline"):
+        types = ", ".join(f"{k}x{v}" for k, v in sorted((corr.get("types") or {}).items()))
+        out.append(f"corrections: {corr.get('frames', 0)} frames ({types}), "
+                   f"{corr.get('corrupt', 0)} corrupt dropped, base station "
+                   f"{corr.get('station')}")
+    if bench and bench.get("quality_log") and len(bench["quality_log"]) > 1:
+        out.append("bench receiver fix: " + ", ".join(
+            f"{q} at {t:.1f} s" for t, q in bench["quality_log"]))
+    return out
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -412,6 +464,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{wall:.1f} s wall in all, start-up and evaluation included")
     for f in m["events"]:
         print(f"  t={f['t']:7.3f} s  {f['from']} -> {f['to']}: {f['reason']}")
+    for line in correction_lines(m.get("corrections") or {}, m.get("bench_gnss") or {}):
+        print(line)
+    for o in m.get("outage_tracking", []):
+        print(f"tracking while corrections were lost (t={o['t0']:.1f}-"
+              f"{o['t1'] if o['t1'] is not None else 'end'} s): max "
+              f"{100 * (o['e_max'] or 0):.1f} cm, RMS {100 * (o['e_rms'] or 0):.1f} cm")
     if m["safe_stop_latency_ms"]:
         print("stops, latency to zero torque (ms): "
               + ", ".join(f"{x:.1f}" for x in m["safe_stop_latency_ms"]))

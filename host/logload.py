@@ -274,12 +274,33 @@ class LogRun:
             "supervisor_changes": self.supervisor_changes(),
             "simulated": self.is_simulation,
             "events_total": self.events_total,
-            "events": self.events[:200],
+            "events": [e for e in self.events if e.get("kind") != "gnss_corrections"][:200],
+            "corrections": correction_timeline(self.events),
             "faults": faults[:200],
             "timing": self.timing_summary(),
             "recorder": self.recorder,
             "notes": list(self.notes),
         }
+
+
+def correction_timeline(events: list[dict[str, Any]]) -> dict[str, Any]:
+    """The GNSS story of a log: receiver check and NTRIP state changes (events of kind
+    gnss_config / corrections), and the correction age from the periodic
+    gnss_corrections events ("age A s; ..." every status period)."""
+    changes = [e for e in events if e.get("kind") in ("gnss_config", "corrections")][:200]
+    ages = []
+    for e in events:
+        if e.get("kind") == "gnss_corrections":
+            head = str(e.get("reason", "")).split(";", 1)[0]
+            try:
+                ages.append(float(head.removeprefix("age ").removesuffix(" s")))
+            except ValueError:
+                continue
+    finite = [a for a in ages if math.isfinite(a)]
+    return {"changes": changes, "samples": len(ages),
+            "age_max_s": max(finite) if finite else None,
+            "last": next((e["reason"] for e in reversed(events)
+                          if e.get("kind") == "gnss_corrections"), None)}
 
 
 def _int(v: float) -> int | None:

@@ -293,6 +293,16 @@ def format_summary(s: dict[str, Any]) -> str:
         row("faults", f"{len(s['faults'])} at level ERROR or above" if s["faults"] else "none")
     else:
         row("events", "none recorded")
+    corr = s.get("corrections") or {}
+    if corr.get("changes") or corr.get("samples"):
+        lines = [f"t={e['t']:9.3f} s  {e['kind']}: {e.get('reason', '')}"
+                 for e in corr["changes"][:40]]
+        if corr.get("samples"):
+            amax = corr["age_max_s"]
+            lines.append(f"{corr['samples']} status samples, correction age max "
+                         + (f"{amax:.1f} s" if amax is not None else "- (none arrived)")
+                         + f"; last: {corr['last']}")
+        row("gnss", lines)
     tm = s["timing"]
     if tm is None:
         row("timing", "no /timing in this log")

@@ -62,6 +62,8 @@ channel = "239.74.163.9"
 port = {self.can_port}
 [gnss]
 port = "{self.pty.port}"
+# a bare pty peer: it sends NMEA as set up by hand and answers no UBX
+configure = false
 origin_lat = 48.0
 origin_lon = 11.0
 origin_h = 500.0

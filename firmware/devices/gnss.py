@@ -157,6 +157,7 @@ class GnssFix(NamedTuple):
     v_east: float | None = None  # m/s, from speed and course
     v_north: float | None = None
     heading_rad: float | None = None  # ENU yaw from HDT (dual antenna), None if absent
+    diff_age: float | None = None  # s, GGA's age of the differential corrections used
 
 
 def quality_from_name(name: str) -> Quality:
@@ -718,6 +719,7 @@ class NmeaParser:
             v_east=p.get("v_east"),
             v_north=p.get("v_north"),
             heading_rad=p.get("heading_rad"),
+            diff_age=_num(msg.diffAge),
         )
         new_epoch = self._published_epoch != self._epoch or self.latest is None
         if not new_epoch:  # duplicate GGA of the same epoch: keep its first arrival time
@@ -1055,4 +1057,5 @@ class GnssReceiver(HardwareComponent):
             self.health = Health.LOST
 
     def write(self, now: float) -> None:
-        """Nothing to send: the receiver is configured offline (u-center / UBX-CFG)."""
+        """Nothing to send from the loop: the receiver is configured at start
+        (devices/ubx_config.py) and RTCM3 comes from the NTRIP companion (ntrip.py)."""

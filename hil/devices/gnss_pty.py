@@ -19,7 +19,9 @@ import argparse
 import math
 import os
 import pty
+import select
 import sys
+import threading
 import time
 import tty
 from collections.abc import Iterable
@@ -42,6 +44,8 @@ class PtyGnss:
         self.port: str = os.ttyname(slave)
         self.bytes_sent = 0
         self.bytes_dropped = 0
+        self.bytes_received = 0
+        self._write_lock = threading.Lock()  # epochs and UBX answers come from two threads
 
     @property
     def closed(self) -> bool:
@@ -54,15 +58,32 @@ class PtyGnss:
             raise ValueError("PtyGnss is closed")
         view = memoryview(data)
         written = 0
-        while written < len(view):
-            try:
-                n = os.write(self._master, view[written:])
-            except BlockingIOError:
-                break
-            written += n
+        with self._write_lock:
+            while written < len(view):
+                try:
+                    n = os.write(self._master, view[written:])
+                except BlockingIOError:
+                    break
+                written += n
         self.bytes_sent += written
         self.bytes_dropped += len(view) - written
         return written
+
+    def receive(self, timeout: float) -> bytes:
+        """What the host wrote to the receiver (UBX, RTCM3), waiting up to timeout s;
+        b"" when nothing came or the pty is closed."""
+        fd = self._master
+        if fd is None:
+            return b""
+        try:
+            ready, _, _ = select.select([fd], [], [], timeout)
+            if not ready:
+                return b""
+            data = os.read(fd, 65536)
+        except (OSError, ValueError):  # closed meanwhile
+            return b""
+        self.bytes_received += len(data)
+        return data
 
     def send_lines(self, lines: Iterable[bytes | str]) -> int:
         """Write sentences (bytes or str, with or without CRLF) as one burst."""

@@ -65,6 +65,8 @@ class SimFix:
     course_rad: float | None = None
     heading_rad: float | None = None
     geoid_sep: float = 48.5
+    diff_age: float | None = None  # s since the last correction used (GGA); None: 1.0
+    diff_station: int | None = None  # base station ID of those corrections
 
 
 def utc_time(t_utc: float) -> datetime.time:
@@ -86,20 +88,29 @@ def gga(
     hdop: float = 0.5,
     geoid_sep: float = 48.5,
     talker: str = "GN",
+    hpnmea: bool = True,
+    diff_age: float | None = None,
+    diff_station: int | None = None,
 ) -> bytes:
-    """GGA in high-precision mode; Quality.NONE gives the F9P's empty no-fix GGA."""
+    """GGA (7-decimal minutes in high-precision mode, else the F9P default 5).
+
+    Quality.NONE gives the F9P's empty no-fix GGA. diff_age/diff_station None: "1.0" and
+    "0000" for float/fixed fixes (a fresh correction), empty otherwise."""
     if quality == Quality.NONE:
         return nmea_sentence(
             talker + "GGA",
             [_hhmmss(t_utc), "", "", "", "", "0", "00", "99.99", "", "", "", "", "", ""],
         )
     sep = round(geoid_sep, 1)
-    diff_age, station = ("1.0", "0000") if quality in (Quality.FLOAT, Quality.FIXED) else ("", "")
+    diff_age_f, station = ("1.0", "0000") if quality in (Quality.FLOAT, Quality.FIXED) else ("", "")
+    if diff_age is not None and quality != Quality.SINGLE:
+        diff_age_f = f"{diff_age:.1f}"
+        station = f"{diff_station or 0:04d}"
     msg = NMEAMessage(
         talker,
         "GGA",
         GET,
-        hpnmeamode=True,
+        hpnmeamode=hpnmea,
         time=utc_time(t_utc),
         lat=lat_deg,
         lon=lon_deg,
@@ -110,7 +121,7 @@ def gga(
         altUnit="M",
         sep=sep,
         sepUnit="M",
-        diffAge=diff_age,
+        diffAge=diff_age_f,
         diffStation=station,
     )
     return msg.serialize()
@@ -125,13 +136,14 @@ def rmc(
     quality: Quality = Quality.FIXED,
     date: datetime.date = DEFAULT_DATE,
     talker: str = "GN",
+    hpnmea: bool = True,
 ) -> bytes:
     """RMC: speed in knots, course true degrees (empty when course_rad is None)."""
     msg = NMEAMessage(
         talker,
         "RMC",
         GET,
-        hpnmeamode=True,
+        hpnmeamode=hpnmea,
         time=utc_time(t_utc),
         status="A" if quality != Quality.NONE else "V",
         lat=lat_deg,
@@ -200,10 +212,15 @@ def hdt(heading_rad: float | None, talker: str = "GN") -> bytes:
     return msg.serialize()
 
 
-def epoch_sentences(fix: SimFix, talker: str = "GN") -> list[bytes]:
-    """One epoch in the F9P's order: RMC, VTG, GGA, then GST and HDT when given."""
+def epoch_sentences(fix: SimFix, talker: str = "GN", hpnmea: bool = True,
+                    messages: frozenset[str] | None = None) -> list[bytes]:
+    """One epoch in the F9P's order: RMC, VTG, GGA, then GST and HDT when given.
+
+    ``messages`` limits the output to those types (None: all five); ``hpnmea`` False
+    writes 5-decimal minutes as a receiver at its factory default does."""
     out: list[bytes] = []
-    if fix.speed_mps is not None and fix.quality != Quality.NONE:
+    want = messages if messages is not None else frozenset(("RMC", "VTG", "GGA", "GST", "HDT"))
+    if fix.speed_mps is not None and fix.quality != Quality.NONE and "RMC" in want:
         out.append(
             rmc(
                 fix.t_utc,
@@ -213,11 +230,13 @@ def epoch_sentences(fix: SimFix, talker: str = "GN") -> list[bytes]:
                 fix.course_rad,
                 fix.quality,
                 talker=talker,
+                hpnmea=hpnmea,
             )
         )
+    if fix.speed_mps is not None and fix.quality != Quality.NONE and "VTG" in want:
         out.append(vtg(fix.speed_mps, fix.course_rad, fix.quality, talker=talker))
-    out.append(
-        gga(
+    if "GGA" in want:
+        out.append(gga(
             fix.t_utc,
             fix.lat_deg,
             fix.lon_deg,
@@ -227,12 +246,14 @@ def epoch_sentences(fix: SimFix, talker: str = "GN") -> list[bytes]:
             fix.hdop,
             fix.geoid_sep,
             talker=talker,
-        )
-    )
-    if fix.std_east is not None and fix.std_north is not None:
+            hpnmea=hpnmea,
+            diff_age=fix.diff_age,
+            diff_station=fix.diff_station,
+        ))
+    if fix.std_east is not None and fix.std_north is not None and "GST" in want:
         std_up = fix.std_up if fix.std_up is not None else 2.0 * fix.std_north
         out.append(gst(fix.t_utc, fix.std_east, fix.std_north, std_up, talker=talker))
-    if fix.heading_rad is not None:
+    if fix.heading_rad is not None and "HDT" in want:
         out.append(hdt(fix.heading_rad, talker=talker))
     return out
 
