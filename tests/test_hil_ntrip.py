@@ -48,3 +48,12 @@ def test_ntrip_down_degrades_decays_and_recovers_without_restart(tmp_path):
     assert b["caster"]["corrupted"] >= 6  # 2 epochs of 3 MSM7
     assert c["corrupt"] == b["caster"]["corrupted"]
     assert b["rtcm_corrupt"] == 0
+
+
+def test_lap_with_configure_false_on_a_factory_receiver_is_reported(tmp_path):
+    m = demo(tmp_path, "f", True, "gnss.configure=false", "sim.duration=8")
+    verdict = m["corrections"]["fix_check"]
+    assert "1.0 Hz" in verdict and "5-decimal" in verdict
+    assert m["bench_gnss"]["acks"] == 0 and m["bench_gnss"]["rate_ms"] == 1000
+    log = (tmp_path / "f" / "hil" / "service_stderr.log").read_text()
+    assert "ERROR tmrctl.gnss: gnss: receiver misconfigured (gnss.configure = false)" in log
