@@ -24,7 +24,14 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {name} = {spec.default!r:28}  # {spec.allowed()}; {spec.doc}")
         return 0
     try:
-        config.load(a.file, overrides=a.set)
+        cfg = config.load(a.file, overrides=a.set)
+        from tmrctl.firmware.devices.base import DeviceError
+        from tmrctl.firmware.gnss_field import check_ntrip_config
+
+        try:
+            check_ntrip_config(cfg)  # the password file, as `run` checks it at start
+        except DeviceError as e:
+            raise config.ConfigError([str(e)]) from None
     except config.ConfigError as e:
         for line in e.problems:
             print(f"{line}", file=sys.stderr)

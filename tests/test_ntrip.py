@@ -9,6 +9,8 @@ import time
 import tracemalloc
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pyrtcm import calc_crc24q
 
 from tmrctl.firmware.ntrip import NtripClient, NtripError, NtripSettings, read_password
@@ -216,3 +218,59 @@ def test_password_file_must_be_private(tmp_path):
         with pytest.raises(NtripError, match="too open") as ei:
             read_password(str(p))
         assert "s3cret" not in str(ei.value)
+
+
+def test_config_check_refuses_a_loose_password_file(tmp_path):
+    import subprocess
+    import sys
+
+    pw = tmp_path / "pw"
+    pw.write_text("s3cret!\n")
+    os.chmod(pw, 0o644)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[gnss.ntrip]\nenabled = true\nhost = "h"\nmountpoint = "M"\n'
+                   f'password_file = "{pw}"\n')
+    r = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "config", "check",
+                        str(cfg)], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "too open" in r.stderr and "s3cret" not in r.stderr
+
+
+def test_chunked_transfer_is_undone_in_any_split():
+    from tmrctl.firmware.ntrip import _Dechunker
+
+    body = bytes(range(256)) * 3
+    wire = b"".join(b"%x\r\n" % len(c) + c + b"\r\n" for c in (body[:100], body[100:]))
+    for step in (1, 7, 64, len(wire)):
+        d = _Dechunker()
+        out = b"".join(d.feed(wire[i:i + step]) for i in range(0, len(wire), step))
+        assert out == body
+    with pytest.raises(NtripError):
+        _Dechunker().feed(b"zz\r\n")
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.sampled_from(["frame", "junk", "bad"]), max_size=12),
+       st.integers(1, 400), st.binary(max_size=64))
+def test_rtcm3_framer_finds_every_good_frame_in_any_chunking(kinds, step, junk):
+    from tmrctl.firmware.devices.rtcm3 import Rtcm3Framer
+
+    base = BaseStation(48.0, 11.0, 500.0)
+    frames = base.epoch(1000)
+    stream, want, bad = b"", [], 0
+    for k, kind in enumerate(kinds):
+        f = frames[k % len(frames)]
+        if kind == "frame":
+            stream += f
+            want.append(f)
+        elif kind == "bad":
+            g = bytearray(f)
+            g[-4] ^= 0x01
+            stream += bytes(g)
+            bad += 1
+        else:
+            stream += junk.replace(b"\xd3", b"")
+    fr = Rtcm3Framer()
+    got = []
+    for i in range(0, len(stream), step):
+        got += fr.feed(stream[i:i + step])
+    assert got == want and fr.corrupt == bad

@@ -6,43 +6,20 @@ linear in its input: a frame whose CRC fails is dropped with its whole claimed s
 every byte is checksummed at most once however the stream is crafted; bytes before a
 0xD3 are skipped. Counters: ``frames``, ``corrupt`` (CRC failures), ``junk_bytes``.
 
-The CRC is table-driven (pyrtcm's ``calc_crc24q`` is bit by bit, ~1.3 us a byte);
-the table is checked against pyrtcm's at import.
+The CRC is the GNSS adapter's table-driven one (pyrtcm's ``calc_crc24q`` is bit by
+bit, ~1.3 us a byte), checked against pyrtcm's at import. The receiver's own port is
+framed by ``gnss.NmeaParser`` (mixed NMEA/UBX/RTCM3); this framer is for a pure RTCM3
+stream (the NTRIP client, the bench receiver's input).
 """
 
 from __future__ import annotations
 
 from pyrtcm import calc_crc24q
 
+from tmrctl.firmware.devices.gnss import crc24q  # the one table-driven CRC-24Q
+
 PREAMBLE = 0xD3
 MAX_PAYLOAD = 1023
-_POLY = 0x1864CFB
-
-
-def _table() -> list[int]:
-    table = []
-    for i in range(256):
-        crc = i << 16
-        for _ in range(8):
-            crc <<= 1
-            if crc & 0x1000000:
-                crc ^= _POLY
-        table.append(crc & 0xFFFFFF)
-    return table
-
-
-_CRC_TABLE = _table()
-
-
-def crc24q(data: bytes | bytearray | memoryview) -> int:
-    """CRC-24Q of data (0 over a frame that includes its own CRC)."""
-    crc = 0
-    table = _CRC_TABLE
-    for b in data:
-        crc = ((crc << 8) & 0xFFFFFF) ^ table[(crc >> 16) ^ b]
-    return crc
-
-
 assert crc24q(b"\xd3\x00\x13tmrctl") == calc_crc24q(b"\xd3\x00\x13tmrctl")
 
 
