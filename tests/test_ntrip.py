@@ -274,3 +274,14 @@ def test_rtcm3_framer_finds_every_good_frame_in_any_chunking(kinds, step, junk):
     for i in range(0, len(stream), step):
         got += fr.feed(stream[i:i + step])
     assert got == want and fr.corrupt == bad
+
+
+def test_position_is_uploaded_as_gga_for_vrs(caster):
+    from tmrctl.firmware.ntrip import gga_sentence
+
+    gga = gga_sentence(48.0, 11.0, 500.0)
+    assert gga.startswith(b"$GPGGA,") and gga.endswith(b"\r\n")
+    cl = NtripClient(_settings(caster, gga_interval=0.2), gga=gga)
+    cl.stream_once(lambda f: None, duration=1.5)
+    time.sleep(0.2)
+    assert 4 <= caster.gga_received <= 9

@@ -39,6 +39,7 @@ class BenchCaster:
         self.epochs = 0
         self.bytes_sent = 0
         self.lost = 0
+        self.gga_received = 0  # GGA sentences clients uploaded (VRS / nearest base)
         self.clients: list[socket.socket] = []
         self._lock = threading.Lock()
         self._next = 0.0
@@ -147,6 +148,11 @@ class BenchCaster:
         with self._lock:
             for c in list(self.clients):
                 try:
+                    try:
+                        up = c.recv(4096)  # non-blocking: what the client sent us
+                        self.gga_received += up.count(b"GGA,")
+                    except BlockingIOError:
+                        pass
                     n = c.send(data)
                     self.bytes_sent += n
                     if n < len(data):  # a partial epoch: drop the client (as a caster)
