@@ -469,6 +469,7 @@ class Supervisor:
                 )
             elif not gnss_ok:
                 self._degraded_since = t
+                self._corr_lost_since = _NAN
                 self._transition(
                     t,
                     State.DEGRADED,

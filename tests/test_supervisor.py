@@ -658,3 +658,29 @@ def test_loop_stall_beyond_the_limit_cuts_torque_shorter_ones_do_not():
     sim2.inp.loop_gap_s = math.inf
     sim2.sup.step(sim2.t + 1.0, sim2.inp)
     assert sim2.sup.state is State.ARMED
+
+
+def test_corrections_lost_degrades_within_a_tick_and_does_not_stop_by_itself():
+    sim = Sim(SafetyLimits(standstill_hold_s=1e-9, max_correction_age_s=5.0)).running()
+    sim.sup.drain_events()
+    t_last = sim.t  # corrections stop arriving now
+    while sim.sup.state is State.RUNNING and sim.t - t_last < 6.0:
+        sim.inp.correction_age_s = sim.t + DT - t_last  # the age this coming tick
+        sim.tick()
+    assert sim.sup.state is State.DEGRADED
+    assert 5.0 < sim.t - t_last <= 5.0 + DT + 1e-9  # max_correction_age plus one tick
+    (ev,) = sim.sup.drain_events()
+    assert ev.reason.startswith("corrections lost: age 5.00")
+    # the fix decays to float, still usable: DEGRADED for far longer than the GNSS
+    # timeout, no stop (the fix-quality rules would stop it below float)
+    sim.inp.gnss_quality = GNSS_FLOAT
+    for _ in range(round(3 * sim.sup.limits.gnss_degraded_timeout_s / DT)):
+        sim.inp.correction_age_s += DT
+        sim.tick()
+    assert sim.sup.state is State.DEGRADED and sim.sup.drain_events() == []
+    sim.inp.correction_age_s = 0.1
+    sim.inp.gnss_quality = GNSS_FIXED
+    sim.tick()
+    assert sim.sup.state is State.RUNNING
+    (ev,) = sim.sup.drain_events()
+    assert ev.reason.startswith("corrections back")
