@@ -66,9 +66,11 @@ def check_ntrip_config(cfg: dict[str, dict[str, Any]]) -> None:
     try:
         settings_from_config(cfg)
     except NtripError as e:
-        raise DeviceError(f"gnss.ntrip: {e}") from None
+        text = str(e)
+        raise DeviceError(text if text.startswith("gnss.ntrip") else f"gnss.ntrip: {text}"
+                          ) from None
     if not cfg["gnss.ntrip"]["mountpoint"]:
-        raise DeviceError("gnss.ntrip: mountpoint is empty")
+        raise DeviceError("gnss.ntrip.mountpoint is empty")
 
 
 class GnssField:
