@@ -198,9 +198,10 @@ def test_hostile_caster_does_not_disturb_the_loop(tmp_path):
         assert flood.sent > 2**20  # it did flood
         assert shares[-1] < 0.10, (shares, tm)
         assert ticks >= 0.8 * 5.0 * 500
-        assert st["state"] == "error" and "kB/s" in st["message"], st
+        assert st["state"] == "error", st  # the flood was cut; reconnects go on
         rc, _, err = rig.stop_service()
         assert rc == 0, err
+        assert "more than corrections (64 kB/s limit)" in err
     finally:
         rig.close()
         flood.close()
