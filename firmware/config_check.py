@@ -29,6 +29,13 @@ def main(argv: list[str] | None = None) -> int:
         bad = stale_socket_problem(cfg["service"]["lockstep_socket"], "service.lockstep_socket")
         if bad:
             raise config.ConfigError([bad])
+        from tmrctl.firmware.devices.base import DeviceError
+        from tmrctl.firmware.gnss_field import check_ntrip_config
+
+        try:
+            check_ntrip_config(cfg)  # the password file, as `run` checks it at start
+        except DeviceError as e:
+            raise config.ConfigError([str(e)]) from None
     except config.ConfigError as e:
         for line in e.problems:
             print(f"{line}", file=sys.stderr)
