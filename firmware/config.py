@@ -81,6 +81,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "outer_rate": K(50.0, 5.0, 1000.0, "kinematic loop rate, Hz"),
         "lambda1": K(3.0, 0.0, 50.0, "sliding surface integral weight, 1/s (Table 2)"),
         "k_y": K(2.0, 0.0, 50.0, "lateral error folding gain, 1/m"),
+        "crab_feedforward": K(True, doc="feed the reference's side-slip (crab) angle of "
+                              "eqs 2, 8 forward into the heading surface"),
+        "mu_t": K(0.5, 0.05, 5.0, "nominal lateral friction of the crab feed-forward (eq 2)"),
+        "k_yaw_rate": K(1.5, 0.0, 20.0, "SMC: measured yaw-rate error fed back into the "
+                        "differential wheel speed (a sluggish hull)"),
         "alpha1": K(10.0, 0.0, 1000.0, "adaptation gain of the sqrt term (Table 2)"),
         "alpha2": K(5.0, 0.0, 1000.0, "adaptation gain of the linear term (Table 2)"),
         "k_a0": K(0.5, 0.0, 100.0, "initial / leakage target of the sqrt gain"),
@@ -96,8 +101,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "mu4": K(25.0, 0.0, 1000.0, "boundary-layer gain, N m (Table 2)"),
         "delta_s": K(18.0, 0.01, 100.0, "boundary layer width, rad/s"),
         "delta_i": K(0.3, 0.001, 100.0, "boundary layer of the super-twisting integral, rad/s"),
-        "kp": K(15.0, 0.0, 1000.0, "PID baseline proportional gain, rad/s per m (Table 2)"),
-        "ki": K(1.0, 0.0, 1000.0, "PID baseline integral gain (Table 2)"),
+        "kp": K(29.3, 0.0, 1000.0, "PID baseline proportional gain, rad/s per m (tuned: "
+                "benchmarks/tune_pid.py)"),
+        "ki": K(43.7, 0.0, 1000.0, "PID baseline integral gain (tuned: benchmarks/tune_pid.py)"),
+        "paper_kp": K(15.0, 0.0, 1000.0, "the paper's PID proportional gain (Table 2), "
+                      "--compare's third column"),
+        "paper_ki": K(1.0, 0.0, 1000.0, "the paper's PID integral gain (Table 2)"),
         "inner_kp": K(2.0, 0.0, 1000.0, "PID baseline wheel-speed P gain, N m s/rad"),
         "inner_ki": K(20.0, 0.0, 10000.0, "PID baseline wheel-speed I gain, N m/rad"),
     },
@@ -117,7 +126,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "bias_gain": K(0.02, 0.0, 1.0, "gyro bias correction per fix, per rad of innovation"),
         "speed_bandwidth": K(150.0, 1.0, 5000.0, "wheel-speed tracking observer bandwidth, rad/s"),
         "gnss_latency": K(0.05, 0.0, 1.0, "GNSS fix latency assumed by the estimator, s"),
-        "min_course_speed": K(0.3, 0.0, 10.0, "use GNSS course for heading above this, m/s"),
+        "min_course_speed": K(0.1, 0.0, 10.0, "use GNSS course for heading above this, m/s"),
     },
     "sensors": {
         "gnss_rate": K(10.0, 0.5, 100.0, "GNSS fix rate, Hz"),
@@ -135,8 +144,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "terrain": K("lawn", doc="terrain preset name or TOML file"),
         "sensing": K("ideal", choices=("ideal", "rtk"), doc="true state or noisy sensors"),
         "trajectory": K("figure8", doc="figure8, circle, line or a CSV file"),
-        "duration": K(10.0 * math.pi, 0.01, 86400.0,
-                      "run length, s (sim, demo and the service's runs; default one lap)"),
+        "duration": K(0.0, 0.0, 86400.0,
+                      "run length, s (sim, demo and the service's runs); 0: the path's own "
+                      "length, one lap of a closed path; closed paths run more laps"),
         "plant_rate": K(1000.0, 1000.0, 100000.0, "plant integration rate, Hz"),
         "encoder_reversed": K("none", choices=("none", "left", "right"),
                               doc="bench: that encoder counts backwards (to test tmrctl "
@@ -157,6 +167,14 @@ SCHEMA: dict[str, dict[str, Key]] = {
                         "soft start (default: the paper's step start, as in Table 3)"),
         "brake_torque": K(20.0, 0.0, 1000.0, "bench plant: holding torque of each "
                           "sprocket's spring-applied brake, N m"),
+    },
+    "plant": {  # the simulated robot's truth; -1: the controller's model value robot.*
+        "m": K(-1.0, -1.0, 500.0, "simulated mass, kg (-1: robot.m)"),
+        "Iz": K(-1.0, -1.0, 500.0, "simulated yaw inertia, kg m^2 (-1: robot.Iz)"),
+        "J": K(-1.0, -1.0, 10.0, "simulated track inertia per side, kg m^2 (-1: robot.J)"),
+        "mu_w": K(-1.0, -1.0, 10.0, "simulated internal viscous loss, N m s/rad "
+                  "(-1: robot.mu_w)"),
+        "torque_lag": K(-1.0, -1.0, 0.1, "simulated drive lag, s (-1: robot.torque_lag)"),
     },
     "plc": {
         "interface": K("s7", choices=("s7", "modbus"), doc="PLC protocol"),
@@ -273,6 +291,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "ramp_s": K(4.0, 0.0, 60.0, "soft start: time-scaling ramp from standstill to the "
                     "path's speed, s (0: the paper's step start); the service always, "
                     "tmrctl sim with sim.soft_start"),
+        "precision": K(0.0, 0.0, 1.0, "rounding of a CSV path's coordinates, m "
+                       "(0: detected from the values)"),
     },
 }
 

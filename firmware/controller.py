@@ -53,19 +53,21 @@ class ChainedController:
             self.observer.reset()
 
     def update(self, t: float, dt: float, x: float, y: float, phi: float, w_l: float,
-               w_r: float, v_meas: float, w_meas: float) -> tuple[float, float]:
+               w_r: float, v_meas: float, w_meas: float, v_enc: float = math.nan
+               ) -> tuple[float, float]:
         """One inner tick. Pose (m, rad), sprocket speeds (rad/s), encoder-independent
         body speed and yaw rate for the observer. Returns torque commands (N m)."""
         up, ll, lr = self.upper, self.lower_l, self.lower_r
         obs = self.observer
         if obs is not None:
             s_l, s_r = obs.update(t, dt, w_l, w_r, v_meas, w_meas,
-                                  ll.saturated or lr.saturated or up.limited)
+                                  ll.saturated or lr.saturated or up.limited
+                                  or up.yaw_lagging, v_enc)
         else:
             s_l = s_r = 0.0
         if self.tick % self.outer_every == 0:
             self.ref = self.trajectory.sample(t)
-            up.update(t, dt * self.outer_every, x, y, phi, self.ref, s_l, s_r)
+            up.update(t, dt * self.outer_every, x, y, phi, self.ref, s_l, s_r, w_meas, v_meas)
             self.t_outer = t
         self.tick += 1
         h = t - self.t_outer
@@ -95,12 +97,17 @@ def build_controller(cfg: dict[str, dict[str, Any]], trajectory: Trajectory,
     upper: KinematicController
     lower: tuple[SpeedLoop, SpeedLoop]
     observer: SlipObserver | None = None
+    # crab-angle feed-forward (eqs 2, 8) on the nominal lateral friction; the reference's
+    # sprocket acceleration is bounded to what half the torque range can produce
+    crab = {"L": p.L if c["crab_feedforward"] else 0.0, "mu_t": c["mu_t"],
+            "wheel_accel_max": 0.5 * p.torque_max / p.J}
     if c["type"] == "smc":
         upper = IntegralSlidingModeKinematics(
             p.r, p.b, p.wheel_speed_max, lambda1=c["lambda1"], k_y=c["k_y"],
             alpha1=c["alpha1"], alpha2=c["alpha2"], k_a0=c["k_a0"], k_b0=c["k_b0"],
             k_a_max=c["k_a_max"], k_b_max=c["k_b_max"], dead_zone=c["dead_zone"],
-            leakage=c["leakage"], slip_compensation=c["slip_compensation"])
+            leakage=c["leakage"], slip_compensation=c["slip_compensation"],
+            k_yaw_rate=c["k_yaw_rate"], **crab)
         lower = tuple(SuperTwistingSpeedLoop(  # type: ignore[assignment]
             p.J, p.mu_w, p.torque_max, p.torque_lag, mu1=c["mu1"], mu2=c["mu2"],
             mu3=c["mu3"], mu4=c["mu4"], delta_s=c["delta_s"],
@@ -110,7 +117,7 @@ def build_controller(cfg: dict[str, dict[str, Any]], trajectory: Trajectory,
                                 o["freeze_on_saturation"])
     else:
         upper = PidKinematics(p.r, p.b, p.wheel_speed_max, kp=c["kp"], ki=c["ki"],
-                              k_y=c["k_y"])
+                              k_y=c["k_y"], **crab)
         lower = tuple(PiSpeedLoop(  # type: ignore[assignment]
             p.J, p.mu_w, p.torque_max, p.torque_lag, kp=c["inner_kp"], ki=c["inner_ki"])
             for _ in range(2))

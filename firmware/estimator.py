@@ -53,14 +53,15 @@ class PoseEstimator:
                  "_pend_x", "_pend_y", "_pend_p", "_cum_x", "_cum_y", "_cum_p", "_hist_t",
                  "_hist_x", "_hist_y", "_hist_p", "_hist_v", "_hist_vy", "_hist_cx",
                  "_hist_cy", "_hist_cp", "_hi", "_n", "fixes", "rejected", "rejected_in_row",
-                 "reinit_after", "heading_known")
+                 "reinit_after", "heading_known", "gnss_v_enc", "_hn")
 
-    HIST = 128
+    HIST = 128  # the shortest pose history, ticks
 
     def __init__(self, r: float, b: float, L: float, has_gyro: bool = True,
                  mu_t: float = 0.5, pos_gain: float = 0.4, speed_gain: float = 0.05,
                  heading_gain: float = 0.15, bias_gain: float = 0.02, latency: float = 0.05,
-                 min_course_speed: float = 0.3, blend_time: float = 0.1) -> None:
+                 min_course_speed: float = 0.3, blend_time: float = 0.1,
+                 history_s: float = 0.0, rate: float = 500.0) -> None:
         self.r, self.b, self.L, self.mu_t = r, b, L, mu_t
         self.has_gyro = has_gyro
         self.pos_gain, self.speed_gain = pos_gain, speed_gain
@@ -72,11 +73,15 @@ class PoseEstimator:
         self.yaw_scale = 1.0
         self.gyro_bias = 0.0
         self.gnss_v_x = 0.0  # encoder-independent forward speed, for the slip observer
+        self.gnss_v_enc = 0.0  # the encoders' zero-slip forward speed at that fix's time
         self.gnss_ok = False
         self.blend_time = blend_time
         self._pend_x = self._pend_y = self._pend_p = 0.0  # corrections not yet applied
         self._cum_x = self._cum_y = self._cum_p = 0.0  # corrections applied so far
-        n = self.HIST
+        # the pose history must reach back past the largest latency a fix can have, at
+        # the inner rate: at 4 kHz 128 ticks are 32 ms, less than the F9P's 50 ms
+        n = max(self.HIST, int(math.ceil(rate * history_s)) + 1)
+        self._hn = n
         self._hist_t = [0.0] * n
         self._hist_x = [0.0] * n
         self._hist_y = [0.0] * n
@@ -141,8 +146,8 @@ class PoseEstimator:
         self._hist_cx[i] = self._cum_x
         self._hist_cy[i] = self._cum_y
         self._hist_cp[i] = self._cum_p
-        self._hi = (i + 1) % self.HIST
-        if self._n < self.HIST:
+        self._hi = (i + 1) % self._hn
+        if self._n < self._hn:
             self._n += 1
 
     def set_heading(self, phi: float) -> None:
@@ -150,12 +155,12 @@ class PoseEstimator:
         d = wrap_angle(phi - self.phi)
         self.phi = wrap_angle(phi)
         hp = self._hist_p
-        for j in range(self.HIST):
+        for j in range(self._hn):
             hp[j] = wrap_angle(hp[j] + d)
 
     def _at(self, t: float) -> int:
         """Index of the history entry nearest to (not after) time t."""
-        n, h = self._n, self.HIST
+        n, h = self._n, self._hn
         best = (self._hi - 1) % h
         for k in range(1, n + 1):
             j = (self._hi - k) % h
@@ -198,7 +203,7 @@ class PoseEstimator:
         if self.fixes == 1 or reinit:  # first fix, or GNSS consistently elsewhere: take it
             self.x += dx
             self.y += dy
-            for h in range(self.HIST):
+            for h in range(self._hn):
                 self._hist_x[h] += dx
                 self._hist_y[h] += dy
             self.gnss_ok = True
@@ -220,6 +225,7 @@ class PoseEstimator:
             vbx = c * v_e + s * v_n
             self.gnss_v_x = vbx
             venc = self._hist_v[j] / self.speed_scale if self.speed_scale else 0.0
+            self.gnss_v_enc = venc
             if abs(venc) > self.min_course_speed:
                 ratio = vbx / venc
                 if 0.2 < ratio < 1.5:

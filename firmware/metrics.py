@@ -12,6 +12,11 @@ from typing import Any
 import numpy as np
 
 SS_START = 5.0  # s: "steady state" starts here
+SLIP_DEFINED_SPEED = 0.2  # m/s: obs_* only where both sprockets drive at least this
+DIVERGE_XT = 0.5  # m: cross-track error beyond this after SS_START: diverged
+STALL_WINDOW = 2.0  # s: a stall is the robot covering < STALL_SHARE of the path's way
+STALL_SHARE = 0.2  # in a window of this length while the path moves >= STALL_MIN
+STALL_MIN = 0.2  # m
 OBS_START = 2.0  # s: the observer is judged from here
 HP_CUTOFF = 10.0  # Hz: torque_hp_rms is the torque content above this
 
@@ -32,6 +37,78 @@ def tracking(t: np.ndarray, x: np.ndarray, y: np.ndarray, x_d: np.ndarray, y_d: 
     ss = e[t >= SS_START]
     if len(ss):
         out.update(ss_rms=_f(np.sqrt(np.mean(ss * ss))), ss_max=_f(ss.max()))
+    return out
+
+
+def path_errors(x: np.ndarray, y: np.ndarray, x_d: np.ndarray, y_d: np.ndarray,
+                phi_d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cross-track error (distance from the robot to the nearest point of the path the
+    run's reference traced, projected onto that point's segments) and along-track error
+    (time-indexed position error along the reference heading, + ahead), both in m.
+
+    Cross-track does not depend on timing: a robot that lags behind on the path has
+    none. Where a path crosses itself (the figure-8's centre) the nearest branch is
+    taken, which can only understate the error there."""
+    from scipy.spatial import cKDTree
+
+    n = len(x)
+    if n == 0:
+        return np.zeros(0), np.zeros(0)
+    along = np.cos(phi_d) * (x - x_d) + np.sin(phi_d) * (y - y_d)
+    pts = np.stack([x_d, y_d], 1)
+    ok = np.isfinite(pts).all(1)
+    if ok.sum() < 2:
+        return np.hypot(x - x_d, y - y_d), along
+    pts = pts[ok]
+    _, i = cKDTree(pts).query(np.stack([x, y], 1))
+    i = np.asarray(i)
+    best = np.full(n, np.inf)
+    p = np.stack([x, y], 1)
+    for j0 in (i - 1, i):  # the segments on either side of the nearest sample
+        j0 = np.clip(j0, 0, len(pts) - 2)
+        a, b = pts[j0], pts[j0 + 1]
+        ab = b - a
+        L2 = np.einsum("ij,ij->i", ab, ab)
+        u = np.where(L2 > 0, np.einsum("ij,ij->i", p - a, ab) / np.where(L2 > 0, L2, 1), 0)
+        u = np.clip(u, 0.0, 1.0)
+        d = np.hypot(*(p - a - u[:, None] * ab).T)
+        best = np.minimum(best, d)
+    best[~np.isfinite(x) | ~np.isfinite(y)] = np.inf
+    return best, along
+
+
+def path_tracking(t: np.ndarray, x: np.ndarray, y: np.ndarray, x_d: np.ndarray,
+                  y_d: np.ndarray, phi_d: np.ndarray) -> dict[str, Any]:
+    """xt_rms/xt_max (cross-track, whole run), xt_ss_rms/xt_ss_max (t >= 5 s), and the
+    same for along-track (at_*); ``diverged_by`` names why a run diverged (cross-track
+    error beyond DIVERGE_XT in steady state, a stall, a non-finite state) or is None."""
+    xt, at = path_errors(x, y, x_d, y_d, phi_d)
+    out: dict[str, Any] = {}
+    ss = t >= SS_START
+    for name, e in (("xt", xt), ("at", np.abs(at))):
+        for suffix, m in (("", np.ones(len(t), dtype=bool)), ("_ss", ss)):
+            v = e[m]
+            out[f"{name}{suffix}_rms"] = _f(np.sqrt(np.mean(v * v))) if len(v) else None
+            out[f"{name}{suffix}_max"] = _f(v.max()) if len(v) else None
+    why = None
+    if len(t) and not (np.isfinite(x).all() and np.isfinite(y).all()):
+        why = "a non-finite state"
+    elif ss.any() and xt[ss].max() > DIVERGE_XT:
+        k = int(np.argmax(ss & (xt > DIVERGE_XT)))
+        why = f"cross-track error {xt[k]:.2f} m > {DIVERGE_XT} m at t = {t[k]:.2f} s"
+    elif len(t) > 2:
+        dt = float(t[1] - t[0])
+        w = max(1, int(round(STALL_WINDOW / dt)))
+        if len(t) > w:
+            sr = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+            sd = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x_d), np.diff(y_d)))])
+            dr, dd = sr[w:] - sr[:-w], sd[w:] - sd[:-w]
+            stall = (dd >= STALL_MIN) & (dr < STALL_SHARE * dd)
+            if stall.any():
+                k = int(np.argmax(stall)) + w
+                why = (f"stalled: moved {dr[k - w]:.2f} m while the path moved "
+                       f"{dd[k - w]:.2f} m in the {STALL_WINDOW:g} s before t = {t[k]:.2f} s")
+    out["diverged_by"] = why
     return out
 
 
@@ -89,14 +166,40 @@ def actuation(t: np.ndarray, torques: list[np.ndarray], torque_max: float,
     return out
 
 
+ABUSE_SAT_FRAC = 0.01  # share of ticks at the torque limit that is abuse
+ABUSE_HP_SHARE = 0.01  # torque_hp_rms beyond this share of torque_max is abuse
+
+
+def actuator_abuse(m: Mapping[str, Any], torque_max: float) -> str | None:
+    """One line saying how the drives are abused (torque at its limit too often, torque
+    content above 10 Hz too high), or None; judged even where tracking is good."""
+    parts = []
+    sat, hp = m.get("sat_frac"), m.get("torque_hp_rms")
+    if sat is not None and sat > ABUSE_SAT_FRAC:
+        parts.append(f"{100 * sat:.1f} % of ticks at the torque limit "
+                     f"(threshold {100 * ABUSE_SAT_FRAC:g} %)")
+    if hp is not None and hp > ABUSE_HP_SHARE * torque_max:
+        parts.append(f"torque RMS above {HP_CUTOFF:g} Hz {hp:.3g} N m "
+                     f"(threshold {ABUSE_HP_SHARE * torque_max:.3g} N m)")
+    return "actuator abuse: " + "; ".join(parts) if parts else None
+
+
 def compute(sig: Mapping[str, np.ndarray], torque_max: float, r: float = 0.1,
             hold_speed: float = 0.05) -> dict[str, Any]:
     """All metrics of a run from its recorded signals (names as in tmrctl.hil.sim.SIGNALS)."""
     t = sig["t"]
     out: dict[str, Any] = {}
     out.update(tracking(t, sig["x"], sig["y"], sig["x_d"], sig["y_d"]))
+    if "phi_d" in sig:
+        out.update(path_tracking(t, sig["x"], sig["y"], sig["x_d"], sig["y_d"], sig["phi_d"]))
+    if "speed_limited" in sig:
+        out["speed_limited_frac"] = _f(float(np.mean(sig["speed_limited"] > 0.5))) \
+            if len(t) else None
     if "s_l_hat" in sig and np.isfinite(sig["s_l_hat"]).any():
-        valid = (np.abs(r * sig["w_l"]) > hold_speed) & (np.abs(r * sig["w_r"]) > hold_speed)
+        # slip is judged only where it is defined: both tracks driven at a speed where
+        # 1 - v/(r w) does not blow up (near a reversing track it is meaningless)
+        vmin = max(hold_speed, SLIP_DEFINED_SPEED)
+        valid = (np.abs(r * sig["w_l"]) > vmin) & (np.abs(r * sig["w_r"]) > vmin)
         out.update(observer(t, [sig["s_l"], sig["s_r"]], [sig["s_l_hat"], sig["s_r_hat"]],
                             valid))
     else:

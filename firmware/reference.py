@@ -30,6 +30,8 @@ class Trajectory(ABC):
 
     name: str = "trajectory"
     duration: float = math.inf
+    closed: bool = False
+    """A closed path ends where it starts and may be run for more than one lap."""
 
     @abstractmethod
     def sample(self, t: float) -> RefState:
@@ -40,6 +42,7 @@ class Figure8(Trajectory):
     """Eq 65: x_d = A cos(a t + pi/2), y_d = B cos(2 a t + pi/2); one lap is 2 pi / a."""
 
     name = "figure8"
+    closed = True
 
     def __init__(self, ax: float = 5.0, ay: float = 3.0, rate: float = 0.2) -> None:
         self.ax, self.ay, self.a = ax, ay, rate
@@ -67,6 +70,7 @@ class Circle(Trajectory):
     """A counter-clockwise circle of radius R at speed v, starting at the origin heading east."""
 
     name = "circle"
+    closed = True
 
     def __init__(self, radius: float = 2.0, speed: float = 1.0) -> None:
         self.R, self.v = radius, speed
@@ -92,32 +96,90 @@ class Line(Trajectory):
         return self.v * t, 0.0, 0.0, self.v, 0.0, 0.0, 0.0
 
 
-class SampledTrajectory(Trajectory):
-    """A path tabulated on a uniform time grid; derivatives by second-order differences."""
+def detect_precision(*cols: np.ndarray) -> float:
+    """The rounding step of tabulated coordinates (m): the coarsest 10^-d, d = 0..9, of
+    which every value is a whole multiple; 1e-9 for full precision."""
+    vals = np.concatenate([np.asarray(c, dtype=float).ravel() for c in cols])
+    vals = vals[np.isfinite(vals)]
+    for d in range(10):
+        q = 10.0 ** -d
+        k = vals / q
+        if np.all(np.abs(k - np.round(k)) <= 1e-6 * np.maximum(1.0, np.abs(k)) + 1e-9):
+            return q
+    return 1e-9
 
-    def __init__(self, t: np.ndarray, x: np.ndarray, y: np.ndarray, name: str) -> None:
-        if len(t) < 3:
-            raise TrajectoryError(f"{name}: needs at least 3 points")
+
+class SampledTrajectory(Trajectory):
+    """A tabulated path, fitted once at load by smoothing splines x(t), y(t).
+
+    Heading, speed, yaw rate and their derivatives come from the fit's analytic
+    derivatives, not from differences of the samples: a coordinate rounded to q becomes
+    noise of q/(v dt^k) in the k-th difference, which at 4 decimals and 10 ms is a yaw
+    rate noise of 0.3 rad/s and a yaw acceleration noise of 30 rad/s^2 (docs/model.md 10).
+    The splines are quintic (w_d' needs the third derivative to be continuous) with the
+    smoothing budget of the file's rounding: sum of squared residuals n (q^2/12 + floor^2).
+    ``fit_dev_max`` is the largest distance of a sample from the fit (m); a fit deviating
+    by more than ``fit_bound`` is refused. ``direction`` (+1/-1 per sample) makes stretches
+    run in reverse: the heading is the tangent plus pi there and v_d < 0.
+    """
+
+    FLOOR = 2e-4  # m: smoothing floor (full-precision files still get a C3 fit)
+
+    def __init__(self, t: np.ndarray, x: np.ndarray, y: np.ndarray, name: str,
+                 precision: float = 0.0, direction: np.ndarray | None = None,
+                 fit_bound: float | None = None) -> None:
+        from scipy.interpolate import UnivariateSpline
+
+        if len(t) < 6:
+            raise TrajectoryError(f"{name}: needs at least 6 points")
         self.name = name
-        # derivatives on the given samples (second order, non-uniform spacing), then
-        # every channel interpolated onto a uniform 10 ms grid
-        dx, dy = np.gradient(x, t), np.gradient(y, t)
-        v = np.hypot(dx, dy)
-        moving = v > 1e-3
+        q = precision if precision > 0.0 else detect_precision(x, y)
+        self.precision = q
+        sd2 = q * q / 12.0 + self.FLOOR ** 2
+        n = len(t)
+        try:
+            sx = UnivariateSpline(t, x, k=5, s=n * sd2)
+            sy = UnivariateSpline(t, y, k=5, s=n * sd2)
+        except ValueError as e:  # scipy's own check of the input
+            raise TrajectoryError(f"{name}: cannot fit the path: {e}") from None
+        dev = np.hypot(sx(t) - x, sy(t) - y)
+        self.fit_dev_max = float(dev.max())
+        self.fit_dev_rms = float(np.sqrt(np.mean(dev * dev)))
+        bound = fit_bound if fit_bound is not None else 5.0 * math.sqrt(sd2) + 1e-3
+        self.fit_bound = bound
+        if not self.fit_dev_max <= bound:
+            raise TrajectoryError(f"{name}: the smoothed path deviates {self.fit_dev_max:.4f} m "
+                                  f"from the file (allowed {bound:.4f} m at a precision of "
+                                  f"{q:g} m)")
+        dt = 0.01
+        tg = np.arange(t[0], t[-1] + 0.5 * dt, dt)
+        d = [sx.derivative(k)(tg) if k else sx(tg) for k in range(4)]
+        e = [sy.derivative(k)(tg) if k else sy(tg) for k in range(4)]
+        xg, dx, ddx, dddx = d
+        yg, dy, ddy, dddy = e
+        sgn = np.ones(len(tg))
+        if direction is not None:
+            sgn = np.where(np.interp(tg, t, np.asarray(direction, dtype=float)) < 0, -1.0, 1.0)
+        v2 = dx * dx + dy * dy
+        speed = np.sqrt(v2)
+        moving = speed > 1e-3
         if not moving.any():
             raise TrajectoryError(f"{name}: the path never moves")
-        phi = np.arctan2(dy, dx)
+        phi = np.arctan2(sgn * dy, sgn * dx)
         # hold the heading where the path stands still
-        idx = np.where(moving, np.arange(len(v)), 0)
+        idx = np.where(moving, np.arange(len(tg)), 0)
         np.maximum.accumulate(idx, out=idx)
         first = int(np.argmax(moving))
         idx[:first] = first
         phi = np.unwrap(phi[idx])
-        w = np.gradient(phi, t)
-        dv, dw = np.gradient(v, t), np.gradient(w, t)
-        dt = 0.01
-        tg = np.arange(t[0], t[-1] + 0.5 * dt, dt)
-        cols = [np.interp(tg, t, c) for c in (x, y, phi, v, w, dv, dw)]
+        safe = np.where(moving, v2, 1.0)
+        cross = dx * ddy - dy * ddx
+        w = np.where(moving, cross / safe, 0.0)
+        dv = np.where(moving, (dx * ddx + dy * ddy) / np.sqrt(safe), 0.0)
+        dcross = dx * dddy - dy * dddx
+        dw = np.where(moving, (dcross * safe - 2.0 * cross * (dx * ddx + dy * ddy))
+                      / (safe * safe), 0.0)
+        cols = [xg, yg, phi, sgn * speed, w, sgn * dv, dw]
         self.t0, self.dt, self.n = float(tg[0]), dt, len(tg)
         self.duration = float(tg[-1] - tg[0])
         self.table = np.stack(cols, 1)
@@ -143,6 +205,25 @@ MAX_PATH_M = 20_000.0  # waypoints are densified every 1 cm
 MAX_COORD_M = 1e6  # x, y in the local ENU frame
 MAX_SPEED = 100.0  # m/s, far above any tracked robot: a bound on the derivatives
 MIN_STEP_S = 1e-4  # spacing of the t column
+
+
+def check_feasible(traj: Trajectory, r: float, b: float, wheel_speed_max: float) -> None:
+    """Refuse a path that asks for a sprocket speed beyond the limit (zero slip), naming the
+    path's speed and the limit; sampled every 10 ms over one lap."""
+    n = max(2, min(200_000, int(math.ceil(traj.duration / 0.01)) + 1))
+    worst, at = 0.0, (0.0, 0.0, 0.0)
+    for k in range(n):
+        t = k * traj.duration / (n - 1)
+        v, w = traj.sample(t)[3:5]
+        need = (abs(v) + 0.5 * b * abs(w)) / r
+        if need > worst:
+            worst, at = need, (t, v, w)
+    if worst > wheel_speed_max:
+        t, v, w = at
+        raise TrajectoryError(
+            f"{traj.name}: at t = {t:.2f} s the path asks for {abs(v):.2f} m/s at "
+            f"{w:.2f} rad/s, a sprocket speed of {worst:.1f} rad/s; the limit is "
+            f"{wheel_speed_max:g} rad/s ({wheel_speed_max * r:.2f} m/s straight ahead)")
 
 
 def _read_csv(path: Path) -> tuple[list[str], list[list[float]]]:
@@ -202,8 +283,9 @@ def _check_extent(path: Path, header: list[str], data: list[list[float]]) -> Non
     for n, row in enumerate(data, start=2):
         if abs(row[ix]) > MAX_COORD_M or abs(row[iy]) > MAX_COORD_M:
             raise TrajectoryError(f"{path}: line {n}: x, y beyond {MAX_COORD_M:g} m")
-        if "v" in col and not 0.0 < row[col["v"]] <= MAX_SPEED:
-            raise TrajectoryError(f"{path}: line {n}: v must be in (0, {MAX_SPEED:g}] m/s")
+        if "v" in col and not 0.0 < abs(row[col["v"]]) <= MAX_SPEED:
+            raise TrajectoryError(f"{path}: line {n}: v must be in [-{MAX_SPEED:g}, 0) or "
+                                  f"(0, {MAX_SPEED:g}] m/s (negative: reverse)")
     if "t" in col and len(data) >= 2:
         it = col["t"]
         span = data[-1][it] - data[0][it]
@@ -225,15 +307,22 @@ def _check_extent(path: Path, header: list[str], data: list[list[float]]) -> Non
                                   f"most {MAX_PATH_M:g} m")
         if "v" in col:
             iv = col["v"]
-            time_ = sum(math.hypot(b[ix] - a[ix], b[iy] - a[iy]) / min(a[iv], b[iv])
+            time_ = sum(math.hypot(b[ix] - a[ix], b[iy] - a[iy]) / min(abs(a[iv]), abs(b[iv]))
                         for a, b in itertools.pairwise(data))
             if time_ > MAX_SPAN_S:
                 raise TrajectoryError(f"{path}: the waypoints take {time_:g} s at their "
                                       f"speeds; allowed at most {MAX_SPAN_S:g} s")
 
 
-def from_csv(path: str | Path, speed: float = 1.0) -> SampledTrajectory:
-    """A CSV path: either time-stamped (columns t,x,y) or waypoints (x,y[,v]) at a speed."""
+REVERSE_ACCEL = 0.5  # m/s^2: the speed ramp into and out of a change of direction
+CUSP_SPEED = 0.05  # m/s: the speed at the turning point itself (keeps the time finite)
+
+
+def from_csv(path: str | Path, speed: float = 1.0, precision: float = 0.0
+             ) -> SampledTrajectory:
+    """A CSV path: either time-stamped (columns t,x,y[,v]) or waypoints (x,y[,v]) at a
+    speed. A negative v drives that stretch in reverse (time-stamped: only its sign is
+    used). ``precision`` (m) is the file's rounding; 0 detects it from the values."""
     path = Path(path)
     header, data = _read_csv(path)
     arr = np.array(data, dtype=float).reshape(-1, len(header))
@@ -244,32 +333,64 @@ def from_csv(path: str | Path, speed: float = 1.0) -> SampledTrajectory:
         if len(t) < 3 or np.any(np.diff(t) <= 0):
             raise TrajectoryError(f"{path}: column t must be strictly increasing "
                                   "with at least 3 rows")
-        return SampledTrajectory(t - t[0], x, y, path.name)
-    # waypoints with a speed profile: densify, smooth the corners, time by arc length
+        direction = np.sign(arr[:, col["v"]]) if "v" in col else None
+        return SampledTrajectory(t - t[0], x, y, path.name, precision, direction)
+    # waypoints with a signed speed profile: densify, smooth the corners of each stretch
+    # of one driving direction (a Gaussian of 0.25 m: curvature-continuous), time by arc
+    # length, ramping the speed down into and up out of each change of direction
     v = arr[:, col["v"]] if "v" in col else np.full(len(x), speed)
     if np.sum(np.hypot(np.diff(x), np.diff(y))) > MAX_SPAN_S * speed and "v" not in col:
         raise TrajectoryError(f"{path}: the waypoints take more than {MAX_SPAN_S:g} s "
                               f"at {speed:g} m/s")
-    if len(x) < 2 or np.any(v <= 0):
-        raise TrajectoryError(f"{path}: waypoints need at least 2 rows and speeds v > 0")
+    if len(x) < 2 or np.any(v == 0):
+        raise TrajectoryError(f"{path}: waypoints need at least 2 rows and speeds v != 0 "
+                              "(negative: reverse)")
     seg = np.hypot(np.diff(x), np.diff(y))
     if np.any(seg <= 0):
         raise TrajectoryError(f"{path}: two consecutive waypoints are identical")
+    q = precision if precision > 0.0 else detect_precision(x, y)
     s = np.concatenate([[0.0], np.cumsum(seg)])
     sd = np.arange(0.0, s[-1], 0.01)
-    xd, yd, vd = np.interp(sd, s, x), np.interp(sd, s, y), np.interp(sd, s, v)
+    xd, yd = np.interp(sd, s, x), np.interp(sd, s, y)
+    # the speed is interpolated between waypoints; a segment is driven in the direction
+    # of the sign of the speed at its end (x,y,v rows 0,0,1 / 8,0,1 / 0,0,-1: out, then
+    # back in reverse)
+    seg_of = np.clip(np.searchsorted(s, sd, side="right") - 1, 0, len(v) - 2)
+    sign = np.sign(v[seg_of + 1])
+    vd = np.interp(sd, s, np.abs(v))
+    cuts = np.flatnonzero(np.diff(sign) != 0) + 1
     k = 25  # 0.25 m smoothing half-width
-    if len(sd) > 4 * k:
-        ker = np.exp(-0.5 * (np.arange(-2 * k, 2 * k + 1) / k) ** 2)
-        ker /= ker.sum()
-        xd = np.convolve(np.pad(xd, 2 * k, mode="edge"), ker, mode="valid")
-        yd = np.convolve(np.pad(yd, 2 * k, mode="edge"), ker, mode="valid")
-    t = np.concatenate([[0.0], np.cumsum(0.01 / vd[:-1])])
-    return SampledTrajectory(t, xd, yd, path.name)
+    ker = np.exp(-0.5 * (np.arange(-2 * k, 2 * k + 1) / k) ** 2)
+    ker /= ker.sum()
+    for a, b in zip(np.r_[0, cuts], np.r_[cuts, len(sd)], strict=True):
+        if b - a > 4 * k:
+            xd[a:b] = np.convolve(np.pad(xd[a:b], 2 * k, mode="edge"), ker, mode="valid")
+            yd[a:b] = np.convolve(np.pad(yd[a:b], 2 * k, mode="edge"), ker, mode="valid")
+    speed_d = np.abs(vd)
+    if len(cuts):
+        dist = np.min(np.abs(sd[:, None] - sd[cuts][None, :]), axis=1)
+        speed_d = np.minimum(speed_d, np.sqrt(CUSP_SPEED ** 2 + 2 * REVERSE_ACCEL * dist))
+    t = np.concatenate([[0.0], np.cumsum(0.01 / speed_d[:-1])])
+    tr = SampledTrajectory(t, xd, yd, path.name, 1e-9, sign, fit_bound=0.01)
+    tr.precision = q
+    return tr
+
+
+def run_length(traj: Trajectory, requested: float) -> float:
+    """How long a run on ``traj`` lasts: ``requested`` s, or the path's own length (one lap
+    of a closed path) when ``requested`` is 0. A closed path runs as many laps as that
+    takes; an open path cannot run past its end (TrajectoryError naming both lengths)."""
+    if not requested > 0.0:
+        return traj.duration
+    if traj.closed or requested <= traj.duration + 1e-9:
+        return requested
+    raise TrajectoryError(f"{traj.name} is an open path of {traj.duration:.2f} s; a run of "
+                          f"{requested:g} s would go past its end (omit the duration to "
+                          "run the whole path)")
 
 
 def make(name: str, speed: float = 1.0, circle_radius: float = 2.0,
-         line_length: float = 30.0) -> Trajectory:
+         line_length: float = 30.0, precision: float = 0.0) -> Trajectory:
     """A trajectory by name (figure8, circle, line) or from a CSV file path."""
     if name == "figure8":
         return Figure8()
@@ -278,7 +399,7 @@ def make(name: str, speed: float = 1.0, circle_radius: float = 2.0,
     if name == "line":
         return Line(speed, line_length)
     if name.endswith(".csv") or Path(name).exists():
-        return from_csv(name, speed)
+        return from_csv(name, speed, precision)
     raise TrajectoryError(f"unknown trajectory {name!r}; use figure8, circle, line "
                           "or a .csv file")
 
@@ -304,6 +425,7 @@ class SoftStart(Trajectory):
         self.inner = inner
         self.ramp_s = float(ramp_s)
         self.name = inner.name
+        self.closed = inner.closed
         self.duration = inner.duration + 0.5 * self.ramp_s
 
     def sample(self, t: float) -> RefState:

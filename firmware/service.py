@@ -65,6 +65,7 @@ STATE_CODE = {s: i for i, s in enumerate(State)}
 FLAG_SATURATED = 1
 FLAG_RUNNING = 2
 FLAG_GNSS_FIX = 4
+FLAG_SPEED_LIMITED = 8  # the upper command was at the wheel-speed limit
 
 
 def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
@@ -368,7 +369,12 @@ class Service:
             return False, blocker
         tr = self.cfg["trajectory"]
         try:
-            traj = reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"])
+            traj = reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"],
+                                  tr["precision"])
+            if isinstance(traj, reference.SampledTrajectory):
+                p = self.stack.p
+                reference.check_feasible(traj, p.r, p.b, p.wheel_speed_max)
+            run_length = reference.run_length(traj, self.cfg["sim"]["duration"])
         except reference.TrajectoryError as e:
             return False, str(e)
         traj = reference.soft_start(traj, tr["ramp_s"])  # from standstill, without a step
@@ -384,7 +390,7 @@ class Service:
             # of that tick), so that a recorded run can be recomputed exactly
             self._pending_start = traj
             self.trajectory = traj
-            self.run_length = min(traj.duration, self.cfg["sim"]["duration"])
+            self.run_length = run_length
             self.t_start = self.t
             self.sin.trajectory_done = False
             self.telemetry.publish_event(self.t, "start", name)
@@ -645,7 +651,8 @@ class Service:
             obs = ctrl.observer
             sl, sr = (obs.s_l, obs.s_r) if obs is not None else (nan, nan)
             flags = FLAG_RUNNING | (FLAG_SATURATED if ctrl.lower_l.saturated
-                                    or ctrl.lower_r.saturated else 0)
+                                    or ctrl.lower_r.saturated else 0) \
+                | (FLAG_SPEED_LIMITED if up.limited else 0)
             tel.publish_tick(t, s.x, s.y, s.phi, ref[0], ref[1], ref[2], ref[3], ref[4],
                              up.e_x, up.e_y, up.e_phi, s.w_l, s.w_r, ctrl.w_l_ref,
                              ctrl.w_r_ref, T_l, T_r, sl, sr,

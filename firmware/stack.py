@@ -15,6 +15,7 @@ a controller is attached when a trajectory starts and runs on the trajectory's o
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from tmrctl.firmware.controller import ChainedController, build_controller
@@ -52,7 +53,7 @@ class ControlStack:
     """Estimator + (when a trajectory runs) slip observer + upper and lower controllers."""
 
     __slots__ = ("p", "cfg", "ctrl", "t0", "est", "trk_l", "trk_r", "x", "y", "phi", "w_l",
-                 "w_r", "v_meas", "w_meas", "T_l", "T_r")
+                 "w_r", "v_meas", "w_meas", "T_l", "T_r", "v_enc")
 
     def __init__(self, cfg: dict[str, dict[str, Any]], x0: float, y0: float, phi0: float,
                  trajectory: Trajectory | None = None, kappa: float | None = None,
@@ -62,12 +63,15 @@ class ControlStack:
         e = cfg["estimator"]
         self.est = PoseEstimator(p.r, p.b, p.L, cfg["sensors"]["gyro"], 0.5, e["pos_gain"],
                                  e["speed_gain"], e["heading_gain"], e["bias_gain"],
-                                 e["gnss_latency"], e["min_course_speed"])
+                                 e["gnss_latency"], e["min_course_speed"],
+                                 history_s=e["gnss_latency"] + 2.0 / cfg["sensors"]["gnss_rate"],
+                                 rate=cfg["controller"]["inner_rate"])
         self.est.reset(x0, y0, phi0, heading_known=pose_known)
         self.trk_l = WheelSpeedTracker(e["speed_bandwidth"])
         self.trk_r = WheelSpeedTracker(e["speed_bandwidth"])
         self.x, self.y, self.phi = x0, y0, phi0
         self.w_l = self.w_r = self.v_meas = self.w_meas = 0.0
+        self.v_enc = math.nan  # encoder speed at the GNSS velocity's time (observer)
         self.T_l = self.T_r = 0.0
         self.ctrl: ChainedController | None = None
         self.t0 = 0.0
@@ -104,6 +108,7 @@ class ControlStack:
         self.x, self.y, self.phi = est.x, est.y, est.phi
         self.w_l, self.w_r = wl, wr
         self.v_meas = est.gnss_v_x if est.fixes else est.v_x
+        self.v_enc = est.gnss_v_enc if est.fixes else math.nan
         self.w_meas = gy - est.gyro_bias if gy is not None else est.w
 
     def control(self, i: StepInput) -> tuple[float, float]:
@@ -113,7 +118,8 @@ class ControlStack:
             self.T_l = self.T_r = 0.0
         else:
             self.T_l, self.T_r = c.update(i.t - self.t0, i.dt, self.x, self.y, self.phi,
-                                          self.w_l, self.w_r, self.v_meas, self.w_meas)
+                                          self.w_l, self.w_r, self.v_meas, self.w_meas,
+                                          self.v_enc)
         return self.T_l, self.T_r
 
     def step(self, i: StepInput) -> tuple[float, float]:

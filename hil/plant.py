@@ -45,6 +45,21 @@ def turning_resistance(w: float, v_x: float, eps: float, p: RobotParams, mu_t: f
             / (0.925 * abs(w) + 0.15 * (abs(v_x) + V_TURN) / p.b))
 
 
+def lateral_velocity(v_y: float, v_y_grip: float, v_x: float, w: float, mu_t: float,
+                     dt: float) -> float:
+    """Eq 9 row 2, m (v_y' + w v_x) = F_y, with the lateral friction limited to mu_t m g.
+
+    While the tracks grip, F_y holds the quasi-static side slip of eqs 2 and 8
+    (v_y = -w eps); once the centripetal demand v_x |w| reaches mu_t g (eps would pass
+    L/2) the friction saturates and the hull skids sideways out of the turn,
+    v_y' = mu_t g sgn(w v_x) - w v_x; it grips again once the demand falls below."""
+    demand = w * v_x  # the centripetal acceleration the tracks must supply
+    lim = mu_t * G
+    if -lim < demand < lim:
+        return v_y_grip
+    return v_y + dt * ((lim if demand > 0.0 else -lim) - demand)
+
+
 class Plant(ABC):
     """State shared by the plants; units SI, world frame ENU, body frame REP-103."""
 
@@ -146,14 +161,16 @@ class TerrainPlant(Plant):
         rr = ter.mu_roll * N  # eq 10
         R_l = rr * math.tanh(v_l / V_ROLL)
         R_r = rr * math.tanh(v_r / V_ROLL)
-        # eq 9 (corrected): hull in the body frame
+        # eq 9 (corrected): hull in the body frame; the rolling resistances also turn the
+        # hull, (b/2)(R_l - R_r), which matters when the inner track reverses
         g_along = G * grade * cos_a * math.cos(self.phi)  # g sin(alpha) cos(phi)
         self.v_x += dt * ((F_l + F_r - R_l - R_r) / p.m - g_along + self.w * self.v_y)
         eps = icr_offset(self.v_x, self.w, p.L, ter.mu_t)
         c = turning_resistance(self.w, self.v_x, eps, p, ter.mu_t)
-        self.w = (self.w + dt * hb * (F_r - F_l) / p.Iz) / (1.0 + dt * c / p.Iz)
+        self.w = ((self.w + dt * hb * (F_r - F_l + R_l - R_r) / p.Iz)
+                  / (1.0 + dt * c / p.Iz))
         eps = icr_offset(self.v_x, self.w, p.L, ter.mu_t)
-        self.v_y = -self.w * eps  # eq 8, quasi-static lateral balance
+        self.v_y = lateral_velocity(self.v_y, -self.w * eps, self.v_x, self.w, ter.mu_t, dt)
         v_l = self.v_x - hb * self.w
         v_r = self.v_x + hb * self.w
         # shear relaxation, implicit in its decay term
@@ -188,13 +205,16 @@ class PrescribedSlipPlant(Plant):
         wl, wr, w = self.w_l, self.w_r, self.w
         N = 0.5 * m * G
         v_l, v_r = r * wl * (1 - sl), r * wr * (1 - sr)
-        R = ter.mu_roll * N * (math.tanh(v_l / V_ROLL) + math.tanh(v_r / V_ROLL))
+        R_l = ter.mu_roll * N * math.tanh(v_l / V_ROLL)
+        R_r = ter.mu_roll * N * math.tanh(v_r / V_ROLL)
+        R = R_l + R_r
         eps = icr_offset(self.v_x, w, p.L, ter.mu_t)
         Mr = turning_resistance(w, self.v_x, eps, p, ter.mu_t) * w
         # hull: v_x' = A - Bc (wl' + wr'), w' = C - D (wr' - wl'), with F_i from eq 13
         A = (self.T_l + self.T_r - p.mu_w * (wl + wr)) / (m * r) - R / m + w * self.v_y
         Bc = J / (m * r)
-        C = hb * (self.T_r - self.T_l - p.mu_w * (wr - wl)) / (r * Iz) - Mr / Iz
+        C = (hb * (self.T_r - self.T_l - p.mu_w * (wr - wl)) / (r * Iz) - Mr / Iz
+             + hb * (R_l - R_r) / Iz)
         D = hb * J / (r * Iz)
         cl, cr = r * (1 - sl), r * (1 - sr)
         a11, a12 = cl + Bc + hb * D, Bc - hb * D
@@ -213,7 +233,9 @@ class PrescribedSlipPlant(Plant):
         v_l, v_r = r * self.w_l * (1 - sl), r * self.w_r * (1 - sr)
         self.v_x = 0.5 * (v_l + v_r)
         self.w = (v_r - v_l) / p.b
-        self.v_y = -self.w * icr_offset(self.v_x, self.w, p.L, ter.mu_t)
+        self.v_y = lateral_velocity(self.v_y, -self.w * icr_offset(self.v_x, self.w, p.L,
+                                                                   ter.mu_t),
+                                    self.v_x, self.w, ter.mu_t, dt)
         self.s_l, self.s_r = sl, sr
         self._pose(dt)
 

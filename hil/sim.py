@@ -8,6 +8,7 @@ of the torque command. Everything the run produced is returned as numpy arrays.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -16,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from tmrctl.firmware import reference
+from tmrctl.firmware import metrics, reference
 from tmrctl.firmware.robot import RobotParams
 from tmrctl.firmware.stack import ControlStack, StepInput
 from tmrctl.hil import terrain as terrain_mod
@@ -27,10 +28,11 @@ from tmrctl.hil.slipexpr import SlipFunction, slip_function
 SIGNALS = ("t", "x", "y", "phi", "x_hat", "y_hat", "phi_hat", "x_d", "y_d", "phi_d",
            "v_d", "w_d", "e_x", "e_y", "e_phi", "w_l", "w_r", "w_l_hat", "w_r_hat",
            "w_l_ref", "w_r_ref", "T_l", "T_r", "s_l", "s_r", "s_l_hat", "s_r_hat", "v_x",
-           "v_y", "w", "sat")
+           "v_y", "w", "sat", "speed_limited")
 """Signals recorded every inner tick (SI units, rad)."""
 
-DIVERGE_M = 5.0
+DIVERGE_M = 5.0  # m off the reference laterally: stop the run
+RUNAWAY_M = 50.0  # m from the reference point at all (lagging far behind is allowed)
 
 
 class ScenarioError(ValueError):
@@ -79,17 +81,39 @@ def check_slip(cfg: dict[str, dict[str, Any]], t_end: float
     return out[0], out[1]
 
 
+def plant_params(cfg: dict[str, dict[str, Any]]) -> RobotParams:
+    """The simulated robot: robot.* (the controller's model) with plant.* overriding it,
+    so that a model mismatch can be set (``--set plant.J=0.1``)."""
+    p = RobotParams.from_config(cfg["robot"])
+    over = {}
+    for k, v in cfg.get("plant", {}).items():
+        if v == -1.0:
+            continue
+        if v < 0.0 or (k in ("m", "Iz", "J") and v == 0.0):
+            raise ScenarioError(f"plant.{k}: got {v!r}; allowed: -1 (as robot.{k}) or a "
+                                "positive number")
+        over[k] = float(v)
+    return dataclasses.replace(p, **over)
+
+
 def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
     """Build a scenario; raises ScenarioError naming what is wrong."""
     sim = cfg["sim"]
     p = RobotParams.from_config(cfg["robot"])
+    pp = plant_params(cfg)
     tr = cfg["trajectory"]
     try:
         traj = reference.make(sim["trajectory"], tr["speed"], tr["circle_radius"],
-                              tr["line_length"])
+                              tr["line_length"], tr["precision"])
+        if isinstance(traj, reference.SampledTrajectory):  # a file: refused if too fast
+            reference.check_feasible(traj, p.r, p.b, p.wheel_speed_max)
     except reference.TrajectoryError as e:
         raise ScenarioError(str(e)) from None
     traj = reference.soft_start(traj, tr["ramp_s"] if sim["soft_start"] else 0.0)
+    try:
+        duration = reference.run_length(traj, sim["duration"])
+    except reference.TrajectoryError as e:
+        raise ScenarioError(f"sim.duration: {e}") from None
     try:
         ter = terrain_mod.load(sim["terrain"])
     except terrain_mod.TerrainError as e:
@@ -100,17 +124,16 @@ def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
     x0, y0, phi0 = x0 + c * dx - s * dy, y0 + s * dx + c * dy, phi0 + dphi
     kappa = None
     if sim["plant"] == "prescribed":
-        fl, fr = check_slip(cfg, min(sim["duration"], traj.duration))
-        plant: Plant = PrescribedSlipPlant(p, ter, fl, fr, x0, y0, phi0)
+        fl, fr = check_slip(cfg, duration)
+        plant: Plant = PrescribedSlipPlant(pp, ter, fl, fr, x0, y0, phi0)
         kappa = cfg["observer"]["kappa_prescribed"]
     else:
-        plant = TerrainPlant(p, ter, sim["sigma"], x0, y0, phi0)
+        plant = TerrainPlant(pp, ter, sim["sigma"], x0, y0, phi0)
         plant.brake_torque = sim["brake_torque"]
     stack = ControlStack(cfg, x0, y0, phi0, traj, kappa)
     sensors = None
     if sim["sensing"] == "rtk":
         sensors = SimSensors(cfg["sensors"], p.counts_per_rev, sim["seed"])
-    duration = min(sim["duration"], traj.duration)
     return Scenario(cfg, p, traj, plant, stack, sensors, duration,
                     {"x0": x0, "y0": y0, "phi0": phi0, "kappa": stack.ctrl.observer.kappa
                      if stack.ctrl.observer is not None else None})
@@ -134,7 +157,7 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
     rec: list[list[float]] = [[] for _ in SIGNALS]
     (a_t, a_x, a_y, a_phi, a_xh, a_yh, a_ph, a_xd, a_yd, a_pd, a_vd, a_wd, a_ex, a_ey,
      a_ep, a_wl, a_wr, a_wlh, a_wrh, a_wlr, a_wrr, a_Tl, a_Tr, a_sl, a_sr, a_slh, a_srh,
-     a_vx, a_vy, a_w, a_sat) = (r.append for r in rec)
+     a_vx, a_vy, a_w, a_sat, a_lim) = (r.append for r in rec)
     inp = StepInput()
     inp.dt = dt
     inp.ideal = sens is None
@@ -193,11 +216,13 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
         a_vy(plant.v_y)
         a_w(plant.w)
         a_sat(1.0 if (ctrl.lower_l.saturated or ctrl.lower_r.saturated) else 0.0)
+        a_lim(1.0 if up.limited else 0.0)
         for _ in range(nsub):
             step(dtp, T_l, T_r)
         ex, ey = plant.x - xd, plant.y - yd
-        if not (ex * ex + ey * ey < DIVERGE_M * DIVERGE_M):  # also catches NaN
-            diverged = True
+        lat = math.cos(pd) * ey - math.sin(pd) * ex  # lateral to the reference heading
+        if not (abs(lat) < DIVERGE_M and ex * ex + ey * ey < RUNAWAY_M * RUNAWAY_M):
+            diverged = True  # also catches NaN
             break
         if progress is not None and k % every == 0:
             progress(k / n)
@@ -205,11 +230,16 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
     if progress is not None:
         progress(1.0)
     sig = {name: np.asarray(r, dtype=float) for name, r in zip(SIGNALS, rec, strict=True)}
+    why = metrics.path_tracking(sig["t"], sig["x"], sig["y"], sig["x_d"], sig["y_d"],
+                                sig["phi_d"])["diverged_by"]
+    if diverged and why is None:
+        why = f"left the path by more than {DIVERGE_M:g} m (or a non-finite state)"
+    diverged = why is not None
     sim_s = len(sig["t"]) * dt
     info: dict[str, Any] = {**sc.start, "terrain": sc.plant.terrain.name, "trajectory": traj.name,
             "inner_rate": inner_rate, "plant_rate": inner_rate * nsub,
             "outer_rate": inner_rate / ctrl.outer_every,
-            "torque_max": sc.robot.torque_max}
+            "torque_max": sc.robot.torque_max, "diverged_by": why}
     if sens is not None:
         info.update(gnss_fixes=est.fixes, gnss_rejected=est.rejected,
                     gyro_bias_est=est.gyro_bias, speed_scale=est.speed_scale)

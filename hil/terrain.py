@@ -40,6 +40,9 @@ PRESETS: dict[str, Terrain] = {
     "wet_clay": Terrain("wet_clay", 0.40, 0.012, 0.09, 0.35),
     # lawn on a 10 % grade rising toward east: the bench's holding test (brakes, ARMED)
     "lawn_slope10": Terrain("lawn_slope10", 0.60, 0.030, 0.07, 0.50, slope=0.10),
+    # heavy slip, as in the paper's field experiment: soft soil shears a long way before
+    # it holds (K 5 cm), low peak traction and high rolling resistance
+    "mud": Terrain("mud", 0.40, 0.035, 0.10, 0.40),
 }
 
 _RANGES = {"mu": (0.05, 2.0), "K": (1e-4, 0.5), "mu_roll": (0.0, 0.5), "mu_t": (0.05, 2.0),

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from tmrctl.firmware import config, metrics
+from tmrctl.firmware import config, metrics, reference
 from tmrctl.firmware.rt import die_with_parent
 from tmrctl.hil import sim
 from tmrctl.hil.bench import FAULTS, BenchError, Fault, check_faults, service_overrides
@@ -78,7 +78,13 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
         d.mkdir(parents=True, exist_ok=True)
     for old in logs.glob("*.mcap"):
         old.unlink()
-    lap = cfg["sim"]["duration"]
+    tr = cfg["trajectory"]
+    try:
+        lap = reference.run_length(reference.make(cfg["sim"]["trajectory"], tr["speed"],
+                                                  tr["circle_radius"], tr["line_length"]),
+                                   cfg["sim"]["duration"])
+    except reference.TrajectoryError as e:
+        raise BenchError(str(e)) from None
     bench_s = lap + 3.0 if lockstep else lap + 60.0  # real time: stopped by us before
     truth = work / "truth.npz"
     summary = work / "service_summary.json"
@@ -270,8 +276,8 @@ def evaluate(cfg: dict[str, dict[str, Any]], out: Path, truth_path: Path,
         raise DemoFindings([w for w in (why_summ, why_truth) if w] + findings)
     mcaps = sorted((out / "logs").glob("*.mcap"))
     rows: dict[str, list[float]] = {k: [] for k in (
-        "t", "x_d", "y_d", "T_l", "T_r", "s_l_hat", "s_r_hat", "w_l_ref", "w_r_ref", "flags",
-        "x_hat", "y_hat")}
+        "t", "x_d", "y_d", "phi_d", "T_l", "T_r", "s_l_hat", "s_r_hat", "w_l_ref", "w_r_ref",
+        "flags", "x_hat", "y_hat")}
     events, recorder = [], {}
     for topic, _schema, _t, msg in iter_messages(mcaps, topics=["/tick", "/events",
                                                                    "/recorder"]):
@@ -296,6 +302,7 @@ def evaluate(cfg: dict[str, dict[str, Any]], out: Path, truth_path: Path,
     for name in ("x", "y", "s_l", "s_r", "w_l", "w_r"):
         sig[name] = np.interp(t_svc, t_truth, tr[name]) if len(t_svc) else np.array([])
     sig["sat"] = ((sig["flags"].astype(int) & FLAG_SATURATED) > 0).astype(float)
+    sig["speed_limited"] = ((sig["flags"].astype(int) & 8) > 0).astype(float)
     sig["t"] = t_svc - (t_svc[0] if len(t_svc) else 0.0)
     m: dict[str, Any] = metrics.compute(sig, cfg["robot"]["torque_max"], cfg["robot"]["r"],
                                         cfg["observer"]["hold_speed"])

@@ -41,14 +41,16 @@ SUPPORTED_SCHEMA_VERSIONS: tuple[int, ...] = (1, 2)  # 2 changed only tmrctl.Tim
 TICK_TOPIC = "/tick"
 TICK_SCHEMA = "tmrctl.Tick"
 TICK_COLUMNS: tuple[str, ...] = (
-    "t", "x", "y", "phi", "x_d", "y_d", "w_l", "w_r", "w_l_ref", "w_r_ref",
+    "t", "x", "y", "phi", "x_d", "y_d", "phi_d", "w_l", "w_r", "w_l_ref", "w_r_ref",
     "T_l", "T_r", "s_l_hat", "s_r_hat", "s_l", "s_r", "x_true", "y_true", "flags",
     "supervisor",
 )  # fmt: skip
-"""The tick fields kept in memory (8 bytes each per tick: 160 B/tick, 48 MB for 10 min
-at 500 Hz). Everything else stays on disk (export it with --csv)."""
+"""The tick fields kept in memory (8 bytes each per tick: 168 B/tick, 50 MB for 10 min
+at 500 Hz; phi_d for the cross-track metrics). Everything else stays on disk (export it
+with --csv)."""
 
 FLAG_SATURATED = 1  # tmrctl.Tick flags bit 0: a torque command saturated
+FLAG_SPEED_LIMITED = 8  # bit 3: the upper command was at the wheel-speed limit
 MAX_EVENTS = 10_000  # events kept in memory; the rest are only counted
 _BLOCK = 8192  # ticks per numpy block while streaming
 
@@ -149,11 +151,12 @@ class LogRun:
             "x": c["x_true"] if true else c["x"],
             "y": c["y_true"] if true else c["y"],
             "x_hat": c["x"], "y_hat": c["y"], "phi_hat": c["phi"],
-            "x_d": c["x_d"], "y_d": c["y_d"],
+            "x_d": c["x_d"], "y_d": c["y_d"], "phi_d": c["phi_d"],
             "w_l": c["w_l"], "w_r": c["w_r"], "w_l_ref": c["w_l_ref"], "w_r_ref": c["w_r_ref"],
             "T_l": c["T_l"], "T_r": c["T_r"],
             "s_l": c["s_l"], "s_r": c["s_r"], "s_l_hat": c["s_l_hat"], "s_r_hat": c["s_r_hat"],
             "sat": (flags & FLAG_SATURATED).astype(float),
+            "speed_limited": ((flags & FLAG_SPEED_LIMITED) > 0).astype(float),
         }  # fmt: skip
 
     def metrics(self) -> dict[str, Any]:

@@ -359,7 +359,7 @@ def resim(run: LogRun, overrides: Iterable[str] = ()) -> tuple[dict[str, Any], A
         cfg["sim"]["trajectory"] = str(_find_beside(traj, run.path.parent))
     start, end = run.window
     if end is not None:
-        cfg["sim"]["duration"] = min(cfg["sim"]["duration"], max(end, 0.01))
+        cfg["sim"]["duration"] = min(cfg["sim"]["duration"] or math.inf, max(end, 0.01))
     try:
         sc = sim.build(cfg)
     except sim.ScenarioError as e:

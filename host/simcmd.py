@@ -38,7 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "log here (default runs/sim-<time>)")
     p.add_argument("--json", metavar="FILE", help="also write the metrics to FILE")
     p.add_argument("--compare", action="store_true",
-                   help="run SMC and PID on the same scenario and print them side by side")
+                   help="run the SMC, the PID with the tuned gains (controller.kp/ki) and "
+                   "the PID with the paper's gains (controller.paper_kp/ki) on the same "
+                   "scenario and print them side by side")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--from-campaign", metavar="DIR",
                    help="re-run one run of the campaign in DIR (with --run K)")
@@ -60,6 +62,31 @@ def _overrides(a: argparse.Namespace) -> list[str]:
     return sets + list(a.set)
 
 
+def _variants(cfg: dict[str, dict[str, Any]], compare: bool
+              ) -> dict[str, dict[str, dict[str, Any]]]:
+    """The runs: the configured controller, or with --compare the SMC, the PID with the
+    configured (tuned) gains and the PID with the paper's gains (Table 2), named."""
+    def with_(kind: str, **gains: float) -> dict[str, dict[str, Any]]:
+        c = json.loads(json.dumps(cfg))
+        c["controller"]["type"] = kind
+        c["controller"].update(gains)
+        return c
+
+    if not compare:
+        return {cfg["controller"]["type"].upper(): cfg}
+    ct = cfg["controller"]
+    return {
+        "SMC": with_("smc"),
+        f"PID (tuned: kp {ct['kp']:g}, ki {ct['ki']:g})": with_("pid"),
+        f"PID (paper's gains: kp {ct['paper_kp']:g}, ki {ct['paper_ki']:g})":
+            with_("pid", kp=ct["paper_kp"], ki=ct["paper_ki"]),
+    }
+
+
+def _slug(name: str) -> str:
+    return "".join(ch if ch.isalnum() else "_" for ch in name.split(":")[0]).strip("_").lower()
+
+
 def run_one(cfg: dict[str, dict[str, Any]], label: str, record_inputs: bool = False,
             progress: bool = True) -> tuple[sim.SimResult, dict[str, Any]]:
     """Build and run one scenario; returns the result and its metrics (the one evaluation
@@ -71,7 +98,9 @@ def run_one(cfg: dict[str, dict[str, Any]], label: str, record_inputs: bool = Fa
                   record_inputs=record_inputs)
     m = metrics.compute(res.signals, sc.robot.torque_max, sc.robot.r,
                         cfg["observer"]["hold_speed"])
-    m.update(diverged=res.diverged, sim_s=res.sim_s, wall_s=res.wall_s,
+    m.update(diverged=res.diverged, diverged_by=res.info.get("diverged_by"),
+             actuator_abuse=metrics.actuator_abuse(m, sc.robot.torque_max),
+             sim_s=res.sim_s, wall_s=res.wall_s,
              controller=cfg["controller"]["type"], plant=cfg["sim"]["plant"],
              terrain=res.info["terrain"], sensing=cfg["sim"]["sensing"],
              trajectory=res.info["trajectory"], inner_rate=res.info["inner_rate"],
@@ -102,13 +131,10 @@ def main(a: argparse.Namespace) -> int:
     try:
         cfg = _campaign_config(a) if a.from_campaign else config.load(a.config, a.robot,
                                                                        _overrides(a))
-        kinds = ("smc", "pid") if a.compare else (cfg["controller"]["type"],)
         cfgs = {}
-        for kind in kinds:
-            c = json.loads(json.dumps(cfg))
-            c["controller"]["type"] = kind
+        for name, c in _variants(cfg, a.compare).items():
             sim.build(c)  # validate the whole scenario before running anything
-            cfgs[kind.upper()] = c
+            cfgs[name] = c
     except (config.ConfigError, sim.ScenarioError, ValueError) as e:
         for line in str(e).splitlines():
             print(f"tmrctl sim: error: {line}", file=sys.stderr)
@@ -130,7 +156,9 @@ def main(a: argparse.Namespace) -> int:
     print(format_table(table))
     for name, m in table.items():
         if m["diverged"]:
-            print(f"{name}: DIVERGED at t = {m['sim_s']:.2f} s", file=sys.stderr)
+            print(f"{name}: DIVERGED: {m['diverged_by']}", file=sys.stderr)
+        if m["actuator_abuse"]:
+            print(f"{name}: WARNING: {m['actuator_abuse']}", file=sys.stderr)
         print(f"{name}: {m['sim_s']:.1f} s simulated in {m['wall_s']:.2f} s "
               f"({m['sim_s'] / max(m['wall_s'], 1e-9):.0f} x real time)")
     single = len(table) == 1
@@ -140,7 +168,7 @@ def main(a: argparse.Namespace) -> int:
         Path(a.json).write_text(json.dumps(payload, indent=2) + "\n")
     if not a.no_log:
         for name, res in results.items():
-            path = out / ("run.mcap" if single else f"run_{name.lower()}.mcap")
+            path = out / ("run.mcap" if single else f"run_{_slug(name)}.mcap")
             simlog.write(path, res.signals, res.cfg, res.info, table[name])
     if not a.no_figures:
         figures.all_figures({n: r.signals for n, r in results.items()}, out)

@@ -32,6 +32,7 @@ def write(path: Path, sig: dict[str, np.ndarray], cfg: dict[str, Any], info: dic
     dt = float(t[1] - t[0]) if n > 1 else 1.0
     pose_every = max(1, int(round(POSE_EVERY_S / dt)))
     cols = {k: sig[k].tolist() for k in sig}
+    cols.setdefault("speed_limited", [0.0] * n)
     est = {"x": "x_hat", "y": "y_hat", "phi": "phi_hat"}
     tick_fields = ("x_d", "y_d", "phi_d", "v_d", "w_d", "e_x", "e_y", "e_phi", "w_l", "w_r",
                    "w_l_ref", "w_r_ref", "T_l", "T_r", "s_l_hat", "s_r_hat", "s_l", "s_r")
@@ -39,7 +40,8 @@ def write(path: Path, sig: dict[str, np.ndarray], cfg: dict[str, Any], info: dic
         for i in range(n):
             ti = cols["t"][i]
             msg: dict[str, Any] = {"t": ti, "seq": i, "supervisor": 0,
-                                   "flags": int(cols["sat"][i])}
+                                   "flags": int(cols["sat"][i])
+                                   | (8 if cols["speed_limited"][i] > 0.5 else 0)}
             for k, src in est.items():
                 msg[k] = _num(cols[src][i])
             for k in tick_fields:

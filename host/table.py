@@ -13,11 +13,15 @@ ROWS: tuple[tuple[str, str, float, str], ...] = (
     ("e_mse", "Mean squared error", 1e4, "cm^2"),
     ("ss_rms", "Steady-state RMS (t >= 5 s)", 100.0, "cm"),
     ("ss_max", "Steady-state max (t >= 5 s)", 100.0, "cm"),
+    ("xt_ss_rms", "Cross-track RMS (t >= 5 s)", 100.0, "cm"),
+    ("xt_ss_max", "Cross-track max (t >= 5 s)", 100.0, "cm"),
+    ("at_ss_rms", "Along-track RMS (t >= 5 s)", 100.0, "cm"),
     ("obs_max", "Slip estimate max error", 1.0, ""),
     ("obs_rms", "Slip estimate RMS error", 1.0, ""),
     ("torque_tv", "Torque variation", 1.0, "N m/s"),
     ("torque_hp_rms", "Torque RMS above 10 Hz", 1.0, "N m"),
     ("sat_frac", "Ticks at torque limit", 100.0, "%"),
+    ("speed_limited_frac", "Ticks at wheel-speed limit", 100.0, "%"),
     ("diverged", "Diverged", 1.0, ""),
 )
 

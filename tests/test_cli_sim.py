@@ -6,6 +6,7 @@ import sys
 
 import pytest
 
+from tmrctl.firmware import config
 from tmrctl.host.mcaplog import iter_messages, read_metadata
 
 
@@ -46,9 +47,12 @@ def test_compare_runs_both_side_by_side(tmp_path):
                "--no-log")
     assert p.returncode == 0, p.stderr
     header = p.stdout.splitlines()[0]
-    assert "SMC" in header and "PID" in header
+    assert "SMC" in header and "PID (tuned" in header and "PID (paper's gains" in header
     m = json.loads((tmp_path / "metrics.json").read_text())
-    assert set(m) == {"SMC", "PID"} and m["PID"]["controller"] == "pid"
+    cfg = config.load()["controller"]
+    tuned = f"PID (tuned: kp {cfg['kp']:g}, ki {cfg['ki']:g})"
+    assert set(m) == {"SMC", tuned, "PID (paper's gains: kp 15, ki 1)"}
+    assert m[tuned]["controller"] == "pid" and m["SMC"]["controller"] == "smc"
 
 
 @pytest.mark.parametrize("args, needle", [

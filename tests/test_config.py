@@ -1,4 +1,3 @@
-import math
 
 import pytest
 
@@ -9,7 +8,7 @@ def test_defaults_validate():
     cfg = config.load()
     assert cfg["robot"]["m"] == 16.3
     assert cfg["controller"]["inner_rate"] == 500.0
-    assert cfg["sim"]["duration"] == pytest.approx(10 * math.pi)
+    assert cfg["sim"]["duration"] == 0.0  # the path's own length (one lap)
 
 
 def test_set_override_and_types():

@@ -98,7 +98,7 @@ def test_bad_slip_expression(expr, needle):
 
 
 def test_terrain_presets_and_files(tmp_path):
-    assert set(PRESETS) == {"asphalt", "lawn", "dry_sand", "wet_clay", "lawn_slope10"}
+    assert set(PRESETS) == {"asphalt", "lawn", "dry_sand", "wet_clay", "lawn_slope10", "mud"}
     assert PRESETS["lawn_slope10"].slope == 0.10 and PRESETS["lawn"].slope == 0.0
     f = tmp_path / "mud.toml"
     f.write_text('[terrain]\nname = "mud"\nmu = 0.3\nK = 0.04\nmu_roll = 0.15\nmu_t = 0.3\n')
@@ -149,3 +149,29 @@ def test_terrain_file_slope_optional_and_bounded(tmp_path):
     f.write_text("[terrain]\nmu = 0.6\nK = 0.03\nmu_roll = 0.07\nmu_t = 0.5\nslope = 3\n")
     with pytest.raises(TerrainError, match="terrain.slope"):
         load(str(f))
+def test_hull_grips_below_and_skids_above_the_lateral_friction():
+    from tmrctl.hil.plant import lateral_velocity
+
+    g = 9.81
+    # grip: v |w| = 1 m/s^2 < mu_t g; the quasi-static side slip of eq 8 holds exactly
+    assert lateral_velocity(0.0, -0.02, 1.0, 1.0, 0.5, 0.001) == pytest.approx(-0.02)
+    # skid: v |w| = 6 m/s^2 > mu_t g = 4.9: the hull slides out of the turn
+    vy = 0.0
+    for _ in range(100):
+        vy = lateral_velocity(vy, -0.3, 3.0, 2.0, 0.5, 0.001)
+    assert vy == pytest.approx(-(6.0 - 0.5 * g) * 0.1, rel=1e-6)
+    assert lateral_velocity(vy, -0.02, 1.0, 1.0, 0.5, 0.001) == -0.02  # grips again
+
+
+def test_rolling_resistance_turns_the_hull():
+    # equal torques, the hull turning on the spot to the left: the left track runs
+    # backwards, its rolling resistance pushes it forwards, the right one's backwards, so
+    # R_l - R_r < 0 brakes the left turn beyond the turning resistance alone
+    ter = PRESETS["asphalt"]
+    pl = TerrainPlant(P, ter)
+    pl.w = 1.0
+    pl.step(0.001, 0.0, 0.0)
+    no_roll = TerrainPlant(P, type(ter)("x", ter.mu, ter.K, 0.0, ter.mu_t))
+    no_roll.w = 1.0
+    no_roll.step(0.001, 0.0, 0.0)
+    assert pl.w < no_roll.w
