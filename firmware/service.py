@@ -66,6 +66,7 @@ STATE_CODE = {s: i for i, s in enumerate(State)}
 FLAG_SATURATED = 1
 FLAG_RUNNING = 2
 FLAG_GNSS_FIX = 4
+FLAG_SPEED_LIMITED = 8  # the upper command was at the wheel-speed limit
 
 
 def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
@@ -165,7 +166,7 @@ class Service:
                                       else "no telemetry socket" if not svc["telemetry_socket"]
                                       else "recorder not started yet")
         self.trajectory: reference.Trajectory | None = None
-        self.run_length = math.inf  # a run ends after min(path duration, sim.duration)
+        self.run_length = math.inf  # a run ends after reference.run_length(path, sim.duration)
         self.t_start = 0.0
         self.t0_clock: float | None = None
         self.t = 0.0
@@ -402,7 +403,11 @@ class Service:
             self.loader.submit(name)
             return True, f"loading {name}; the start follows (see status trajectory_load)"
         try:
-            traj = reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"])
+            traj = reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"],
+                                  tr["precision"])
+            if isinstance(traj, reference.SampledTrajectory):
+                p = self.stack.p
+                reference.check_feasible(traj, p.r, p.b, p.wheel_speed_max)
         except reference.TrajectoryError as e:
             return False, str(e)
         return self._start_with(traj, name)
@@ -430,6 +435,10 @@ class Service:
     def _start_with(self, traj: reference.Trajectory, name: str) -> tuple[bool, str]:
         # from standstill, without a step
         traj = reference.soft_start(traj, self.cfg["trajectory"]["ramp_s"])
+        try:
+            run_length = reference.run_length(traj, self.cfg["sim"]["duration"])
+        except reference.TrajectoryError as e:
+            return False, str(e)
         x0, y0, h0 = traj.sample(0.0)[:3]
         d = math.hypot(self.stack.x - x0, self.stack.y - y0)
         limit = self.cfg["safety"]["start_distance"]
@@ -448,7 +457,7 @@ class Service:
             # of that tick), so that a recorded run can be recomputed exactly
             self._pending_start = traj
             self.trajectory = traj
-            self.run_length = min(traj.duration, self.cfg["sim"]["duration"])
+            self.run_length = run_length
             self.t_start = self.t
             self.sin.trajectory_done = False
             self.telemetry.publish_event(self.t, "start", name)
@@ -718,7 +727,8 @@ class Service:
             obs = ctrl.observer
             sl, sr = (obs.s_l, obs.s_r) if obs is not None else (nan, nan)
             flags = FLAG_RUNNING | (FLAG_SATURATED if ctrl.lower_l.saturated
-                                    or ctrl.lower_r.saturated else 0)
+                                    or ctrl.lower_r.saturated else 0) \
+                | (FLAG_SPEED_LIMITED if up.limited else 0)
             tel.publish_tick(t, s.x, s.y, s.phi, ref[0], ref[1], ref[2], ref[3], ref[4],
                              up.e_x, up.e_y, up.e_phi, s.w_l, s.w_r, ctrl.w_l_ref,
                              ctrl.w_r_ref, T_l, T_r, sl, sr,
