@@ -67,8 +67,10 @@ class BenchAndService:
                     f'service.telemetry_socket="{self.work / "tel.sock"}"',
                     f'service.log_dir="{self.logs}"',
                     f'service.summary_file="{self.summary_path}"',
-                    # a Python bench on a shared VM: a frame can be 10 ms late (as in demo)
-                    "safety.encoder_stale_ticks=10", "service.status_period=0.5"]
+                    # a Python bench and service on a shared VM: a frame can be 10 ms late
+                    # and the loop stall 30-70 ms (as in tmrctl demo, real time)
+                    "safety.encoder_stale_ticks=10", "safety.loop_stall_limit=0.045",
+                    "service.status_period=0.5"]
         self.svc = subprocess.Popen(
             _tmrctl("run", "--config", os.devnull, *sum((["--set", s] for s in svc_sets), [])),
             stderr=subprocess.PIPE, text=True, start_new_session=True,

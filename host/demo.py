@@ -155,8 +155,10 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
                     "service.status_period=0.5", *lockstep_sets]
         if not lockstep:
             # the bench is a Python process on a shared VM: a frame can be 10 ms late
-            # without the robot's encoders being at fault; 20 ms is still 10 ticks
-            svc_sets.append("safety.encoder_stale_ticks=10")
+            # without the robot's encoders being at fault; 20 ms is still 10 ticks. The
+            # service itself stalls 30-70 ms now and then on this VM: a loop stall cuts
+            # the torque only just below the PLC's 50 ms watchdog, which would anyway
+            svc_sets += ["safety.encoder_stale_ticks=10", "safety.loop_stall_limit=0.045"]
         svc = subprocess.Popen(_tmrctl("run", "--config", os.devnull, *sum(
             (["--set", s] for s in svc_sets), [])), stderr=subprocess.PIPE, text=True,
             start_new_session=True, preexec_fn=die_with_parent())
