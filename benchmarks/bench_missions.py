@@ -137,6 +137,8 @@ def main() -> int:
           f"interval WATCHDOG_USEC/2: {gaps.max() / (wd / 2):.2f}x it)")
     print(f"loop stalls reported: {summ.get('loop_stalls')}, longest "
           f"{1e3 * summ.get('loop_stall_max_s', 0.0):.1f} ms")
+    for e in stops:
+        print(f"  t={e['t']:8.3f} {e['from']} -> {e['to']}: {e['reason']}")
     for line in refused:
         print("refused:", line)
     return 0
