@@ -6,10 +6,11 @@ abstract-namespace socket), each a few ``KEY=value`` lines: ``READY=1``, ``STATU
 every method is a no-op. Nothing here raises or blocks: the socket is non-blocking and
 failures are counted in :attr:`SdNotifier.errors`.
 
-Call :meth:`SdNotifier.watchdog` from the control loop itself, every tick, and only
-while the loop is healthy, never from a side thread: that way a wedged loop stops the
-pings and systemd restarts the service (``WatchdogSec=``). When not due the call is
-one float comparison.
+Call :meth:`SdNotifier.watchdog` from the control loop itself, every tick the loop runs
+on time, never from a side thread: that way a wedged loop stops the pings and systemd
+restarts the service (``WatchdogSec=``). The watchdog is the loop's health, not the
+robot's: a latched SAFE_STOP or FAULT keeps pinging (a restart would lose the latch and
+its reason). When not due the call is one float comparison.
 """
 
 from __future__ import annotations

@@ -8,7 +8,8 @@ ros2_control's controller manager does:
     write  PLC command block (enable, torques, life counter, sequence)
 
 then publishes the tick's telemetry (a few microseconds, never blocking), polls the
-operator control socket and pings the systemd watchdog while healthy. The MCAP recorder
+operator control socket and pings the systemd watchdog while the loop runs on time
+(whatever the robot's state: the watchdog watches the loop). The MCAP recorder
 is a separate process (``tmrctl record``) started as a companion; serialising logs in
 this process would cost the loop milliseconds through the GIL.
 
@@ -669,8 +670,10 @@ class Service:
     def _encoder_age(self, now: float) -> float:
         """Encoder data age judged by arrival: the reads that brought no new sample, in
         periods, not the wall time since the last sample (a loop that was away, or woke
-        before the card's next frame, did not see the card fall silent). Never less
-        than zero, never more than the wall-clock age."""
+        before the card's next frame, did not see the card fall silent). Never more than
+        the wall-clock age. The card's timestamps are not used here: read without the
+        kernel's receive time, a timestamp's host-side age would include the time the
+        loop was away, the very thing not to blame on the card."""
         enc = self.enc
         n = enc.samples
         if n == 0:

@@ -153,7 +153,7 @@ class Mode(enum.IntEnum):
     """What the loop does with the torque commands."""
 
     ZERO_TORQUE = 0  # torque zero immediately
-    RAMP_DOWN = 1  # controlled stop: scale torque / ramp the references down to zero
+    RAMP_DOWN = 1  # controlled stop: the speed loops ramp their references to zero
     RUN = 2  # the controllers drive
 
 
