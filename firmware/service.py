@@ -151,7 +151,9 @@ class Service:
         self.sin.inner_period_s = self.period
         self.stack = ControlStack(cfg, 0.0, 0.0, 0.0, pose_known=False)
         self.commission = Commissioning(CommissionLimits.from_config(cfg))
-        self.stopper = SpeedRampStop(self.stack.p.r, self.limits.controlled_stop_decel)
+        p = self.stack.p
+        self.stopper = SpeedRampStop(p.r, self.limits.controlled_stop_decel,
+                                     1.0 + p.m * p.r * p.r / (2.0 * p.J))
         self.inp = StepInput()
         self.stats = TimingStats(self.period)
         udp = None

@@ -24,13 +24,15 @@ __all__ = ["SpeedRampStop"]
 class SpeedRampStop:
     """Wheel-speed references from the last ones down to zero, fed to the speed loops."""
 
-    __slots__ = ("r", "decel", "active", "t0", "duration", "w_l0", "w_r0", "w_l_ref",
-                 "w_r_ref")
+    __slots__ = ("r", "decel", "inertia_ratio", "active", "t0", "duration", "w_l0", "w_r0",
+                 "w_l_ref", "w_r_ref")
 
-    def __init__(self, r: float, decel: float) -> None:
-        if not (r > 0.0 and decel > 0.0):
-            raise ValueError(f"r and decel must be > 0, got {r!r}, {decel!r}")
+    def __init__(self, r: float, decel: float, inertia_ratio: float = 1.0) -> None:
+        if not (r > 0.0 and decel > 0.0 and inertia_ratio >= 1.0):
+            raise ValueError(f"r and decel must be > 0 and inertia_ratio >= 1, got {r!r}, "
+                             f"{decel!r}, {inertia_ratio!r}")
         self.r, self.decel = float(r), float(decel)
+        self.inertia_ratio = float(inertia_ratio)
         self.active = False
         self.t0 = 0.0
         self.duration = 0.0
@@ -73,7 +75,13 @@ class SpeedRampStop:
 
     def torques(self, ctrl: Any, t: float, dt: float, w_l: float, w_r: float
                 ) -> tuple[float, float]:
-        """One tick of the ramp through the chained controller's speed loops (N m)."""
+        """One tick of the ramp through the chained controller's speed loops (N m).
+
+        The loops' feed-forward (J dw_ref) is scaled by ``inertia_ratio`` (J + m r^2 / 2)
+        / J, so that it decelerates the hull as well: left to the loops' integral, the
+        hull's share (more than half the torque) would be unwound only after the ramp
+        ends, at the integral's rate, and the robot would roll back."""
         wl, wr, dwl, dwr = self.references(t)
-        return (ctrl.lower_l.update(t, dt, wl, dwl, w_l),
-                ctrl.lower_r.update(t, dt, wr, dwr, w_r))
+        k = self.inertia_ratio
+        return (ctrl.lower_l.update(t, dt, wl, k * dwl, w_l),
+                ctrl.lower_r.update(t, dt, wr, k * dwr, w_r))

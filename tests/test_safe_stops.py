@@ -70,8 +70,9 @@ def test_the_controlled_stop_at_the_end_of_the_figure8_stops_brakes_and_disables
     i_c = int(np.searchsorted(t, t_c))
     v0 = float(v[i_c])
     assert v0 > 1.4  # at speed
-    # standstill: from here to the end of the run (3 s later) the hull moves < 5 mm/s
-    moving = np.nonzero(v > 0.005)[0]
+    # standstill: from here to the end of the run the hull moves no faster than the
+    # service's own standstill speed (its tracks' shear relaxes for a while after)
+    moving = np.nonzero(v > run["cfg"]["safety"]["standstill_speed"])[0]
     i_s = int(moving[-1]) + 1
     t_still = float(t[i_s])
     assert t[-1] - t_still > 1.0
