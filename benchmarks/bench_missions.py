@@ -117,12 +117,20 @@ def main() -> int:
     ev = summ["events"]
     stops = [e for e in ev if e["to"] in ("CONTROLLED_STOP", "SAFE_STOP", "FAULT")
              and e["from"] != e["to"]]
-    ends = [e for e in ev if e["from"] == "CONTROLLED_STOP" and e["to"] != e["from"]]
-    speeds = []
-    for e in ends:
-        tb = rig.bench_time(e["t"], tr, summ)
+    # a controlled stop ends in its "disabled" phase (ARMED/DISARMED) unless a fault cut
+    # it short (SAFE_STOP/FAULT: the brakes then stop the robot, category 0)
+    ends = [e for e in ev if e["from"] == "CONTROLLED_STOP" and e["to"] in ("ARMED",
+                                                                             "DISARMED")]
+    cut = [e for e in ev if e["from"] == "CONTROLLED_STOP" and e["to"] in ("SAFE_STOP",
+                                                                            "FAULT")]
+
+    def speed_after(e: dict, delay: float = 0.0) -> float:
+        tb = rig.bench_time(e["t"], tr, summ) + delay
         i0, i1 = np.searchsorted(t, [tb, tb + 0.5])
-        speeds.append(float(v[i0:i1 + 1].max()) if i1 > i0 else float("nan"))
+        return float(v[i0:i1 + 1].max()) if i1 > i0 else float("nan")
+
+    speeds = [speed_after(e) for e in ends]
+    cut_speeds = [speed_after(e, 2.0) for e in cut]
     gaps = np.diff(rx.pings) if len(rx.pings) > 1 else np.array([np.inf])
     print(f"\n{a.cycles} mission cycles in {wall:.0f} s wall (measured under the current "
           f"machine load); service exit {rc} after {took:.2f} s")
@@ -130,6 +138,10 @@ def main() -> int:
     print(f"  controlled stops ending at standstill (< {STILL} m/s then and 0.5 s on): "
           f"{sum(s < STILL for s in speeds)}/{len(speeds)}; largest speed "
           f"{max(speeds, default=float('nan')):.4f} m/s")
+    if cut:
+        print(f"  controlled stops cut short by a fault: {len(cut)} ("
+              + ", ".join(e["reason"] for e in cut) + "); hull speed 2 s later: "
+              + ", ".join(f"{s:.4f}" for s in cut_speeds) + " m/s")
     print(f"  stops without a cause: {sum(1 for e in stops if not e['reason'].strip())}")
     wd = WATCHDOG_USEC / 1e6
     print(f"watchdog: {len(rx.pings)} pings; largest gap {gaps.max():.3f} s against "

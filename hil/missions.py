@@ -50,6 +50,7 @@ class BenchAndService:
         self.svc: subprocess.Popen[str] | None = None
         self.service_rc: int | None = None
         self.service_stderr = ""
+        self._stderr: Any = None
 
     def start(self) -> None:
         """Bench first (its endpoints), then the service; BenchError if either fails."""
@@ -71,9 +72,11 @@ class BenchAndService:
                     # and the loop stall 30-70 ms (as in tmrctl demo, real time)
                     "safety.encoder_stale_ticks=10", "safety.loop_stall_limit=0.045",
                     "service.status_period=0.5"]
+        # the journal goes to a file: a pipe nobody reads would block the loop once full
+        self._stderr = open(self.work / "service_stderr.log", "w")  # noqa: SIM115
         self.svc = subprocess.Popen(
             _tmrctl("run", "--config", os.devnull, *sum((["--set", s] for s in svc_sets), [])),
-            stderr=subprocess.PIPE, text=True, start_new_session=True,
+            stderr=self._stderr, text=True, start_new_session=True,
             env={**os.environ, **(self.env or {})}, preexec_fn=die_with_parent())
 
     # ------------------------------------------------------------------ operator
@@ -110,10 +113,11 @@ class BenchAndService:
         assert self.svc is not None
         t0 = time.monotonic()
         self.svc.send_signal(signal.SIGTERM)
-        _, err = self.svc.communicate(timeout=timeout)
+        self.svc.wait(timeout=timeout)
         took = time.monotonic() - t0
-        self.service_rc, self.service_stderr = self.svc.returncode, err or ""
-        (self.work / "service_stderr.log").write_text(self.service_stderr)
+        self._stderr.close()
+        self.service_rc = self.svc.returncode
+        self.service_stderr = (self.work / "service_stderr.log").read_text()
         return self.svc.returncode, took
 
     def close(self) -> None:
