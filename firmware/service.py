@@ -576,6 +576,7 @@ class Service:
             sin.correction_age_s = self.field.age(t)
         st = plc.status
         sin.encoder_age_s = self._encoder_age(now)
+        sin.encoder_distrusted = enc.distrusted(now)
         # the link counts as lost when the exchanges failed for link_grace (a reconnect
         # after one slow reply is not a loss; time the loop was away, trying nothing, does
         # not count), or when the PLC's own watchdog cut the drives while we were driving

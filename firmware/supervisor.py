@@ -268,10 +268,12 @@ class SupervisorInputs:
         "brake_engaged",
         "loop_gap_s",
         "correction_age_s",
+        "encoder_distrusted",
     )
 
     def __init__(self) -> None:
         self.encoder_age_s = math.inf  # s since the newest encoder sample
+        self.encoder_distrusted = False  # the card sent a burst of implausible frames
         self.inner_period_s = 0.002  # s, the inner loop period
         self.gnss_quality = GNSS_NONE  # NMEA GGA quality code
         self.gnss_age_s = math.inf  # s since the newest GNSS fix
@@ -400,6 +402,11 @@ class Supervisor:
                     f"{lim.loop_stall_limit_s * 1e3:.1f} ms: torque cut",
                     trigger_t=t - gap if gap == gap and gap < math.inf else t,
                 )
+            elif inputs.encoder_distrusted:
+                # a burst of implausible frames (forged, corrupt, impossible steps): the
+                # odometry cannot be trusted, which is stale data for the robot's purposes
+                self._transition(t, State.SAFE_STOP, "encoder card: a burst of implausible "
+                                 "frames (see status encoder bad_by_reason)")
             elif not enc_ok:
                 self._transition(
                     t,

@@ -82,7 +82,8 @@ class FakeClockService:
         channel = f"fakeclock-{os.getpid()}-{id(self)}"
         enc = create("encoder", "can_card", interface="virtual", channel=channel,
                      counts_per_rev=cfg["robot"]["counts_per_rev"],
-                     stale_after_s=cfg["encoder"]["stale_after"])
+                     stale_after_s=cfg["encoder"]["stale_after"],
+                     max_wheel_speed=cfg["robot"]["wheel_speed_max"])
         plc = create("plc", "s7", host="127.0.0.1", port=plc_port,
                      timeout_s=cfg["plc"]["timeout"])
         self.emu = EncoderCardEmulator(interface="virtual", channel=channel,

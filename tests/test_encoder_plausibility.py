@@ -327,3 +327,35 @@ def test_frames_queued_while_the_loop_stalled_are_taken(rig):
     forge(forger, pair(round(0.5 * 1e6) + 50_000, emu.seq, card.raw_l + 40_000, 0))
     card.read(0.5)
     assert card.bad_by_reason["speed"] == 1
+
+
+def test_a_burst_of_implausible_frames_stops_the_robot_like_stale_data():
+    """Forged count jumps while driving: each refused, the burst distrusts the card, and
+    the supervisor stops the robot (SAFE_STOP naming the burst), as for stale data."""
+    from tmrctl.hil.devices.s7_peer import S7Peer
+    from tmrctl.hil.fakeclock import FakeClockService
+
+    peer = S7Peer().start()
+    m = FakeClockService(peer.port)
+    try:
+        m.bring_up_running()
+        k = m.emu.counts_per_rev
+        ticks = 0
+        while ticks < 12:
+            ticks += 1
+            # a forger's sample (a sprocket turn ahead: far beyond the robot's speed) just
+            # before each genuine one, so the genuine data never goes stale
+            now = m.t0 + m.k * m.period
+            m.emu.offset_l += k
+            m.emu.publish(now - m.t0 - 1e-4, m.plant.theta[0], m.plant.theta[1], None)
+            m.emu.offset_l -= k
+            cmd = m.tick()
+            if m.state() != "RUNNING":
+                break
+        assert m.state() == "SAFE_STOP", m.svc.sup.status()
+        assert "burst of implausible frames" in m.svc.sup.status()["reason"]
+        assert cmd.torque_l == 0.0 and cmd.torque_r == 0.0
+        assert m.svc.enc.bad_by_reason["speed"] >= 8 and ticks < 12
+    finally:
+        m.close()
+        peer.stop()

@@ -390,6 +390,10 @@ class EncoderCard(HardwareComponent):
         """True when the last sample is at most ``stale_after_s`` old."""
         return now - self.arrival <= self.stale_after_s
 
+    def distrusted(self, now: float) -> bool:
+        """True for ``bad_window_s`` after a burst of implausible frames."""
+        return now < self._distrust_until
+
     def gyro_age(self, now: float) -> float:
         """Seconds since the last gyro frame arrived (inf before the first)."""
         return now - self.gyro_arrival
