@@ -334,6 +334,9 @@ class Service:
         if self.sup.state is not State.ARMED:
             return {"ok": False, "error": f"commissioning needs ARMED (state "
                     f"{self.sup.state.name}): arm first"}
+        blocker = self._not_recording()
+        if blocker:  # a commissioning drive is reviewed like any other
+            return {"ok": False, "error": blocker}
         try:
             _, started = self.commission.begin(str(what), self.t, args)
         except CommissionError as e:
@@ -426,6 +429,8 @@ class Service:
             ok, msg = False, f"{res.name} loaded after a stop or disarm: not started"
         elif not self.sup.start_check()[0]:
             ok, msg = False, f"{self.sup.start_check()[1]} (when {res.name} loaded)"
+        elif self._not_recording():  # the recorder may have stopped during the load
+            ok, msg = False, f"{self._not_recording()} (when {res.name} loaded)"
         else:
             ok, msg = self._start_with(res.trajectory, res.name)
         self.load_outcome = {"seq": res.seq, "ok": ok, "message": msg,
