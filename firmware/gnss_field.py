@@ -106,11 +106,18 @@ class GnssField:
         env = {k: v for k, v in os.environ.items()
                if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "tmrctl.firmware.ntrip", "--settings", json.dumps(public),
+            [sys.executable, "-m", "tmrctl.firmware.ntrip", "--settings", "-",
              "--password-file", n["password_file"], "--port", g["port"],
              "--gga", f"{g['origin_lat']},{g['origin_lon']},{g['origin_h']}"],
-            stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, env=env,
+            stdout=subprocess.PIPE, stdin=subprocess.PIPE, env=env,
             preexec_fn=die_with_parent(signal.SIGTERM))
+        # the settings (the user name among them) go by pipe, not on the command line
+        assert self.proc.stdin is not None
+        try:
+            self.proc.stdin.write(json.dumps(public).encode())
+            self.proc.stdin.close()
+        except OSError:
+            pass  # the companion died at once: its exit is reported like any other
         self._fd = self.proc.stdout.fileno()
         os.set_blocking(self._fd, False)
         log.info("gnss: NTRIP client started (pid %d) for %s:%d/%s", self.proc.pid,

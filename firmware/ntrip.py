@@ -402,7 +402,9 @@ def _open_port(path: str) -> int:
 def companion(argv: list[str] | None = None) -> int:
     """The service's companion: caster -> receiver port; JSON lines on stdout."""
     ap = argparse.ArgumentParser(prog="tmrctl-ntrip")
-    ap.add_argument("--settings", required=True, help="JSON of NtripSettings (no password)")
+    ap.add_argument("--settings", required=True,
+                    help="JSON of NtripSettings (no password), or - to read it from stdin "
+                    "(the service does: a command line is readable by every local user)")
     ap.add_argument("--password-file", default="")
     ap.add_argument("--port", required=True, help="the receiver's serial port")
     ap.add_argument("--gga", default="", help="LAT,LON,H sent as GGA (VRS)")
@@ -420,7 +422,8 @@ def companion(argv: list[str] | None = None) -> int:
     except OSError:
         pass
     try:
-        s = NtripSettings(**json.loads(a.settings))
+        text = sys.stdin.read(65536) if a.settings == "-" else a.settings
+        s = NtripSettings(**json.loads(text))
         s.password = read_password(a.password_file)
     except (NtripError, TypeError, ValueError) as e:
         out({"ev": "state", "state": "error", "msg": str(e)})

@@ -131,6 +131,22 @@ def test_loose_password_file_is_refused_at_start(tmp_path):
         rig.close()
 
 
+def _child_cmdlines(pid: int) -> list[str]:
+    out = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            if ppid == pid:
+                with open(f"/proc/{d}/cmdline", "rb") as f:
+                    out.append(f.read().replace(b"\0", b" ").decode(errors="replace"))
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
 def _ntrip_extra(port: int, password_file: str = "", mountpoint: str = "BENCH") -> str:
     return (f'[gnss.ntrip]\nenabled = true\nhost = "127.0.0.1"\nport = {port}\n'
             f'mountpoint = "{mountpoint}"\nuser = "robot"\npassword_file = "{password_file}"\n'
@@ -159,6 +175,10 @@ def test_caster_refusal_is_one_line_in_status_and_log_and_retried(tmp_path, case
         rig.start_service()
         rig.wait_state("DISARMED", timeout=15)
         time.sleep(2.5)
+        # the companion's command line (readable by every local user) holds no credential
+        lines = _child_cmdlines(rig.svc.pid)
+        assert any("tmrctl.firmware.ntrip" in c for c in lines), lines
+        assert not any("robot" in c for c in lines), lines
         st = rig.request("status")["status"]["gnss"]["corrections"]
         assert st["state"] == "error" and want in st["message"]
         assert "retrying in" in st["message"] and "\n" not in st["message"]
