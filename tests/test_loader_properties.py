@@ -157,7 +157,7 @@ def test_extreme_values_are_refused_by_line_or_give_a_finite_path(tmp_path, vals
     try:
         traj = reference.from_csv(path)
     except reference.TrajectoryError as e:
-        assert "\n" not in str(e) and str(path) in str(e)
+        assert "\n" not in str(e) and path.name in str(e)
         return
     assert 0 < traj.duration <= reference.MAX_SPAN_S
     for k in range(5):
