@@ -368,6 +368,9 @@ def _coerce(section: str, key: str, spec: Key, value: Any, problems: list[str]) 
         if not isinstance(value, str):
             problems.append(f"{name}: got {_show(value)}; allowed: {spec.allowed()}")
             return spec.default
+        if any(ord(c) < 32 or ord(c) == 127 for c in value):  # paths, hosts, names: never
+            problems.append(f"{name}: got {_show(value)}; control characters are not allowed")
+            return spec.default
         if spec.choices is not None and value not in spec.choices:
             problems.append(f"{name}: got {_show(value)}; allowed: {spec.allowed()}")
             return spec.default

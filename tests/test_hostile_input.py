@@ -108,6 +108,8 @@ INPROC = [
     ("config check fifo", ["config", "check", "{fifo.toml}"], "not a regular file"),
     ("sim --terrain fifo", ["sim", "--terrain", "{fifo.toml}"], "not a regular file"),
     ("config check /dev/zero", ["config", "check", "/dev/zero"], "bytes"),
+    ("config NUL in a path", ["config", "check", "/dev/null", "--set",
+                              'sim.trajectory="a\\u0000.csv"'], "control characters"),
     ("sim --config binary", ["sim", "--config", "{binary.toml}"], "binary.toml"),
     ("sim --robot binary", ["sim", "--robot", "{binary.toml}"], "binary.toml"),
     ("sim --terrain binary", ["sim", "--terrain", "{binary.toml}"], "binary.toml"),
