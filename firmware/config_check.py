@@ -9,6 +9,23 @@ from tmrctl.firmware import cliargs, config
 from tmrctl.firmware.lockstep import stale_socket_problem
 
 
+def _autostart_problem(cfg: dict) -> str | None:
+    """A ``service.autostart`` file that `run` would refuse to load, as `run` loads it."""
+    from tmrctl.firmware.trajectory_loader import BUILTIN, LoadError, TrajectoryLoader
+
+    name = cfg["service"]["autostart"]
+    if not name or name in (*BUILTIN, "arm"):
+        return None
+    loader = TrajectoryLoader(cfg["service"]["trajectory_dir"], cfg["trajectory"]["speed"])
+    try:
+        loader.load_now(name)
+    except LoadError as e:
+        return f"service.autostart: {e}"
+    finally:
+        loader.close()
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = cliargs.ArgumentParser(prog="tmrctl config", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -26,9 +43,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = config.load(a.file, overrides=a.set)
         # what `tmrctl run` refuses before it starts, on this machine
-        bad = stale_socket_problem(cfg["service"]["lockstep_socket"], "service.lockstep_socket")
-        if bad:
-            raise config.ConfigError([bad])
+        svc = cfg["service"]
+        problems = [p for p in (
+            stale_socket_problem(svc["lockstep_socket"], "service.lockstep_socket"),
+            svc["control_socket"] and stale_socket_problem(svc["control_socket"],
+                                                           "service.control_socket"),
+            _autostart_problem(cfg)) if p]
+        if problems:
+            raise config.ConfigError(problems)
         from tmrctl.firmware.devices.base import DeviceError
         from tmrctl.firmware.gnss_field import check_ntrip_config
 

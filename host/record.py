@@ -50,6 +50,7 @@ import math
 import os
 import signal
 import socket
+import stat
 import sys
 import threading
 import time
@@ -532,6 +533,18 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``tmrctl record``; returns the exit code."""
     args = build_parser().parse_args(argv)
+    if args.status_fd is not None:
+        try:
+            mode = os.fstat(args.status_fd).st_mode
+        except (OSError, OverflowError, ValueError):
+            print(f"tmrctl record: error: --status-fd {args.status_fd}: not an open file "
+                  "descriptor", file=sys.stderr)
+            return 2
+        if args.status_fd <= 2 or stat.S_ISDIR(mode):
+            print(f"tmrctl record: error: --status-fd {args.status_fd}: must be a pipe or "
+                  "file opened for it, not stdin/stdout/stderr or a directory",
+                  file=sys.stderr)
+            return 2
     try:
         metadata = _load_metadata(args.metadata) if args.metadata else None
         rotate = None if args.rotate_mb is None else max(1, int(args.rotate_mb * 1024 * 1024))
