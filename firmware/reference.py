@@ -145,7 +145,8 @@ class SampledTrajectory(Trajectory):
         dev = np.hypot(sx(t) - x, sy(t) - y)
         self.fit_dev_max = float(dev.max())
         self.fit_dev_rms = float(np.sqrt(np.mean(dev * dev)))
-        bound = fit_bound if fit_bound is not None else 5.0 * math.sqrt(sd2) + 1e-3
+        # 1 cm (the RTK noise) at least: a stop-and-go step in speed is smoothed by mm
+        bound = fit_bound if fit_bound is not None else max(5.0 * math.sqrt(sd2) + 1e-3, 0.01)
         self.fit_bound = bound
         if not self.fit_dev_max <= bound:
             raise TrajectoryError(f"{name}: the smoothed path deviates {self.fit_dev_max:.4f} m "
