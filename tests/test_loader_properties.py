@@ -132,20 +132,23 @@ def test_a_timed_path_reads_back_its_points_within_its_fit(tmp_path, rows, bom, 
     path = _write(tmp_path, "p.csv", data.encode())
     too_fast = any(math.hypot(x[i + 1] - x[i], y[i + 1] - y[i]) > reference.MAX_SPEED
                    * (t[i + 1] - t[i]) for i in range(len(t) - 1))
+    moves = any(math.hypot(x[i + 1] - x[i], y[i + 1] - y[i]) > 1e-3 * (t[i + 1] - t[i])
+                for i in range(len(t) - 1))
     try:
         traj = reference.from_csv(path)
     except reference.TrajectoryError as e:
-        # refused by the loader's limits, or by the fit (too few points, a path the
-        # smoothing cannot follow within its bound): one line naming the file
+        # refused: too fast, never moving, too few rows for the fit, or a path the
+        # smoothing fit cannot follow within its bound (named, with the deviation); one
+        # line naming the file
         assert "\n" not in str(e) and path.name in str(e)
+        assert too_fast or not moves or len(t) < 6 or "deviates" in str(e), str(e)
         return
     event("loaded")
     assert not too_fast
     assert traj.duration == pytest.approx(t[-1] - t[0], abs=1e-9)
-    dev = getattr(traj, "fit_dev_max", 0.0)  # the fitted path's own bound, when it fits
-    for ti, xi, yi in zip(t, x, y, strict=True):
+    for ti, xi, yi in zip(t, x, y, strict=True):  # the fit, within its reported bound
         xs, ys = traj.sample(ti)[:2]
-        assert math.hypot(xs - xi, ys - yi) <= dev + 1e-6
+        assert math.hypot(xs - xi, ys - yi) <= traj.fit_bound + 1e-9
 
 
 @FAST
