@@ -9,6 +9,7 @@ reported together as a :class:`ConfigError` whose lines name the key and what is
 from __future__ import annotations
 
 import errno
+import json
 import math
 import os
 import stat
@@ -290,7 +291,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
                               doc="Unix datagram socket the recorder listens on"),
         "telemetry_udp": K("", doc="also forward telemetry to HOST:PORT over UDP"),
         "record": K(True, doc="start the MCAP recorder as a companion process"),
-        "log_dir": K("/var/lib/tmrctl/logs", doc="where the recorder writes MCAP logs"),
+        "log_dir": K("/var/log/tmrctl", doc="where the recorder writes MCAP logs (the unit's "
+                     "LogsDirectory=)"),
         "rotate_mb": K(512.0, 1.0, 100000.0, "rotate MCAP logs at this size, MiB"),
         "realtime": K(True, doc="try SCHED_FIFO + mlockall for the control thread"),
         "rt_priority": K(80, 1, 99, "SCHED_FIFO priority of the control thread"),
@@ -329,6 +331,16 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                "brakes, s"),
         "timeout_s": K(15.0, 1.0, 600.0, "a check or test that runs longer stops, s"),
     },
+    "bench": {
+        "plc_port": K(0, 0, 65535, "HIL bench: PLC emulator port (0: ephemeral); fixed, a "
+                      "restarted bench comes back where it was"),
+        "can_port": K(0, 0, 65535, "HIL bench: udp_multicast CAN port (0: ephemeral)"),
+        "gnss_link": K("", doc="HIL bench: a fixed path (symlink) to the GNSS pty; empty: "
+                       "workdir/gnss"),
+        "pty_group": K("", doc="HIL bench: group of the GNSS pty (the service user's group; "
+                       "empty: unchanged)"),
+        "pty_mode": K("0660", doc="HIL bench: file mode of the GNSS pty, octal"),
+    },
     "trajectory": {
         "circle_radius": K(2.0, 0.2, 1000.0, "circle radius, m"),
         "speed": K(1.0, 0.05, 5.0, "speed of circle / line / waypoint paths, m/s"),
@@ -346,6 +358,40 @@ def defaults() -> dict[str, dict[str, Any]]:
     """A fresh nested dict of every default value."""
     return {s: {k: (list(v.default) if isinstance(v.default, list) else v.default)
                 for k, v in keys.items()} for s, keys in SCHEMA.items()}
+
+
+def toml_value(value: Any) -> str:
+    """A config value as TOML (true/false, quoted strings, numbers, lists of numbers)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value, ensure_ascii=False)  # JSON string escapes are valid TOML
+    if isinstance(value, list):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, float):
+        return repr(value)
+    return str(int(value))
+
+
+def to_toml(cfg: Mapping[str, Mapping[str, Any]] | None = None, header: str = "",
+            comments: bool = True) -> str:
+    """A config (default: every default) as a TOML document ``load`` takes back as it is;
+    with ``comments`` each key carries its allowed values and meaning."""
+    cfg = defaults() if cfg is None else cfg
+    lines = [f"# {header}", ""] if header else []
+    for section, keys in SCHEMA.items():
+        if section not in cfg:
+            continue
+        lines.append(f"[{section}]")
+        for name, spec in keys.items():
+            if name not in cfg[section]:
+                continue
+            text = f"{name} = {toml_value(cfg[section][name])}"
+            if comments:
+                text = f"{text:40} # {spec.allowed()}; {spec.doc}"
+            lines.append(text)
+        lines.append("")
+    return "\n".join(lines)
 
 
 def _coerce(section: str, key: str, spec: Key, value: Any, problems: list[str]) -> Any:

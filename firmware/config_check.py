@@ -1,9 +1,11 @@
 """`tmrctl config check FILE`: validate a configuration; exit 0 when valid, else list every
-problem (naming the key and the allowed range) and exit 2."""
+problem (naming the key and the allowed range) and exit 2. `tmrctl config keys [--toml]`
+lists every key; `tmrctl config example` prints the example config to start from."""
 
 from __future__ import annotations
 
 import sys
+from importlib import resources
 
 from tmrctl.firmware import cliargs, config
 from tmrctl.firmware.lockstep import stale_socket_problem
@@ -26,19 +28,36 @@ def _autostart_problem(cfg: dict) -> str | None:
     return None
 
 
+def example_text() -> str:
+    """The example config shipped as package data (the same file as
+    docs/examples/tmrctl.toml)."""
+    return (resources.files("tmrctl.firmware") / "data" / "tmrctl.example.toml").read_text()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = cliargs.ArgumentParser(prog="tmrctl config", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     chk = sub.add_parser("check", help="validate a config file")
     chk.add_argument("file")
     chk.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    sub.add_parser("keys", help="list every key with its default and allowed range")
+    keys = sub.add_parser("keys", help="list every key with its default and allowed range")
+    keys.add_argument("--toml", action="store_true",
+                      help="print a valid TOML document of every default (with comments)")
+    sub.add_parser("example", help="print the example config to start from "
+                   "(docs/examples/tmrctl.toml)")
     a = ap.parse_args(argv)
     if a.cmd == "keys":
-        for section, keys in config.SCHEMA.items():
+        if a.toml:
+            print(config.to_toml(header="every key of tmrctl's config at its default"))
+            return 0
+        for section, specs in config.SCHEMA.items():
             print(f"[{section}]")
-            for name, spec in keys.items():
-                print(f"  {name} = {spec.default!r:28}  # {spec.allowed()}; {spec.doc}")
+            for name, spec in specs.items():
+                print(f"  {name} = {config.toml_value(spec.default):28}  # {spec.allowed()}; "
+                      f"{spec.doc}")
+        return 0
+    if a.cmd == "example":
+        sys.stdout.write(example_text())
         return 0
     try:
         cfg = config.load(a.file, overrides=a.set)

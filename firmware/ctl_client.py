@@ -160,13 +160,19 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
     sub.add_parser("status", help="print the supervisor and service status")
     sub.add_parser("arm", help="enable the drives")
-    sub.add_parser("disarm", help="zero torque and disable the drives")
+    sub.add_parser("disarm", help="zero torque and disable the drives (accepted in every state)")
+    sub.add_parser("reset", help="clear a latched FAULT or SAFE_STOP once its cause is gone")
     start = sub.add_parser("start", help="drive a trajectory (only when armed)")
     start.add_argument(
         "--trajectory",
         required=True,
         metavar="NAME|FILE",
         help="figure8, circle, line, or a CSV file",
+    )
+    start.add_argument(
+        "--approach",
+        action="store_true",
+        help="first drive a slow, smooth path from the robot's pose to the start",
     )
     sub.add_parser("stop", help="controlled stop, then disarm")
     return p
@@ -203,6 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     args: dict[str, Any] = {}
     if ns.cmd == "start":
         args["trajectory"] = _trajectory_arg(ns.trajectory)
+        if ns.approach:
+            args["approach"] = True
     try:
         reply = request(ns.socket, ns.cmd, timeout=ns.timeout, **args)
         if ns.cmd == "start":

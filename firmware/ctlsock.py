@@ -20,13 +20,16 @@ may send several requests on one connection; replies come back in order, one lin
 Request fields:
 
 ``cmd`` (string, required)
-    ``"status"``, ``"arm"``, ``"disarm"``, ``"start"``, ``"stop"`` or ``"commission"``.
+    ``"status"``, ``"arm"``, ``"disarm"``, ``"reset"``, ``"start"``, ``"stop"`` or
+    ``"commission"``.
 ``task`` (string, required for ``commission``): ``"jog"``, ``"encoders"``, ``"torque"``
     or ``"report"``; a jog takes ``speed`` (m/s) and ``yaw_rate`` (rad/s), or ``left``
     and ``right`` track speeds (m/s), and must be sent again within the deadman time.
 ``trajectory`` (string, required for ``start`` and only valid there)
     A built-in name (``"figure8"``, ``"circle"``, ``"line"``) or an absolute path of a CSV
     file (``"/path/to/file.csv"``). Which names exist is the service's business.
+``approach`` (boolean, optional, only for ``start``)
+    First drive a slow, smooth path from the robot's pose to the trajectory's start.
 ``id`` (any JSON value, optional)
     Echoed unchanged in the reply (``null`` when absent).
 ``v`` (integer, optional)
@@ -87,13 +90,14 @@ __all__ = [
 ]
 
 PROTOCOL_VERSION = 1
-COMMANDS = ("status", "arm", "disarm", "start", "stop", "commission")
+COMMANDS = ("status", "arm", "disarm", "reset", "start", "stop", "commission")
 _ENVELOPE = ("cmd", "id", "v")
 _ARGS: dict[str, tuple[str, ...]] = {
     "status": (),
     "arm": (),
     "disarm": (),
-    "start": ("trajectory",),
+    "reset": (),
+    "start": ("trajectory", "approach"),
     "stop": (),
     "commission": ("task", "speed", "yaw_rate", "left", "right"),
 }
@@ -148,7 +152,8 @@ def parse_request(line: bytes) -> tuple[str, dict[str, Any], Any]:
     allowed = _ARGS[cmd]
     for key in req:
         if key not in _ENVELOPE and key not in allowed:
-            where = "only valid for start" if key == "trajectory" else "unknown field"
+            where = ("only valid for start" if key in ("trajectory", "approach")
+                     else "unknown field")
             raise RequestError(f"field {key[:40]!r} is {where} (cmd {cmd!r})", req_id)
     args: dict[str, Any] = {}
     if cmd == "start":
@@ -169,6 +174,10 @@ def parse_request(line: bytes) -> tuple[str, dict[str, Any], Any]:
                 "field 'trajectory' must be a built-in name or an absolute path", req_id
             )
         args["trajectory"] = traj
+        if "approach" in req:
+            if not isinstance(req["approach"], bool):
+                raise RequestError("field 'approach' must be true or false", req_id)
+            args["approach"] = req["approach"]
     if cmd == "commission":
         task = req.get("task")
         if task not in COMMISSION_TASKS:

@@ -37,6 +37,7 @@ from tmrctl.firmware import config as config_mod
 from tmrctl.firmware.cliargs import seconds
 from tmrctl.firmware.commissioning import TASKS, CommissionError, Commissioning, CommissionLimits
 from tmrctl.firmware.ctlsock import ControlSocketServer
+from tmrctl.firmware.devhealth import DeviceMonitor, plc_mismatch
 from tmrctl.firmware.devices.base import DeviceError, Health, create
 from tmrctl.firmware.gnss_field import GnssField, check_ntrip_config, configure_at_start
 from tmrctl.firmware.lockstep import SocketLockstepClock, stale_socket_problem
@@ -53,7 +54,13 @@ from tmrctl.firmware.supervisor import (
     Supervisor,
     SupervisorInputs,
 )
-from tmrctl.firmware.telemetry import RAW_CAN, RAW_NMEA, RAW_PLC, TelemetryPublisher
+from tmrctl.firmware.telemetry import (
+    RAW_CAN,
+    RAW_NMEA,
+    RAW_PLC,
+    WARNING,
+    TelemetryPublisher,
+)
 from tmrctl.firmware.timing import FixedRateClock, LoopClock, TimingStats
 from tmrctl.firmware.trajectory_loader import BUILTIN, LoadError, TrajectoryLoader, lexical_check
 
@@ -145,6 +152,8 @@ class Service:
         self.plc = self.devices["plc"]
         self.enc = self.devices["encoder"]
         self.gnss = self.devices.get("gnss")
+        self.monitor = DeviceMonitor(self.devices)
+        self._monitor_every = max(1, int(0.1 / self.period))
         self.limits = safety_limits(cfg)
         self.sup = Supervisor(self.limits)
         self.sin = SupervisorInputs()
@@ -223,6 +232,10 @@ class Service:
 
     # ------------------------------------------------------------------ start-up
     def start_devices(self) -> None:
+        """Configure and activate every device. One that is not there yet (no such CAN
+        interface or serial port) is started anyway and retried with back-off by its
+        adapter: the service comes up degraded, ``status`` says what is missing, and
+        arming waits until it is healthy."""
         if self._own_devices and self.gnss is not None:
             check_ntrip_config(self.cfg)
             configure_at_start(self.cfg)  # before the reader opens the port
@@ -231,7 +244,13 @@ class Service:
                 dev.configure()
                 dev.activate()
             except DeviceError as e:
-                raise DeviceError(f"{name}: {e}") from None
+                retry = getattr(dev, "retry_in_background", None)
+                if retry is None:
+                    raise DeviceError(f"{name}: {e}") from None
+                log.warning("device %s not available at start: %s; retrying with back-off",
+                            name, e)
+                retry(str(e))
+        self.monitor.poll(0.0)
         if self._own_devices and self.gnss is not None:
             self.field.start()
 
@@ -281,18 +300,23 @@ class Service:
         t = self.t
         if cmd == "status":
             return {"ok": True, "status": self.status()}
-        if cmd in ("arm", "start") and self._not_recording():
-            return {"ok": False, "error": self._not_recording()}
-        if cmd == "arm":
+        no_log = self._not_recording() if cmd in ("arm", "start") else ""
+        if no_log:
+            ok, msg = False, no_log
+        elif cmd == "arm":
             # the PLC latches its watchdog (it is tripped at power-up and after a lost
             # link): a reset pulse while arming clears it
             self._reset_until = self.now + 0.1
-            ok, msg = self.sup.arm(t)
+            why = self.arm_blockers()
+            ok, msg = (False, "cannot arm: " + "; ".join(why)) if why else self.sup.arm(t)
         elif cmd == "disarm":
             self._cancel_load = self.loader.seq  # a file still loading does not start
             ok, msg = self.sup.disarm(t)
             self.stack.stop()
             self.commission.cancel()
+        elif cmd == "reset":
+            self._reset_until = self.now + 0.1  # clear the PLC's latches as well
+            ok, msg = self.sup.reset(t)
         elif cmd == "stop":
             self._cancel_load = self.loader.seq  # a file still loading does not start
             if self.commission.task is not None:
@@ -302,7 +326,8 @@ class Service:
                 ok, msg = self.sup.stop(t)
         elif cmd == "start":
             seq = self.loader.seq
-            ok, msg = self.start_trajectory(str(args.get("trajectory", "figure8")))
+            ok, msg = self.start_trajectory(str(args.get("trajectory", "figure8")),
+                                            bool(args.get("approach", False)))
             if ok and self.loader.seq != seq:  # a file: the start follows its load
                 self.telemetry.publish_event(t, "operator", f"{cmd}: {msg}")
                 return {"ok": True, "message": msg, "loading": self.loader.seq}
@@ -312,6 +337,9 @@ class Service:
             return {"ok": False, "error": f"unknown command {cmd!r}"}
         if ok:
             self.telemetry.publish_event(t, "operator", f"{cmd}: {msg}")
+        else:  # the journal and the log's events say what was refused and why
+            log.warning("refused %s: %s", cmd, msg)
+            self.telemetry.publish_event(t, "refused", f"{cmd}: {msg}", level=WARNING)
         return {"ok": ok, "message": msg} if ok else {"ok": False, "error": msg}
 
     def commission_request(self, args: dict[str, Any]) -> dict[str, Any]:
@@ -388,7 +416,17 @@ class Service:
         self.sup.events.append(Event(self.t, st, st, reason))
         self.notifier.status(f"{st.value}; {_shout(reason)}")
 
-    def start_trajectory(self, name: str) -> tuple[bool, str]:
+
+    def arm_blockers(self) -> list[str]:
+        """What keeps the service from arming beyond the supervisor's own checks: a
+        required device that is not healthy, a PLC whose settings differ from ours."""
+        self.monitor.poll(self.t)
+        why = self.monitor.unhealthy()
+        if self.monitor.health("plc") is Health.OK:
+            why += plc_mismatch(self.plc.status, self.cfg)
+        return why
+
+    def start_trajectory(self, name: str, approach: bool = False) -> tuple[bool, str]:
         """Start a built-in path now, or hand a file to the loader (the start follows
         in ``_poll_loader``; nothing here touches the file system)."""
         ok, msg = self.sup.start_check()
@@ -479,6 +517,8 @@ class Service:
             "supervisor": st, "t": self.t, "pose": [self.stack.x, self.stack.y, self.stack.phi],
             "trajectory": self.trajectory.name if self.trajectory else None,
             "devices": {n: Health(d.health).name for n, d in self.devices.items()},
+            "device_health": self.monitor.report(self.t),
+            "missing": self.monitor.unhealthy(),
             "timing": {"ticks": snap["ticks"], "overruns": snap["overruns"],
                        "skipped": snap["skipped"], "overrun_share": snap["overrun_share"],
                        "lateness_p50_us": snap["lateness"]["p50_us"],
@@ -809,7 +849,8 @@ class Service:
             stg["write"]["p50_us"], stg["wire"]["p50_us"], stg["own"]["p50_us"],
             stg["own"]["p99_us"], stg["work"]["p50_us"], stg["work"]["p99_us"])
         rec = "" if self.recmon.recording else f"{_shout(self.recmon.reason)}; "
-        self.notifier.status(f"{self.sup.state.value}; {rec}overruns {snap['overruns']}; "
+        self.notifier.status(f"{self.sup.state.value}; {self.monitor.summary()}; {rec}"
+                             f"overruns {snap['overruns']}; "
                              f"lateness p50 {lat['p50_us']:.0f} us; tick work p50 "
                              f"{stg['own']['p50_us']:.0f} us + PLC wire "
                              f"{stg['wire']['p50_us']:.0f} us")
@@ -884,6 +925,8 @@ class Service:
                 self._check_recorder()
             if self.field.ntrip:  # every tick: the age is then right to a tick
                 self._poll_field()
+            if n % self._monitor_every == 0:
+                self.monitor.poll(self.t)
             if n % self._status_every == 0:
                 self._publish_timing()
             # the watchdog is the loop's health, not the robot's state: pinged while the
@@ -1005,6 +1048,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=cfg["service"]["log_level"].upper(), stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
+    if cfg["service"]["log_level"] != "debug":  # one line per link change is ours to log
+        logging.getLogger("snap7").setLevel(logging.ERROR)
     try:
         svc = Service(cfg)
         max_ticks = None
@@ -1014,3 +1059,6 @@ def main(argv: list[str] | None = None) -> int:
     except DeviceError as e:
         print(f"tmrctl run: device error: {e}", file=sys.stderr)
         return 2
+    except Exception as e:  # noqa: BLE001 - the loop cannot run: systemd must see it
+        log.critical("the control loop cannot run: %s: %s", type(e).__name__, e)
+        return 1

@@ -16,14 +16,16 @@ States and what the output is in each::
     RUNNING          RUN          enable on   controllers drive the trajectory
     DEGRADED         RUN          enable on   GNSS below RTK float: odometry + gyro only
     CONTROLLED_STOP  RAMP_DOWN    enable on   stop category 1 (phases below), then ARMED/DISARMED
-    SAFE_STOP        ZERO_TORQUE  enable off  latched until arm() or disarm()
-    FAULT            ZERO_TORQUE  enable off  PLC link lost; latched until arm() (link up)
+    SAFE_STOP        ZERO_TORQUE  enable off  latched until arm(), disarm() or reset()
+    FAULT            ZERO_TORQUE  enable off  PLC link lost; latched until reset() (link up)
 
 Rules, checked every tick in this order of precedence:
 
 1. PLC link down -> FAULT from any state but STARTING (the PLC's own watchdog stops the
-   motors). When the link returns the state stays FAULT; arm() clears it only if the link
-   is up; disarm() moves it to DISARMED only if the link is up.
+   motors). When the link returns (the adapters reconnect by themselves) the state stays
+   FAULT: the operator's reset() clears it to DISARMED once the link is up, then arm().
+   disarm() is accepted in every state: in FAULT with the link still down the output
+   already is zero torque with the drives disabled, and the state stays FAULT.
 2. In ARMED, RUNNING, DEGRADED and CONTROLLED_STOP:
    e-stop in the PLC status -> SAFE_STOP; encoder data older than
    ``encoder_stale_ticks`` inner ticks -> SAFE_STOP; a NaN (``any_nan`` or a NaN tracking
@@ -680,7 +682,10 @@ class Supervisor:
             return True, "already armed"
         if state is State.STARTING:
             return False, "still starting: waiting for encoder data and PLC status"
-        if state not in (State.DISARMED, State.SAFE_STOP, State.FAULT):
+        if state is State.FAULT:
+            return False, (f"cannot arm in FAULT ({self.output.reason}): clear it with "
+                           "`tmrctl ctl reset` once the cause is gone")
+        if state not in (State.DISARMED, State.SAFE_STOP):
             return False, f"cannot arm while {state.name}; stop first"
         why = self._arm_blockers()
         if why:
@@ -697,9 +702,24 @@ class Supervisor:
             return True, "not armed (still starting)"
         inp = self._inputs
         if state is State.FAULT and (inp is None or not inp.plc_link_up):
-            return False, "PLC link down: torque is zero, stays FAULT until the link returns"
+            return True, ("disarmed: torque is zero and the drives are disabled; stays "
+                          "FAULT (PLC link down) until the link returns and `reset`")
         self._transition(self._now(t), State.DISARMED, f"disarmed by operator (was {state.name})")
         return True, "disarmed"
+
+    def reset(self, t: float | None = None) -> tuple[bool, str]:
+        """Clear a latched FAULT or SAFE_STOP (-> DISARMED) once its cause is gone."""
+        state = self.state
+        if state not in (State.FAULT, State.SAFE_STOP):
+            return True, f"nothing to reset (state {state.name})"
+        inp = self._inputs
+        if inp is None or not inp.plc_link_up:
+            return False, f"cannot reset {state.name}: PLC link still down"
+        if state is State.SAFE_STOP and inp.plc_estop:
+            return False, "cannot reset SAFE_STOP: e-stop still pressed"
+        self._transition(self._now(t), State.DISARMED,
+                         f"reset by operator (was {state.name}: {self.output.reason})")
+        return True, "reset: DISARMED"
 
     def start(self, t: float | None = None) -> tuple[bool, str]:
         """Let the controllers drive (ARMED -> RUNNING). Refused in any other state.

@@ -15,8 +15,13 @@ sits behind emulated devices that speak the robot's real protocols on loopback:
 Time is real by default: the bench runs on its own fixed-rate clock. In lockstep the
 bench drives the service tick by tick over a Unix socket (tmrctl.firmware.lockstep).
 
-The bench prints where each device listens and writes it to a JSON file that the
-service's config points at (``service.endpoints``). It binds 127.0.0.1 only.
+The bench prints where each device listens and writes it to ``endpoints.json`` in its
+workdir, and beside it ``service.toml``: the bench's own config with the device keys
+pointed at the bench, which ``tmrctl run --config service.toml`` takes as it is. It binds
+127.0.0.1 only. Ports are fixed when ``bench.plc_port`` / ``bench.can_port`` are set (0:
+ephemeral), and the GNSS pty is reached through a fixed symlink (``bench.gnss_link``,
+default ``workdir/gnss``), so a restarted bench comes back where the service expects it
+and the service's adapters reconnect by themselves.
 """
 
 from __future__ import annotations
@@ -197,7 +202,7 @@ class Bench:
         if self.plc_kind == "s7":
             from tmrctl.hil.devices.s7_peer import S7Peer
 
-            self.peer = S7Peer(prog, drive=self._drive)
+            self.peer = S7Peer(prog, port=self.cfg["bench"]["plc_port"], drive=self._drive)
             # real time: answer promptly, below the service's control thread. Lockstep:
             # above it, so that pipelined jobs (plc.one_exchange) are both answered
             # before the service runs again: one hand-over each way instead of two
@@ -208,10 +213,11 @@ class Bench:
         else:
             from tmrctl.hil.devices.modbus_peer import ModbusPeer
 
-            self.peer = ModbusPeer(prog, drive=self._drive).start()
+            self.peer = ModbusPeer(prog, port=self.cfg["bench"]["plc_port"],
+                                   drive=self._drive).start()
         if self.lockstep:
             self.peer.frozen = True
-        self.can_port = free_udp_port()
+        self.can_port = self.cfg["bench"]["can_port"] or free_udp_port()
         # confined to loopback: the group joined on lo, TTL 0 (can_frames.open_bus)
         self.bus = open_bus("udp_multicast", CAN_GROUP, {"port": self.can_port})
         wrap = any(f.name == "counter-wrap" for f in self.faults)
@@ -220,6 +226,7 @@ class Bench:
                                        sign_l=-1 if rev == "left" else 1,
                                        sign_r=-1 if rev == "right" else 1)
         self.pty = PtyGnss()
+        self.gnss_link = self._link_pty(self.pty.port)
         self._pty_thread = threading.Thread(target=self._serve_pty, name="bench-f9p-rx",
                                             daemon=True)
         self._pty_thread.start()
@@ -231,7 +238,36 @@ class Bench:
                                       position=(g["origin_lat"], g["origin_lon"]))
         ep = self.endpoints()
         (self.workdir / "endpoints.json").write_text(json.dumps(ep, indent=2) + "\n")
+        write_service_toml(self.workdir / "service.toml", self.cfg, ep)
         return ep
+
+    def _link_pty(self, port: str) -> str:
+        """Group and mode of the pty as configured (the service runs as its own user),
+        and a fixed symlink to it (the pty's name changes when the bench restarts)."""
+        b = self.cfg["bench"]
+        try:
+            mode = int(b["pty_mode"], 8)
+        except ValueError:
+            raise BenchError(f"bench.pty_mode: got {b['pty_mode']!r}; allowed: an octal "
+                             "mode such as \"0660\"") from None
+        try:
+            if b["pty_group"]:
+                import grp
+
+                os.chown(port, -1, grp.getgrnam(b["pty_group"]).gr_gid)
+            os.chmod(port, mode & 0o777)
+        except (KeyError, OSError) as e:
+            raise BenchError(f"bench.pty_group/pty_mode on {port}: {e}") from None
+        link = Path(b["gnss_link"] or self.workdir / "gnss")
+        tmp = link.with_name(link.name + ".new")
+        try:
+            if tmp.is_symlink() or tmp.exists():
+                tmp.unlink()
+            os.symlink(port, tmp)
+            os.replace(tmp, link)  # atomic: the service never sees no link
+        except OSError as e:
+            raise BenchError(f"bench.gnss_link {link}: {e}") from None
+        return str(link)
 
     def _serve_pty(self) -> None:
         """What the service writes to the receiver (UBX configuration, RTCM3), in bench
@@ -249,7 +285,8 @@ class Bench:
                         "port": self.peer.port},
                 "encoder": {"interface": "udp_multicast", "channel": CAN_GROUP,
                             "port": self.can_port},
-                "gnss": {"port": self.pty.port if self.pty else ""},
+                "gnss": {"port": self.gnss_link if self.pty else "",
+                         "pty": self.pty.port if self.pty else ""},
                 "lockstep": str(self.workdir / "bench.sock") if self.lockstep else "",
                 **({"ntrip": {"host": "127.0.0.1", "port": self.caster.port,
                               "mountpoint": self.caster.mountpoint}} if self.caster else {})}
@@ -516,6 +553,29 @@ def _rt_priority(text: str) -> int:
     if not 1 <= value <= 99:
         raise argparse.ArgumentTypeError(f"{text!r} is not a SCHED_FIFO priority (1..99)")
     return value
+
+
+def service_config(cfg: dict[str, dict[str, Any]], ep: dict[str, Any]
+                   ) -> dict[str, dict[str, Any]]:
+    """The service's config for this bench: ``cfg`` with the device keys pointed at the
+    bench's endpoints (the rest, e.g. robot, controller and service keys, as given)."""
+    out = {sec: dict(keys) for sec, keys in cfg.items()}
+    out["plc"].update(interface=ep["plc"]["interface"], host=ep["plc"]["host"],
+                      port=ep["plc"]["port"])
+    out["encoder"].update(interface="udp_multicast", channel=ep["encoder"]["channel"],
+                          port=ep["encoder"]["port"])
+    out["gnss"]["port"] = ep["gnss"]["port"]
+    if ep.get("lockstep"):
+        out["service"]["lockstep_socket"] = str(Path(ep["lockstep"]).with_name("svc.sock"))
+    return out
+
+
+def write_service_toml(path: Path, cfg: dict[str, dict[str, Any]], ep: dict[str, Any]) -> None:
+    """service.toml beside endpoints.json: ``tmrctl run --config`` takes it as it is."""
+    body = config_mod.to_toml(service_config(cfg, ep),
+                              header="service config for the HIL bench in this directory "
+                              "(written by tmrctl hil)")
+    path.write_text(body)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -249,10 +249,18 @@ def test_block_roundtrip():
     back = unpack_command_into(raw, PlcCommand())
     assert back == cmd
     st = PlcStatus(plc_life=7, flags=0x3F, fault_code=2, seq_echo=99, torque_l=1.0,
-                   torque_r=2.0, speed_l=3.0, speed_r=-4.0, dc_bus_v=48.5)
+                   torque_r=2.0, speed_l=3.0, speed_r=-4.0, dc_bus_v=48.5, watchdog_ms=50,
+                   torque_limit=10.0)
     raw = pack_status(st)
-    assert len(raw) == STATUS_SIZE == 32
+    assert len(raw) == STATUS_SIZE == 36
+    assert raw[6:8] == bytes([0x00, 50])  # the former spare word: watchdog time, ms
     assert unpack_status_into(raw, PlcStatus()) == st
+
+
+def test_the_program_reports_its_watchdog_time_and_torque_limit():
+    prog = PlcProgram(watchdog_s=0.08, torque_limit_nm=7.5)
+    st = prog.scan(0.0)
+    assert st.watchdog_ms == 80 and st.torque_limit == 7.5
 
 
 def test_modbus_map_follows_layout():

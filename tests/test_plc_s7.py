@@ -11,7 +11,7 @@ import time
 import pytest
 
 from tmrctl.firmware.devices.base import DeviceError, Health, create
-from tmrctl.firmware.devices.plc_blocks import PlcFault
+from tmrctl.firmware.devices.plc_blocks import STATUS_SIZE, PlcFault
 from tmrctl.firmware.devices.plc_s7 import S7Plc
 from tmrctl.hil.devices.plc_logic import PlcProgram
 from tmrctl.hil.devices.s7_peer import PeerProcess, S7Peer
@@ -290,7 +290,7 @@ def test_jobs_move_the_same_bytes_as_snap7(jobs, peer):
     j.write_command(data)
     assert client.db_read(100, 0, 16) == data
     st = bytes(j.read_status())
-    assert st == bytes(client.db_read(101, 0, 32)) and len(st) == 32
+    assert st == bytes(client.db_read(101, 0, STATUS_SIZE)) and len(st) == STATUS_SIZE
     r0 = j.ref
     j.write_command(data)
     j.read_status()
@@ -383,7 +383,7 @@ def test_jobs_pipelined_exchange_is_one_send(jobs, peer):
     theirs.settimeout(0.5)
     try:
         assert client.db_read(100, 0, 16) == bytes(range(16))
-        assert st == bytes(client.db_read(101, 0, 32))
+        assert st == bytes(client.db_read(101, 0, STATUS_SIZE))
         j.sock = ours
         with pytest.raises(TimeoutError):  # nobody answers: both requests went out at once
             j.exchange(bytes(16))
@@ -417,7 +417,7 @@ def test_jobs_take_replies_however_they_arrive(jobs, how):
     j.sock = ours
     try:
         for k in range(3):
-            status = bytes((k * 7 + i) & 0xFF for i in range(32))
+            status = bytes((k * 7 + i) & 0xFF for i in range(STATUS_SIZE))
             w, r = _replies_for(j, status)
             if how == "one segment":
                 theirs.sendall(w + r)

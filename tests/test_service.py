@@ -144,8 +144,8 @@ def test_sd_notify_ready_watchdog_stopping(rig, tmp_path):
     while time.monotonic() < deadline and not any(b"tick work p50" in g for g in got):
         got.append(rx.recv(4096))
     line = next(g for g in got if b"tick work p50" in g).decode()
-    assert re.search(r"STATUS=\w+; overruns \d+; lateness p50 \d+ us; tick work p50 \d+ us "
-                     r"\+ PLC wire \d+ us", line), line
+    assert re.search(r"STATUS=\w+; plc OK, encoder OK, gnss OK; overruns \d+; lateness p50 "
+                     r"\d+ us; tick work p50 \d+ us \+ PLC wire \d+ us", line), line
     rig.stop_service()
     rx.settimeout(0.5)
     try:
@@ -157,7 +157,7 @@ def test_sd_notify_ready_watchdog_stopping(rig, tmp_path):
     rx.close()
 
 
-def test_plc_killed_fault_then_reconnect_stays_disarmed(tmp_path):
+def test_plc_killed_fault_then_reconnect_stays_fault_until_reset(tmp_path):
     r = Rig(tmp_path, plc_process=True)
     try:
         r.start_service()
@@ -175,7 +175,11 @@ def test_plc_killed_fault_then_reconnect_stays_disarmed(tmp_path):
                 break
             time.sleep(0.1)
         assert st["devices"]["plc"] == "OK"
-        assert st["supervisor"]["state"] == "FAULT"  # still stopped: needs a re-arm
+        assert st["supervisor"]["state"] == "FAULT"  # still stopped: needs a reset
+        refused = r.request("arm")
+        assert not refused["ok"] and "reset" in refused["error"]
+        assert r.request("reset")["ok"]
+        r.wait_state("DISARMED")
         assert r.request("arm")["ok"]
         r.wait_state("ARMED")
         assert r.stop_service()[0] == 0

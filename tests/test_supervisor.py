@@ -243,7 +243,7 @@ def test_start_refused_with_degraded_gnss():
     assert sim.sup.state is State.ARMED
 
 
-def test_plc_link_loss_fault_then_rearm():
+def test_plc_link_loss_fault_then_reset_and_rearm():
     sim = Sim().running()
     sim.inp.plc_link_up = False
     out = sim.tick()
@@ -251,21 +251,43 @@ def test_plc_link_loss_fault_then_rearm():
     assert out.mode is Mode.ZERO_TORQUE and not out.enable
     assert "PLC link lost" in out.reason
     ok, msg = sim.sup.arm()
-    assert not ok and "PLC link down" in msg
-    ok, msg = sim.sup.disarm()
-    assert not ok and "PLC link down" in msg
+    assert not ok and "reset" in msg
+    ok, msg = sim.sup.reset()
+    assert not ok and "PLC link still down" in msg
+    ok, msg = sim.sup.disarm()  # always accepted; torque already zero, still FAULT
+    assert ok and "FAULT" in msg
+    assert sim.sup.state is State.FAULT
     sim.run(0.5)
     sim.inp.plc_link_up = True
     sim.run(0.5)
     assert sim.sup.state is State.FAULT  # the link is back, still not driving
     assert sim.sup.output.mode is Mode.ZERO_TORQUE
     assert sim.sup.start()[0] is False
+    assert sim.sup.arm()[0] is False  # FAULT needs the operator's reset first
+    assert sim.sup.reset() == (True, "reset: DISARMED")
+    assert sim.sup.state is State.DISARMED
+    assert "reset by operator (was FAULT" in sim.sup.output.reason
     assert sim.sup.arm() == (True, "armed")
     sim.tick()
     assert sim.sup.state is State.ARMED and sim.sup.output.enable
     assert sim.sup.start()[0]
     sim.tick()
     assert sim.sup.state is State.RUNNING
+    ok, msg = sim.sup.start()
+    assert not ok and "already running" in msg and "not armed" not in msg
+
+
+def test_reset_of_a_safe_stop_waits_for_the_estop_release():
+    sim = Sim().running()
+    sim.inp.plc_estop = True
+    sim.tick()
+    assert sim.sup.state is State.SAFE_STOP
+    ok, msg = sim.sup.reset()
+    assert not ok and "e-stop" in msg
+    sim.inp.plc_estop = False
+    sim.tick()
+    assert sim.sup.reset()[0] and sim.sup.state is State.DISARMED
+    assert sim.sup.reset() == (True, "nothing to reset (state DISARMED)")
 
 
 def test_plc_link_loss_while_disarmed_is_a_fault_too():

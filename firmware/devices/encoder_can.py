@@ -359,6 +359,14 @@ class EncoderCard(HardwareComponent):
         self._retry_at = None
         self._backoff = self.reopen_backoff_s
 
+    def retry_in_background(self, error: str) -> None:
+        """configure() failed (no such interface yet): start anyway, LOST, and let read()
+        reopen the bus with back-off until it appears (degraded start)."""
+        self.last_error = error
+        self._owns_bus = True
+        self._retry_at = -math.inf
+        self.activate()
+
     def activate(self) -> None:
         """Start from a clean state: the first sample re-initialises the counters."""
         self._reset_state()

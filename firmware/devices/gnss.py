@@ -925,6 +925,7 @@ class GnssReceiver(HardwareComponent):
         self._stop = threading.Event()
         self._lost = threading.Event()  # set by the loop when the port failed
         self._hup_checked = -math.inf
+        self.last_error = ""
 
     # ----------------------------------------------------------------- lifecycle
     def _open(self) -> serial.Serial:
@@ -947,6 +948,16 @@ class GnssReceiver(HardwareComponent):
             return
         if self._serial is None:
             self.configure()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name=f"gnss:{self.port}", daemon=True)
+        self._thread.start()
+
+    def retry_in_background(self, error: str) -> None:
+        """configure() failed (no such port yet): start the keeper thread anyway; it
+        opens the port with back-off once it appears (degraded start)."""
+        self.last_error = error
+        if self.running:
+            return
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name=f"gnss:{self.port}", daemon=True)
         self._thread.start()
@@ -997,11 +1008,13 @@ class GnssReceiver(HardwareComponent):
             self.link["reopen_attempts"] += 1
             try:
                 ser = self._open()
-            except Exception:  # port still gone: wait and retry
+            except Exception as exc:  # port still gone: wait and retry
+                self.last_error = f"cannot open serial port {self.port}: {exc}"
                 self._stop.wait(backoff)
                 backoff = min(backoff * 2.0, self.reopen_backoff[1])
                 continue
             self._serial = ser  # one reference swap; the loop picks it up
+            self.last_error = ""
             self.link["reopened"] += 1
             self._link_up = True
             backoff = self.reopen_backoff[0]
@@ -1039,7 +1052,8 @@ class GnssReceiver(HardwareComponent):
                 data = ser.read(self.max_bytes_per_tick)
                 if not data:
                     return
-        except Exception:  # port vanished (EIO, unplugged): the keeper reopens it
+        except Exception as exc:  # port vanished (EIO, unplugged): the keeper reopens it
+            self.last_error = f"serial port {self.port} lost: {exc}"
             self.link["port_lost"] += 1
             self._link_up = False
             if self._serial is ser:

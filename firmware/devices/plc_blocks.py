@@ -3,7 +3,7 @@
 Two fixed-size big-endian blocks (S7 byte order) are exchanged every inner tick:
 
 * the COMMAND block (S7: DB100, 16 bytes), written whole by the PC;
-* the STATUS block (S7: DB101, 32 bytes), read whole by the PC.
+* the STATUS block (S7: DB101, 36 bytes), read whole by the PC.
 
 Over Modbus TCP the very same bytes are carried as 16-bit holding registers
 (big-endian inside a register, the register holding the lower byte offset first,
@@ -68,13 +68,16 @@ STATUS_FIELDS: tuple[Field, ...] = (
           "bit4 brake engaged, bit5 fault, bit6 torque limited; rest 0"),
     Field("fault_code", 4, "UINT", "H", "-",
           "0 none, 1 e-stop, 2 watchdog, 3 drive fault, 4 bad setpoint (see PlcFault)"),
-    Field("spare", 6, "WORD", "H", "-", "reserved, 0"),
+    Field("watchdog_ms", 6, "UINT", "H", "ms",
+          "the PLC's PC-life-counter watchdog time (0: not reported); checked at arm"),
     Field("seq_echo", 8, "UDINT", "I", "-", "seq of the last command the PLC applied"),
     Field("torque_l", 12, "REAL", "f", "N m", "measured left torque at the sprocket"),
     Field("torque_r", 16, "REAL", "f", "N m", "measured right torque at the sprocket"),
     Field("speed_l", 20, "REAL", "f", "rad/s", "measured left motor speed at the sprocket"),
     Field("speed_r", 24, "REAL", "f", "rad/s", "measured right motor speed at the sprocket"),
     Field("dc_bus_v", 28, "REAL", "f", "V", "drive DC bus voltage"),
+    Field("torque_limit", 32, "REAL", "f", "N m",
+          "the PLC's torque clamp at the sprocket (0: not reported); checked at arm"),
 )
 
 
@@ -92,11 +95,11 @@ def _struct_of(fields: tuple[Field, ...]) -> struct.Struct:
 
 
 COMMAND_STRUCT = _struct_of(COMMAND_FIELDS)  # ">HHffI"
-STATUS_STRUCT = _struct_of(STATUS_FIELDS)  # ">HHHHIfffff"
+STATUS_STRUCT = _struct_of(STATUS_FIELDS)  # ">HHHHIffffff"
 COMMAND_SIZE = COMMAND_STRUCT.size  # 16 bytes
-STATUS_SIZE = STATUS_STRUCT.size  # 32 bytes
+STATUS_SIZE = STATUS_STRUCT.size  # 36 bytes
 COMMAND_REGISTERS = COMMAND_SIZE // 2  # 8
-STATUS_REGISTERS = STATUS_SIZE // 2  # 16
+STATUS_REGISTERS = STATUS_SIZE // 2  # 18
 COMMAND_REGS_STRUCT = struct.Struct(f">{COMMAND_REGISTERS}H")
 STATUS_REGS_STRUCT = struct.Struct(f">{STATUS_REGISTERS}H")
 
@@ -178,6 +181,8 @@ class PlcStatus:
     speed_l: float = 0.0
     speed_r: float = 0.0
     dc_bus_v: float = 0.0
+    watchdog_ms: int = 0
+    torque_limit: float = 0.0
 
     @property
     def drive_ready(self) -> bool:
@@ -256,9 +261,10 @@ def unpack_command_into(buf: bytes | bytearray | memoryview, cmd: PlcCommand,
 def pack_status_into(buf: bytearray, st: PlcStatus, offset: int = 0) -> None:
     """Encode ``st`` into ``buf`` (STATUS_SIZE bytes at ``offset``)."""
     STATUS_STRUCT.pack_into(
-        buf, offset, st.plc_life & 0xFFFF, st.flags & 0xFFFF, st.fault_code & 0xFFFF, 0,
-        st.seq_echo & 0xFFFFFFFF, _f32(st.torque_l), _f32(st.torque_r), _f32(st.speed_l),
-        _f32(st.speed_r), _f32(st.dc_bus_v),
+        buf, offset, st.plc_life & 0xFFFF, st.flags & 0xFFFF, st.fault_code & 0xFFFF,
+        st.watchdog_ms & 0xFFFF, st.seq_echo & 0xFFFFFFFF, _f32(st.torque_l),
+        _f32(st.torque_r), _f32(st.speed_l), _f32(st.speed_r), _f32(st.dc_bus_v),
+        _f32(st.torque_limit),
     )
 
 
@@ -272,8 +278,9 @@ def pack_status(st: PlcStatus) -> bytes:
 def unpack_status_into(buf: bytes | bytearray | memoryview, st: PlcStatus,
                        offset: int = 0) -> PlcStatus:
     """Decode a STATUS block into ``st`` (no allocation beyond struct's tuple)."""
-    (st.plc_life, st.flags, st.fault_code, _spare, st.seq_echo, st.torque_l, st.torque_r,
-     st.speed_l, st.speed_r, st.dc_bus_v) = STATUS_STRUCT.unpack_from(buf, offset)
+    (st.plc_life, st.flags, st.fault_code, st.watchdog_ms, st.seq_echo, st.torque_l,
+     st.torque_r, st.speed_l, st.speed_r, st.dc_bus_v,
+     st.torque_limit) = STATUS_STRUCT.unpack_from(buf, offset)
     return st
 
 

@@ -215,6 +215,8 @@ class PlcProgram:
         st.speed_l = self.meas_speed_l
         st.speed_r = self.meas_speed_r
         st.dc_bus_v = self.dc_bus_v
+        st.watchdog_ms = min(0xFFFF, round(self.watchdog_s * 1e3))
+        st.torque_limit = self.torque_limit_nm
 
         self.scans += 1
         self.last_scan_t = t
