@@ -8,9 +8,12 @@ watches: every ``poll`` (a few times a second, not every tick) it takes each ada
 gives one "connection refused" line, not a line per snap7 attempt), and keeps what
 ``status``, the sd_notify STATUS and the arm check show.
 
-Arming needs every required device healthy: the PLC and the encoder card OK (fresh data,
-life counter moving), the GNSS receiver (when fitted) at least DEGRADED, i.e. bytes are
-arriving; whether its fix is good enough is the start's check (RTK float or better).
+Arming needs every required device (the PLC, the encoder card, the GNSS receiver when
+fitted) connected and delivering data, i.e. not LOST. How fresh that data must be is the
+supervisor's business (``safety.encoder_stale_ticks``, the PLC link grace, the GNSS
+quality and age checked at start): a DEGRADED device (one late frame, no RTK fix yet) is
+reported here but judged there, so that a loaded machine does not refuse an arm the
+supervisor would accept.
 """
 
 from __future__ import annotations
@@ -22,8 +25,8 @@ from tmrctl.firmware.devices.base import Health
 
 log = logging.getLogger("tmrctl.run")
 
-# the worst health each device may have for arming
-_ARM_OK = {"plc": Health.OK, "encoder": Health.OK, "gnss": Health.DEGRADED}
+# the worst health a device may have for arming
+_ARM_OK = Health.DEGRADED
 
 
 def _error_of(dev: Any) -> str:
@@ -67,7 +70,7 @@ class DeviceMonitor:
         out = []
         for name in self.devices:
             h = self.health(name)
-            if h > _ARM_OK.get(name, Health.OK):
+            if h > _ARM_OK:
                 err = self.state.get(name, (h, ""))[1]
                 out.append(f"{name} {h.name}" + (f" ({err})" if err else ""))
         return out

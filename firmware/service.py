@@ -422,7 +422,7 @@ class Service:
         required device that is not healthy, a PLC whose settings differ from ours."""
         self.monitor.poll(self.t)
         why = self.monitor.unhealthy()
-        if self.monitor.health("plc") is Health.OK:
+        if self.plc.link_up and self.plc.reads:  # the STATUS block is this PLC's
             why += plc_mismatch(self.plc.status, self.cfg)
         return why
 
