@@ -287,6 +287,19 @@ class Service:
                 break
             time.sleep(0.02)
         self._check_recorder()
+        # the recorder reads its metadata before it binds: no temp file is left behind
+        # (a recorder still not bound has it removed at shutdown)
+        self._meta_file = meta.name
+        if os.path.exists(svc["telemetry_socket"]) or self.recorder.poll() is not None:
+            self._remove_meta()
+
+    def _remove_meta(self) -> None:
+        path, self._meta_file = getattr(self, "_meta_file", ""), ""
+        if path:
+            try:
+                os.unlink(path)
+            except OSError:
+                pass
 
     def start_control_socket(self) -> None:
         path = self.cfg["service"]["control_socket"]
@@ -520,7 +533,11 @@ class Service:
             "device_health": self.monitor.report(self.t),
             "missing": self.monitor.unhealthy(),
             "timing": {"ticks": snap["ticks"], "overruns": snap["overruns"],
-                       "skipped": snap["skipped"], "overrun_share": snap["overrun_share"],
+                       "skipped": snap["skipped"],
+                       # overruns / ticks; skipped deadlines apart (both: missed_share)
+                       "overrun_share": snap["tick_overrun_share"],
+                       "skipped_share": snap["skipped_share"],
+                       "missed_share": snap["overrun_share"],
                        "lateness_p50_us": snap["lateness"]["p50_us"],
                        "lateness_p99_us": snap["lateness"]["p99_us"],
                        "own_p50_us": snap["stages"]["own"]["p50_us"],
@@ -1020,6 +1037,7 @@ class Service:
                 self.recorder.wait(10)
             except subprocess.TimeoutExpired:
                 self.recorder.kill()
+        self._remove_meta()
         if self.clock is not None:
             self.clock.close()
 

@@ -511,6 +511,18 @@ class TimingStats:
         scheduled = self.ticks + self.skipped
         return (self.overruns + self.skipped) / scheduled if scheduled else 0.0
 
+    @property
+    def tick_overrun_share(self) -> float:
+        """overruns / ticks: the share of the ticks that ran that were late (skipped
+        deadlines not counted; see :attr:`skipped_share`)."""
+        return self.overruns / self.ticks if self.ticks else 0.0
+
+    @property
+    def skipped_share(self) -> float:
+        """skipped / (ticks + skipped): the share of deadlines that got no tick at all."""
+        scheduled = self.ticks + self.skipped
+        return self.skipped / scheduled if scheduled else 0.0
+
     def snapshot(self) -> dict[str, object]:
         """A plain dict for status messages and logs (percentiles computed here)."""
         return {
@@ -519,6 +531,8 @@ class TimingStats:
             "overruns": self.overruns,
             "skipped": self.skipped,
             "overrun_share": self.overrun_share,
+            "tick_overrun_share": self.tick_overrun_share,
+            "skipped_share": self.skipped_share,
             "lateness": self.lateness.summary(),
             "stages": {
                 "read": self.read.summary(),

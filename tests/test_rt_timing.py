@@ -324,6 +324,8 @@ def test_overruns_skips_and_reset():
     stats.record(-1e-7)  # early (negative) lateness goes to the underflow bin
     assert (stats.ticks, stats.overruns, stats.skipped) == (4, 1, 3)
     assert stats.overrun_share == pytest.approx(4 / 7)
+    assert stats.tick_overrun_share == pytest.approx(1 / 4)  # skipped ticks apart
+    assert stats.skipped_share == pytest.approx(3 / 7)
     assert stats.lateness.counts[0] == 1
     assert stats.lateness.percentile(100) == pytest.approx(500.0)
     stats.reset()

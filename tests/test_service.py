@@ -239,3 +239,26 @@ def test_watchdog_pinged_throughout_a_latched_safe_stop(rig, tmp_path):
     assert rig.request("status")["status"]["supervisor"]["state"] == "SAFE_STOP"  # latched
     assert rig.stop_service()[0] == 0
     rx.close()
+
+
+def test_refused_commands_are_logged_with_their_reason_and_no_temp_file_is_left(rig):
+    tmpdir = rig.tmp / "tmpdir"
+    tmpdir.mkdir()
+    rig.start_service(env={"TMPDIR": str(tmpdir)})
+    rig.wait_state("DISARMED")
+    r = rig.request("start", trajectory="circle")
+    assert not r["ok"] and "not armed (state DISARMED)" in r["error"]
+    st = rig.request("status")["status"]
+    t = st["timing"]
+    assert {"overrun_share", "skipped_share", "missed_share"} <= set(t)
+    assert t["overrun_share"] == pytest.approx(t["overruns"] / t["ticks"], abs=0.01)
+    time.sleep(0.3)
+    rc, _, err = rig.stop_service(signal.SIGTERM)
+    assert rc == 0, err
+    assert "refused start: start refused: not armed (state DISARMED)" in err  # the journal
+    logs = list((rig.tmp / "logs").glob("*.mcap"))
+    events = [msg for log in logs for topic, _s, _t, msg in iter_messages(log)
+              if topic == "/events"]
+    refused = [e for e in events if e.get("kind") == "refused"]
+    assert refused and "not armed" in refused[0]["reason"], events
+    assert list(tmpdir.iterdir()) == []  # the recorder's metadata file is gone
