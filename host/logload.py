@@ -159,9 +159,47 @@ class LogRun:
             "speed_limited": ((flags & FLAG_SPEED_LIMITED) > 0).astype(float),
         }  # fmt: skip
 
+    def runs(self) -> list[dict[str, Any]]:
+        """The trajectory runs in the window: each stretch of ticks with a reference.
+
+        Each: ``i0``, ``i1`` (tick indices, end exclusive), ``t_start``, ``t_end`` (s from
+        t0), ``trajectory`` (from the service's ``start`` event; None when the log does
+        not say), ``started_before`` (its start is not in the window: a rotated segment
+        or a window that begins mid-run)."""
+        if self.n_ticks == 0:
+            return []
+        c = self.ticks
+        tracked = np.isfinite(c["x_d"]) & np.isfinite(c["y_d"])
+        edges = np.diff(np.concatenate(([0], tracked.astype(np.int8), [0])))
+        starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
+        t = c["t"] - self.t0
+        begins = [(e["t"], e.get("reason") or None) for e in self.events
+                  if e.get("kind") == "start"]
+        out = []
+        for i0, i1 in zip(starts, ends, strict=True):
+            t0, t1 = float(t[i0]), float(t[i1 - 1])
+            # the service publishes "start" in the tick before the reference appears
+            name = next((n for te, n in reversed(begins) if t0 - 0.5 <= te <= t0 + 1e-3),
+                        None)
+            before = bool(i0 == 0 and name is None and not self.is_simulation)
+            out.append({"i0": int(i0), "i1": int(i1), "t_start": t0, "t_end": t1,
+                        "ticks": int(i1 - i0), "trajectory": name,
+                        "started_before": before})
+        return out
+
+    def run_metrics(self, run: dict[str, Any]) -> dict[str, Any]:
+        """The Table-3 metrics of one run of :meth:`runs`, time from its first tick."""
+        sig = {k: v[run["i0"]:run["i1"]] for k, v in self.signals().items()}
+        sig["t"] = sig["t"] - sig["t"][0]
+        m = fw_metrics.compute(sig, *self.metric_params())
+        m["ticks"] = run["ticks"]
+        return m
+
     def metrics(self) -> dict[str, Any]:
         """The Table-3 metrics of the window, by tmrctl.firmware.metrics.compute, plus the
-        recorded run facts (computation time, divergence) when the log has them."""
+        recorded run facts (computation time, divergence) when the log has them. Over
+        every tick with a reference: with several runs in the window this is the whole;
+        :meth:`runs` and :meth:`run_metrics` give each run."""
         if self.n_ticks == 0:
             return {}
         sig = self.signals()
@@ -169,13 +207,24 @@ class LogRun:
         if not tracked.any():
             self._note("no reference in the window (no trajectory ran): no metrics")
             return {}
+        runs = self.runs()
+        if runs and runs[0]["started_before"]:
+            self._note(f"the run at the start of this window began before it (a rotated "
+                       f"segment, or --from inside a run): its time counts from the first "
+                       f"tick here, t={runs[0]['t_start']:.3f} s, and its metrics cover only "
+                       f"this part")
         if not tracked.all():  # a robot log: idle ticks before / after a trajectory
             first = float(sig["t"][tracked][0])
             sig = {k: v[tracked] for k, v in sig.items()}
             sig["t"] = sig["t"] - first
-            self._note(f"metrics over the {int(tracked.sum())} ticks with a reference "
-                       f"(a trajectory running), time counted from its start at "
-                       f"t={first:.3f} s")
+            if len(runs) > 1:
+                self._note(f"{len(runs)} runs in this log: the first table is over all "
+                           f"{int(tracked.sum())} ticks with a reference (the whole), the "
+                           f"runs table has each run")
+            elif not runs[0]["started_before"]:
+                self._note(f"metrics over the {int(tracked.sum())} ticks with a reference "
+                           f"(a trajectory running), time counted from its start at "
+                           f"t={first:.3f} s")
         m = fw_metrics.compute(sig, *self.metric_params())
         rec = self.metadata.get("metrics", {})
         whole = self.window == (None, None) and not self.truncated

@@ -93,11 +93,19 @@ def _replay(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(format_summary(summary))
     label = run.label()
+    runs = run.runs() if m else []
     if m:
         print(format_table({label: m}))
         pose = ("the TRUE pose (simulator)" if run.pose_source == "true"
                 else "the pose ESTIMATE (no true pose in this log)")
         print(f"(metrics over {m['ticks']} ticks, tracking error from {pose})")
+    if len(runs) > 1:  # a day of missions in one log: each run, then the whole
+        print(f"{len(runs)} runs (each from its own start; the table above is the whole):")
+        for k, r in enumerate(runs, 1):
+            r["metrics"] = rm = run.run_metrics(r)
+            print(format_run_line(k, r, rm))
+        payload["runs"] = [{k: v for k, v in r.items() if k not in ("i0", "i1")}
+                           for r in runs]
     for note in run.notes:
         print(f"note: {note}")
     code = 0
@@ -118,16 +126,37 @@ def _replay(args: argparse.Namespace) -> int:
             code = 1
     if args.resim:
         try:
-            sim_m, _, notes = rerun.resim(run, args.set)
+            sim_m, res_sim, notes = rerun.resim(run, args.set)
         except rerun.RerunError as e:
             raise ToolError(f"--resim: {e}") from None
         name = "resim " + (" ".join(args.set) if args.set else "(unchanged)")
-        print(format_table({f"recorded {label}": m, name: sim_m}))
+        ref_m = run.run_metrics(runs[0]) if len(runs) > 1 else m
+        print(format_table({f"recorded {label}": ref_m, name: sim_m}))
         for note in notes:
             print(f"note: {note}")
         if not args.set:
-            diff = _max_metric_diff(m, sim_m)
-            print(f"resim without --set reproduces the recorded metrics to {diff:.3g}")
+            bad = resim_mismatch(ref_m, sim_m)
+            d_ref = reference_difference(run, runs[0] if runs else None, res_sim.signals)
+            rec_s = runs[0]["t_end"] - runs[0]["t_start"] if runs else None
+            sim_s = float(res_sim.signals["t"][-1]) if len(res_sim.signals["t"]) else 0.0
+            if rec_s is not None and rec_s < sim_s - 0.5:
+                bad.insert(0, f"the recorded run ended after {rec_s:.2f} s, the "
+                           f"re-simulation ran {sim_s:.2f} s: the run was stopped (see its "
+                           f"events), which a re-simulation does not reproduce")
+            if not d_ref <= RESIM_REFERENCE_TOLERANCE_M:
+                bad.insert(0, f"the re-simulated reference path differs from the recorded "
+                           f"one by up to {d_ref:.3f} m (another trajectory or timing)")
+            if bad:
+                print("resim without --set does NOT reproduce the recorded run: "
+                      + "; ".join(bad))
+                code = max(code, 1)
+            else:
+                name = (runs[0]["trajectory"] if runs and runs[0]["trajectory"]
+                        else run.section("sim").get("trajectory", ""))
+                vs = ", ".join(f"{k} {100 * ref_m[k]:.2f} / {100 * sim_m[k]:.2f} cm"
+                               for k in RESIM_TOLERANCE if k in ref_m and k in sim_m)
+                print(f"resim without --set reproduces the recorded {name} run: reference "
+                      f"path within {d_ref:.3f} m; recorded / re-simulated {vs}")
         payload["resim"] = {"overrides": args.set, "metrics": sim_m, "notes": notes}
     if export is not None:
         files = export.close()
@@ -189,15 +218,52 @@ def _figures(run: LogRun, res: Any, out: Path) -> list[Path]:
     return paths
 
 
-def _max_metric_diff(a: dict[str, Any], b: dict[str, Any]) -> float:
-    worst = 0.0
-    for k, v in a.items():
-        w = b.get(k)
-        if k in ("wall_s", "sim_s", "ticks") or isinstance(v, bool) or isinstance(w, bool):
+# re-simulation vs the recorded run: the plant and the sensor noise are models (a robot log
+# ran on the real ground, a bench log with its own noise draw), so the tracking metrics
+# must agree within this, not exactly
+RESIM_TOLERANCE = {"e_max": (0.05, 1.0), "e_mean": (0.01, 0.5), "ss_rms": (0.01, 0.5)}
+# the same path at the same run times; the recorded reference is held between outer ticks
+# (20 ms at 50 Hz: 3 cm at the figure-8's 1.56 m/s), another trajectory differs by metres
+RESIM_REFERENCE_TOLERANCE_M = 0.05
+
+
+def reference_difference(run: LogRun, r: dict[str, Any] | None, sim_sig: dict[str, Any]
+                         ) -> float:
+    """Largest distance (m) between the recorded run's reference path and the
+    re-simulation's, at the recorded run's times (from its start); inf without overlap."""
+    import numpy as np
+
+    sig = run.signals()
+    sl = slice(r["i0"], r["i1"]) if r is not None else slice(None)
+    t, xd, yd = sig["t"][sl], sig["x_d"][sl], sig["y_d"][sl]
+    ok = np.isfinite(xd) & np.isfinite(yd)
+    if not ok.any():
+        return math.inf
+    t, xd, yd = t[ok] - t[ok][0], xd[ok], yd[ok]
+    ts = np.asarray(sim_sig["t"], dtype=float)
+    keep = t <= ts[-1]
+    if not keep.any():
+        return math.inf
+    xs = np.interp(t[keep], ts, np.asarray(sim_sig["x_d"], dtype=float))
+    ys = np.interp(t[keep], ts, np.asarray(sim_sig["y_d"], dtype=float))
+    return float(np.max(np.hypot(xs - xd[keep], ys - yd[keep])))
+
+
+def resim_mismatch(recorded: dict[str, Any], sim: dict[str, Any]) -> list[str]:
+    """Tracking metrics of a re-simulation that differ from the recorded run's by more
+    than max(absolute, relative * recorded) of :data:`RESIM_TOLERANCE`; one line each."""
+    bad = []
+    for key, (absolute, relative) in RESIM_TOLERANCE.items():
+        a, b = recorded.get(key), sim.get(key)
+        if not isinstance(a, int | float) or not isinstance(b, int | float):
             continue
-        if isinstance(v, int | float) and isinstance(w, int | float):
-            worst = max(worst, abs(v - w))
-    return worst
+        tol = max(absolute, relative * abs(a))
+        if not abs(a - b) <= tol:
+            bad.append(f"{key} recorded {100 * a:.2f} cm, re-simulated {100 * b:.2f} cm "
+                       f"(tolerance {100 * tol:.2f} cm)")
+    if recorded.get("diverged") is False and sim.get("diverged") is True:
+        bad.append("the re-simulation diverged")
+    return bad
 
 
 def _jsonable(v: Any) -> Any:
@@ -235,6 +301,20 @@ def _kv(d: dict[str, Any], width: int = 88, indent: int = 12) -> list[str]:
     if cur:
         lines.append(cur)
     return lines
+
+
+def format_run_line(k: int, r: dict[str, Any], m: dict[str, Any]) -> str:
+    """One run of a log with several, on one line."""
+    def cm(key: str) -> str:
+        v = m.get(key)
+        return "-" if v is None or v != v else f"{100 * v:.2f}"
+
+    sat = m.get("sat_frac")
+    return (f"  run {k:>3} {r['trajectory'] or '?':<10} t={r['t_start']:9.3f} .. "
+            f"{r['t_end']:9.3f} s  ticks {r['ticks']:>6}  e_max {cm('e_max')} cm  e_mean "
+            f"{cm('e_mean')} cm  ss_rms {cm('ss_rms')} cm  sat "
+            f"{'-' if sat is None else f'{100 * sat:.2f}'} %"
+            + ("  (began before the log)" if r["started_before"] else ""))
 
 
 def format_summary(s: dict[str, Any]) -> str:

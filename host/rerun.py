@@ -354,6 +354,16 @@ def resim(run: LogRun, overrides: Iterable[str] = ()) -> tuple[dict[str, Any], A
     elif not run.has_true_pose:
         notes.append("robot log: the real ground is not known; re-simulated on terrain "
                      f"{cfg['sim']['terrain']!r} from its config")
+    runs = run.runs()
+    named = [r["trajectory"] for r in runs if r["trajectory"]]
+    if named and not any(o.strip().startswith("sim.trajectory") for o in overrides):
+        # a robot log: the trajectory is the one the operator started, not sim.trajectory
+        if named[0] != cfg["sim"]["trajectory"]:
+            notes.append(f"re-simulated {named[0]}, the trajectory the log's run drove "
+                         f"(its config's sim.trajectory is {cfg['sim']['trajectory']})")
+        cfg["sim"]["trajectory"] = named[0]
+    if len(runs) > 1:
+        notes.append(f"the log holds {len(runs)} runs: re-simulated the first")
     traj = cfg["sim"]["trajectory"]
     if traj not in BUILTIN_TRAJECTORIES and not Path(traj).exists():
         cfg["sim"]["trajectory"] = str(_find_beside(traj, run.path.parent))
