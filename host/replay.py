@@ -5,8 +5,8 @@
     tmrctl replay LOG.mcap --resim [--set section.key=value ...]
 
 Exit codes: 0 done (also for a log cut off by a crash: it is read up to its last complete
-chunk and a warning is printed); 1 the re-run without --set did not reproduce the recorded
-commands; 2 bad usage, or a file that is not a tmrctl log, or of an unsupported schema
+chunk and a warning is printed); 1 the re-run (or the re-simulation) without --set did not
+reproduce the recorded commands (the recorded run); 2 bad usage, or a file that is not a tmrctl log, or of an unsupported schema
 version, or that cannot be re-run.
 """
 
@@ -154,7 +154,9 @@ def _replay(args: argparse.Namespace) -> int:
                 name = (runs[0]["trajectory"] if runs and runs[0]["trajectory"]
                         else run.section("sim").get("trajectory", ""))
                 vs = ", ".join(f"{k} {100 * ref_m[k]:.2f} / {100 * sim_m[k]:.2f} cm"
-                               for k in RESIM_TOLERANCE if k in ref_m and k in sim_m)
+                               for k in RESIM_TOLERANCE
+                               if isinstance(ref_m.get(k), float | int)
+                               and isinstance(sim_m.get(k), float | int))
                 print(f"resim without --set reproduces the recorded {name} run: reference "
                       f"path within {d_ref:.3f} m; recorded / re-simulated {vs}")
         payload["resim"] = {"overrides": args.set, "metrics": sim_m, "notes": notes}

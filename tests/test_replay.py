@@ -280,7 +280,7 @@ def test_resim_reproduces_then_compares_changed_gains(logs, capsys, tmp_path):
     code, js, out = replay_json(capsys, tmp_path, str(path), "--resim", "--quiet")
     assert code == 0, out
     assert js["resim"]["metrics"]["e_mean"] == m_sim["e_mean"]
-    assert "reproduces the recorded metrics to 0" in out
+    assert "reproduces the recorded figure8 run: reference path within 0.000 m" in out
     code, js, out = replay_json(capsys, tmp_path, str(path), "--resim", "--quiet", "--set",
                                 "controller.type=pid")
     assert code == 0, out
