@@ -289,7 +289,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "control_socket": K("/run/tmrctl/ctl.sock", doc="operator control socket path"),
         "telemetry_socket": K("/run/tmrctl/telemetry.sock",
                               doc="Unix datagram socket the recorder listens on"),
-        "telemetry_udp": K("", doc="also forward telemetry to HOST:PORT over UDP"),
+        "telemetry_udp": K("", doc="also forward telemetry (and the config) to HOST:PORT over "
+                           "UDP: the companion recorder forwards what it logs locally"),
         "record": K(True, doc="start the MCAP recorder as a companion process"),
         "log_dir": K("/var/log/tmrctl", doc="where the recorder writes MCAP logs (the unit's "
                      "LogsDirectory=)"),

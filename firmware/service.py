@@ -256,9 +256,9 @@ class Service:
 
     def start_recorder(self) -> None:
         svc = self.cfg["service"]
-        if svc["telemetry_udp"]:
-            self.recmon.elsewhere(f"udp {svc['telemetry_udp']}")
-        if not svc["record"] or not svc["telemetry_socket"] or svc["telemetry_udp"]:
+        if not svc["record"] or not svc["telemetry_socket"]:
+            if svc["telemetry_udp"]:  # no local recorder: it records elsewhere
+                self.recmon.elsewhere(f"udp {svc['telemetry_udp']}")
             return
         rec = self.cfg["record"]
         status_r, status_w = os.pipe()
@@ -274,7 +274,9 @@ class Service:
             [sys.executable, "-m", "tmrctl.host.record", "--socket", svc["telemetry_socket"],
              "--out", svc["log_dir"], "--rotate-mb", str(svc["rotate_mb"]),
              "--metadata", meta.name, "--min-free-mb", str(rec["min_free_mb"]),
-             "--keep-mb", str(rec["keep_mb"]), "--status-fd", str(status_w)],
+             "--keep-mb", str(rec["keep_mb"]), "--status-fd", str(status_w),
+             # telemetry_udp: the recorder forwards the stream (and the config) as well
+             *(["--forward", svc["telemetry_udp"]] if svc["telemetry_udp"] else [])],
             env=env, stdin=subprocess.DEVNULL, pass_fds=(status_w,),
             preexec_fn=die_with_parent(signal.SIGTERM))
         os.close(status_w)  # the recorder holds the only write end: EOF when it dies
@@ -892,7 +894,10 @@ class Service:
         path, udp = self._telemetry_args
         # large batches, sent at least every 0.1 s: the kernel queues only ~11 datagrams
         # per Unix socket, so this gives the recorder about a second of slack
-        if udp is not None:  # forwarded to a recorder elsewhere (a laptop) instead
+        if udp is not None and self.recorder is None:
+            # no local recorder (service.record = false): straight to the one elsewhere
+            log.warning("telemetry only to %s:%d: no local log (service.record is false)",
+                        *udp)
             self.telemetry = TelemetryPublisher(None, udp=udp, max_delay_s=0.1)
         else:
             self.telemetry = TelemetryPublisher(path, batch_bytes=60000, max_delay_s=0.1,

@@ -588,6 +588,17 @@ class TelemetryReceiver:
         except (BlockingIOError, InterruptedError):
             return None
 
+    def recv_from(self, timeout: float | None = None) -> tuple[bytes, Any] | None:
+        """One datagram and its sender's address, or None (as :meth:`recv`)."""
+        if timeout is not None:
+            ready, _, _ = select.select([self._sock], [], [], max(0.0, timeout))
+            if not ready:
+                return None
+        try:
+            return self._sock.recvfrom(65536)
+        except (BlockingIOError, InterruptedError):
+            return None
+
     def close(self) -> None:
         """Close the socket and remove its path. Safe to call more than once."""
         if self._sock.fileno() >= 0:

@@ -61,7 +61,7 @@ from tmrctl.firmware import cliargs
 from tmrctl.firmware import telemetry as tm
 from tmrctl.firmware.cliargs import non_negative, port, positive, seconds
 from tmrctl.firmware.devices.base import DeviceError
-from tmrctl.host import schemas
+from tmrctl.host import recordtap, schemas
 from tmrctl.host.mcaplog import McapLog
 from tmrctl.host.storage import MIB, StorageGuard
 
@@ -171,6 +171,7 @@ class Recorder:
         min_free_bytes: int = 0,
         keep_bytes: int = 0,
         status_fd: int | None = None,
+        forward: tuple[str, int] | None = None,
     ) -> None:
         out = Path(out)
         if out.suffix != ".mcap":
@@ -191,9 +192,17 @@ class Recorder:
             raise OSError(refused)
         self.guard.reserve()
         self.frame_id = frame_id
-        self.receiver: tm.TelemetryReceiver | None = None
-        if socket_path is not None or udp is not None:
+        self.receiver: Any = None
+        self.taps: recordtap.Taps | None = None
+        self.subscribed = False
+        if socket_path is not None and recordtap.is_live_socket(socket_path):
+            # a recorder (the service's) owns this socket: attach as a second subscriber
+            # instead of taking it away from it
+            self.receiver = recordtap.Subscription(socket_path)
+            self.subscribed = True
+        elif socket_path is not None or udp is not None:
             self.receiver = tm.TelemetryReceiver(socket_path, udp)
+            self.taps = recordtap.Taps(forward, metadata)
         source = socket_path if socket_path is not None else udp
         meta = {
             "tmrctl.recorder": {
@@ -261,11 +270,11 @@ class Recorder:
                     self.stop_reason = self.guard.enforce(self.log.paths)
                     if self.stop_reason:
                         break
-                data = self.receiver.recv(timeout=poll_s)
-                if data is None:
+                got = self.receiver.recv_from(timeout=poll_s)
+                if got is None:
                     self.log.maybe_flush()
-                else:
-                    self.handle(data)
+                    continue
+                self._dispatch(*got)
             if not self.stop_reason:
                 self._drain()
         except OSError as exc:  # the disk filled up (ENOSPC) or went away
@@ -291,10 +300,28 @@ class Recorder:
         """Record what is already queued on the socket (on stop), for at most limit_s."""
         end = time.monotonic() + limit_s
         while time.monotonic() < end:
-            data = self.receiver.recv(timeout=0.0)
-            if data is None:
+            got = self.receiver.recv_from(timeout=0.0)
+            if got is None:
                 return
+            self._dispatch(*got)
+
+    def _dispatch(self, data: bytes, addr: Any) -> None:
+        """A received datagram: the forwarded config, a subscription, or telemetry
+        (recorded, then forwarded to the taps)."""
+        if data.startswith(recordtap.META):
+            self.add_remote_metadata(data)
+        elif self.taps is None or not self.taps.control(data, addr):
             self.handle(data)
+            if self.taps is not None:
+                self.taps.send(data)
+
+    def add_remote_metadata(self, data: bytes) -> None:
+        """The config the sending recorder forwards (META datagram): stored once as this
+        log's metadata (in every later segment too), unless it was given already."""
+        for name, rec in recordtap.parse_meta(data).items():
+            if name not in self.log.metadata:
+                self.log.metadata[name] = rec
+                self.log.add_metadata(name, rec)
 
     def stop(self) -> None:
         """Ask run() to finish (safe from a signal handler or another thread)."""
@@ -360,6 +387,8 @@ class Recorder:
             self.guard.release()
             if self.receiver is not None:
                 self.receiver.close()
+            if self.taps is not None:
+                self.taps.close()
 
     def _close_log(self) -> None:
         try:
@@ -511,9 +540,13 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``tmrctl record`` argument parser."""
     p = cliargs.ArgumentParser(prog="tmrctl record", description=__doc__.splitlines()[0])
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--socket", metavar="PATH", help="Unix datagram socket to bind")
+    src.add_argument("--socket", metavar="PATH", help="Unix datagram socket to bind (one a "
+                     "recorder already owns, e.g. the service's: attach to it as a second "
+                     "subscriber, leaving it in place)")
     src.add_argument("--udp", metavar="HOST:PORT", type=_udp_address, help="UDP address to bind")
     p.add_argument("--out", metavar="DIR", required=True, help="output directory (or FILE.mcap)")
+    p.add_argument("--forward", metavar="HOST:PORT", type=_udp_address,
+                   help="also forward the stream (and the config) over UDP to HOST:PORT")
     p.add_argument("--rotate-mb", type=positive, metavar="N", help="start a new file every N MiB")
     p.add_argument("--metadata", metavar="FILE.json", help="run config to store as metadata")
     p.add_argument("--flush-s", type=seconds, default=1.0, help="flush interval, s (default 1)")
@@ -560,6 +593,7 @@ def main(argv: list[str] | None = None) -> int:
             min_free_bytes=int(args.min_free_mb * MIB),
             keep_bytes=int(args.keep_mb * MIB),
             status_fd=args.status_fd,
+            forward=args.forward,
         )
     except (OSError, ValueError, RecursionError, DeviceError) as exc:  # usage: nothing recorded
         if "live" in locals() and live is not None:
@@ -577,6 +611,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     addr = rec.receiver.address
     where = f"udp {addr[0]}:{addr[1]}" if isinstance(addr, tuple) else f"unix {addr}"
+    if rec.subscribed:
+        where = f"the recorder of {args.socket} (attached as a second subscriber)"
     print(f"recording {where} -> {rec.path}", flush=True)
     if rec.live is not None:
         print(f"live: {rec.live.url} (Foxglove: Open connection, Foxglove WebSocket)",

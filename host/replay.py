@@ -6,8 +6,8 @@
 
 Exit codes: 0 done (also for a log cut off by a crash: it is read up to its last complete
 chunk and a warning is printed); 1 the re-run (or the re-simulation) without --set did not
-reproduce the recorded commands (the recorded run); 2 bad usage, or a file that is not a tmrctl log, or of an unsupported schema
-version, or that cannot be re-run.
+reproduce the recorded commands (the recorded run); 2 bad usage, or a file that is not a
+tmrctl log, or of an unsupported schema version, or that cannot be re-run.
 """
 
 from __future__ import annotations

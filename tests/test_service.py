@@ -1,8 +1,10 @@
 """The loop service (`tmrctl run`) against real protocol peers on loopback."""
 
+import os
 import re
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import time
@@ -262,3 +264,58 @@ def test_refused_commands_are_logged_with_their_reason_and_no_temp_file_is_left(
     refused = [e for e in events if e.get("kind") == "refused"]
     assert refused and "not armed" in refused[0]["reason"], events
     assert list(tmpdir.iterdir()) == []  # the recorder's metadata file is gone
+
+
+def _tmrctl(*args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "tmrctl.host.cli", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _ticks(paths) -> list[float]:
+    return [m["t"] for _topic, _s, _t, m in iter_messages(sorted(paths), topics=["/tick"])]
+
+
+def test_live_recorder_attaches_without_taking_the_services_socket(rig):
+    rig.start_service()
+    rig.wait_state("DISARMED")
+    sock = str(rig.tmp / "tel.sock")
+    live = _tmrctl("record", "--socket", sock, "--live", "0", "--out",
+                   str(rig.tmp / "live"), "--duration", "2")
+    out, err = live.communicate(timeout=30)
+    assert live.returncode == 0, out + err
+    assert "attached as a second subscriber" in out
+    assert stat.S_ISSOCK(os.stat(sock).st_mode)  # the service's socket is still there
+    live_ticks = _ticks((rig.tmp / "live").glob("*.mcap"))
+    assert len(live_ticks) > 500  # about 2 s at 500 Hz
+    time.sleep(0.5)
+    rc, _, err = rig.stop_service()
+    assert rc == 0, err
+    own = _ticks((rig.tmp / "logs").glob("*.mcap"))
+    assert own[-1] > live_ticks[-1] + 0.3  # the service's log went on after the live view
+    assert set(live_ticks) <= set(own)
+
+
+def test_telemetry_udp_forwards_as_well_with_the_config(tmp_path):
+    from tmrctl.hil.bench import free_udp_port
+    from tmrctl.host.mcaplog import read_metadata
+
+    port = free_udp_port()
+    remote = _tmrctl("record", "--udp", f"127.0.0.1:{port}", "--out", str(tmp_path / "udp"))
+    time.sleep(1.0)
+    r = Rig(tmp_path, extra=f'telemetry_udp = "127.0.0.1:{port}"')
+    try:
+        r.start_service()
+        r.wait_state("DISARMED")
+        time.sleep(1.5)
+        rc, _, err = r.stop_service()
+        assert rc == 0, err
+    finally:
+        r.close()
+        remote.send_signal(signal.SIGTERM)
+        remote.communicate(timeout=20)
+    local = list((tmp_path / "logs").glob("*.mcap"))
+    forwarded = list((tmp_path / "udp").glob("*.mcap"))
+    assert local and forwarded
+    assert len(_ticks(local)) > 500 and len(_ticks(forwarded)) > 500
+    meta = read_metadata(forwarded[0])
+    assert "config.robot" in meta and "config.service" in meta
