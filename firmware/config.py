@@ -307,6 +307,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "trajectory_dir": K("/var/lib/tmrctl/trajectories",
                             doc="start loads trajectory files only from under this "
                                 "directory (empty: built-in paths only)"),
+        "autostart_approach": K(False, doc="autostart with --approach: drive to the "
+                                "trajectory's start first"),
         "log_raw": K(True, doc="log the raw device traffic (PLC blocks, CAN, NMEA)"),
         "summary_file": K("", doc="write timing, stops and events here as JSON at exit"),
         "log_level": K("info", choices=("debug", "info", "warning", "error"),
@@ -351,6 +353,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
                     "tmrctl sim with sim.soft_start"),
         "precision": K(0.0, 0.0, 1.0, "rounding of a CSV path's coordinates, m "
                        "(0: detected from the values)"),
+        "approach_speed": K(0.3, 0.05, 2.0, "start --approach: speed of the path to the "
+                            "start, m/s"),
+        "approach_accel": K(0.3, 0.05, 5.0, "start --approach: acceleration from and to "
+                            "standstill, m/s^2"),
+        "approach_max_curvature": K(2.5, 0.1, 20.0, "start --approach: largest curvature "
+                                    "of the path to the start, 1/m"),
     },
 }
 

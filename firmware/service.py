@@ -29,9 +29,11 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from typing import Any
 
+from tmrctl.firmware import approach as approach_mod
 from tmrctl.firmware import cliargs, reference
 from tmrctl.firmware import config as config_mod
 from tmrctl.firmware.cliargs import seconds
@@ -196,6 +198,8 @@ class Service:
         self._preloaded: dict[str, reference.Trajectory] = {}  # autostart, before the loop
         self.load_outcome: dict[str, Any] | None = None  # how the last file start ended
         self._cancel_load = 0  # loads up to this seq were cancelled by stop/disarm
+        self._approach_job: tuple[threading.Thread, dict[str, Any], str] | None = None
+        self._after_approach = ""  # the trajectory to start once the approach is driven
         self.barrier_waits = 0
         self.barrier_timeouts = 0
         self._t_ctl = (0.0, 0.0)
@@ -329,6 +333,7 @@ class Service:
             ok, msg = self.sup.disarm(t)
             self.stack.stop()
             self.commission.cancel()
+            self._after_approach = ""
         elif cmd == "reset":
             self._reset_until = self.now + 0.1  # clear the PLC's latches as well
             ok, msg = self.sup.reset(t)
@@ -339,6 +344,7 @@ class Service:
                 ok, msg = True, f"stopping {self.commission.task.name}"
             else:
                 ok, msg = self.sup.stop(t)
+            self._after_approach = ""
         elif cmd == "start":
             seq = self.loader.seq
             ok, msg = self.start_trajectory(str(args.get("trajectory", "figure8")),
@@ -452,7 +458,7 @@ class Service:
             return False, blocker
         tr = self.cfg["trajectory"]
         if name in self._preloaded:
-            return self._start_with(self._preloaded[name], name)
+            return self._start_with(self._preloaded[name], name, approach)
         if name not in BUILTIN:
             why = lexical_check(name, self.loader.trajectory_dir)
             if why is not None:
@@ -469,7 +475,7 @@ class Service:
                 reference.check_feasible(traj, p.r, p.b, p.wheel_speed_max)
         except reference.TrajectoryError as e:
             return False, str(e)
-        return self._start_with(traj, name)
+        return self._start_with(traj, name, approach)
 
     def _poll_loader(self) -> None:
         """A finished file load (from the loop, never blocking): start it, or say why not."""
@@ -493,7 +499,8 @@ class Service:
         else:
             log.warning("start %s refused: %s", res.name, msg)
 
-    def _start_with(self, traj: reference.Trajectory, name: str) -> tuple[bool, str]:
+    def _start_with(self, traj: reference.Trajectory, name: str,
+                    approach: bool = False) -> tuple[bool, str]:
         # from standstill, without a step
         traj = reference.soft_start(traj, self.cfg["trajectory"]["ramp_s"])
         try:
@@ -503,15 +510,23 @@ class Service:
         x0, y0, h0 = traj.sample(0.0)[:3]
         d = math.hypot(self.stack.x - x0, self.stack.y - y0)
         limit = self.cfg["safety"]["start_distance"]
+        if approach:
+            return self._plan_approach(name, x0, y0, h0, d)
         if d > limit:
             return False, (f"robot is {d:.2f} m from the start of {traj.name} "
-                           f"(allowed {limit:.2f} m)")
+                           f"(allowed {limit:.2f} m): drive there with `tmrctl ctl start "
+                           f"--trajectory {name} --approach`, or place the robot at the start")
         hlim = self.cfg["safety"]["start_heading"]
         dh = abs(math.remainder(self.stack.phi - h0, math.tau))
         if self.stack.est.heading_known and dh > hlim:
             return False, (f"robot heading {self.stack.phi:.2f} rad differs from the start "
                            f"heading of {traj.name}, {h0:.2f} rad, by {dh:.2f} rad "
-                           f"(allowed {hlim:.2f} rad)")
+                           f"(allowed {hlim:.2f} rad): turn it, or `tmrctl ctl start "
+                           f"--trajectory {name} --approach`")
+        return self._begin(traj, name, run_length)
+
+    def _begin(self, traj: reference.Trajectory, name: str, run_length: float
+               ) -> tuple[bool, str]:
         ok, msg = self.sup.start(self.t)
         if ok:
             # the controller is attached at the start of the next tick (the "start" input
@@ -524,6 +539,64 @@ class Service:
             self.telemetry.publish_event(self.t, "start", name)
             log.info("started %s at t=%.3f", traj.name, self.t)
         return ok, msg
+
+    def _plan_approach(self, name: str, x0: float, y0: float, phi0: float, d: float
+                       ) -> tuple[bool, str]:
+        """start --approach: plan the path to the start in a short-lived thread (tens of
+        ms of numpy: never in the loop thread); :meth:`_approach_step` drives it, then
+        the trajectory."""
+        if self._approach_job is not None or self._after_approach:
+            return False, "an approach is planned or driven already"
+        if not self.stack.est.heading_known:
+            return False, ("cannot plan an approach: the heading is not known yet (no "
+                           "dual-antenna heading, and the robot has not driven): place the "
+                           "robot at the start facing along the path instead")
+        tr = self.cfg["trajectory"]
+        args = (self.stack.x, self.stack.y, self.stack.phi, x0, y0, phi0,
+                tr["approach_speed"], tr["approach_accel"], tr["approach_max_curvature"],
+                f"approach:{name}")
+        job: dict[str, Any] = {}
+
+        def work() -> None:
+            try:
+                job["path"] = approach_mod.plan(*args)
+            except Exception as e:  # noqa: BLE001 - any failure: the operator is told
+                job["error"] = str(e)
+
+        th = threading.Thread(target=work, name="approach-plan", daemon=True)
+        th.start()
+        self._approach_job = (th, job, name)
+        return True, (f"planning an approach to the start of {name} ({d:.2f} m away, at "
+                      f"{tr['approach_speed']:g} m/s); then {name}")
+
+    def _approach_step(self) -> None:
+        """Between ticks: take a finished plan and drive it; after it, start the run."""
+        job = self._approach_job
+        if job is not None and not job[0].is_alive():
+            self._approach_job = None
+            _, res, name = job
+            path = res.get("path")
+            ok, msg = (False, res.get("error", "no plan")) if path is None else (
+                self._begin(path, path.name, path.duration))
+            if ok:
+                self._after_approach = name
+                log.info("approach to %s: %.2f m, %.1f s", name, path.length, path.duration)
+            else:
+                log.warning("refused start --approach %s: %s", name, msg)
+                self.telemetry.publish_event(self.t, "refused", f"start --approach: {msg}",
+                                             level=WARNING)
+        elif self._after_approach:
+            state = self.sup.state
+            if state is State.ARMED and self.trajectory is None:  # the approach is done
+                name, self._after_approach = self._after_approach, ""
+                ok, msg = self.start_trajectory(name)
+                if not ok:
+                    log.warning("refused start %s after the approach: %s", name, msg)
+                    self.telemetry.publish_event(self.t, "refused", f"start: {msg}",
+                                                 level=WARNING)
+            elif state not in (State.RUNNING, State.DEGRADED, State.CONTROLLED_STOP,
+                               State.ARMED):
+                self._after_approach = ""  # stopped by a fault or the operator: no run
 
     def status(self) -> dict[str, Any]:
         st = self.sup.status()
@@ -673,6 +746,8 @@ class Service:
         out = self.sup.step(t, sin)
         if self.autostart and t >= self._autostart_next:
             self._autostart_step(t)
+        if self._approach_job is not None or self._after_approach:
+            self._approach_step()
         T_l = T_r = 0.0
         ran = out.mode == Mode.RUN and ctrl is not None
         stopper = self.stopper
@@ -766,7 +841,8 @@ class Service:
         elif state is State.ARMED and self.autostart == "arm":  # arm only: stand armed
             self.autostart = ""
         elif state is State.ARMED and not self.plc.status.watchdog_tripped:
-            ok, msg = self.start_trajectory(self.autostart)
+            ok, msg = self.start_trajectory(self.autostart,
+                                            self.cfg["service"]["autostart_approach"])
             if ok:
                 self.autostart = ""
             else:

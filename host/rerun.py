@@ -355,7 +355,8 @@ def resim(run: LogRun, overrides: Iterable[str] = ()) -> tuple[dict[str, Any], A
         notes.append("robot log: the real ground is not known; re-simulated on terrain "
                      f"{cfg['sim']['terrain']!r} from its config")
     runs = run.runs()
-    named = [r["trajectory"] for r in runs if r["trajectory"]]
+    named = [r["trajectory"] for r in runs if r["trajectory"]
+             and not r["trajectory"].startswith("approach:")]
     if named and not any(o.strip().startswith("sim.trajectory") for o in overrides):
         # a robot log: the trajectory is the one the operator started, not sim.trajectory
         if named[0] != cfg["sim"]["trajectory"]:
