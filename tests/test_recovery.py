@@ -42,6 +42,10 @@ plc_port = {self.plc_port}
 can_port = {self.can_port}
 [safety]
 encoder_stale_ticks = 10  # a loaded CI machine: not what these tests are about
+[plc]
+timeout = 0.05
+watchdog = 0.3
+link_grace = 0.2
 [service]
 control_socket = "{self.ctl}"
 telemetry_socket = "{tmp / 'tel.sock'}"
@@ -220,3 +224,60 @@ def test_bench_service_toml_drives_the_bench_as_it_is(site):
     site.wait(lambda st: _all_healthy(st) and st["supervisor"]["state"] == "DISARMED", 20)
     assert site.request("arm")["ok"]
     site.wait(_state("ARMED"))
+
+
+# A loaded CI machine (the bench is a Python process beside the service on 2 shared
+# cores): late frames and slow PLC replies are not what this test is about. Bench and
+# service get the same PLC watchdog, so the PC-PLC check still holds.
+LOADED_MACHINE = ("safety.encoder_stale_ticks=10", "plc.timeout=0.05", "plc.watchdog=0.3",
+                  "plc.link_grace=0.2")
+
+
+def test_the_example_config_drives_the_bench_through_tmrctl_run(tmp_path):
+    """docs/examples/tmrctl.toml with its SITE values replaced by the bench's: the bench
+    runs the same file (its PLC then has the example's watchdog and torque limit)."""
+    import re
+
+    example = Path(__file__).parent.parent / "docs" / "examples" / "tmrctl.toml"
+    text = example.read_text()
+    s = Site(tmp_path)
+    site = {
+        r'^host = "192\.168\.0\.10"': 'host = "127.0.0.1"',
+        r"^port = 102\b": f"port = {s.plc_port}",
+        r'^interface = "socketcan"': 'interface = "udp_multicast"',
+        r'^channel = "can0"': f'channel = "{bench_mod.CAN_GROUP}"\nport = {s.can_port}',
+        r'^port = "/dev/serial/by-id/[^"]*"': f'port = "{s.work / "gnss"}"',
+        r'^control_socket = "[^"]*"': f'control_socket = "{s.ctl}"',
+        r'^telemetry_socket = "[^"]*"': f'telemetry_socket = "{tmp_path / "tel.sock"}"',
+        r'^log_dir = "[^"]*"': f'log_dir = "{tmp_path / "logs"}"',
+    }
+    for pattern, repl in site.items():
+        text, n = re.subn(pattern, repl, text, count=1, flags=re.M)
+        assert n == 1, pattern
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(text)
+    assert config_mod.load(cfg)["plc"]["port"] == s.plc_port
+    try:
+        s.bench_toml = cfg
+        # the bench puts the robot at the start of the circle the operator then starts
+        # (the example's reduced limits are for paths at its trajectory.speed, 0.5 m/s)
+        s.start_bench(f"bench.plc_port={s.plc_port}", f"bench.can_port={s.can_port}",
+                      "sim.trajectory=circle", *LOADED_MACHINE[2:])
+        s.svc = subprocess.Popen(
+            [sys.executable, "-m", "tmrctl.host.cli", "run", "--config", str(cfg),
+             *[x for kv in LOADED_MACHINE for x in ("--set", kv)]],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        s.wait(lambda st: _all_healthy(st) and st["supervisor"]["state"] == "DISARMED", 20)
+        assert s.request("arm")["ok"], s.status()
+        s.wait(_state("ARMED"))
+        r = s.request("start", trajectory="circle")
+        assert r["ok"], r
+        time.sleep(3.0)
+        st = s.status()
+        assert st["supervisor"]["state"] in ("RUNNING", "DEGRADED"), st["supervisor"]["reason"]
+        assert st["trajectory"] == "circle"
+        assert s.request("stop")["ok"]
+    finally:
+        rc, err = s.close()
+    assert rc == 0, err
+    assert list((tmp_path / "logs").glob("*.mcap"))  # the example's recorder wrote a log
