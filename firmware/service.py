@@ -227,6 +227,7 @@ class Service:
         self.loop_stalls = 0
         self.loop_stall_max_s = 0.0
         self._reset_until = -math.inf
+        self._reset_grace_until = -math.inf  # arm/reset: the PLC's latch may take a while
         self.rt_report = ""
         self.cpu_report = ""  # CPU affinity as set at start (service.cpu)
         self._cpus: set[int] | None = None  # CPUs allowed before pinning (the recorder's)
@@ -326,6 +327,7 @@ class Service:
             # the PLC latches its watchdog (it is tripped at power-up and after a lost
             # link): a reset pulse while arming clears it
             self._reset_until = self.now + 0.1
+            self._reset_grace_until = self.now + 1.0
             why = self.arm_blockers()
             ok, msg = (False, "cannot arm: " + "; ".join(why)) if why else self.sup.arm(t)
         elif cmd == "disarm":
@@ -336,6 +338,7 @@ class Service:
             self._after_approach = ""
         elif cmd == "reset":
             self._reset_until = self.now + 0.1  # clear the PLC's latches as well
+            self._reset_grace_until = self.now + 1.0
             ok, msg = self.sup.reset(t)
         elif cmd == "stop":
             self._cancel_load = self.loader.seq  # a file still loading does not start
@@ -724,7 +727,13 @@ class Service:
         elif self._plc_fail_t == math.inf:
             self._plc_fail_t = now
         resetting = now < self._reset_until
-        tripped = (st.watchdog_tripped and not resetting
+        if st.watchdog_tripped and now < self._reset_grace_until and not resetting \
+                and now >= self._reset_until + 0.05:
+            # the PLC takes a reset only on a rising edge and with a moving life counter: a
+            # first pulse it did not see (a loaded PC, a PLC just back) is sent again
+            self._reset_until = now + 0.05
+            resetting = True
+        tripped = (st.watchdog_tripped and not resetting and now >= self._reset_grace_until
                    and self.sup.state in (State.ARMED, State.RUNNING, State.DEGRADED,
                                           State.CONTROLLED_STOP, State.COMMISSIONING))
         sin.plc_link_up = now - self._plc_fail_t <= self.link_grace and not tripped

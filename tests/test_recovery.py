@@ -51,6 +51,7 @@ control_socket = "{self.ctl}"
 telemetry_socket = "{tmp / 'tel.sock'}"
 log_dir = "{tmp / 'logs'}"
 record = false
+require_recording = false
 realtime = false
 status_period = 0.2
 {extra}
