@@ -365,6 +365,9 @@ def resim(run: LogRun, overrides: Iterable[str] = ()) -> tuple[dict[str, Any], A
         cfg["sim"]["trajectory"] = named[0]
     if len(runs) > 1:
         notes.append(f"the log holds {len(runs)} runs: re-simulated the first")
+    if (not run.is_simulation and "ramp_s" in run.section("trajectory")
+            and not any(o.strip().startswith("sim.soft_start") for o in overrides)):
+        cfg["sim"]["soft_start"] = True  # the service always starts with the ramp
     traj = cfg["sim"]["trajectory"]
     if traj not in BUILTIN_TRAJECTORIES and not Path(traj).exists():
         cfg["sim"]["trajectory"] = str(_find_beside(traj, run.path.parent))
