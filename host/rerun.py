@@ -278,6 +278,10 @@ def _rerun_service(run: LogRun, overrides: list[str]) -> RerunResult:
                 raise RerunError(f"{run.path}: a start at t={inp.t:.3f} s has no 'start' "
                                  "event naming its trajectory")
             name = names.pop(0)
+            if name.startswith("approach:"):
+                raise RerunError(f"the run at t={inp.t:.3f} s is an approach (start "
+                                 "--approach): its path was planned from the robot's pose "
+                                 "and is not in the log, so it cannot be re-run")
             try:
                 traj = reference.make(name, tr["speed"], tr["circle_radius"],
                                       tr["line_length"])
