@@ -8,8 +8,8 @@ end. The tangent length is the smallest of a few multiples of max(distance, turn
 radius) whose curvature stays within ``max_curvature`` along the whole curve; no such
 length: the approach is refused with the reason. The curve is driven at ``speed`` with a
 trapezoidal speed profile (``accel``), from standstill to standstill, and handed to the
-controller as a :class:`~tmrctl.firmware.reference.SampledTrajectory` (heading, speed,
-yaw rate and their derivatives by differences, the heading held where the speed is 0).
+controller as an :class:`ApproachPath` (heading from the curve's tangent, yaw rate from
+its curvature times the speed, their rates by differences).
 
 Planning runs once per start, on numpy arrays of a few hundred points (about 1 ms).
 """
@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from tmrctl.firmware.reference import SampledTrajectory
+from tmrctl.firmware.reference import RefState, Trajectory
 
 
 class ApproachError(ValueError):
@@ -80,8 +80,38 @@ def curve(x: float, y: float, phi: float, x1: float, y1: float, phi1: float,
     return best_pts, best
 
 
+class ApproachPath(Trajectory):
+    """The timed Bezier: every channel on a 10 ms table, linearly interpolated.
+
+    Heading from the curve's tangent (defined at standstill too, unlike a heading from
+    the motion), yaw rate = curvature x speed, their rates by differences of the table."""
+
+    def __init__(self, t: np.ndarray, x: np.ndarray, y: np.ndarray, phi: np.ndarray,
+                 v: np.ndarray, w: np.ndarray, name: str, length: float) -> None:
+        self.name = name
+        self.length = length
+        dv, dw = np.gradient(v, t), np.gradient(w, t)
+        self.dt = float(t[1] - t[0])
+        self.duration = float(t[-1])
+        self.rows = [tuple(float(c) for c in row)
+                     for row in np.stack((x, y, phi, v, w, dv, dw), 1)]
+        self.n = len(self.rows)
+
+    def sample(self, t: float) -> RefState:
+        u = t / self.dt
+        if u <= 0.0:
+            return self.rows[0]  # type: ignore[return-value]
+        i = int(u)
+        if i >= self.n - 1:
+            return self.rows[-1]  # type: ignore[return-value]
+        f = u - i
+        a, b = self.rows[i], self.rows[i + 1]
+        x, y, p, v, w, dv, dw = (a[k] + f * (b[k] - a[k]) for k in range(7))
+        return x, y, math.atan2(math.sin(p), math.cos(p)), v, w, dv, dw
+
+
 def plan(x: float, y: float, phi: float, x1: float, y1: float, phi1: float, speed: float,
-         accel: float, max_curvature: float, name: str = "approach") -> SampledTrajectory:
+         accel: float, max_curvature: float, name: str = "approach") -> ApproachPath:
     """The approach path from the robot's pose to the start pose, timed at ``speed``
     (m/s) with ``accel`` (m/s^2) from and to standstill."""
     if not (speed > 0 and accel > 0 and max_curvature > 0):
@@ -104,8 +134,17 @@ def plan(x: float, y: float, phi: float, x1: float, y1: float, phi1: float, spee
                    np.where(t < t_acc + t_cruise, s_acc + v * (t - t_acc),
                             length - 0.5 * accel * np.maximum(total - t, 0.0)**2))
     s_t = np.clip(s_t, 0.0, length)
+    # heading and curvature along the curve, from its own derivatives (per sample u)
+    u = np.linspace(0.0, 1.0, len(pts))
+    d = np.gradient(pts, u, axis=0)
+    dd = np.gradient(d, u, axis=0)
+    sp = np.hypot(d[:, 0], d[:, 1])
+    heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    kappa = (d[:, 0] * dd[:, 1] - d[:, 1] * dd[:, 0]) / sp**3
     xs = np.interp(s_t, s, pts[:, 0])
     ys = np.interp(s_t, s, pts[:, 1])
-    traj = SampledTrajectory(t, xs, ys, name)
-    traj.length = length  # type: ignore[attr-defined]
-    return traj
+    phis = np.interp(s_t, s, heading)
+    vs = np.where(t < t_acc, accel * t, np.where(t < t_acc + t_cruise, v,
+                                                  np.maximum(accel * (total - t), 0.0)))
+    ws = np.interp(s_t, s, kappa) * vs
+    return ApproachPath(t, xs, ys, phis, vs, ws, name, length)

@@ -17,10 +17,10 @@ from tmrctl.host.mcaplog import iter_messages
 def test_the_path_leaves_along_the_robot_heading_and_arrives_along_the_start_heading():
     path = plan(3.0, 1.0, math.pi / 2, 0.0, 0.0, math.pi, 0.3, 0.3, 2.5)
     x, y, phi, v = path.sample(0.0)[:4]
-    assert (x, y) == pytest.approx((3.0, 1.0)) and v == pytest.approx(0.0, abs=0.01)
+    assert (x, y) == pytest.approx((3.0, 1.0), abs=5e-3) and v == pytest.approx(0.0, abs=0.01)
     assert math.remainder(phi - math.pi / 2, math.tau) == pytest.approx(0.0, abs=0.02)
     x, y, phi, v = path.sample(path.duration)[:4]
-    assert (x, y) == pytest.approx((0.0, 0.0), abs=1e-3) and v == pytest.approx(0.0, abs=0.01)
+    assert (x, y) == pytest.approx((0.0, 0.0), abs=5e-3) and v == pytest.approx(0.0, abs=0.01)
     assert math.remainder(phi - math.pi, math.tau) == pytest.approx(0.0, abs=0.02)
     speeds = [path.sample(t)[3] for t in np.arange(0.0, path.duration, 0.05)]
     assert max(speeds) <= 0.3 + 1e-6

@@ -27,7 +27,9 @@ def test_config_keys_toml_is_valid_toml_of_every_default():
     p = _cli("config", "keys", "--toml")
     assert p.returncode == 0, p.stderr
     doc = tomllib.loads(p.stdout)
-    assert set(doc) == set(config.SCHEMA)
+    names = set(doc) | {f"{sec}.{k}" for sec, body in doc.items()
+                        for k, v in body.items() if isinstance(v, dict)}  # [gnss.ntrip]
+    assert names == set(config.SCHEMA)
     assert doc["controller"]["slip_compensation"] is True  # `True` was not TOML
     # and it loads back as the defaults
     loaded = config.defaults()
