@@ -243,7 +243,13 @@ class Service:
         arming waits until it is healthy."""
         if self._own_devices and self.gnss is not None:
             check_ntrip_config(self.cfg)
-            configure_at_start(self.cfg)  # before the reader opens the port
+            port = self.cfg["gnss"]["port"]
+            if os.path.exists(port):
+                configure_at_start(self.cfg)  # before the reader opens the port
+            elif self.cfg["gnss"]["configure"]:  # degraded start: the port comes later
+                log.warning("gnss: %s is not there at start: the receiver is not configured "
+                            "over UBX (it runs with its saved configuration when it appears)",
+                            port)
         for name, dev in self.devices.items():
             try:
                 dev.configure()
