@@ -372,6 +372,12 @@ def resim(run: LogRun, overrides: Iterable[str] = ()) -> tuple[dict[str, Any], A
     if (not run.is_simulation and "ramp_s" in run.section("trajectory")
             and not any(o.strip().startswith("sim.soft_start") for o in overrides)):
         cfg["sim"]["soft_start"] = True  # the service always starts with the ramp
+    if (not run.is_simulation and not run.has_true_pose
+            and not any(o.strip().startswith("sim.sensing") for o in overrides)):
+        # a robot's metrics come from its estimate on real sensors: re-simulate those
+        cfg["sim"]["sensing"] = "rtk"
+        notes.append("robot log: re-simulated with RTK GNSS + gyro sensing (sim.sensing "
+                     "= rtk), as on the robot")
     traj = cfg["sim"]["trajectory"]
     if traj not in BUILTIN_TRAJECTORIES and not Path(traj).exists():
         cfg["sim"]["trajectory"] = str(_find_beside(traj, run.path.parent))
