@@ -258,22 +258,27 @@ class Recorder:
         deadline = None if duration is None else time.monotonic() + duration
         next_check = time.monotonic() + 1.0
         segments = 1
+        received = 0  # bytes received since the last check of the disk limits
+        budget = self.guard.check_budget()
         self.say("recording", path=str(self.path))
         try:
             while not self._stop.is_set():
                 now = time.monotonic()
                 if deadline is not None and now >= deadline:
                     break
-                if now >= next_check or len(self.log.paths) != segments:
-                    # the disk limits: about once a second, and at once on a new segment
+                if now >= next_check or len(self.log.paths) != segments or received > budget:
+                    # the disk limits: about once a second, at once on a new segment, and
+                    # before a fast stream could have written half the room left
                     next_check, segments = now + 1.0, len(self.log.paths)
                     self.stop_reason = self.guard.enforce(self.log.paths)
                     if self.stop_reason:
                         break
+                    received, budget = 0, self.guard.check_budget()
                 got = self.receiver.recv_from(timeout=poll_s)
                 if got is None:
                     self.log.maybe_flush()
                     continue
+                received += len(got[0])
                 self._dispatch(*got)
             if not self.stop_reason:
                 self._drain()

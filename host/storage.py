@@ -1,9 +1,10 @@
 """The recorder's disk limits: a free-space floor, dashcam retention, a reserve.
 
 - ``min_free_bytes`` (``record.min_free_mb``): the recorder never fills the disk. It
-  checks the free space (``statvfs``: the blocks an unprivileged writer may use) at start
-  and about once a second; below the floor it first makes room by retention (if set),
-  and if that is not enough it closes the log cleanly, summary written, and stops.
+  checks the free space (``statvfs``: the blocks an unprivileged writer may use) at start,
+  about once a second, and whenever half the room left above the floor has arrived;
+  below the floor it first makes room by retention (if set), and if that is not enough
+  it closes the log cleanly, summary written, and stops.
 - ``keep_bytes`` (``record.keep_mb``): the logs in the directory (``tmrctl_*.mcap``, and
   the segments of the current log) are kept to this total by deleting the oldest
   segments first, never one being written. The recorder rotates at a quarter of it at
@@ -104,6 +105,22 @@ class StorageGuard:
             self.deleted_bytes += size
             return max(size, 1)
         return 0
+
+    def check_budget(self) -> float:
+        """Bytes that may arrive before the limits must be checked again: half the room
+        left above the floor, an eighth of the retention budget (a log writes no more than
+        it receives, uncompressed), so that a fast stream cannot overrun either between
+        two once-a-second checks."""
+        budget = float("inf")
+        if self.keep_bytes:  # retention: within an eighth of the budget (segments: a quarter)
+            budget = self.keep_bytes / 8
+        if self.min_free_bytes:
+            try:
+                room = free_bytes(self.directory) - self.min_free_bytes
+            except OSError:
+                return 0.0
+            budget = min(budget, room / 2)
+        return max(16 * 1024, budget)
 
     def enforce(self, current: list[Path]) -> str:
         """Apply retention, then the free-space floor. Returns "" if recording may go on,
