@@ -54,8 +54,9 @@ def configure_at_start(cfg: dict[str, dict[str, Any]]) -> ConfigReport | None:
     except ReceiverConfigError as e:
         raise DeviceError(f"gnss configuration: {e}") from None
     log.info("gnss: receiver configured (%d keys, %s): %.0f Hz, high-precision NMEA, "
-             "GGA/RMC/VTG/GST", len(report.results), g["config_layers"],
-             cfg["sensors"]["gnss_rate"])
+             "GGA/RMC/VTG/GST%s", len(report.results), g["config_layers"],
+             cfg["sensors"]["gnss_rate"],
+             " and UBX-NAV-RELPOSNED (heading)" if cfg["sensors"]["heading"] else "")
     return report
 
 

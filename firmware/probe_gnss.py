@@ -173,6 +173,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--rate", type=float, default=10.0, help="navigation rate, Hz")
     ap.add_argument("--layers", default="ram", choices=("ram", "ram+bbr", "ram+bbr+flash"))
     ap.add_argument("--ack-timeout", type=float, default=1.0, help="s per ACK-ACK")
+    ap.add_argument("--heading", action="store_true",
+                    help="with --configure: also UBX-NAV-RELPOSNED (dual-antenna heading)")
     try:
         args = ap.parse_args(argv)
     except _UsageError as exc:
@@ -207,7 +209,7 @@ def main(argv: list[str]) -> int:
             layer_mask,
         )
 
-        items = desired_items({"sensors": {"gnss_rate": args.rate},
+        items = desired_items({"sensors": {"gnss_rate": args.rate, "heading": args.heading},
                                "gnss": {"baudrate": args.baud}})
         try:
             report = configure_receiver(args.port, items, args.baud,

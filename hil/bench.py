@@ -8,7 +8,8 @@ sits behind emulated devices that speak the robot's real protocols on loopback:
   outputs drive the plant, whose drives add their own lag and limit;
 - the encoder counter card on a CAN bus (python-can udp_multicast): counts computed from
   the plant's sprocket angles (8192 counts/rev, 32-bit wrap, card timestamp), and the gyro;
-- the u-blox receiver on a pty: NMEA GGA/RMC/VTG/GST (and HDT with dual-antenna heading)
+- the u-blox receiver on a pty: NMEA GGA/RMC/VTG/GST (dual-antenna heading as UBX-NAV-RELPOSNED,
+  or HDT while that is not configured)
   at the GNSS rate, with the simulator's RTK noise and latency, around the configured
   origin.
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -53,6 +54,10 @@ def test_start_approach_from_3m_away_and_90_degrees_off_reaches_the_start(tmp_pa
     assert set(starts) == {"approach:figure8", "figure8"}, starts
     assert starts["figure8"] > starts["approach:figure8"] + 5.0
     assert not stops, stops
+    # the factory-default bench F9P, configured by the service, gave its heading as
+    # UBX-NAV-RELPOSNED (it sends no HDT then)
+    gnss = json.loads((out / "hil" / "service_summary.json").read_text())["devices"]["gnss"]
+    assert gnss["relposned"] > 50 and gnss["relposned_no_heading"] == 0
     truth = np.load(out / "hil" / "truth.npz")
     tt = truth["t"]
     x0, y0, phi0 = Figure8().sample(0.0)[:3]

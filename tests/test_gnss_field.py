@@ -9,6 +9,7 @@ import time
 import pytest
 
 from tests.service_rig import Rig
+from tmrctl.firmware.devices.ubx_config import RELPOSNED_KEY
 from tmrctl.firmware.geodesy import LocalTangentPlane
 from tmrctl.hil.devices.f9p import F9pEmulator
 from tmrctl.hil.devices.nmea_emitter import SimFix
@@ -20,6 +21,7 @@ class F9pRig(Rig):
     def __init__(self, tmp, f9p: F9pEmulator, configure: bool, extra: str = "") -> None:
         self.f9p = f9p
         self.sent_epochs = 0
+        self.heading: float | None = None  # simulated dual-antenna heading, ENU yaw
         super().__init__(tmp, extra=extra)
         text = self.cfg_path.read_text()
         self.cfg_path.write_text(text.replace("configure = false",
@@ -40,7 +42,8 @@ class F9pRig(Rig):
                     sol = self.f9p.solution(t)
                     lat, lon, h = ltp.to_geodetic(0.001 * k, 0.0, 0.0)
                     fix = SimFix(36000.0 + t, lat, lon, h, sol.quality, std_east=0.01,
-                                 std_north=0.01, std_up=0.02, speed_mps=0.0)
+                                 std_north=0.01, std_up=0.02, speed_mps=0.0,
+                                 heading_rad=self.heading)
                     self.pty.send_bytes(b"".join(self.f9p.sentences(fix)))
                     self.sent_epochs += 1
             time.sleep(0.005)
@@ -71,12 +74,38 @@ def test_service_configures_a_factory_default_receiver(tmp_path):
         assert f9p.config["CFG_RATE_MEAS"] == 100 and f9p.config["CFG_NMEA_HIGHPREC"] == 1
         assert f9p.config["CFG_MSGOUT_NMEA_ID_GST_UART1"] == 1
         assert f9p.config["CFG_MSGOUT_NMEA_ID_GSV_UART1"] == 0
+        assert f9p.config[RELPOSNED_KEY] == 0  # no dual-antenna heading configured
         n0 = rig.sent_epochs
         time.sleep(1.0)
         assert 8 <= rig.sent_epochs - n0 <= 12  # 10 Hz
         code, _out, err = rig.stop_service()
         assert code == 0
         assert "receiver configured" in err and "misconfigured" not in err
+    finally:
+        rig.close()
+
+
+def test_dual_antenna_heading_comes_from_relposned(tmp_path):
+    """sensors.heading: the service turns NAV-RELPOSNED on (acknowledged) and its
+    heading reaches the estimator; the receiver sends no HDT then."""
+    f9p = F9pEmulator()
+    rig = F9pRig(tmp_path, f9p, configure=True, extra="[sensors]\nheading = true")
+    rig.heading = -2.0  # ENU yaw: facing south-south-west (compass 204.6 deg)
+    try:
+        rig.start_service()
+        st = _wait_check(rig)
+        assert st["gnss"]["fix_check"] == "" and f9p.naks == 0
+        assert f9p.config[RELPOSNED_KEY] == 1
+        assert RELPOSNED_KEY in f9p.valsets[-2]  # acknowledged before the baud rate
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            pose = rig.request("status")["status"]["pose"]
+            if abs(pose[2] - rig.heading) < 0.01:
+                break
+            time.sleep(0.1)
+        assert abs(pose[2] - rig.heading) < 0.01, pose
+        code, _out, err = rig.stop_service()
+        assert code == 0 and "UBX-NAV-RELPOSNED" in err
     finally:
         rig.close()
 
@@ -250,14 +279,16 @@ def test_probe_gnss_configure_reports_each_key_and_the_check(tmp_path):
                     k += 1
                     if f9p.due(tk):
                         fix = SimFix(36000.0 + tk, 48.1 + 1e-7 * k, 11.5, 520.0,
-                                     std_east=0.01, std_north=0.01, std_up=0.02)
+                                     std_east=0.01, std_north=0.01, std_up=0.02,
+                                     heading_rad=-2.0)
                         pty.send_bytes(b"".join(f9p.sentences(fix)))
 
         th = threading.Thread(target=serve, daemon=True)
         th.start()
         try:
             r = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "probe", "gnss",
-                                "--port", pty.port, "--configure", "--duration", "2"],
+                                "--port", pty.port, "--configure", "--heading",
+                                "--duration", "2"],
                                capture_output=True, text=True, timeout=60)
         finally:
             stop.set()
@@ -267,6 +298,8 @@ def test_probe_gnss_configure_reports_each_key_and_the_check(tmp_path):
     assert "configure: CFG_NMEA_HIGHPREC = 1: ACK" in r.stdout
     assert "check: 10 Hz high-precision fixes, as configured" in r.stdout
     assert f9p.config["CFG_RATE_MEAS"] == 100
+    assert f"configure: {RELPOSNED_KEY} = 1: ACK" in r.stdout
+    assert "heading=-2.0000 rad" in r.stdout  # the fixes carry RELPOSNED's heading
 
 
 def test_probe_ntrip_sourcetable_and_stream(tmp_path):

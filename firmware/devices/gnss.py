@@ -7,8 +7,10 @@ Two layers, one implementation of parsing:
   by reason, decodes GGA, RMC, VTG, GST and HDT (and Unicore's GGAH, RMCH... variants)
   with pynmeagps, refuses implausible values (each reason counted), and assembles the
   sentences of one epoch (same UTC time) into one immutable :class:`GnssFix` in the
-  local ENU frame. Complete UBX / RTCM3 frames go to optional hooks (``on_ubx``,
-  ``on_rtcm``), so receiver configuration (ACK-ACK / ACK-NAK) reads the same stream.
+  local ENU frame. UBX-NAV-RELPOSNED (an F9P moving-base/rover pair's dual-antenna
+  heading; the F9P has no NMEA HDT) is decoded too and gives the epoch's heading as HDT
+  does. Complete UBX / RTCM3 frames go to optional hooks (``on_ubx``, ``on_rtcm``), so
+  receiver configuration (ACK-ACK / ACK-NAK) reads the same stream.
   Used by the receiver, by ``probe_gnss`` and by tests on plain bytes.
 - :class:`GnssReceiver` (``create("gnss", "nmea_serial", ...)``): the control loop's
   ``read(now)`` reads the port without blocking, at most ``max_bytes_per_tick`` bytes a
@@ -30,6 +32,16 @@ the same epoch that come after the GGA (GST and HDT on the F9P) refine the publi
 fix in place (same epoch, ``new_fix`` not raised again). A second GGA with the same time
 (another talker) also only refines.
 
+NAV-RELPOSNED carries GPS time of week (``iTOW``), not UTC: it belongs to the epoch
+whose UTC time is iTOW - GPS_UTC_LEAP_S (mod one day), whatever order the receiver sends
+the epoch's messages in. Before that epoch's first timed sentence it waits (one slot);
+for the current epoch it refines like HDT; for a past epoch it is counted
+(``relposned_late``) and not used. Its heading is used only with gnssFixOK,
+relPosValid, relPosHeadingValid and a *fixed* carrier solution (carrSoln = 2): a float
+baseline of a 0.5-1 m antenna pair can be tens of degrees off while the estimator
+weighs every heading with ``sensors.heading_noise``; anything else is counted
+(``relposned_no_heading``) as an empty HDT would be.
+
 Frames: ``course_rad`` and ``heading_rad`` are ENU yaw: radians from east,
 counter-clockwise positive, in (-pi, pi] (course = atan2(v_north, v_east)). NMEA's
 true-north-clockwise degrees are converted with yaw = pi/2 - radians(deg). ``up`` is
@@ -44,6 +56,7 @@ import math
 import os
 import re
 import select
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -88,7 +101,7 @@ IMPLAUSIBLE_REASONS = (
     "bad_hdop",  # HDOP not finite or negative
     "bad_speed",  # ground speed not finite, negative or above max_speed
     "bad_course",  # course over ground not finite or outside [0, 360]
-    "bad_heading",  # HDT heading not finite or outside [0, 360]
+    "bad_heading",  # HDT / RELPOSNED heading not finite or outside [0, 360]
     "bad_std",  # GST sigma not finite or negative
     "time_backwards",  # a timed sentence older than the last published epoch
 )
@@ -104,6 +117,9 @@ COUNTER_NAMES = (
     "garbage",  # runs of bytes that are neither NMEA nor UBX
     "garbage_bytes",  # bytes in those runs
     "ubx",  # complete u-blox UBX binary frames with a good checksum (to on_ubx)
+    "relposned",  # UBX-NAV-RELPOSNED with a valid fixed-baseline heading, taken
+    "relposned_no_heading",  # RELPOSNED whose flags give no valid fixed heading
+    "relposned_late",  # RELPOSNED of an epoch already past (or superseded), not used
     "rtcm",  # complete RTCM3 frames with a good CRC-24Q (to on_rtcm)
     "over_budget",  # frame headers not verified: checksum work budget spent (a flood)
     "hook_errors",  # on_ubx / on_rtcm consumers that raised (the stream goes on)
@@ -156,7 +172,7 @@ class GnssFix(NamedTuple):
     course_rad: float | None = None  # ENU course over ground, None when not given
     v_east: float | None = None  # m/s, from speed and course
     v_north: float | None = None
-    heading_rad: float | None = None  # ENU yaw from HDT (dual antenna), None if absent
+    heading_rad: float | None = None  # ENU yaw, dual antenna (HDT/RELPOSNED), or None
     diff_age: float | None = None  # s, GGA's age of the differential corrections used
 
 
@@ -257,6 +273,18 @@ UBX_FIXED_LENGTHS: dict[tuple[int, int], tuple[int, ...]] = {
 }
 
 
+# UBX-NAV-RELPOSNED version 1 (F9, 64 bytes): version, refStationId, iTOW, relPosN/E/D,
+# relPosLength, relPosHeading (1e-5 deg), relPosHP*, accN/E/D/Length, accHeading, flags
+RELPOSNED_ID = (0x01, 0x3C)
+RELPOSNED = struct.Struct("<BxHIiiiii4xbbbbIIIII4xI")
+RELPOSNED_GNSS_FIX_OK = 0x001
+RELPOSNED_REL_POS_VALID = 0x004
+RELPOSNED_HEADING_VALID = 0x100
+RELPOSNED_CARR_FIXED = 2  # flags bits 3-4 (carrSoln): 0 none, 1 float, 2 fixed
+_RELPOSNED_NEED = RELPOSNED_GNSS_FIX_OK | RELPOSNED_REL_POS_VALID | RELPOSNED_HEADING_VALID
+# GPS - UTC in seconds since 2017-01-01 (no leap second announced since; IERS Bulletin C)
+GPS_UTC_LEAP_S = 18
+
 # RTCM3 messages of fixed length (payload bytes): station ARP (1005, 1006 with height),
 # GPS and GLONASS ephemerides (1019, 1020). Other lengths for these are garbage at once.
 RTCM_FIXED_LENGTHS = {1005: 19, 1006: 21, 1019: 61, 1020: 45}
@@ -356,6 +384,7 @@ class NmeaParser:
         self._pending: dict[str, float | None] = {}
         self._published_epoch: float | None = None
         self._backwards_in_row = 0
+        self._heading_ahead: tuple[float, float] | None = None  # RELPOSNED (epoch, yaw)
         self._plain_seen: set[str] = set()  # used types seen without Unicore's H suffix
         self._t_arrival = 0.0
 
@@ -435,6 +464,8 @@ class NmeaParser:
                 if ok:
                     self.counts["ubx"] += 1
                     self._in_garbage = False
+                    if (cls, mid) == RELPOSNED_ID:
+                        self._on_relposned(bytes(buf[i + 6 : end - 2]))
                     if self.on_ubx is not None:
                         raw = bytes(buf[i:end])
                         self._deliver(self.on_ubx, UbxFrame(cls, mid, raw[6:-2], raw))
@@ -669,6 +700,14 @@ class NmeaParser:
         if t_utc != self._epoch:
             self._epoch = t_utc
             self._pending = {}
+            ahead = self._heading_ahead
+            if ahead is not None:
+                if ahead[0] == t_utc:  # RELPOSNED came before this epoch's sentences
+                    self._pending["heading_rad"] = ahead[1]
+                    self._heading_ahead = None
+                elif (t_utc - ahead[0]) % 86400.0 < 43200.0:  # its epoch never came
+                    self._heading_ahead = None
+                    self.counts["relposned_late"] += 1
 
     def _apply(self, fields: dict[str, float | None]) -> None:
         """Store fields for the current epoch; refine the published fix if it is this one."""
@@ -806,6 +845,38 @@ class NmeaParser:
             return None
         self._apply({"heading_rad": compass_deg_to_enu_yaw(heading)})
         return True
+
+
+    def _on_relposned(self, payload: bytes) -> None:
+        """UBX-NAV-RELPOSNED: the epoch's dual-antenna heading (see the module)."""
+        if len(payload) != RELPOSNED.size or payload[0] != 1:
+            self.counts["parse_errors"] += 1  # the M8's 40-byte version 0 has no heading
+            return
+        f = RELPOSNED.unpack(payload)  # see RELPOSNED for the fields
+        itow, heading, flags = f[2], f[7], f[17]
+        if flags & _RELPOSNED_NEED != _RELPOSNED_NEED or (flags >> 3) & 3 != RELPOSNED_CARR_FIXED:
+            self.counts["relposned_no_heading"] += 1
+            return
+        if not 0 <= itow < 604_800_000:
+            self._refuse("bad_time")
+            return
+        deg = heading * 1e-5
+        if not 0.0 <= deg <= 360.0:  # NaN fails too
+            self._refuse("bad_heading")
+            return
+        yaw = compass_deg_to_enu_yaw(deg)
+        key = round(((itow - 1000 * GPS_UTC_LEAP_S) % 86_400_000) / 1000.0, 3)
+        epoch = self._epoch
+        if epoch is not None and key == epoch:
+            self._apply({"heading_rad": yaw})
+        elif epoch is None or (key - epoch) % 86400.0 < 43200.0:
+            if self._heading_ahead is not None:
+                self.counts["relposned_late"] += 1  # superseded before its epoch came
+            self._heading_ahead = (key, yaw)
+        else:
+            self.counts["relposned_late"] += 1
+            return
+        self.counts["relposned"] += 1
 
 
 def parse_stream(

@@ -3,8 +3,10 @@
 :func:`desired_items` turns the service config into configuration items (pyubx2 key
 names): navigation rate from ``sensors.gnss_rate`` (``CFG-RATE-MEAS``, ``-NAV`` = 1),
 ``CFG-NMEA-HIGHPREC`` on, GGA/RMC/VTG/GST on UART1 and every other NMEA output off, and
-``CFG-UART1-BAUDRATE`` last. (pyubx2's F9P database has no NMEA-HDT output: an F9P's
-dual-antenna heading is UBX-NAV-RELPOSNED; a receiver that sends HDT keeps sending it.)
+``CFG-UART1-BAUDRATE`` last. With dual-antenna heading (``sensors.heading``) also
+``CFG-MSGOUT-UBX_NAV_RELPOSNED_UART1`` on: an F9P has no NMEA-HDT output (no such key in
+pyubx2's F9P database); its moving-base heading is UBX-NAV-RELPOSNED, which the
+receiver adapter decodes (devices/gnss.py). A receiver that sends HDT keeps sending it.
 
 :func:`configure_receiver` sends one ``UBX-CFG-VALSET`` per item (built with pyubx2's
 ``UBXMessage.config_set``) into the chosen layers and waits for its ``UBX-ACK-ACK``; an
@@ -37,6 +39,7 @@ from tmrctl.firmware.devices.base import DeviceError
 FACTORY_BAUD = 38400
 NMEA_OFF = ("GLL", "GSA", "GSV", "ZDA", "GNS", "GRS", "GBS", "DTM", "VLW", "THS")
 NMEA_ON = ("GGA", "RMC", "VTG", "GST")
+RELPOSNED_KEY = "CFG_MSGOUT_UBX_NAV_RELPOSNED_UART1"  # dual-antenna heading, every epoch
 LAYERS = {"ram": 1, "bbr": 2, "flash": 4}
 
 
@@ -51,6 +54,8 @@ def desired_items(cfg: dict[str, dict[str, Any]]) -> list[tuple[str, int]]:
                                     ("CFG_NMEA_HIGHPREC", 1)]
     items += [(f"CFG_MSGOUT_NMEA_ID_{m}_UART1", 1) for m in NMEA_ON]
     items += [(f"CFG_MSGOUT_NMEA_ID_{m}_UART1", 0) for m in NMEA_OFF]
+    if cfg["sensors"]["heading"]:
+        items.append((RELPOSNED_KEY, 1))
     items.append(("CFG_UART1_BAUDRATE", int(cfg["gnss"]["baudrate"])))
     return items
 

@@ -10,6 +10,9 @@ feeds it what the service writes and writes back what it answers):
   the receiver does). It then sends what it was set to: ``CFG-RATE-MEAS`` (and
   ``-NAV``), ``CFG-NMEA-HIGHPREC``, each ``CFG-MSGOUT-NMEA_ID_*_UART1`` rate (every Nth
   navigation epoch, 0 off), ``CFG-UART1-BAUDRATE`` (recorded; a pty has no baud).
+  Simulated dual-antenna heading goes out as UBX-NAV-RELPOSNED (ahead of the epoch's
+  NMEA) when ``CFG-MSGOUT-UBX_NAV_RELPOSNED_UART1`` is on, as from a moving-base/rover
+  pair; otherwise as NMEA HDT, as a receiver with an HDT output would send it.
 - **Corrections.** With ``corrections="port"`` the fix follows the RTCM3 frames arriving
   on its port (CRC-checked; corrupt frames are counted and ignored): no correction yet
   -> single; fresh corrections -> float, then RTK fixed after ``converge_s``; corrections
@@ -32,8 +35,18 @@ from typing import NamedTuple
 
 from pyubx2 import UBX_CONFIG_DATABASE
 
-from tmrctl.firmware.devices.gnss import Quality
+from tmrctl.firmware.devices.gnss import (
+    GPS_UTC_LEAP_S,
+    RELPOSNED,
+    RELPOSNED_CARR_FIXED,
+    RELPOSNED_GNSS_FIX_OK,
+    RELPOSNED_HEADING_VALID,
+    RELPOSNED_REL_POS_VALID,
+    Quality,
+)
 from tmrctl.firmware.devices.rtcm3 import crc24q, message_type, station_id
+from tmrctl.firmware.devices.ubx_config import RELPOSNED_KEY
+from tmrctl.firmware.geodesy import enu_yaw_to_compass_deg
 from tmrctl.hil.devices import nmea_emitter
 from tmrctl.hil.devices.nmea_emitter import SimFix
 
@@ -54,6 +67,7 @@ def factory_config() -> dict[str, int]:
            "CFG_UART1_BAUDRATE": 38400}
     for t in NMEA_TYPES:
         cfg[f"CFG_MSGOUT_NMEA_ID_{t}_UART1"] = 1 if t in FACTORY_ON else 0
+    cfg[RELPOSNED_KEY] = 0
     return cfg
 
 
@@ -304,9 +318,14 @@ class F9pEmulator:
             rate = self.config[f"CFG_MSGOUT_NMEA_ID_{t}_UART1"]
             if rate and self._epoch_n % rate == 0:
                 on.add(t)
-        on.add("HDT")  # F9P's database has no HDT key: sent whenever heading is simulated
-        out = nmea_emitter.epoch_sentences(fix, self.talker, hpnmea=self.highprec,
-                                           messages=frozenset(on))
+        out: list[bytes] = []
+        relpos = self.config[RELPOSNED_KEY]
+        if not relpos:
+            on.add("HDT")  # no RELPOSNED configured: heading (when simulated) as HDT
+        elif fix.heading_rad is not None and self._epoch_n % relpos == 0:
+            out.append(relposned_frame(fix.t_utc, fix.heading_rad))
+        out += nmea_emitter.epoch_sentences(fix, self.talker, hpnmea=self.highprec,
+                                            messages=frozenset(on))
         cfg = self.config
         if cfg["CFG_MSGOUT_NMEA_ID_GLL_UART1"]:
             out.append(_gll(fix, self.talker, self.highprec))
@@ -323,6 +342,30 @@ class F9pEmulator:
                     fields += [f"{prn:02d}", f"{el:02d}", f"{az:03d}", f"{cn:02d}"]
                 out.append(nmea_emitter.nmea_sentence("GPGSV", [*fields, "1"]))
         return out
+
+
+def relposned_frame(t_utc: float, heading_rad: float, baseline_m: float = 0.6,
+                    acc_heading_deg: float = 0.3, flags: int | None = None,
+                    heading_e5: int | None = None) -> bytes:
+    """UBX-NAV-RELPOSNED (version 1) of a moving-base/rover pair at UTC seconds of day
+    ``t_utc`` (on DEFAULT_DATE): rover antenna ``baseline_m`` from the base antenna along
+    ENU yaw ``heading_rad``. ``flags`` None: gnssFixOK, diffSoln, relPosValid, carrier
+    fixed, heading valid. ``heading_e5`` overrides the heading field (faults)."""
+    ms = round(t_utc * 100.0) * 10 + 1000 * GPS_UTC_LEAP_S  # NMEA's 0.01 s grid
+    dow = (nmea_emitter.DEFAULT_DATE.weekday() + 1) % 7  # GPS weeks start on Sunday
+    itow = (dow * 86_400_000 + ms) % 604_800_000
+    deg = enu_yaw_to_compass_deg(heading_rad)
+    if heading_e5 is None:
+        heading_e5 = round(deg * 1e5) % 36_000_000
+    n_cm = baseline_m * 100.0 * math.cos(math.radians(deg))
+    e_cm = baseline_m * 100.0 * math.sin(math.radians(deg))
+    if flags is None:
+        flags = (RELPOSNED_GNSS_FIX_OK | 0x002 | RELPOSNED_REL_POS_VALID
+                 | RELPOSNED_CARR_FIXED << 3 | RELPOSNED_HEADING_VALID)
+    payload = RELPOSNED.pack(1, 0, itow, int(n_cm), int(e_cm), 0, round(baseline_m * 100.0),
+                             heading_e5, 0, 0, 0, 0, 100, 100, 150, 100,
+                             round(acc_heading_deg * 1e5), flags)
+    return ubx(0x01, 0x3C, payload)
 
 
 def _gll(fix: SimFix, talker: str, hpnmea: bool) -> bytes:
