@@ -846,7 +846,6 @@ class NmeaParser:
         self._apply({"heading_rad": compass_deg_to_enu_yaw(heading)})
         return True
 
-
     def _on_relposned(self, payload: bytes) -> None:
         """UBX-NAV-RELPOSNED: the epoch's dual-antenna heading (see the module)."""
         if len(payload) != RELPOSNED.size or payload[0] != 1:
