@@ -53,7 +53,7 @@ class PoseEstimator:
                  "_pend_x", "_pend_y", "_pend_p", "_cum_x", "_cum_y", "_cum_p", "_hist_t",
                  "_hist_x", "_hist_y", "_hist_p", "_hist_v", "_hist_vy", "_hist_cx",
                  "_hist_cy", "_hist_cp", "_hi", "_n", "fixes", "rejected", "rejected_in_row",
-                 "reinit_after", "heading_known", "gnss_v_enc", "_hn")
+                 "reinit_after", "heading_known", "gnss_v_enc", "_hn", "_last_fix")
 
     HIST = 128  # the shortest pose history, ticks
 
@@ -102,6 +102,7 @@ class PoseEstimator:
         # out and a re-initialisation (a step in the estimate) happens only when stopped
         self.reinit_after = 30
         self.heading_known = False  # a heading or course measurement has been applied
+        self._last_fix = (math.nan, math.nan, math.nan)  # (t, e, n) of the last applied fix
 
     def reset(self, x: float, y: float, phi: float, heading_known: bool = True) -> None:
         """Start from a known pose (the simulator knows it; the robot does not)."""
@@ -191,6 +192,13 @@ class PoseEstimator:
         px = self._hist_x[j] + self._cum_x - self._hist_cx[j] + self._pend_x
         py = self._hist_y[j] + self._cum_y - self._hist_cy[j] + self._pend_y
         pp = self._hist_p[j] + self._cum_p - self._hist_cp[j] + self._pend_p
+        if (t_fix, e, n) == self._last_fix:
+            # the same epoch again, now with its heading (a heading sentence or frame that
+            # arrived after the epoch's GGA): its position is in already, take the heading
+            if heading is not None:
+                self._apply_heading(wrap_angle(heading - pp), True)
+            self.rejected_in_row = 0
+            return True
         dx, dy = e - px, n - py
         if self.fixes > 10 and dx * dx + dy * dy > gate * gate:
             self.rejected += 1
@@ -200,26 +208,32 @@ class PoseEstimator:
         reinit = self.rejected_in_row >= self.reinit_after
         self.rejected_in_row = 0
         self.fixes += 1
+        self._last_fix = (t_fix, e, n)
         if self.fixes == 1 or reinit:  # first fix, or GNSS consistently elsewhere: take it
             self.x += dx
             self.y += dy
             for h in range(self._hn):
                 self._hist_x[h] += dx
                 self._hist_y[h] += dy
+            if heading is not None:  # a dual-antenna heading with the first fix
+                self._apply_heading(wrap_angle(heading - pp), True)
             self.gnss_ok = True
             return True
         k = self.pos_gain
         self._pend_x += k * dx
         self._pend_y += k * dy
         dphi = 0.0
+        measured = False  # a heading or course measurement this fix (dphi may be 0.0)
         if heading is not None:
             dphi = wrap_angle(heading - pp)
+            measured = True
         elif v_e is not None and v_n is not None:
             speed = math.hypot(v_e, v_n)
             vx_hist = self._hist_v[j]
             if speed > self.min_course_speed and vx_hist > 0.0:
                 alpha = math.atan2(self._hist_vy[j], vx_hist)
                 dphi = wrap_angle(math.atan2(v_n, v_e) - alpha - pp)
+                measured = True
         if v_e is not None and v_n is not None:
             c, s = math.cos(pp), math.sin(pp)
             vbx = c * v_e + s * v_n
@@ -230,10 +244,18 @@ class PoseEstimator:
                 ratio = vbx / venc
                 if 0.2 < ratio < 1.5:
                     self.speed_scale += self.speed_gain * (ratio - self.speed_scale)
-        if dphi != 0.0 and not self.heading_known:  # the first heading: take it whole
+        self._apply_heading(dphi, measured)
+        self.gnss_ok = True
+        return True
+
+    def _apply_heading(self, dphi: float, measured: bool) -> None:
+        """A heading innovation dphi (rad) at the fix's time: the first one is taken whole
+        (the heading becomes known), later ones through the heading gain and the gyro bias
+        (or the yaw scale without a gyro)."""
+        if measured and not self.heading_known:  # the first heading: take it whole
             self.heading_known = True
             self.set_heading(wrap_angle(self.phi + dphi))
-            dphi = 0.0
+            return
         if dphi != 0.0:
             kh = self.heading_gain if self.has_gyro else min(1.0, 2.0 * self.heading_gain)
             self._pend_p += kh * dphi
@@ -242,5 +264,3 @@ class PoseEstimator:
             elif abs(self.w) > 0.1:
                 ys = self.yaw_scale + 0.5 * self.bias_gain * dphi / self.w * 10.0
                 self.yaw_scale = 0.5 if ys < 0.5 else (1.2 if ys > 1.2 else ys)
-        self.gnss_ok = True
-        return True

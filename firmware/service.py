@@ -697,6 +697,15 @@ class Service:
                         inp.fix_e, inp.fix_n = fix.east, fix.north
                         inp.fix_ve, inp.fix_vn = fix.v_east, fix.v_north
                         inp.fix_heading = fix.heading_rad
+                elif gnss.new_heading and fix.quality >= self.min_quality:
+                    # the epoch's heading came after its GGA (a serial line delivers an
+                    # epoch over several ticks): the same fix again, now with its heading
+                    # (the estimator takes only the heading of a fix time it has seen)
+                    inp.fix = True
+                    inp.fix_t = self._fix_t
+                    inp.fix_e, inp.fix_n = fix.east, fix.north
+                    inp.fix_ve, inp.fix_vn = fix.v_east, fix.v_north
+                    inp.fix_heading = fix.heading_rad
                 sin.gnss_age_s = t - self._fix_t
         else:
             sin.gnss_quality, sin.gnss_age_s = 4, 0.0  # no GNSS fitted: odometry only

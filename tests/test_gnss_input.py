@@ -427,3 +427,53 @@ def test_probe_replays_the_issue_junk(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "fixes=1" in out and "garbage=" in out
     assert os.path.getsize(path) > 1_200_000
+
+
+# ------------------------------------------------------------------ a late heading
+def test_a_heading_after_its_epochs_gga_reaches_the_estimator():
+    """On a serial line an epoch arrives over several ticks: the fix is published at its
+    GGA, its HDT comes later. The reader flags the late heading once, and the estimator
+    takes a fix time it has seen as a heading-only update (its position is in already)."""
+    parts = epoch_sentences(sim_fix(36000.0, 1.0, 2.0, heading_rad=0.5))
+    hdt = [p for p in parts if p[3:6] == b"HDT"]
+    assert len(hdt) == 1
+    rest = b"".join(p for p in parts if p[3:6] != b"HDT")
+    with PtyGnss() as peer:
+        rx = GnssReceiver(peer.port, origin=ORIGIN)
+        rx.configure()
+        rx.activate()
+        try:
+            peer.send_bytes(rest)
+            deadline = time.monotonic() + 5.0
+            while not rx.new_fix:
+                assert time.monotonic() < deadline
+                rx.read(time.monotonic())
+            assert rx.latest.heading_rad is None and not rx.new_heading
+            peer.send_bytes(hdt[0])
+            seen = []
+            while not seen or not seen[-1]:
+                assert time.monotonic() < deadline
+                rx.read(time.monotonic())
+                seen.append(rx.new_heading)
+            assert rx.latest.heading_rad == pytest.approx(0.5, abs=1e-3)  # HDT's digits
+            rx.read(time.monotonic())
+            assert not rx.new_heading and not rx.new_fix  # flagged once
+        finally:
+            rx.cleanup()
+    est = PoseEstimator(0.1, 0.5, 0.6)
+    est.reset(0.0, 0.0, 0.0, heading_known=False)
+    for k in range(20):
+        est.propagate(k * 0.01, 0.01, 0.0, 0.0, 0.0)
+    assert est.correct_gnss(0.1, 1.0, 2.0)  # the epoch at its GGA: no heading yet
+    x, y = est.x, est.y
+    assert not est.heading_known
+    assert est.correct_gnss(0.1, 1.0, 2.0, heading=0.5)  # the same epoch, its heading
+    assert est.heading_known and est.phi == pytest.approx(0.5, abs=1e-9)
+    assert (est.x, est.y) == (x, y) and est.fixes == 1  # position not applied twice
+
+
+def test_a_first_heading_equal_to_the_estimate_makes_it_known():
+    est = PoseEstimator(0.1, 0.5, 0.6)
+    est.reset(0.0, 0.0, 0.0, heading_known=False)
+    assert est.correct_gnss(0.0, 0.0, 0.0, heading=0.0)
+    assert est.heading_known

@@ -971,6 +971,8 @@ class GnssReceiver(HardwareComponent):
         # Loop side (written only by read()/poll()).
         self.latest: GnssFix | None = None
         self.new_fix = False
+        self.new_heading = False  # the published epoch's heading arrived after it
+        self._read_heading: float | None = None
         self.usable = False
         try:
             self.parser = NmeaParser(
@@ -1152,6 +1154,11 @@ class GnssReceiver(HardwareComponent):
             seq, fix = parser.seq, parser.latest
             self.new_fix = seq != self._read_seq
             self._read_seq = seq
+            # a heading (HDT, RELPOSNED) that completed the published epoch after its GGA
+            heading = None if fix is None else fix.heading_rad
+            self.new_heading = (not self.new_fix and heading is not None
+                                and self._read_heading is None)
+            self._read_heading = heading
             self.latest = fix
             fresh = fix is not None and now - fix.t_arrival <= self.stale_timeout
             self.usable = fresh and fix.quality >= self.min_quality
