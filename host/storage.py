@@ -7,7 +7,8 @@
   it closes the log cleanly, summary written, and stops.
 - ``keep_bytes`` (``record.keep_mb``): the logs in the directory (``tmrctl_*.mcap``, and
   the segments of the current log) are kept to this total by deleting the oldest
-  segments first, never one being written. The recorder rotates at a quarter of it at
+  segments first (down to three quarters of it, so that the segment being written has
+  room), never one being written. The recorder rotates at a quarter of it at
   most, so that there is an old segment to delete.
 - a reserve file (``.tmrctl-reserve``, ``reserve_bytes``) is allocated next to the logs:
   when a write is refused anyway (ENOSPC, the disk filled by something else), the
@@ -131,7 +132,9 @@ class StorageGuard:
                 for p in self.logs(current):
                     with contextlib.suppress(OSError):
                         total += p.stat().st_size
-                if total <= self.keep_bytes or not self._delete_oldest(current):
+                # down to three quarters: room for the segment being written (a quarter
+                # of the budget at most) to grow until the next check
+                if total <= 0.75 * self.keep_bytes or not self._delete_oldest(current):
                     break
         if not self.min_free_bytes:
             return ""

@@ -288,7 +288,7 @@ def test_probe_gnss_configure_reports_each_key_and_the_check(tmp_path):
         try:
             r = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "probe", "gnss",
                                 "--port", pty.port, "--configure", "--heading",
-                                "--duration", "2"],
+                                "--duration", "4"],  # configuration, then 12 fixes
                                capture_output=True, text=True, timeout=60)
         finally:
             stop.set()

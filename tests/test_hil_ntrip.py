@@ -28,7 +28,7 @@ def test_ntrip_down_degrades_decays_and_recovers_without_restart(tmp_path):
     lost = [e for e in ev if e["reason"].startswith("corrections lost")]
     assert len(lost) == 1 and lost[0]["to"] == "DEGRADED"
     age = float(re.search(r"age ([\d.]+) s", lost[0]["reason"]).group(1))
-    assert 5.0 < age <= 5.0 + 0.002 + 1e-6  # max_correction_age + one tick
+    assert 5.0 <= age <= 5.0 + 0.002 + 1e-6  # max_correction_age + one tick (3 decimals)
     # the last epoch before the caster stopped left at t = 9 s (1 Hz)
     assert 14.0 <= lost[0]["t"] <= 14.0 + 0.002 + 0.05
     back = [e for e in ev if e["reason"].startswith("corrections back")]
