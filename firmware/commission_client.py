@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
 from typing import Any
 
+from tmrctl.firmware import cliargs
 from tmrctl.firmware.ctl_client import (
     DEFAULT_SOCKET,
     ControlConnectionError,
@@ -27,43 +27,20 @@ from tmrctl.firmware.ctl_client import (
 PROG = "tmrctl commission"
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
-
-
-def _finite(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
-    return v
-
-
-def _positive(text: str) -> float:
-    v = _finite(text)
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
-    return v
-
-
 def parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description=__doc__.splitlines()[0])
+    p = cliargs.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("--socket", default=os.environ.get("TMRCTL_CTL_SOCKET", DEFAULT_SOCKET),
                    help=f"the service's control socket (default {DEFAULT_SOCKET})")
-    p.add_argument("--timeout", type=_positive, default=30.0,
+    p.add_argument("--timeout", type=cliargs.seconds, default=30.0,
                    help="longest wait for a check's report, s")
     sub = p.add_subparsers(dest="task", required=True, metavar="TASK")
     jog = sub.add_parser("jog", help="drive slowly by hand, with a deadman")
-    jog.add_argument("--speed", type=_finite, default=0.0, help="forward speed, m/s")
-    jog.add_argument("--yaw-rate", type=_finite, default=0.0, help="yaw rate, rad/s (CCW +)")
-    jog.add_argument("--left", type=_finite, help="left track speed, m/s (with --right)")
-    jog.add_argument("--right", type=_finite, help="right track speed, m/s (with --left)")
-    jog.add_argument("--duration", type=_positive, default=1.0, help="how long, s")
-    jog.add_argument("--every", type=_positive, default=0.1,
+    jog.add_argument("--speed", type=cliargs.finite, default=0.0, help="forward speed, m/s")
+    jog.add_argument("--yaw-rate", type=cliargs.finite, default=0.0, help="yaw rate, rad/s (CCW +)")
+    jog.add_argument("--left", type=cliargs.finite, help="left track speed, m/s (with --right)")
+    jog.add_argument("--right", type=cliargs.finite, help="right track speed, m/s (with --left)")
+    jog.add_argument("--duration", type=cliargs.seconds, default=1.0, help="how long, s")
+    jog.add_argument("--every", type=cliargs.seconds, default=0.1,
                      help="refresh period, s (below the service's commission.deadman_s)")
     sub.add_parser("encoders", help="check encoder, gyro and torque signs and counts/rev")
     sub.add_parser("torque", help="torque step test on lifted tracks: suggests robot.J, mu_w")

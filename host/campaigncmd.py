@@ -12,15 +12,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tmrctl.firmware import cliargs
 from tmrctl.host import campaign, campaign_report, campaign_spec
 
 PROG = "tmrctl campaign"
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # usage errors: one line, exit 2
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
 
 
 def _positive_int(text: str) -> int:
@@ -34,7 +29,7 @@ def _positive_int(text: str) -> int:
 
 
 def parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description=__doc__.splitlines()[0])
+    p = cliargs.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("spec", nargs="?", metavar="SPEC.toml", help="the campaign spec")
     p.add_argument("--example", action="store_true", help="print a commented spec and exit")
     p.add_argument("--runs", type=_positive_int, help="override the spec's number of runs")

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from tmrctl.firmware import config
+from tmrctl.firmware import cliargs, config
 from tmrctl.host import campaign, campaign_spec
 from tmrctl.host.campaign_spec import CampaignSpec, SpecError, Variant
 from tmrctl.host.campaigncmd import _positive_int as positive_int
@@ -221,14 +221,8 @@ def _figures(study: Any, out: Path) -> list[str]:
     return written
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
-
-
 def main(argv: list[str] | None = None) -> int:
-    p = _Parser(prog=PROG, description=__doc__.splitlines()[0])
+    p = cliargs.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("spec", metavar="SPEC.toml")
     p.add_argument("--controller", choices=("smc", "pid"), required=True)
     p.add_argument("--trials", type=positive_int, required=True)

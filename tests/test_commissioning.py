@@ -212,3 +212,21 @@ def test_jog_limit_scales_both_tracks_together():
 def test_commission_requests_are_validated(line, needle):
     with pytest.raises(RequestError, match=needle):
         parse_request(line)
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["jog", "--duration", "nan"], "finite"),
+    (["jog", "--left", "0.1"], "--left and --right go together"),
+    (["--socket", "/nonexistent/ctl.sock", "encoders"], "no control socket"),
+])
+def test_commission_client_errors_are_one_line_and_exit_2(capfd, argv, needle):
+    from tmrctl.host.cli import main as cli_main
+
+    try:
+        code = cli_main(["commission", "--socket", "/nonexistent/ctl.sock", *argv]
+                        if argv[0] != "--socket" else ["commission", *argv])
+    except SystemExit as e:  # argparse's own usage errors
+        code = e.code
+    assert code == 2
+    err = capfd.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err and "Traceback" not in err
