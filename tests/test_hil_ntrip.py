@@ -40,7 +40,11 @@ def test_ntrip_down_degrades_decays_and_recovers_without_restart(tmp_path):
     floated = [t for t, s in q if s == "float" and 10.0 < t < 18.0]
     refixed = [t for t, s in q if s == "fixed" and t > 18.0]
     assert floated and abs(floated[0] - 12.0) < 0.2  # rtk_float_after = 3 s after t = 9
-    assert refixed and refixed[0] <= 18.0 + 5.0 + 2.0
+    # RTK fixed again once the corrections are back: the receiver's re-convergence
+    # (sim.rtk_converge, 5 s) after the service saw them return. In lockstep the client's
+    # reconnect back-off runs on the wall clock while the bench runs faster, so when they
+    # return in bench time varies; the real-time figure is benchmarks/bench_gnss_rtk.py's
+    assert refixed and refixed[0] <= back[0]["t"] + 5.0 + 1.0, (refixed[0], back[0]["t"])
     assert m["outage_tracking"] and m["outage_tracking"][0]["e_max"] is not None
     assert m["log_dropped"] == 0
     # rtcm-garbage: every corrupt frame counted by the client, none reached the receiver
