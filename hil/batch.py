@@ -913,6 +913,11 @@ def _check_objects(sc: sim.Scenario) -> str | None:
     return None
 
 
+class Unsupported(ValueError):
+    """A config the batch engine does not run; the message says why (the caller falls back
+    to the object path)."""
+
+
 _TABLES: OrderedDict[tuple[Any, ...], np.ndarray] = OrderedDict()
 
 
@@ -1066,14 +1071,14 @@ def _stack_arrays(sc: sim.Scenario) -> dict[str, np.ndarray]:
 def run(cfg: dict[str, dict[str, Any]]) -> sim.SimResult:
     """Run one config on the engine: the same SimResult as ``sim.run(sim.build(cfg))``
     (signals and the facts metrics need). Raises ScenarioError as ``sim.build`` does and
-    ValueError for a config the engine does not run (see :func:`unsupported`)."""
+    Unsupported for a config the engine does not run (see :func:`unsupported`)."""
     why = unsupported(cfg)
     if why is not None:
-        raise ValueError(f"the batch engine does not run {why}")
+        raise Unsupported(why)
     sc = sim.build(cfg)
     why = _check_objects(sc)
     if why is not None:
-        raise ValueError(f"the batch engine does not run {why}")
+        raise Unsupported(why)
     inner_rate = cfg["controller"]["inner_rate"]
     dt = 1.0 / inner_rate
     nsub = max(1, math.ceil(cfg["sim"]["plant_rate"] / inner_rate - 1e-9))

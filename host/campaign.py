@@ -42,18 +42,30 @@ def _spec(text: str) -> CampaignSpec:
     return parse(text, extra_tables=("tune",))
 
 
+def evaluate(cfg: dict[str, dict[str, Any]], label: str) -> tuple[dict[str, Any], str]:
+    """Every metric of `tmrctl sim` for one config, and the engine that computed them:
+    "batch" (tmrctl.hil.batch, held equal to the object path by tests), or "object: WHY"
+    where the batch engine does not implement what the config uses."""
+    from tmrctl.hil import batch
+    from tmrctl.host import simcmd
+
+    try:
+        return batch.evaluate(cfg), "batch"
+    except batch.Unsupported as e:
+        return simcmd.run_one(cfg, label, progress=False)[1], f"object: {e}"
+
+
 def run_one(spec: CampaignSpec, run: int, variant: str) -> dict[str, Any]:
     """Simulate one (run, variant) and return its row: run, variant, seed, the draw
-    (``draw.section.key`` columns) and every metric of `tmrctl sim`."""
+    (``draw.section.key`` columns), the engine, and every metric of `tmrctl sim`."""
     from tmrctl.hil import sim
-    from tmrctl.host import simcmd
 
     seed, values = spec.draw(run)
     row: dict[str, Any] = {"run": run, "variant": variant, "seed": seed, "error": ""}
     row.update({f"draw.{k}": v for k, v in values.items()})
     try:
         cfg = spec.config(run, variant)
-        _, m = simcmd.run_one(cfg, variant, progress=False)
+        m, row["engine"] = evaluate(cfg, variant)
     except (SpecError, sim.ScenarioError) as e:
         row["error"] = str(e)[:500]
         row["diverged"] = True
@@ -224,6 +236,34 @@ def batches(items: Sequence[tuple[int, str]], size_runs: int
     return out
 
 
+TASK_RUNS_BATCH = 50  # batch engine: ~30 ms a run, so a task of ~1.5 s
+TASK_RUNS_OBJECT = 10  # object path: ~1 s a run
+TASKS_PER_WORKER = 4  # at least, so that workers finish together and a loss costs little
+
+
+def task_runs(spec: CampaignSpec, pairs: int, workers: int) -> int:
+    """Runs per task: the spec's batch_size, else sized for the engine that runs the spec
+    (larger tasks on the batch engine, whose runs are fast) and for the workers."""
+    if spec.batch_size is not None:
+        return spec.batch_size
+    from tmrctl.hil import batch
+
+    try:
+        fast = all(batch.unsupported(spec.config(0, v.name)) is None for v in spec.variants)
+    except SpecError:
+        fast = False
+    cap = TASK_RUNS_BATCH if fast else TASK_RUNS_OBJECT
+    runs = math.ceil(pairs / max(1, len(spec.variants)))
+    return max(1, min(cap, math.ceil(runs / (TASKS_PER_WORKER * max(1, workers)))))
+
+
+def _workers(client: Any) -> int:
+    try:
+        return len(client.scheduler_info().get("workers", {})) or 1
+    except (OSError, TimeoutError, AttributeError):
+        return 1
+
+
 def prepare_out(out: Path, spec: CampaignSpec, resume: bool) -> None:
     """Create the out dir, or check that it holds this campaign when resuming."""
     meta = out / META
@@ -266,7 +306,7 @@ def execute(spec: CampaignSpec, out: Path, client: Any,
         progress(len(done), total, failures)
     if not todo:
         return 0
-    groups = batches(todo, spec.batch_size)
+    groups = batches(todo, task_runs(spec, len(todo), _workers(client)))
     futures = {}
     for g in groups:
         key = f"tmrctl-campaign-{spec.digest}-{_part_name(g)}"

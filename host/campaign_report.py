@@ -17,7 +17,7 @@ import numpy as np
 from tmrctl.host import campaign
 
 PERCENTILES = (50, 90, 99)
-LEAD_METRICS = ("ss_cross_rms", "ss_cross_max", "ss_rms", "ss_max", "e_max",
+LEAD_METRICS = ("xt_ss_rms", "xt_ss_max", "ss_rms", "ss_max", "e_max",
                 "torque_hp_rms", "sat_frac", "obs_rms")
 """Shown first, where a run has them; every other numeric metric follows."""
 NOT_METRICS = {"run", "seed", "inner_rate", "sim_s"}
@@ -58,7 +58,7 @@ def summarize(rows: Sequence[dict[str, Any]], worst_n: int = 5) -> dict[str, Any
         entry: dict[str, Any] = {"runs": len(vr), "failures": len(fails),
                                  "failure_rate": len(fails) / len(vr) if vr else math.nan,
                                  "failed_runs": sorted(r["run"] for r in fails)[:50],
-                                 "metrics": {}, "worst": {}}
+                                 "engines": engines(vr), "metrics": {}, "worst": {}}
         for m in names:
             x = np.array([r.get(m, math.nan) for r in vr], dtype=float)
             x = x[np.isfinite(x)]
@@ -77,12 +77,28 @@ def summarize(rows: Sequence[dict[str, Any]], worst_n: int = 5) -> dict[str, Any
     return out
 
 
+def engines(rows: Sequence[dict[str, Any]]) -> dict[str, int]:
+    """How many rows each engine computed: "batch", or "object: WHY" (the batch engine
+    does not run what the config uses, so that run took the object path)."""
+    out: dict[str, int] = {}
+    for r in rows:
+        e = r.get("engine") or "none (not built)"
+        out[e] = out.get(e, 0) + 1
+    return dict(sorted(out.items()))
+
+
 def format_summary(summary: dict[str, Any], metrics: Sequence[str] | None = None) -> str:
     """The summary as a text table: one line per variant and metric."""
     lines = []
     for variant, e in summary.items():
         lines.append(f"{variant}: {e['runs']} runs, {e['failures']} failed "
                      f"({100 * e['failure_rate']:.1f} %)")
+        for engine, n in e.get("engines", {}).items():
+            if engine.startswith("object: "):
+                lines.append(f"  {n} runs on the object path: the batch engine does not "
+                             f"run {engine.removeprefix('object: ')}")
+            elif engine != "batch":
+                lines.append(f"  {n} runs: {engine}")
         names = metrics or list(e["metrics"])[:6]
         for m in names:
             st = e["metrics"].get(m)

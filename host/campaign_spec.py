@@ -77,7 +77,8 @@ class CampaignSpec:
     variants: tuple[Variant, ...]
     runs: int
     seed: int
-    batch_size: int
+    batch_size: int | None
+    """Runs per task; None: sized by the campaign for the engine and the workers."""
     text: str = field(repr=False, default="")
 
     @property
@@ -282,8 +283,9 @@ def parse(text: str, origin: str = "spec", extra_tables: tuple[str, ...] = ()
     seed = camp.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
         raise SpecError(f"campaign.seed: got {seed!r}; allowed: a whole number >= 0")
-    batch = camp.get("batch_size", 10)
-    if isinstance(batch, bool) or not isinstance(batch, int) or not 1 <= batch <= 10_000:
+    batch = camp.get("batch_size")
+    if batch is not None and (isinstance(batch, bool) or not isinstance(batch, int)
+                              or not 1 <= batch <= 10_000):
         raise SpecError(f"campaign.batch_size: got {batch!r}; allowed: 1 to 10000")
     if not isinstance(camp.get("controllers", []), list):
         raise SpecError("campaign.controllers: must be a list such as [\"smc\", \"pid\"]")
@@ -347,7 +349,7 @@ EXAMPLE = """\
 runs = 40                      # draws; each is run once per variant
 seed = 2026                    # run K's draw and noise seed come from (seed, K) alone
 controllers = ["smc", "pid"]   # variants run side by side on the same draws
-batch_size = 10                # runs per task sent to a worker
+# batch_size = 50              # runs per task (default: sized for the engine and workers)
 
 [base]                         # any section and key of `tmrctl config keys`
 sim = { trajectory = "figure8", sensing = "rtk" }

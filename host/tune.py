@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import sys
@@ -43,7 +44,7 @@ class TuneSpec:
     gains: Mapping[str, Mapping[str, tuple[float, float, bool]]]
     draws: int = 16
     validation_draws: int = 32
-    metric: str = "ss_cross_rms"
+    metric: str = "xt_ss_rms"  # steady-state cross-track RMS (tmrctl.firmware.metrics)
     quantile: float = 90.0
     torque_weight: float = 0.05
     sat_limit: float = 0.05
@@ -73,6 +74,19 @@ def _gain_range(key: str, body: Any, where: str) -> tuple[float, float, bool]:
         raise SpecError(f"{where}.{key}: range [{lo:g}, {hi:g}] leaves the key's allowed "
                         f"range: {spec.allowed()}")
     return (lo, hi, log)
+
+
+@functools.lru_cache(maxsize=1)
+def metric_names() -> tuple[str, ...]:
+    """The numeric metrics of `tmrctl sim` (what tmrctl.firmware.metrics.compute returns,
+    asked of it on a few ticks of every recorded signal)."""
+    from tmrctl.firmware import metrics
+    from tmrctl.hil import sim
+
+    sig = {name: np.zeros(8) for name in sim.SIGNALS}
+    sig["t"] = np.arange(8) * 0.01
+    m = metrics.compute(sig, 10.0)
+    return tuple(k for k in m if k != "diverged_by")
 
 
 def parse_tune(text: str, origin: str) -> tuple[CampaignSpec, TuneSpec]:
@@ -109,8 +123,10 @@ def parse_tune(text: str, origin: str) -> tuple[CampaignSpec, TuneSpec]:
             raise SpecError(f"tune.{name}: got {v!r}; allowed: a number in [{lo:g}, {hi:g}]")
         kw[name] = float(v)
     metric = body.get("metric", TuneSpec.metric)
-    if not isinstance(metric, str) or not metric:
-        raise SpecError("tune.metric: must be the name of a `tmrctl sim` metric")
+    names = metric_names()
+    if not isinstance(metric, str) or metric not in names:
+        raise SpecError(f"tune.metric: got {metric!r}; allowed: a `tmrctl sim` metric: "
+                        + ", ".join(names))
     kw["metric"] = metric
     sampler = body.get("sampler", "tpe")
     if sampler not in ("tpe", "cmaes"):
@@ -122,8 +138,8 @@ def parse_tune(text: str, origin: str) -> tuple[CampaignSpec, TuneSpec]:
 def objective(rows: Sequence[dict[str, Any]], ts: TuneSpec) -> float:
     """The ``quantile`` of the metric over the draws plus ``torque_weight`` times the mean
     torque_hp_rms; a diverged, failed or saturated run (sat_frac above ``sat_limit``)
-    counts ``penalty`` for its metric. Falls back to ss_rms where the metric is absent."""
-    metric = ts.metric if any(ts.metric in r for r in rows) else "ss_rms"
+    counts ``penalty`` for its metric (the metric's name is checked when the spec is read)."""
+    metric = ts.metric
     vals, hp = [], []
     for r in rows:
         v = r.get(metric)

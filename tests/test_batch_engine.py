@@ -1,0 +1,180 @@
+"""The batch engine (tmrctl.hil.batch) against the object path (tmrctl.hil.sim with the
+firmware's ControlStack): every metric of `tmrctl sim` within 1e-6 relative, and every
+recorded signal, on the same run, over terrains, sensings, trajectories, rates and both
+controllers; and the per-run fallback to the object path for what the engine does not
+run, which the campaign's summary reports."""
+
+from __future__ import annotations
+
+import math
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tmrctl.firmware import config
+from tmrctl.hil import batch, sim
+from tmrctl.host import campaign, campaign_report, campaign_spec, simcmd
+
+REL = 1e-6
+
+# (name, overrides): a spread of terrains, sensings, controllers, trajectories and rates
+CASES = [
+    ("lawn-ideal-smc", {"sim": {"terrain": "lawn", "sensing": "ideal"}}),
+    ("lawn-ideal-pid", {"sim": {"terrain": "lawn", "sensing": "ideal"},
+                        "controller": {"type": "pid"}}),
+    ("asphalt-rtk-smc", {"sim": {"terrain": "asphalt", "sensing": "rtk"}}),
+    ("asphalt-rtk-pid", {"sim": {"terrain": "asphalt", "sensing": "rtk"},
+                         "controller": {"type": "pid"}}),
+    ("wetclay-rtk-smc", {"sim": {"terrain": "wet_clay", "sensing": "rtk"}}),
+    ("wetclay-ideal-pid", {"sim": {"terrain": "wet_clay", "sensing": "ideal"},
+                           "controller": {"type": "pid"}}),
+    ("sand-rtk-smc-latency", {"sim": {"terrain": "dry_sand", "sensing": "rtk"},
+                              "sensors": {"gnss_latency": 0.2, "gnss_rate": 5.0},
+                              "estimator": {"gnss_latency": 0.2}}),
+    ("sand-rtk-pid-latency-mismatch", {"sim": {"terrain": "dry_sand", "sensing": "rtk"},
+                                       "sensors": {"gnss_latency": 0.12},
+                                       "controller": {"type": "pid"}}),
+    ("mud-rtk-smc", {"sim": {"terrain": "mud", "sensing": "rtk"}}),
+    ("mud-rtk-pid", {"sim": {"terrain": "mud", "sensing": "rtk"}, "controller": {"type": "pid"}}),
+    ("mud-ideal-smc", {"sim": {"terrain": "mud", "sensing": "ideal"}}),
+    ("slope-rtk-smc", {"sim": {"terrain": "lawn_slope10", "sensing": "rtk"}}),
+    ("lawn-rtk-nogyro-smc", {"sim": {"sensing": "rtk"}, "sensors": {"gyro": False}}),
+    ("lawn-rtk-nogyro-pid", {"sim": {"sensing": "rtk"}, "sensors": {"gyro": False},
+                             "controller": {"type": "pid"}}),
+    ("lawn-rtk-heading-smc", {"sim": {"sensing": "rtk"}, "sensors": {"heading": True}}),
+    ("lawn-rtk-noisy-pid", {"sim": {"sensing": "rtk", "seed": 7},
+                            "sensors": {"gnss_noise": 0.05, "gyro_bias": -0.03},
+                            "controller": {"type": "pid"}}),
+    ("circle-rtk-smc-1k", {"sim": {"trajectory": "circle", "sensing": "rtk",
+                                   "plant_rate": 2000.0}, "controller": {"inner_rate": 1000.0}}),
+    ("line-ideal-pid-250", {"sim": {"trajectory": "line", "sensing": "ideal"},
+                            "controller": {"type": "pid", "inner_rate": 250.0}}),
+    ("circle-wetclay-rtk-pid-softstart", {"sim": {"trajectory": "circle", "sensing": "rtk",
+                                                  "terrain": "wet_clay", "soft_start": True},
+                                          "controller": {"type": "pid"}}),
+    ("lawn-rtk-smc-mismatch", {"sim": {"sensing": "rtk"}, "plant": {"m": 19.0, "J": 0.07},
+                               "robot": {"m": 15.0}}),
+    ("lawn-rtk-smc-nocrab-offset", {"sim": {"sensing": "rtk", "initial_offset": [0.3, -0.4, 0.5]},
+                                    "controller": {"crab_feedforward": False,
+                                                   "slip_compensation": False}}),
+    ("asphalt-rtk-smc-fast-outer", {"sim": {"terrain": "asphalt", "sensing": "rtk"},
+                                    "controller": {"outer_rate": 250.0}}),
+    # a run the loop gives up on: it leaves the path and the run stops early
+    ("diverging-pid", {"sim": {"trajectory": "line", "sensing": "ideal",
+                               "initial_offset": [0.0, 4.9, 0.8]},
+                       "controller": {"type": "pid", "kp": 0.2, "ki": 0.0}}),
+]
+DURATION = 6.5  # s: past metrics.SS_START, so the steady-state metrics are compared too
+FULL_LAPS = ("mud-rtk-smc", "lawn-rtk-noisy-pid")  # these run a whole figure-8 lap
+
+
+def _cfg(name: str, over: dict) -> dict:
+    over = {s: dict(v) for s, v in over.items()}
+    if name not in FULL_LAPS:
+        over.setdefault("sim", {}).setdefault("duration", DURATION)
+    return config.load(base=over)
+
+
+def _close(a: object, b: object) -> bool:
+    if isinstance(a, float) and isinstance(b, float):
+        if math.isnan(a) or math.isnan(b):
+            return math.isnan(a) and math.isnan(b)
+        return abs(a - b) <= REL * max(abs(a), abs(b), 1e-300)
+    return a == b
+
+
+def test_twin_draws_the_noise_of_python_random():
+    for seed in (0, 1, 2**31 - 1):
+        r = random.Random(seed)
+        r.gauss(0.0, 1.0)  # a cached second value in the state
+        mt, rs = batch.rng_state(r)
+        got = [batch.rng_gauss(mt, rs, 0.5, 2.0) for _ in range(1500)]
+        assert got == [r.gauss(0.5, 2.0) for _ in range(1500)]
+        assert batch.rng_random(mt, rs) == r.random()
+
+
+@pytest.mark.parametrize("name,over", CASES, ids=[c[0] for c in CASES])
+def test_engine_equals_the_object_path(name, over):
+    cfg = _cfg(name, over)
+    assert batch.unsupported(cfg) is None
+    ref, m_obj = simcmd.run_one(cfg, name, progress=False)
+    res = batch.run(cfg)
+    m_eng = batch.evaluate(cfg)
+    # the same run: the same signals, tick for tick
+    assert len(res.signals["t"]) == len(ref.signals["t"])
+    for sig in sim.SIGNALS:
+        a, b = ref.signals[sig], res.signals[sig]
+        scale = max(1.0, float(np.nanmax(np.abs(a))) if np.isfinite(a).any() else 1.0)
+        assert np.array_equal(np.isnan(a), np.isnan(b)), sig
+        assert np.nanmax(np.abs(a - b), initial=0.0) <= REL * scale, sig
+    # and every metric of `tmrctl sim` (wall time aside)
+    assert set(m_eng) == set(m_obj)
+    bad = {k: (m_obj[k], m_eng[k]) for k in m_obj
+           if k != "wall_s" and not _close(m_obj[k], m_eng[k])}
+    assert not bad, bad
+    if name == "diverging-pid":
+        assert m_obj["diverged"] and len(ref.signals["t"]) < round(DURATION * 500)
+    if cfg["sim"]["sensing"] == "rtk":
+        assert res.info["gnss_fixes"] == ref.info["gnss_fixes"] > 0
+        assert res.info["gyro_bias_est"] == pytest.approx(ref.info["gyro_bias_est"], rel=REL)
+
+
+def test_engine_follows_a_csv_path(tmp_path: Path):
+    path = tmp_path / "path.csv"
+    path.write_text("x,y\n0,0\n3,0\n5,2\n5,5\n2,6\n")
+    cfg = config.load(base={"sim": {"trajectory": str(path), "sensing": "rtk"},
+                            "trajectory": {"speed": 0.6}})
+    _, m_obj = simcmd.run_one(cfg, "csv", progress=False)
+    m_eng = batch.evaluate(cfg)
+    assert all(_close(m_obj[k], m_eng[k]) for k in m_obj if k != "wall_s")
+
+
+FALLBACK_SPEC = """\
+[campaign]
+runs = 2
+seed = 3
+controllers = ["smc"]
+[base]
+sim = { sensing = "rtk", duration = 5.5 }
+[vary]
+"sim.terrain" = { dist = "choice", values = ["lawn", "mud"] }
+[[variant]]
+name = "PRESCRIBED"
+set = { "sim.plant" = "prescribed", "sim.slip_left" = "0.1 + 0.05*sin(t)" }
+"""
+
+
+def test_what_the_engine_does_not_run_takes_the_object_path_and_says_so():
+    spec = campaign_spec.parse(FALLBACK_SPEC)
+    cfg = spec.config(1, "PRESCRIBED")
+    assert "prescribed" in batch.unsupported(cfg)
+    with pytest.raises(batch.Unsupported):
+        batch.run(cfg)
+    m, engine = campaign.evaluate(cfg, "PRESCRIBED")
+    assert engine.startswith("object: ") and "prescribed" in engine
+    _, m_obj = simcmd.run_one(cfg, "x", progress=False)
+    assert all(m[k] == m_obj[k] for k in m if k != "wall_s")
+    rows = campaign.run_batch(spec.text, spec.items())
+    by = {(r["run"], r["variant"]): r for r in rows}
+    assert by[(0, "SMC")]["engine"] == by[(1, "SMC")]["engine"] == "batch"
+    assert by[(0, "PRESCRIBED")]["engine"].startswith("object: ")
+    # the rows of the engine are the object path's rows
+    smc = spec.config(1, "SMC")
+    _, m_smc = simcmd.run_one(smc, "x", progress=False)
+    assert all(_close(by[(1, "SMC")][k], m_smc[k]) for k in m_smc
+               if k not in campaign.NONDETERMINISTIC)
+    text = campaign_report.format_summary(campaign_report.summarize(rows))
+    assert "2 runs on the object path: the batch engine does not run the prescribed" in text
+    assert "SMC: 2 runs" in text and text.count("object path") == 1
+
+
+def test_task_size_follows_the_engine():
+    spec = campaign_spec.parse(FALLBACK_SPEC.replace("runs = 2", "runs = 1000"))
+    assert campaign.task_runs(spec, 2000, 2) == campaign.TASK_RUNS_OBJECT  # has a fallback
+    fast = campaign_spec.parse(FALLBACK_SPEC.split("[[variant]]")[0]
+                               .replace("runs = 2", "runs = 1000"))
+    assert campaign.task_runs(fast, 1000, 2) == campaign.TASK_RUNS_BATCH
+    assert campaign.task_runs(fast, 16, 2) == 2  # four tasks per worker at least
+    assert campaign.task_runs(fast.with_runs(3), 3, 2) == 1
