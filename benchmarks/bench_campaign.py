@@ -1,18 +1,33 @@
-"""Campaign throughput: the issue's 1000-run campaign (figure-8, 500 Hz inner, 1 kHz plant,
-RTK, four terrains, mass +/- 20 %) on the embedded cluster, against today's `tmrctl sim`
-run in two processes (the baseline), plus worker scaling and memory per worker.
+"""Campaign throughput (issue 15): the batch engine against the object path, the 1000-run
+campaign (figure-8, 500 Hz inner, 1 kHz plant, RTK, four terrains, mass +/- 20 %) on the
+embedded cluster against today's `tmrctl sim` run in two processes, worker scaling,
+memory per worker, `tmrctl tune` 100 x 16, and `tmrctl sim` at 1 kHz.
 
-    python benchmarks/bench_campaign.py                 # 1000 runs; baseline on 40
-    python benchmarks/bench_campaign.py --runs 200      # a shorter pass
-    python benchmarks/bench_campaign.py --tune          # also 100 trials x 16 runs
+    python benchmarks/bench_campaign.py engine          # per-core rates, engine vs object
+    python benchmarks/bench_campaign.py campaign        # 1000 runs, embedded default
+    python benchmarks/bench_campaign.py baseline        # tmrctl sim per run, 2 processes
+    python benchmarks/bench_campaign.py scaling         # 1 worker against 2
+    python benchmarks/bench_campaign.py memory          # worker RSS over the runs
+    python benchmarks/bench_campaign.py tune            # 100 trials x 16 runs
+    python benchmarks/bench_campaign.py sim             # tmrctl sim, one lap at 1 kHz
+    python benchmarks/bench_campaign.py all
 
-Targets (issue 15): 1000 runs <= 30 s wall with start-up; >= 3 M plant ticks/s per core;
-two workers >= 1.8 x one; memory per worker flat; tune 100 x 16 <= 5 min.
+Each section prints its figures and the ratio against its baseline, measured in the same
+run; ``--repeat N`` gives the median of N passes. The load average is printed with each
+section: on a shared machine the wall-clock figures are what that load allowed, and the
+CPU-time figures (``engine``) are the per-core rates.
+
+Targets: 1000 runs <= 30 s wall with start-up; >= 3 M plant ticks/s per core; two workers
+>= 1.8 x one; memory per worker flat; tune 100 x 16 <= 5 min; sim >= 50 x real time.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import re
+import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -25,7 +40,6 @@ SPEC = """\
 runs = {runs}
 seed = 1
 controllers = ["smc"]
-batch_size = 10
 [base]
 sim = {{ trajectory = "figure8", sensing = "rtk", plant_rate = 1000.0 }}
 controller = {{ inner_rate = 500.0 }}
@@ -34,16 +48,87 @@ controller = {{ inner_rate = 500.0 }}
 "robot.m" = {{ dist = "uniform", lo = 13.04, hi = 19.56 }}
 """
 TERRAINS = ("asphalt", "lawn", "dry_sand", "wet_clay")
+LAP_PLANT_TICKS = 31416  # one figure-8 lap at 1 kHz
+
+
+def load() -> str:
+    return "load average " + " ".join(f"{x:.1f}" for x in os.getloadavg())
+
+
+def median_of(repeat: int, fn, *args) -> tuple[float, list[float]]:
+    xs = [fn(*args) for _ in range(repeat)]
+    return statistics.median(xs), xs
+
+
+CPU: list[float] = []  # CPU seconds of each campaign's whole process tree
 
 
 def campaign(tmp: Path, runs: int, workers: int | None, tag: str) -> float:
+    """Wall time of `tmrctl campaign` as a user runs it (start-up included); its CPU time
+    (the command, the cluster's nannies and workers) is appended to CPU."""
     spec = tmp / f"{tag}.toml"
     spec.write_text(SPEC.format(runs=runs))
-    cmd = [sys.executable, "-m", "tmrctl.host.campaigncmd", str(spec), "--out",
-           str(tmp / tag), "--no-report"] + (["--workers", str(workers)] if workers else [])
+    out = tmp / f"{tag}-{time.monotonic_ns()}"
+    cmd = [sys.executable, "-m", "tmrctl.host.campaigncmd", str(spec), "--out", str(out),
+           "--no-report"] + (["--workers", str(workers)] if workers else [])
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    CPU.append(r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime)
+    return wall
+
+
+def sec_engine(a: argparse.Namespace) -> None:
+    """Per-core rates (CPU time) of the engine's closed loop, of a whole run on the engine
+    (config, build, loop and metrics) and of the object path, on the same draws."""
+    from tmrctl.hil import batch
+    from tmrctl.host import campaign_spec, simcmd
+
+    spec = campaign_spec.parse(SPEC.format(runs=100))
+    cfgs = [spec.config(k, "SMC") for k in range(a.engine_runs)]
+    batch.evaluate(cfgs[0])  # compiled code loaded, reference table built
+    loop_cpu = whole_cpu = 0.0
+    for cfg in cfgs:
+        loop_cpu += batch.run(cfg).info["loop_cpu_s"]
+        c0 = time.process_time()
+        batch.evaluate(cfg)
+        whole_cpu += time.process_time() - c0
+    k_obj = max(2, a.engine_runs // 10)
+    c0 = time.process_time()
+    for cfg in cfgs[:k_obj]:
+        simcmd.run_one(cfg, "x", progress=False)
+    obj_cpu = (time.process_time() - c0) / k_obj
+    n = len(cfgs)
+    ticks = LAP_PLANT_TICKS * n
+    per_run = whole_cpu / n
+    print(f"[engine] {load()}")
+    print(f"  closed loop on the engine: {ticks / loop_cpu / 1e6:.2f} M plant ticks/s per "
+          f"core (target >= 3), {1e3 * loop_cpu / n:.1f} ms CPU a lap")
+    print(f"  whole run on the engine (build, loop, metrics): {1e3 * per_run:.1f} ms CPU, "
+          f"{LAP_PLANT_TICKS / per_run / 1e6:.2f} M plant ticks/s per core")
+    print(f"  object path (tmrctl sim's evaluation): {1e3 * obj_cpu:.0f} ms CPU a run; "
+          f"engine / object: {obj_cpu / per_run:.1f} x per run, "
+          f"{obj_cpu / (loop_cpu / n):.0f} x on the loop alone")
+
+
+def sec_campaign(a: argparse.Namespace, tmp: Path) -> None:
+    CPU.clear()
+    med, xs = median_of(a.repeat, campaign, tmp, a.runs, None, "full")
+    cpu = statistics.median(CPU)
+    print(f"[campaign] {load()}")
+    print(f"  {a.runs} runs, embedded default (2 workers), start-up included: median "
+          f"{med:.1f} s wall of {[round(x, 1) for x in xs]} (target <= 30 s for 1000); "
+          f"{a.runs * LAP_PLANT_TICKS / med / 2 / 1e6:.2f} M plant ticks/s per core "
+          "(wall, start-up included)")
+    print(f"  CPU time of the whole campaign (command, nannies, workers): {cpu:.1f} s, "
+          f"{cpu / a.runs * 1e3:.0f} ms a run; on 2 free cores that is about "
+          f"{cpu / 2:.1f} s wall plus the serial part of start-up")
+    b = baseline(tmp, a.baseline_runs)
+    per = b / a.baseline_runs
+    print(f"  baseline: tmrctl sim per run in 2 processes, {a.baseline_runs} runs in {b:.1f} s"
+          f" = {per * 1000:.0f} s per 1000 runs; campaign speed-up {per * a.runs / med:.1f} x")
 
 
 def baseline(tmp: Path, runs: int) -> float:
@@ -61,65 +146,120 @@ def baseline(tmp: Path, runs: int) -> float:
     return time.perf_counter() - t0
 
 
-def worker_memory(runs: int) -> list[float]:
-    """RSS of each embedded worker (MB) after every block of runs."""
+def _execute_time(runs: int, workers: int) -> float:
+    """Wall time of the campaign's work on an already started cluster (no start-up)."""
     from distributed import Client, LocalCluster
 
     from tmrctl.host import campaign as camp
     from tmrctl.host import campaign_spec
 
     spec = campaign_spec.parse(SPEC.format(runs=runs))
-    out = []
-    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None) as c, \
-            Client(c) as cl:
-        import psutil
+    with tempfile.TemporaryDirectory() as d, \
+            LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=None,
+                         host="127.0.0.1") as c, Client(c) as cl:
+        cl.run(lambda: __import__("tmrctl.hil.batch"))  # compiled code loaded everywhere
+        camp.prepare_out(Path(d) / "w", spec.with_runs(workers * 2), False)
+        camp.execute(spec.with_runs(workers * 2), Path(d) / "w", cl)  # warm
+        camp.prepare_out(Path(d) / "o", spec, False)
+        t0 = time.perf_counter()
+        camp.execute(spec, Path(d) / "o", cl)
+        return time.perf_counter() - t0
 
-        for block in range(0, runs, 20):
-            items = [(r, "SMC") for r in range(block, min(runs, block + 20))]
+
+def sec_scaling(a: argparse.Namespace, tmp: Path) -> None:
+    n = a.scaling_runs
+    w1, x1 = median_of(a.repeat, _execute_time, n, 1)
+    w2, x2 = median_of(a.repeat, _execute_time, n, 2)
+    c1, _ = median_of(a.repeat, campaign, tmp, n, 1, "w1")
+    c2, _ = median_of(a.repeat, campaign, tmp, n, 2, "w2")
+    print(f"[scaling] {load()}")
+    print(f"  {n} runs on a started cluster: 1 worker {w1:.1f} s {x1}, 2 workers {w2:.1f} s "
+          f"{x2}: {w1 / w2:.2f} x (target >= 1.8)")
+    print(f"  the same as `tmrctl campaign` with start-up: 1 worker {c1:.1f} s, 2 workers "
+          f"{c2:.1f} s: {c1 / c2:.2f} x")
+
+
+def sec_memory(a: argparse.Namespace) -> None:
+    """RSS of one embedded worker (MB) after every block of runs."""
+    import psutil
+    from distributed import Client, LocalCluster
+
+    from tmrctl.host import campaign as camp
+    from tmrctl.host import campaign_spec
+
+    spec = campaign_spec.parse(SPEC.format(runs=a.memory_runs))
+    out = []
+    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None,
+                      host="127.0.0.1") as c, Client(c) as cl:
+        for block in range(0, a.memory_runs, 50):
+            items = [(r, "SMC") for r in range(block, min(a.memory_runs, block + 50))]
             cl.submit(camp.run_batch, spec.text, items, pure=False).result()
             rss = cl.run(lambda: psutil.Process().memory_info().rss / 1e6)
-            out.append(round(next(iter(rss.values())), 1))
-    return out
+            out.append(round(next(iter(rss.values()))))
+    print(f"[memory] worker RSS after each 50 runs (MB): {out}")
+
+
+def sec_tune(a: argparse.Namespace, tmp: Path) -> None:
+    spec = tmp / "tune.toml"
+    spec.write_text(SPEC.format(runs=1) + "[tune]\ndraws = 16\nvalidation_draws = 16\n")
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "tmrctl.host.tune", str(spec), "--controller",
+                    "pid", "--trials", str(a.trials), "--out", str(tmp / f"tune{t0}")],
+                   check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    wall = time.perf_counter() - t0
+    print(f"[tune] {load()}")
+    print(f"  tmrctl tune {a.trials} trials x 16 runs (+ 2 x 16 validation): {wall:.0f} s "
+          f"(target <= 300 s for 100 trials); {wall / (a.trials * 16 + 32) * 1e3:.0f} ms a "
+          "run, start-up included")
+
+
+def sec_sim(a: argparse.Namespace, tmp: Path) -> None:
+    rates = []
+    for k in range(a.repeat):
+        p = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "sim", "--sensing",
+                            "rtk", "--set", "controller.inner_rate=1000", "--no-figures",
+                            "--out", str(tmp / f"sim{k}")], capture_output=True, text=True,
+                           check=True)
+        rates.append(float(re.search(r"\((\d+) x real time\)", p.stdout).group(1)))
+    print(f"[sim] {load()}")
+    print(f"  tmrctl sim, one lap, 1 kHz inner, terrain plant, RTK, MCAP written: median "
+          f"{statistics.median(rates):.0f} x real time of {rates} (target >= 50)")
 
 
 def main() -> int:
     p = argparse.ArgumentParser()
+    p.add_argument("sections", nargs="*", default=["engine", "campaign"],
+                   choices=("engine", "campaign", "scaling", "memory", "tune", "sim", "all",
+                            "baseline"))
     p.add_argument("--runs", type=int, default=1000)
-    p.add_argument("--baseline-runs", type=int, default=40)
-    p.add_argument("--tune", action="store_true")
+    p.add_argument("--baseline-runs", type=int, default=20)
+    p.add_argument("--engine-runs", type=int, default=40)
+    p.add_argument("--scaling-runs", type=int, default=200)
+    p.add_argument("--memory-runs", type=int, default=300)
+    p.add_argument("--trials", type=int, default=100)
+    p.add_argument("--repeat", type=int, default=3)
     a = p.parse_args()
-    lap_ticks = 31.4159 * 1000  # plant ticks per lap at 1 kHz
+    secs = set(a.sections)
+    if "all" in secs:
+        secs = {"engine", "campaign", "scaling", "memory", "tune", "sim"}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        wall = campaign(tmp, a.runs, None, "full")
-        print(f"campaign, {a.runs} runs, embedded default: {wall:.1f} s wall "
-              f"(target <= 30 s for 1000); {a.runs * lap_ticks / wall / 2 / 1e6:.2f} M plant "
-              "ticks/s per core (target >= 3)")
-        b = baseline(tmp, a.baseline_runs)
-        per = b / a.baseline_runs
-        print(f"baseline: tmrctl sim in 2 processes, {a.baseline_runs} runs in {b:.1f} s = "
-              f"{per * 1000:.0f} s per 1000 runs; campaign / baseline speed-up "
-              f"{per * a.runs / wall:.2f} x")
-        n = max(20, a.runs // 5)
-        w1 = campaign(tmp, n, 1, "w1")
-        w2 = campaign(tmp, n, 2, "w2")
-        print(f"scaling on {n} runs: 1 worker {w1:.1f} s, 2 workers {w2:.1f} s: "
-              f"{w1 / w2:.2f} x (target >= 1.8; start-up included)")
-        if a.tune:
-            spec = tmp / "tune.toml"
-            spec.write_text(SPEC.format(runs=1) + "[tune]\ndraws = 16\nvalidation_draws = 16\n")
-            t0 = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "tmrctl.host.tune", str(spec),
-                            "--controller", "pid", "--trials", "100", "--out",
-                            str(tmp / "tune")], check=True, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.DEVNULL)
-            print(f"tune 100 trials x 16 runs: {time.perf_counter() - t0:.0f} s "
-                  "(target <= 300 s)")
-    try:
-        mem = worker_memory(100)
-        print(f"worker RSS after each 20 runs (MB): {mem}")
-    except ImportError:
-        print("worker memory: psutil not installed")
+        if "engine" in secs:
+            sec_engine(a)
+        if "campaign" in secs:
+            sec_campaign(a, tmp)
+        elif "baseline" in secs:
+            b = baseline(tmp, a.baseline_runs)
+            print(f"[baseline] {load()}: {a.baseline_runs} runs in {b:.1f} s = "
+                  f"{b / a.baseline_runs * 1000:.0f} s per 1000 runs")
+        if "scaling" in secs:
+            sec_scaling(a, tmp)
+        if "memory" in secs:
+            sec_memory(a)
+        if "tune" in secs:
+            sec_tune(a, tmp)
+        if "sim" in secs:
+            sec_sim(a, tmp)
     return 0
 
 

@@ -54,7 +54,7 @@ TWOPI = 2.0 * math.pi
  P_FR, P_T, P_ZL, P_ZR, P_N) = range(20)
 # plant parameters
 (Q_M, Q_B, Q_L, Q_R, Q_IZ, Q_J, Q_MUW, Q_TMAX, Q_LAG, Q_MU, Q_K, Q_MUROLL, Q_MUT, Q_SLOPE,
- Q_SIGMA, Q_G, Q_VROLL, Q_VTURN, Q_N) = range(19)
+ Q_SIGMA, Q_G, Q_VROLL, Q_VTURN, Q_LAGA, Q_COSA, Q_NLOAD, Q_N) = range(22)
 # sensors: parameters and state (the GNSS fixes in flight are a ring in their own array)
 (S_KENC, S_PERIOD, S_NOISE, S_LAT, S_VNOISE, S_HASGYRO, S_GNOISE, S_GBIAS, S_HASHD,
  S_HNOISE, S_NEXT, S_HEAD, S_COUNT, S_N) = range(14)
@@ -201,20 +201,32 @@ def lateral_velocity(v_y: float, v_y_grip: float, v_x: float, w: float, mu_t: fl
 
 
 @njit(**JIT)
+def plant_constants(q: np.ndarray, dt: float) -> None:
+    """What TerrainPlant.step computes afresh each step but is fixed for a run at step dt
+    (the same expressions, so the same values): the drive lag's factor, cos of the grade,
+    the load per track."""
+    tau = q[Q_LAG]
+    q[Q_LAGA] = 1.0 - math.exp(-dt / tau) if tau > 0.0 else 1.0
+    grade = q[Q_SLOPE]
+    cos_a = 1.0 / math.sqrt(1.0 + grade * grade)
+    q[Q_COSA] = cos_a
+    q[Q_NLOAD] = 0.5 * q[Q_M] * q[Q_G] * cos_a
+
+
+@njit(**JIT)
 def plant_step(s: np.ndarray, q: np.ndarray, dt: float, T_l: float, T_r: float) -> None:
-    """TerrainPlant.step (brakes released, as in simulation)."""
+    """TerrainPlant.step (brakes released, as in simulation); plant_constants(q, dt) first."""
     G, V_ROLL = q[Q_G], q[Q_VROLL]
     tm = q[Q_TMAX]
     T_l = tm if T_l > tm else (-tm if T_l < -tm else T_l)
     T_r = tm if T_r > tm else (-tm if T_r < -tm else T_r)
-    tau = q[Q_LAG]
-    a = 1.0 - math.exp(-dt / tau) if tau > 0.0 else 1.0
+    a = q[Q_LAGA]
     s[P_TL] += a * (T_l - s[P_TL])
     s[P_TR] += a * (T_r - s[P_TR])
     grade = q[Q_SLOPE]
-    cos_a = 1.0 / math.sqrt(1.0 + grade * grade)
+    cos_a = q[Q_COSA]
     m = q[Q_M]
-    N = 0.5 * m * G * cos_a
+    N = q[Q_NLOAD]
     muN = q[Q_MU] * N
     L = q[Q_L]
     sg = q[Q_SIGMA]
@@ -237,7 +249,9 @@ def plant_step(s: np.ndarray, q: np.ndarray, dt: float, T_l: float, T_r: float) 
     rr = q[Q_MUROLL] * N
     R_l = rr * math.tanh(v_l / V_ROLL)
     R_r = rr * math.tanh(v_r / V_ROLL)
-    g_along = G * grade * cos_a * math.cos(s[P_PHI])
+    phi = s[P_PHI]
+    c_phi = math.cos(phi)
+    g_along = G * grade * cos_a * c_phi
     v_x += dt * ((F_l + F_r - R_l - R_r) / m - g_along + w * v_y)
     mu_t = q[Q_MUT]
     eps = icr_offset(v_x, w, L, mu_t, G)
@@ -255,8 +269,7 @@ def plant_step(s: np.ndarray, q: np.ndarray, dt: float, T_l: float, T_r: float) 
     s[P_ZR] = (s[P_ZR] + dt * (ur - v_r)) / (1.0 + dt * max(abs(ur), abs(v_r)) / sg)
     s[P_SL] = 1.0 - v_l / ul if abs(ul) > 0.05 else 0.0
     s[P_SR] = 1.0 - v_r / ur if abs(ur) > 0.05 else 0.0
-    phi = s[P_PHI]
-    c, sn = math.cos(phi), math.sin(phi)
+    c, sn = c_phi, math.sin(phi)
     s[P_X] += (v_x * c - v_y * sn) * dt
     s[P_Y] += (v_x * sn + v_y * c) * dt
     ph = phi + w * dt
@@ -820,6 +833,7 @@ def closed_loop(table: np.ndarray, n: int, dt: float, nsub: int, ideal: bool,
     """Run to the end or to divergence; every tick's signals (sim.SIGNALS) into the
     columns of ``out``. Returns the number of ticks recorded."""
     dtp = dt / nsub
+    plant_constants(q, dtp)
     fx = np.empty(5)
     has_obs = kc[K_HASOBS] != 0.0
     for k in range(n):
@@ -1092,18 +1106,18 @@ def run(cfg: dict[str, dict[str, Any]]) -> sim.SimResult:
         mt, rs = np.zeros(MT_N, dtype=np.int64), np.zeros(R_N)
     a = _stack_arrays(sc)
     out = np.empty((len(sim.SIGNALS), n))
-    wall0 = time.perf_counter()
+    wall0, cpu0 = time.perf_counter(), time.process_time()
     cnt = closed_loop(table, n, dt, nsub, sc.sensors is None, ps, q, se, ring, mt, rs,
                       a["trl"], a["trr"], a["es"], a["eh"], a["st"], a["kc"], a["u"],
                       a["ll"], a["lr"], a["o"], out, sim.DIVERGE_M, sim.RUNAWAY_M)
-    wall = time.perf_counter() - wall0
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     sig = {name: np.ascontiguousarray(out[j, :cnt]) for j, name in enumerate(sim.SIGNALS)}
     info: dict[str, Any] = {**sc.start, "terrain": sc.plant.terrain.name,
                             "trajectory": sc.trajectory.name, "inner_rate": inner_rate,
                             "plant_rate": inner_rate * nsub,
                             "outer_rate": inner_rate / sc.stack.ctrl.outer_every,
                             "torque_max": sc.robot.torque_max, "broke_off": cnt < n,
-                            "engine": "batch"}
+                            "engine": "batch", "loop_cpu_s": cpu}
     if sc.sensors is not None:
         es = a["es"]
         info.update(gnss_fixes=int(es[E_FIXES]), gnss_rejected=int(es[E_REJ]),
