@@ -39,7 +39,7 @@ TERRAINS = ("asphalt", "lawn", "dry_sand", "wet_clay")
 def campaign(tmp: Path, runs: int, workers: int | None, tag: str) -> float:
     spec = tmp / f"{tag}.toml"
     spec.write_text(SPEC.format(runs=runs))
-    cmd = [sys.executable, "-m", "tmrctl.host.campaigncmd", str(spec), "--out",
+    cmd = [sys.executable, "-m", "tmrctl.host.campaign.command", str(spec), "--out",
            str(tmp / tag), "--no-report"] + (["--workers", str(workers)] if workers else [])
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -65,8 +65,8 @@ def worker_memory(runs: int) -> list[float]:
     """RSS of each embedded worker (MB) after every block of runs."""
     from distributed import Client, LocalCluster
 
-    from tmrctl.host import campaign as camp
-    from tmrctl.host import campaign_spec
+    from tmrctl.host.campaign import runner as camp
+    from tmrctl.host.campaign import spec as campaign_spec
 
     spec = campaign_spec.parse(SPEC.format(runs=runs))
     out = []
@@ -109,7 +109,7 @@ def main() -> int:
             spec = tmp / "tune.toml"
             spec.write_text(SPEC.format(runs=1) + "[tune]\ndraws = 16\nvalidation_draws = 16\n")
             t0 = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "tmrctl.host.tune", str(spec),
+            subprocess.run([sys.executable, "-m", "tmrctl.host.campaign.tune", str(spec),
                             "--controller", "pid", "--trials", "100", "--out",
                             str(tmp / "tune")], check=True, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL)

@@ -46,10 +46,10 @@ from bench_service import (
 )
 
 from tmrctl.firmware import config as config_mod
-from tmrctl.firmware.devices.gnss import NmeaParser
-from tmrctl.firmware.geodesy import LocalTangentPlane
-from tmrctl.firmware.rt import die_with_parent
-from tmrctl.hil.devices.nmea_emitter import (
+from tmrctl.firmware.devices.gnss.geodesy import LocalTangentPlane
+from tmrctl.firmware.devices.gnss.receiver import NmeaParser
+from tmrctl.firmware.runtime.realtime import die_with_parent
+from tmrctl.hil.peers.gnss.nmea import (
     FAKE_UBX_PVT,
     FAKE_UBX_RAWX,
     SimFix,

@@ -20,7 +20,7 @@ import tempfile
 from pathlib import Path
 
 from tmrctl.firmware import config
-from tmrctl.hil.devices.rtcm_base import BaseStation
+from tmrctl.hil.peers.gnss.rtcm_base import BaseStation
 from tmrctl.host.demo import run_demo
 
 

@@ -24,8 +24,8 @@ import re
 import threading
 import time
 
-from tmrctl.firmware.rt import setup_realtime
-from tmrctl.firmware.timing import FixedRateClock, TimingStats
+from tmrctl.firmware.runtime.realtime import setup_realtime
+from tmrctl.firmware.runtime.timing import FixedRateClock, TimingStats
 
 
 def busy(seconds: float) -> None:

@@ -1,7 +1,7 @@
 """The PLC exchange of one inner tick: COMMAND write + STATUS read, PC side.
 
 The S7 peer (python-snap7's Server running the PLC program) in its own process, as
-``python -m tmrctl.hil.devices.s7_peer``. For each way of doing the exchange, N ticks
+``python -m tmrctl.hil.peers.plc.s7``. For each way of doing the exchange, N ticks
 at 500 Hz; per tick the wall time of the exchange and the CPU time this process spent
 on it (``time.thread_time``: what the loop thread pays, waiting excluded). Baseline,
 measured in the same run: python-snap7's own ``Client.db_write`` + ``Client.db_read``.
@@ -26,10 +26,10 @@ from collections.abc import Callable
 
 import snap7
 
-from tmrctl.firmware.devices.plc_blocks import COMMAND_SIZE, STATUS_SIZE
-from tmrctl.firmware.devices.plc_s7 import S7Plc
-from tmrctl.firmware.timing import FixedRateClock
-from tmrctl.hil.devices.s7_peer import PeerProcess
+from tmrctl.firmware.devices.plc.blocks import COMMAND_SIZE, STATUS_SIZE
+from tmrctl.firmware.devices.plc.s7 import S7Plc
+from tmrctl.firmware.runtime.timing import FixedRateClock
+from tmrctl.hil.peers.plc.s7 import PeerProcess
 
 
 def run(exchange: Callable[[], None], ticks: int) -> tuple[float, float, float]:

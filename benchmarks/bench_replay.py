@@ -79,13 +79,14 @@ print(n, time.perf_counter() - t0)
 
 PROJECT_ITER = """
 import sys, time
-from tmrctl.host.mcaplog import iter_messages
+from tmrctl.host.log.mcap_log import iter_messages
 t0 = time.perf_counter()
 n = sum(1 for _ in iter_messages(sys.argv[1], topics=["/tick"]))
 print(n, time.perf_counter() - t0)
 """
 
-IMPORTS = "import tmrctl.host.replay, tmrctl.host.logload, tmrctl.host.rerun, numpy, matplotlib"
+IMPORTS = ("import tmrctl.host.analysis.replay, tmrctl.host.log.load, "
+           "tmrctl.host.analysis.rerun, numpy, matplotlib")
 
 
 def main() -> int:
@@ -106,7 +107,7 @@ def main() -> int:
     print(f"logs: {long_log} ({a.minutes:g} min, {size:.0f} MB, written in {gen_long:.0f} s), "
           f"{short_log} ({a.short_minutes:g} min, {gen_short:.0f} s)")
 
-    from tmrctl.host.logscan import JSON_DECODER
+    from tmrctl.host.log.scan import JSON_DECODER
 
     w_raw, rss_raw, out = timed([PY, "-c", RAW_ITER, str(long_log)])
     n_raw, t_raw = out.split()

@@ -4,7 +4,7 @@ Measures the targets of the loop-service issue on this machine and prints each f
 with its target and a ratio against a baseline measured in the same invocation:
 
 1. Loop timing (``tmrctl run`` as a subprocess, SCHED_FIFO where allowed, as deployed):
-   the S7 peer in its own process (``python -m tmrctl.hil.devices.s7_peer``; it answers
+   the S7 peer in its own process (``python -m tmrctl.hil.peers.plc.s7``; it answers
    from SCHED_FIFO 75 threads where allowed, below the service's 80, as the HIL bench's
    PLC does: a PLC answers promptly, ``--plc-rt-priority``), the
    encoder card emulator on udp_multicast (a thread of this process, one cycle per
@@ -67,19 +67,19 @@ from pathlib import Path
 from typing import Any
 
 from tmrctl.firmware import config as config_mod
-from tmrctl.firmware import ctl_client
+from tmrctl.firmware.cli import ctl as ctl_client
 from tmrctl.firmware.devices.base import create
-from tmrctl.firmware.devices.plc_blocks import PlcCommand
-from tmrctl.firmware.geodesy import LocalTangentPlane
-from tmrctl.firmware.rt import die_with_parent, freeze_gc, setup_realtime
-from tmrctl.firmware.service import Service, build_devices
-from tmrctl.firmware.timing import FixedRateClock, TimingStats
-from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
-from tmrctl.hil.devices.gnss_pty import PtyGnss
-from tmrctl.hil.devices.nmea_emitter import SimFix
-from tmrctl.hil.devices.plc_logic import PlcProgram
-from tmrctl.hil.devices.s7_peer import PeerProcess
+from tmrctl.firmware.devices.gnss.geodesy import LocalTangentPlane
+from tmrctl.firmware.devices.plc.blocks import PlcCommand
+from tmrctl.firmware.runtime.realtime import die_with_parent, freeze_gc, setup_realtime
+from tmrctl.firmware.runtime.service import Service, build_devices
+from tmrctl.firmware.runtime.timing import FixedRateClock, TimingStats
 from tmrctl.hil.fakeclock import FakeClockService, WheelPlant
+from tmrctl.hil.peers.encoder.can_card import EncoderCardEmulator
+from tmrctl.hil.peers.gnss.nmea import SimFix
+from tmrctl.hil.peers.gnss.pty import PtyGnss
+from tmrctl.hil.peers.plc.program import PlcProgram
+from tmrctl.hil.peers.plc.s7 import PeerProcess
 
 CAN_GROUP = "239.74.163.21"
 ORIGIN = (48.0, 11.0, 500.0)
@@ -372,7 +372,7 @@ log_level = "warning"
 
 def read_log_timing(log_dir: Path) -> dict:
     """The last /timing message of the recorder's MCAP log (stage costs)."""
-    from tmrctl.host.mcaplog import iter_messages  # host tool, only for this report
+    from tmrctl.host.log.mcap_log import iter_messages  # host tool, only for this report
 
     logs = sorted(log_dir.glob("*.mcap"))
     last: dict = {}
@@ -600,14 +600,17 @@ def bench_tick_bare(seconds: float = 6.0, rate: float = 500.0) -> dict:
     in the same run as the real one (the VM's speed moves by up to 2x between runs)."""
     import snap7  # the S7 client, as the adapter's connector opens it
 
-    from tmrctl.firmware.devices.can_frames import SocketcanFrameReader
-    from tmrctl.firmware.devices.encoder_can import (
+    from tmrctl.firmware.control.estimator import PoseEstimator, WheelSpeedTracker
+    from tmrctl.firmware.control.robot import RobotParams
+    from tmrctl.firmware.control.speed_loops import SuperTwistingSpeedLoop
+    from tmrctl.firmware.devices.encoder.can_card import (
         COUNTS_FRAME,
         STATUS_FRAME,
         crc8_j1850,
         dbc_ids,
     )
-    from tmrctl.firmware.devices.plc_blocks import (
+    from tmrctl.firmware.devices.encoder.frames import SocketcanFrameReader
+    from tmrctl.firmware.devices.plc.blocks import (
         COMMAND_SIZE,
         DB_COMMAND_DEFAULT,
         DB_STATUS_DEFAULT,
@@ -615,10 +618,7 @@ def bench_tick_bare(seconds: float = 6.0, rate: float = 500.0) -> dict:
         pack_command_into,
         unpack_status_into,
     )
-    from tmrctl.firmware.devices.plc_s7 import S7Jobs
-    from tmrctl.firmware.estimator import PoseEstimator, WheelSpeedTracker
-    from tmrctl.firmware.lower import SuperTwistingSpeedLoop
-    from tmrctl.firmware.robot import RobotParams
+    from tmrctl.firmware.devices.plc.s7 import S7Jobs
 
     p = RobotParams.from_config(config_mod.load()["robot"])
     ids = dbc_ids()

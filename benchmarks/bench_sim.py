@@ -19,8 +19,8 @@ import time
 import numpy as np
 
 from tmrctl.firmware import config
-from tmrctl.firmware.controller import build_controller
-from tmrctl.firmware.reference import Figure8
+from tmrctl.firmware.control.chained import build_controller
+from tmrctl.firmware.control.reference import Figure8
 from tmrctl.hil import sim
 
 PAPER_SIMULINK_S = 17.5

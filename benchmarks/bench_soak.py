@@ -36,8 +36,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tmrctl.firmware import ctl_client
-from tmrctl.firmware.rt import die_with_parent
+from tmrctl.firmware.cli import ctl as ctl_client
+from tmrctl.firmware.runtime.realtime import die_with_parent
 from tmrctl.hil.bench import service_overrides
 
 MIB = 1024 * 1024

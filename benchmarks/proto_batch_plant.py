@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from tmrctl.firmware import config
-from tmrctl.firmware.robot import G, RobotParams
+from tmrctl.firmware.control.robot import G, RobotParams
 from tmrctl.hil import terrain as terrain_mod
 from tmrctl.hil.plant import V_ROLL, V_TURN, TerrainPlant
 

@@ -14,7 +14,7 @@ sits behind emulated devices that speak the robot's real protocols on loopback:
   origin.
 
 Time is real by default: the bench runs on its own fixed-rate clock. In lockstep the
-bench drives the service tick by tick over a Unix socket (tmrctl.firmware.lockstep).
+bench drives the service tick by tick over a Unix socket (tmrctl.firmware.runtime.lockstep).
 
 The bench prints where each device listens and writes it to ``endpoints.json`` in its
 workdir, and beside it ``service.toml``: the bench's own config with the device keys
@@ -43,23 +43,23 @@ from typing import Any
 
 import can
 
-from tmrctl.firmware import cliargs
 from tmrctl.firmware import config as config_mod
-from tmrctl.firmware.cliargs import output_dir_problem, output_file_problem, seconds
-from tmrctl.firmware.devices.can_frames import open_bus
-from tmrctl.firmware.devices.gnss import Quality
-from tmrctl.firmware.geodesy import LocalTangentPlane
-from tmrctl.firmware.lockstep import BenchLockstep
-from tmrctl.firmware.timing import FixedRateClock
+from tmrctl.firmware.cli import args as cliargs
+from tmrctl.firmware.cli.args import output_dir_problem, output_file_problem, seconds
+from tmrctl.firmware.devices.encoder.frames import open_bus
+from tmrctl.firmware.devices.gnss.geodesy import LocalTangentPlane
+from tmrctl.firmware.devices.gnss.receiver import Quality
+from tmrctl.firmware.runtime.lockstep import BenchLockstep
+from tmrctl.firmware.runtime.timing import FixedRateClock
 from tmrctl.hil import sim
 from tmrctl.hil.benchtiming import BenchTiming
-from tmrctl.hil.devices import nmea_emitter
-from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
-from tmrctl.hil.devices.f9p import F9pEmulator
-from tmrctl.hil.devices.gnss_pty import PtyGnss
-from tmrctl.hil.devices.ntrip_caster import BenchCaster
-from tmrctl.hil.devices.plc_logic import PlcProgram
-from tmrctl.hil.devices.rtcm_base import BaseStation
+from tmrctl.hil.peers.encoder.can_card import EncoderCardEmulator
+from tmrctl.hil.peers.gnss import nmea as nmea_emitter
+from tmrctl.hil.peers.gnss.f9p import F9pEmulator
+from tmrctl.hil.peers.gnss.ntrip_caster import BenchCaster
+from tmrctl.hil.peers.gnss.pty import PtyGnss
+from tmrctl.hil.peers.gnss.rtcm_base import BaseStation
+from tmrctl.hil.peers.plc.program import PlcProgram
 from tmrctl.hil.plant import LiftedPlant
 from tmrctl.hil.sensors import GnssFixSim, SimSensors
 from tmrctl.hil.truthlog import TruthWriter
@@ -201,7 +201,7 @@ class Bench:
                           torque_limit_nm=self.cfg["robot"]["torque_max"])
         prog.dc_bus_v = 48.0
         if self.plc_kind == "s7":
-            from tmrctl.hil.devices.s7_peer import S7Peer
+            from tmrctl.hil.peers.plc.s7 import S7Peer
 
             self.peer = S7Peer(prog, port=self.cfg["bench"]["plc_port"], drive=self._drive)
             # real time: answer promptly, below the service's control thread. Lockstep:
@@ -212,7 +212,7 @@ class Bench:
                                      else max(1, svc_prio - 5))
             self.peer.start()
         else:
-            from tmrctl.hil.devices.modbus_peer import ModbusPeer
+            from tmrctl.hil.peers.plc.modbus import ModbusPeer
 
             self.peer = ModbusPeer(prog, port=self.cfg["bench"]["plc_port"],
                                    drive=self._drive).start()
@@ -458,7 +458,7 @@ class Bench:
     def run_realtime(self, duration: float) -> None:
         """Run on the bench's own clock at the plant rate until duration or a signal."""
         dt_p = self.inner_dt / self.nsub
-        from tmrctl.firmware.rt import setup_realtime
+        from tmrctl.firmware.runtime.realtime import setup_realtime
 
         # below the service's control thread, above everything at normal priority
         self.rt_report = setup_realtime(priority=self.rt_priority).describe()
@@ -596,7 +596,7 @@ def main(argv: list[str] | None = None) -> int:
                     "service.rt_priority - 10: below the service's loop)")
     a = ap.parse_args(argv)
     if a.cpu >= 0:
-        from tmrctl.firmware.rt import pin_to_cpu
+        from tmrctl.firmware.runtime.realtime import pin_to_cpu
 
         print(f"tmrctl hil: {pin_to_cpu(a.cpu)}", file=sys.stderr)
     try:

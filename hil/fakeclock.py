@@ -16,9 +16,9 @@ from typing import Any
 
 from tmrctl.firmware import config as config_mod
 from tmrctl.firmware.devices.base import create
-from tmrctl.firmware.devices.plc_blocks import PlcCommand
-from tmrctl.firmware.service import Service
-from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
+from tmrctl.firmware.devices.plc.blocks import PlcCommand
+from tmrctl.firmware.runtime.service import Service
+from tmrctl.hil.peers.encoder.can_card import EncoderCardEmulator
 
 
 class WheelPlant:

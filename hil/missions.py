@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from tmrctl.firmware import ctl_client
-from tmrctl.firmware.rt import die_with_parent
+from tmrctl.firmware.cli import ctl as ctl_client
+from tmrctl.firmware.runtime.realtime import die_with_parent
 from tmrctl.hil.bench import BenchError, service_overrides
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 
-from tmrctl.firmware.robot import G, RobotParams, icr_offset
+from tmrctl.firmware.control.robot import G, RobotParams, icr_offset
 from tmrctl.hil.slipexpr import SlipFunction, slip_function  # noqa: F401 (re-exported)
 from tmrctl.hil.terrain import Terrain
 

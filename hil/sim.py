@@ -17,9 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from tmrctl.firmware import metrics, reference
-from tmrctl.firmware.robot import RobotParams
-from tmrctl.firmware.stack import ControlStack, StepInput
+from tmrctl.firmware import metrics
+from tmrctl.firmware.control import reference
+from tmrctl.firmware.control.robot import RobotParams
+from tmrctl.firmware.control.step import ControlStack, StepInput
 from tmrctl.hil import terrain as terrain_mod
 from tmrctl.hil.plant import Plant, PrescribedSlipPlant, TerrainPlant
 from tmrctl.hil.sensors import SimSensors

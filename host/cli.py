@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from tmrctl.firmware import cliargs
+from tmrctl.firmware.cli import args as cliargs
 
 
 def _delegate(module: str, argv: list[str]) -> int:
@@ -18,20 +18,20 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     # tools with their own argument parsers
     if argv[:2] == ["probe", "gnss"]:
-        return _delegate("tmrctl.firmware.probe_gnss", argv[2:])
+        return _delegate("tmrctl.firmware.cli.probe_gnss", argv[2:])
     if argv[:2] == ["probe", "ntrip"]:
-        from tmrctl.firmware.ntrip import probe
+        from tmrctl.firmware.devices.gnss.ntrip import probe
 
         return probe(argv[2:])
     if argv[:1] == ["ctl"]:
-        return _delegate("tmrctl.firmware.ctl_client", argv[1:])
+        return _delegate("tmrctl.firmware.cli.ctl", argv[1:])
     if argv[:1] == ["commission"]:
-        return _delegate("tmrctl.firmware.commission_client", argv[1:])
-    delegated = {"record": "tmrctl.host.record", "replay": "tmrctl.host.replay",
-                 "report": "tmrctl.host.report", "run": "tmrctl.firmware.service",
-                 "config": "tmrctl.firmware.config_check", "hil": "tmrctl.hil.bench",
-                 "demo": "tmrctl.host.demo", "campaign": "tmrctl.host.campaigncmd",
-                 "tune": "tmrctl.host.tune"}
+        return _delegate("tmrctl.firmware.cli.commission", argv[1:])
+    delegated = {"record": "tmrctl.host.recorder.record", "replay": "tmrctl.host.analysis.replay",
+                 "report": "tmrctl.host.analysis.report", "run": "tmrctl.firmware.runtime.service",
+                 "config": "tmrctl.firmware.cli.config_check", "hil": "tmrctl.hil.bench",
+                 "demo": "tmrctl.host.demo", "campaign": "tmrctl.host.campaign.command",
+                 "tune": "tmrctl.host.campaign.tune"}
     if argv[:1] and argv[0] in delegated:
         return _delegate(delegated[argv[0]], argv[1:])
 

@@ -29,8 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from tmrctl.firmware import cliargs, config, metrics, reference
-from tmrctl.firmware.rt import die_with_parent
+from tmrctl.firmware import config, metrics
+from tmrctl.firmware.cli import args as cliargs
+from tmrctl.firmware.control import reference
+from tmrctl.firmware.runtime.realtime import die_with_parent
 from tmrctl.hil import sim
 from tmrctl.hil.bench import (
     FAULTS,
@@ -40,7 +42,7 @@ from tmrctl.hil.bench import (
     check_faults,
     service_overrides,
 )
-from tmrctl.host.mcaplog import iter_messages
+from tmrctl.host.log.mcap_log import iter_messages
 
 FAULT_STATES = ("DEGRADED", "SAFE_STOP", "CONTROLLED_STOP", "FAULT")
 NORMAL_ENDS = ("shutdown", "trajectory done", "stop requested by operator")
@@ -225,7 +227,7 @@ def _last_json(text: str) -> dict[str, Any]:
 
 def _wait_for_lap(ctl: Path, lap: float, svc: subprocess.Popen[str]) -> None:
     """Real time: wait until the service has driven the lap (or it is overdue)."""
-    from tmrctl.firmware import ctl_client
+    from tmrctl.firmware.cli import ctl as ctl_client
 
     deadline = time.monotonic() + lap + 30.0
     started = None
@@ -418,8 +420,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tmrctl.host import figures
-    from tmrctl.host.table import format_table
+    from tmrctl.host.analysis import figures
+    from tmrctl.host.analysis.table import format_table
 
     ap = cliargs.ArgumentParser(prog="tmrctl demo", description=__doc__.splitlines()[0])
     add_arguments(ap)

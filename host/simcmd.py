@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from tmrctl.firmware import config, metrics
-from tmrctl.firmware.cliargs import output_file_problem
+from tmrctl.firmware.cli.args import output_file_problem
 from tmrctl.hil import sim
 
 HELP = "run the hierarchical controller on the simulated robot (one figure-8 lap by default)"
@@ -109,7 +109,7 @@ def run_one(cfg: dict[str, dict[str, Any]], label: str, record_inputs: bool = Fa
 
 
 def _campaign_config(a: argparse.Namespace) -> dict[str, dict[str, Any]]:
-    from tmrctl.host import campaign
+    from tmrctl.host.campaign import runner as campaign
 
     if a.run is None:
         raise ValueError("--from-campaign needs --run K")
@@ -125,8 +125,9 @@ def _campaign_config(a: argparse.Namespace) -> dict[str, dict[str, Any]]:
 
 
 def main(a: argparse.Namespace) -> int:
-    from tmrctl.host import figures, simlog
-    from tmrctl.host.table import format_table
+    from tmrctl.host.analysis import figures
+    from tmrctl.host.analysis.table import format_table
+    from tmrctl.host.log import sim_log as simlog
 
     try:
         cfg = _campaign_config(a) if a.from_campaign else config.load(a.config, a.robot,

@@ -8,7 +8,7 @@ import sys
 import warnings
 from collections.abc import Callable
 
-from tmrctl.host.logload import LogError
+from tmrctl.host.log.load import LogError
 
 
 class ToolError(Exception):

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from tmrctl.host import cli
-from tmrctl.host.mcaplog import MAGIC
+from tmrctl.host.log.mcap_log import MAGIC
 
 BINARY = bytes(random.Random(11).randrange(256) for _ in range(600))
 
@@ -163,7 +163,7 @@ def test_refused_in_process(files, capsys, monkeypatch, tmp_path, args, needle):
 
 
 def test_csv_with_a_bom_is_read(files):
-    from tmrctl.firmware import reference
+    from tmrctl.firmware.control import reference
 
     traj = reference.from_csv(files["bom.csv"])
     assert traj.duration == pytest.approx(3.9)
@@ -241,7 +241,7 @@ def test_lockstep_socket_path_holding_a_file_is_refused_not_deleted(files, tmp_p
 
 
 def test_lockstep_socket_path_holding_a_stale_socket_is_reused(tmp_path):
-    from tmrctl.firmware.lockstep import SocketLockstepClock
+    from tmrctl.firmware.runtime.lockstep import SocketLockstepClock
 
     path = tmp_path / "svc.sock"
     s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)

@@ -11,8 +11,7 @@ import struct
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tmrctl.firmware.ctlsock import COMMANDS, RequestError, encode_reply, parse_request
-from tmrctl.firmware.devices.plc_blocks import (
+from tmrctl.firmware.devices.plc.blocks import (
     COMMAND_SIZE,
     STATUS_SIZE,
     PlcCommand,
@@ -22,6 +21,7 @@ from tmrctl.firmware.devices.plc_blocks import (
     unpack_command_into,
     unpack_status_into,
 )
+from tmrctl.firmware.io.control_socket import COMMANDS, RequestError, encode_reply, parse_request
 
 _json = st.recursive(
     st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats()

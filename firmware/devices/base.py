@@ -64,10 +64,10 @@ _REGISTRY: dict[tuple[str, str], type] = {}
 
 # Built-in implementations, imported on first use (as python-can loads its interfaces)
 BUILTIN: dict[tuple[str, str], str] = {
-    ("plc", "s7"): "tmrctl.firmware.devices.plc_s7",
-    ("plc", "modbus"): "tmrctl.firmware.devices.plc_modbus",
-    ("encoder", "can_card"): "tmrctl.firmware.devices.encoder_can",
-    ("gnss", "nmea_serial"): "tmrctl.firmware.devices.gnss",
+    ("plc", "s7"): "tmrctl.firmware.devices.plc.s7",
+    ("plc", "modbus"): "tmrctl.firmware.devices.plc.modbus",
+    ("encoder", "can_card"): "tmrctl.firmware.devices.encoder.can_card",
+    ("gnss", "nmea_serial"): "tmrctl.firmware.devices.gnss.receiver",
 }
 
 

@@ -1,0 +1,190 @@
+"""Acceptance of the control core's second pass (issue 13): crab-angle feed-forward,
+fitted references, path metrics and run lengths. Short runs where the criterion allows."""
+
+import math
+
+import numpy as np
+import pytest
+
+from tmrctl.firmware import config, metrics
+from tmrctl.firmware.control import reference
+from tmrctl.hil import sim
+
+
+def run(*sets):
+    cfg = config.load(overrides=list(sets))
+    sc = sim.build(cfg)
+    res = sim.run(sc)
+    m = metrics.compute(res.signals, sc.robot.torque_max)
+    m.update(diverged=res.diverged, sim_s=res.sim_s, why=res.info["diverged_by"])
+    return m
+
+
+def test_crab_feedforward_lawn_ideal_figure8():
+    m = run()
+    assert not m["diverged"]
+    assert m["xt_ss_rms"] <= 0.003  # without the crab angle: 0.6 cm
+    off = run("controller.crab_feedforward=false")
+    assert off["xt_ss_rms"] > 2 * m["xt_ss_rms"]
+
+
+@pytest.mark.parametrize("sensing, limit", [("ideal", 0.01), ("rtk", 0.025)])
+def test_tight_circle_30_s(sensing, limit):
+    m = run("sim.trajectory=circle", "trajectory.circle_radius=0.5", "sim.duration=30",
+            f"sim.sensing={sensing}")
+    assert m["sim_s"] == pytest.approx(30.0)  # many laps of a 3.1 s circle
+    assert not m["diverged"]
+    assert m["ss_rms"] <= limit
+
+
+def test_duration_60_runs_60_s_on_a_closed_path_and_is_refused_on_an_open_one():
+    cfg = config.load(overrides=["sim.trajectory=circle", "sim.duration=60"])
+    assert sim.build(cfg).duration == 60.0
+    cfg = config.load(overrides=["sim.trajectory=line", "sim.duration=60"])
+    with pytest.raises(sim.ScenarioError, match="open path of 30.00 s"):
+        sim.build(cfg)
+    assert sim.build(config.load(overrides=["sim.trajectory=line"])).duration == 30.0
+
+
+def _sine_csv(path, decimals, speed=0.5, length=12.0):
+    rows = ["t,x,y"]
+    n = int(length / 0.01)
+    for k in range(n + 1):
+        t = k * 0.01
+        x = speed * t
+        y = 0.3 * math.sin(2 * math.pi * x / 30.0 * 5)  # heading swings about 20 degrees
+        rows.append(f"{t:.2f},{x:.{decimals}f},{y:.{decimals}f}")
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_csv_default_duration_is_its_own_length(tmp_path):
+    f = _sine_csv(tmp_path / "s.csv", 4, length=40.0)
+    sc = sim.build(config.load(overrides=[f"sim.trajectory={f}"]))
+    assert sc.duration == pytest.approx(40.0, abs=0.02)
+
+
+def test_precision_is_detected_and_the_fit_stays_within_it(tmp_path):
+    for d in (3, 4, 6):
+        tr = reference.make(str(_sine_csv(tmp_path / f"p{d}.csv", d)))
+        assert tr.precision == pytest.approx(10.0 ** -d)
+        assert tr.fit_dev_max <= tr.fit_bound
+        w = tr.table[:, 4]
+        assert np.abs(w).max() < 0.5  # true max 0.33 rad/s; differencing gave 0.34 std
+
+
+@pytest.fixture(scope="module")
+def figure8_hp():
+    return {s: run(f"sim.sensing={s}")["torque_hp_rms"] for s in ("ideal", "rtk")}
+
+
+@pytest.mark.parametrize("decimals", [3, 4, 6])
+@pytest.mark.parametrize("controller", ["smc", "pid"])
+@pytest.mark.parametrize("sensing", ["ideal", "rtk"])
+def test_rounded_slow_paths_do_not_hammer_the_drives(tmp_path, decimals, controller,
+                                                     sensing, figure8_hp):
+    f = _sine_csv(tmp_path / "p.csv", decimals, speed=0.4)
+    m = run(f"sim.trajectory={f}", f"controller.type={controller}", f"sim.sensing={sensing}")
+    assert not m["diverged"]
+    assert m["sat_frac"] <= 0.01
+    assert m["torque_hp_rms"] <= 2.0 * figure8_hp[sensing]
+
+
+def test_a_path_faster_than_the_tracks_is_refused_at_load(tmp_path):
+    f = tmp_path / "fast.csv"
+    f.write_text("t,x,y\n" + "\n".join(f"{k},{3.0 * k},0" for k in range(10)) + "\n")
+    with pytest.raises(sim.ScenarioError, match=r"3\.00 m/s.*limit is 25 rad/s"):
+        sim.build(config.load(overrides=[f"sim.trajectory={f}"]))
+
+
+def test_out_and_back_drives_in_reverse_without_a_spin(tmp_path):
+    f = tmp_path / "oab.csv"
+    f.write_text("x,y,v\n0,0,0.8\n8,0,0.8\n0,0,-0.8\n")
+    tr = reference.make(str(f))
+    assert np.abs(tr.table[:, 4]).max() < 0.01  # no yaw-rate spike at the turning point
+    assert tr.table[-100:, 3].max() < 0  # the way back is driven backwards
+    m = run(f"sim.trajectory={f}")
+    assert not m["diverged"] and m["xt_ss_max"] <= 0.03
+
+
+def test_a_3_m_s_line_lags_but_is_not_diverged():
+    m = run("sim.trajectory=line", "trajectory.speed=3")
+    assert not m["diverged"], m["why"]
+    assert m["xt_ss_max"] <= 0.01
+    assert m["speed_limited_frac"] > 0.5  # the tracks run at their limit, and it is recorded
+
+
+def test_diverged_by_cross_track_or_stall():
+    t = np.arange(0, 20, 0.01)
+    xd, yd, pd = t.copy(), np.zeros_like(t), np.zeros_like(t)
+    lag = metrics.path_tracking(t, 0.8 * t, np.zeros_like(t), xd, yd, pd)
+    assert lag["diverged_by"] is None and lag["xt_ss_max"] < 1e-9
+    off = metrics.path_tracking(t, t, np.where(t > 10, 0.8, 0.0), xd, yd, pd)
+    assert "cross-track" in off["diverged_by"]
+    stall = metrics.path_tracking(t, np.minimum(t, 8.0), np.zeros_like(t), xd, yd, pd)
+    assert "stalled" in stall["diverged_by"]
+
+
+def test_actuator_abuse_is_named():
+    assert metrics.actuator_abuse({"sat_frac": 0.2, "torque_hp_rms": 0.01}, 10.0).startswith(
+        "actuator abuse: 20.0 % of ticks at the torque limit")
+    assert "above 10 Hz" in metrics.actuator_abuse({"sat_frac": 0.0, "torque_hp_rms": 5.0},
+                                                    10.0)
+    assert metrics.actuator_abuse({"sat_frac": 0.001, "torque_hp_rms": 0.01}, 10.0) is None
+
+
+def test_sluggish_yaw_no_limit_cycle():
+    cfg = config.load(overrides=["robot.Iz=10"])  # the hull and the controller's model
+    sc = sim.build(cfg)
+    res = sim.run(sc)
+    m = metrics.compute(res.signals, sc.robot.torque_max)
+    assert not res.diverged
+    assert m["ss_rms"] <= 0.03  # before: 0.83 m, e_phi +/-0.2 rad
+    up = sc.stack.ctrl.upper
+    assert up.k5 < 0.5 * up.k_a_max and up.k6 < 0.5 * up.k_b_max  # gains not at their caps
+    assert m["xt_ss_max"] <= 0.05  # no cycle of tens of cm around the path
+    assert m["speed_limited_frac"] < 0.05  # the tracks are not slammed to their limit
+
+
+@pytest.mark.parametrize("sets", [["plant.m=19.56"], ["plant.m=13.04"], ["plant.J=0.1"],
+                                  ["plant.torque_lag=0.004"]])
+def test_model_mismatch_lawn_rtk(sets):
+    m = run("sim.sensing=rtk", *sets)
+    assert not m["diverged"] and m["ss_rms"] <= 0.015
+
+
+def test_plant_keys_change_the_plant_not_the_controller():
+    sc = sim.build(config.load(overrides=["plant.J=0.1", "plant.m=20"]))
+    assert sc.plant.p.J == 0.1 and sc.plant.p.m == 20.0
+    assert sc.stack.ctrl.lower_l.J == 0.05 and sc.robot.m == 16.3
+    sc = sim.build(config.load(overrides=["robot.J=0.08"]))
+    assert sc.plant.p.J == 0.08 and sc.stack.ctrl.lower_l.J == 0.08  # -1: as robot.*
+    with pytest.raises(sim.ScenarioError, match="plant.m"):
+        sim.build(config.load(overrides=["plant.m=-0.5"]))
+
+
+@pytest.mark.parametrize("traj", ["line", "circle"])
+def test_slow_driving_with_rtk(traj):
+    # 0.2 m/s: below the old course-speed threshold; estimator.min_course_speed 0.1
+    m = run("sim.sensing=rtk", f"sim.trajectory={traj}", "trajectory.speed=0.2",
+            "trajectory.line_length=5", "sim.duration=25")
+    assert not m["diverged"] and m["ss_rms"] <= 0.015  # before: 7-11 cm
+
+
+def test_mud_slips_heavily():
+    cfg = config.load(overrides=["sim.terrain=mud"])
+    res = sim.run(sim.build(cfg))
+    ss = res.signals["t"] >= 5.0
+    s = np.concatenate([res.signals["s_l"][ss], res.signals["s_r"][ss]])
+    assert 0.07 <= np.sqrt(np.mean(s * s)) <= 0.15  # the paper's field experiment: ~0.1
+
+
+def test_4_khz_inner_rate_tracks_as_1_khz_with_50_ms_gnss_latency():
+    # the pose history is sized from rate x latency: at 4 kHz 128 ticks were 32 ms < 50 ms
+    cfg = config.load(overrides=["controller.inner_rate=4000"])
+    est = sim.build(cfg).stack.est
+    assert est._hn / 4000.0 > cfg["estimator"]["gnss_latency"]
+    fast = run("sim.sensing=rtk", "controller.inner_rate=4000", "sim.plant_rate=4000")
+    slow = run("sim.sensing=rtk", "controller.inner_rate=1000")
+    assert not fast["diverged"]
+    assert abs(fast["ss_rms"] - slow["ss_rms"]) <= 0.2 * slow["ss_rms"]
