@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from tmrctl.host import cli
-from tmrctl.host.log.mcap_log import MAGIC
+from tmrctl.host.log.scan import MAGIC
 
 BINARY = bytes(random.Random(11).randrange(256) for _ in range(600))
 

@@ -38,18 +38,17 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
-from mcap.reader import NonSeekingReader, make_reader
-from mcap.records import Metadata
 from mcap.writer import CompressionType, Writer
 
 from tmrctl.host.log import schemas
+from tmrctl.host.log.scan import (
+    ScanStats,
+    TruncatedLogWarning,
+    check_mcap,
+    scan,
+)
 
-MAGIC = b"\x89MCAP0\r\n"
 LOG_METADATA = "tmrctl.log"
-
-
-class TruncatedLogWarning(UserWarning):
-    """A log ended before its footer (its writer was killed); read up to the damage."""
 
 
 def _compression(name: str) -> CompressionType:
@@ -402,18 +401,6 @@ def _str_dict(name: str, data: dict[str, Any]) -> dict[str, str]:
 # ---------------------------------------------------------------------- reading
 
 
-def _check_start(f: IO[bytes], path: Path) -> bool:
-    """True if ``f`` starts like an MCAP file; False (warned) if it is cut before that."""
-    head = f.read(len(MAGIC))
-    f.seek(0)
-    if head == MAGIC:
-        return True
-    if MAGIC.startswith(head):
-        warnings.warn(f"{path}: empty or cut before its header", TruncatedLogWarning, stacklevel=3)
-        return False
-    raise ValueError(f"{path}: not an MCAP file")
-
-
 def iter_messages(
     path: str | os.PathLike | Iterable[str | os.PathLike],
     topics: Iterable[str] | None = None,
@@ -430,8 +417,6 @@ def iter_messages(
     with a warning. The reading is ``logscan.scan``'s (one implementation; it slices
     the messages of the wanted topics out of each chunk instead of parsing every record).
     """
-    from tmrctl.host.log.scan import ScanStats, check_mcap, scan  # logscan builds on this
-
     paths = [path] if isinstance(path, str | os.PathLike) else list(path)
     wanted = None if topics is None else ([topics] if isinstance(topics, str) else topics)
     start_ns = None if start is None else round(start * 1e9)
@@ -456,33 +441,3 @@ def _say_bad_json(path: str | os.PathLike, bad: int, said: int) -> int:
         warnings.warn(f"{path}: {bad - said} message(s) not valid JSON, skipped",
                       stacklevel=3)
     return bad
-
-
-def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
-    """The metadata records of one log file, name -> {key: value} (a later record of the
-    same name wins). Works on a file cut off by a crash (warns)."""
-    path = Path(path)
-    result: dict[str, dict[str, str]] = {}
-    with open(path, "rb") as f:
-        if not _check_start(f, path):
-            return result
-        try:
-            records: Iterable[Metadata] = list(make_reader(f).iter_metadata())
-        except Exception:  # noqa: BLE001 - no usable footer/summary: scan the stream
-            f.seek(0)
-            records = _scan_metadata(f, path)
-        for record in records:
-            result[record.name] = dict(record.metadata)
-    return result
-
-
-def _scan_metadata(f: IO[bytes], path: Path) -> Iterator[Metadata]:
-    stream = NonSeekingReader(f).iter_metadata()
-    while True:
-        try:
-            yield next(stream)
-        except StopIteration:
-            return
-        except Exception as exc:  # noqa: BLE001 - the damaged end of a killed writer's log
-            warnings.warn(f"{path}: cut off ({exc!r})", TruncatedLogWarning, stacklevel=4)
-            return

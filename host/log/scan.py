@@ -32,8 +32,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from tmrctl.host.log.mcap_log import MAGIC, TruncatedLogWarning
-
 try:  # optional: 8x faster JSON decoding; same results
     import orjson
 
@@ -53,6 +51,11 @@ _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _FOOTER_LEN = 1 + 8 + 8 + 8 + 4
 MAX_RECORD = 1 << 31  # a length beyond this is damage, not data
+MAGIC = b"\x89MCAP0\r\n"
+
+
+class TruncatedLogWarning(UserWarning):
+    """A log ended before its footer (its writer was killed); read up to the damage."""
 
 
 class NotMcapError(ValueError):
@@ -371,26 +374,56 @@ def head(path: str | os.PathLike) -> tuple[dict[str, dict[str, str]], int | None
     if not check_mcap(path):
         return out, None
     with open(path, "rb") as f:
-        f.seek(len(MAGIC))
         try:
-            while True:
-                head = f.read(9)
-                if len(head) < 9:
-                    return out, None
-                op, n = _REC.unpack(head)
-                if n > MAX_RECORD:  # damaged length: the scan says so
-                    return out, None
-                if op == _OP_METADATA:
-                    body = _read(f, n)
-                    name, o = _str(body, 0)
-                    out[name] = _str_map(body, o)[0]
-                elif op == _OP_CHUNK:
-                    return out, _U64.unpack(_read(f, 8))[0]
-                elif op == _OP_MESSAGE:
-                    return out, _MSG.unpack(_read(f, _MSG.size))[2]
-                elif op in (_OP_DATA_END, _OP_FOOTER):
-                    return out, None
-                else:
-                    f.seek(n, os.SEEK_CUR)
+            return out, _walk_metadata(f, out, stop_at_data=True)
         except (_Cut, struct.error, UnicodeDecodeError):
             return out, None
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
+    """Every metadata record of one log file, name -> {key: value} (a later record of the
+    same name wins), walking the records without decompressing a chunk. A file cut off
+    by a crash gives what precedes the damage (TruncatedLogWarning); NotMcapError (a
+    ValueError) for a file that is not MCAP."""
+    out: dict[str, dict[str, str]] = {}
+    if not check_mcap(path):
+        warnings.warn(f"{path}: empty or cut before its header", TruncatedLogWarning,
+                      stacklevel=2)
+        return out
+    with open(path, "rb") as f:
+        try:
+            _walk_metadata(f, out, stop_at_data=False)
+        except (_Cut, struct.error, UnicodeDecodeError) as exc:
+            warnings.warn(f"{path}: cut off ({exc})", TruncatedLogWarning, stacklevel=2)
+    return out
+
+
+def _walk_metadata(f: IO[bytes], out: dict[str, dict[str, str]], stop_at_data: bool
+                   ) -> int | None:
+    """Collect metadata records into ``out``, seeking over everything else; with
+    ``stop_at_data`` return at the first chunk or message with its log time (ns). Returns
+    None at the end of the data section; raises _Cut at damage."""
+    f.seek(len(MAGIC))
+    while True:
+        rec = f.read(9)
+        if not rec:
+            raise _Cut("file ends without a footer")
+        if len(rec) < 9:
+            raise _Cut("file ends inside a record header")
+        op, n = _REC.unpack(rec)
+        if n > MAX_RECORD:
+            raise _Cut(f"record of {n} bytes (damaged length)")
+        if op == _OP_METADATA:
+            body = _read(f, n)
+            name, o = _str(body, 0)
+            out[name] = _str_map(body, o)[0]
+        elif stop_at_data and op == _OP_CHUNK:
+            return _U64.unpack(_read(f, 8))[0]
+        elif stop_at_data and op == _OP_MESSAGE:
+            return _MSG.unpack(_read(f, _MSG.size))[2]
+        elif op in (_OP_DATA_END, _OP_FOOTER):
+            if op == _OP_DATA_END and _footer(f) is None:
+                raise _Cut("cut off inside its summary section, after the last message")
+            return None
+        else:
+            f.seek(n, os.SEEK_CUR)

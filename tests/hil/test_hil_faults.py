@@ -25,7 +25,8 @@ from tmrctl.firmware import config
 from tmrctl.firmware.runtime.service import FLAG_RUNNING, STATE_CODE
 from tmrctl.firmware.safety.supervisor import SafetyLimits, State
 from tmrctl.host.demo import run_demo
-from tmrctl.host.log.mcap_log import TruncatedLogWarning, iter_messages
+from tmrctl.host.log.mcap_log import iter_messages
+from tmrctl.host.log.scan import TruncatedLogWarning
 
 T_FAULT = 4.0  # bench seconds; the service autostarts the lap at about 0.25 s
 DURATION = 8.0  # lap length; the lockstep bench runs 3 s longer (the aftermath is seen)

@@ -7,7 +7,8 @@ import sys
 import pytest
 
 from tmrctl.firmware import config
-from tmrctl.host.log.mcap_log import iter_messages, read_metadata
+from tmrctl.host.log.mcap_log import iter_messages
+from tmrctl.host.log.scan import read_metadata
 
 
 def tmrctl(*args, cwd=None):

@@ -15,13 +15,8 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from tmrctl.host.log import schemas
-from tmrctl.host.log.mcap_log import (
-    McapLog,
-    TruncatedLogWarning,
-    iter_messages,
-    read_metadata,
-    segment_paths,
-)
+from tmrctl.host.log.mcap_log import McapLog, iter_messages, segment_paths
+from tmrctl.host.log.scan import TruncatedLogWarning, read_metadata
 
 
 def event(i: int, t: float) -> dict:

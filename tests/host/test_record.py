@@ -16,12 +16,8 @@ from mcap.reader import make_reader
 
 from tmrctl.firmware.io import telemetry as tm
 from tmrctl.host.log import schemas
-from tmrctl.host.log.mcap_log import (
-    TruncatedLogWarning,
-    iter_messages,
-    read_metadata,
-    segment_paths,
-)
+from tmrctl.host.log.mcap_log import iter_messages, segment_paths
+from tmrctl.host.log.scan import TruncatedLogWarning, read_metadata
 from tmrctl.host.recorder import record
 
 TICK = {name: 0.5 + 0.01 * i for i, name in enumerate(tm.TICK_FIELDS)}

@@ -26,7 +26,8 @@ from tmrctl.host import simcmd
 from tmrctl.host.analysis import replay
 from tmrctl.host.log import schemas
 from tmrctl.host.log import sim_log as simlog
-from tmrctl.host.log.mcap_log import McapLog, iter_messages, read_metadata
+from tmrctl.host.log.mcap_log import McapLog, iter_messages
+from tmrctl.host.log.scan import read_metadata
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -20,7 +20,8 @@ from mcap.reader import make_reader
 
 from tmrctl.firmware.io import telemetry as tm
 from tmrctl.host.log import mcap_log as mcaplog
-from tmrctl.host.log.mcap_log import McapLog, iter_messages, read_metadata
+from tmrctl.host.log.mcap_log import McapLog, iter_messages
+from tmrctl.host.log.scan import MAGIC, TruncatedLogWarning, read_metadata
 from tmrctl.host.recorder.storage import MIB, StorageGuard, free_bytes
 
 TICK = {name: 0.5 + 0.01 * i for i, name in enumerate(tm.TICK_FIELDS)}
@@ -182,7 +183,7 @@ def test_abandon_leaves_a_log_readable_up_to_its_last_chunk(tmp_path, monkeypatc
         log.close()
     log.abandon()
     assert log.closed
-    with pytest.warns(mcaplog.TruncatedLogWarning):
+    with pytest.warns(TruncatedLogWarning):
         seqs = [m["seq"] for _, _, _, m in iter_messages(tmp_path / "y.mcap")]
     assert seqs == list(range(500))
 
@@ -192,7 +193,7 @@ def test_keep_mb_rotates_and_deletes_the_oldest_segments(tmp_path):
     out = tmp_path / "logs"
     out.mkdir()
     old = out / "tmrctl_20000101-000000.mcap"  # an earlier run's log: oldest of all
-    old.write_bytes(mcaplog.MAGIC + bytes(300_000))
+    old.write_bytes(MAGIC + bytes(300_000))
     os.utime(old, (1, 1))
     keep = 0.5
     proc, fd = start_recorder(out, sock, "--keep-mb", str(keep), "--min-free-mb", "0")

@@ -296,7 +296,7 @@ def test_live_recorder_attaches_without_taking_the_services_socket(rig):
 
 def test_telemetry_udp_forwards_as_well_with_the_config(tmp_path):
     from tmrctl.hil.bench import free_udp_port
-    from tmrctl.host.log.mcap_log import read_metadata
+    from tmrctl.host.log.scan import read_metadata
 
     port = free_udp_port()
     remote = _tmrctl("record", "--udp", f"127.0.0.1:{port}", "--out", str(tmp_path / "udp"))
