@@ -74,7 +74,7 @@ from tmrctl.firmware.devices.plc.blocks import PlcCommand
 from tmrctl.firmware.runtime.realtime import die_with_parent, freeze_gc, setup_realtime
 from tmrctl.firmware.runtime.service import Service, build_devices
 from tmrctl.firmware.runtime.timing import FixedRateClock, TimingStats
-from tmrctl.hil.fakeclock import FakeClockService, WheelPlant
+from tmrctl.hil.fakeclock import FakeClockService, robot_plant
 from tmrctl.hil.peers.encoder.can_card import EncoderCardEmulator
 from tmrctl.hil.peers.gnss.nmea import SimFix
 from tmrctl.hil.peers.gnss.pty import PtyGnss
@@ -454,7 +454,7 @@ def bench_tick_cost(tmp: Path, seconds: float, idle_seconds: float = 3.0,
         pty.close()
         plc_peer.kill()
         raise
-    plant = WheelPlant(cfg["robot"])
+    plant = robot_plant(cfg)
 
     ltp = LocalTangentPlane(*ORIGIN)
     period = svc.period
@@ -504,10 +504,11 @@ def bench_tick_cost(tmp: Path, seconds: float, idle_seconds: float = 3.0,
                 svc.sup.drain_events()
             # the robot: torques -> wheels -> encoder frames for the next tick, GNSS at 10 Hz
             cmd = plc.command
-            plant.step(cmd.torque_l, cmd.torque_r, tk.clamped_dt)
-            emu.publish(now, plant.theta[0], plant.theta[1], None)
+            plant.brake = not cmd.brake_release or not cmd.enable
+            plant.step(tk.clamped_dt, cmd.torque_l, cmd.torque_r)
+            emu.publish(now, plant.theta_l, plant.theta_r, None)
             if n % gnss_every == 0:
-                pty.send(gnss_fix(ltp, t_utc, plant.x, plant.y, plant.phi, plant.speed))
+                pty.send(gnss_fix(ltp, t_utc, plant.x, plant.y, plant.phi, plant.v_x))
                 t_utc += 1.0 / GNSS_RATE
             state = svc.sup.state.name
             if phase == "STARTING" and state == "DISARMED" and n > 200:

@@ -3,13 +3,12 @@
 For exact reaction times in tests and benchmarks: ``Service.tick`` runs with ``now = t0 +
 k * period`` while the S7 adapter talks to a real PLC peer and the CAN card adapter reads
 a virtual bus fed by an encoder card emulator in this process (the frames are there at
-once, so tick counts are exact). ``WheelPlant`` closes the loop: the command torques
-drive both track sides, whose angles the emulated card reports.
+once, so tick counts are exact). ``robot_plant`` (the simulator's terrain plant) closes
+the loop: the command torques drive the tracks, whose angles the emulated card reports.
 """
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from typing import Any
@@ -18,45 +17,23 @@ from tmrctl.firmware import config as config_mod
 from tmrctl.firmware.devices.base import create
 from tmrctl.firmware.devices.plc.blocks import PlcCommand
 from tmrctl.firmware.runtime.service import Service
+from tmrctl.hil import terrain as terrain_mod
 from tmrctl.hil.peers.encoder.can_card import EncoderCardEmulator
+from tmrctl.hil.plant import LiftedPlant, Plant, TerrainPlant
+from tmrctl.hil.sim import plant_params
 
 
-class WheelPlant:
-    """Both track sides as inertias driven by the command torques (closes the loop).
-
-    ``J_eff = J + m r^2 / 2`` per side, viscous ``mu_w`` and a small Coulomb drag; the
-    pose is integrated from the sprocket speeds without slip.
-    """
-
-    def __init__(self, robot: dict[str, Any], phi0: float = 0.0, lifted: bool = False
-                 ) -> None:
-        self.r, self.b = robot["r"], robot["b"]
-        self.lifted = lifted  # on stands: the sprockets alone, the hull stands still
-        self.J = robot["J"] + (0.0 if lifted else robot["m"] * self.r ** 2 / 2.0)
-        self.om = 0.0
-        self.mu = robot["mu_w"]
-        self.theta = [0.0, 0.0]
-        self.w = [0.0, 0.0]
-        self.x = self.y = 0.0
-        self.phi = phi0
-
-    def step(self, T_l: float, T_r: float, dt: float) -> None:
-        for i, T in enumerate((T_l, T_r)):
-            w = self.w[i]
-            w += (T - self.mu * w - 0.3 * math.tanh(10.0 * w)) / self.J * dt
-            self.w[i] = w
-            self.theta[i] += w * dt
-        if self.lifted:
-            return
-        v = self.r * (self.w[0] + self.w[1]) / 2.0
-        om = self.om = self.r * (self.w[1] - self.w[0]) / self.b
-        self.x += v * math.cos(self.phi) * dt
-        self.y += v * math.sin(self.phi) * dt
-        self.phi += om * dt
-
-    @property
-    def speed(self) -> float:
-        return self.r * (self.w[0] + self.w[1]) / 2.0
+def robot_plant(cfg: dict[str, dict[str, Any]], lifted: bool = False, phi0: float = 0.0
+                ) -> Plant:
+    """The simulator's own plant for a fake-clock or benchmark loop: the terrain plant on
+    ``sim.terrain`` (brakes modelled) or, ``lifted``, the robot on stands."""
+    pp = plant_params(cfg)
+    ter = terrain_mod.load(cfg["sim"]["terrain"])
+    if lifted:
+        return LiftedPlant(pp, ter, phi=phi0)
+    plant = TerrainPlant(pp, ter, cfg["sim"]["sigma"], phi=phi0)
+    plant.brake_torque = cfg["sim"]["brake_torque"]
+    return plant
 
 
 class FakeClockService:
@@ -89,7 +66,7 @@ class FakeClockService:
         self.emu = EncoderCardEmulator(interface="virtual", channel=channel,
                                        sign_l=encoder_sign_l)
         self.svc = Service(cfg, devices={"plc": plc, "encoder": enc})
-        self.plant = WheelPlant(cfg["robot"], lifted=lifted)
+        self.plant = robot_plant(cfg, lifted)
         self.peer = peer
         self.gyro = gyro
         self.period = self.svc.period
@@ -104,19 +81,21 @@ class FakeClockService:
         svc, p = self.svc, self.period
         now = self.t0 + self.k * p
         if self.frames_on:
-            self.emu.publish(now - self.t0, self.plant.theta[0], self.plant.theta[1],
-                             self.plant.om if self.gyro else None)
+            pl = self.plant
+            self.emu.publish(now - self.t0, pl.theta_l, pl.theta_r, pl.w if self.gyro else None)
         svc.step(now, p)
         svc.sup.drain_events()
         cmd = svc.plc.command
         brake = not cmd.brake_release or not cmd.enable
         T_l, T_r = (0.0, 0.0) if brake else (cmd.torque_l, cmd.torque_r)
-        self.plant.step(T_l, T_r, p)
-        if brake:  # the brakes hold the sprockets
-            self.plant.w = [0.0, 0.0]
+        pl = self.plant
+        pl.brake = brake
+        pl.step(p, T_l, T_r)
+        if brake and isinstance(pl, LiftedPlant):  # the brakes hold the free sprockets
+            pl.w_l = pl.w_r = 0.0
         if self.peer is not None:
             prog = self.peer.program
-            prog.meas_speed_l, prog.meas_speed_r = self.plant.w
+            prog.meas_speed_l, prog.meas_speed_r = pl.w_l, pl.w_r
             prog.meas_torque_l, prog.meas_torque_r = T_l, T_r
         self.k += 1
         return cmd

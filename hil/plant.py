@@ -242,18 +242,20 @@ class PrescribedSlipPlant(Plant):
 
 class LiftedPlant(Plant):
     """The robot on stands, tracks off the ground (commissioning's torque test): each
-    sprocket spins free, J w' = T - mu_w w (eq 13 without traction); the hull stands."""
+    sprocket spins free, J w' = T - mu_w w - T_c tanh(10 w) (eq 13 without traction, plus
+    the drivetrain's dry friction T_c, 0 unless set); the hull stands."""
 
     def __init__(self, p: RobotParams, terrain: Terrain, x: float = 0.0, y: float = 0.0,
-                 phi: float = 0.0) -> None:
+                 phi: float = 0.0, coulomb: float = 0.0) -> None:
         super().__init__(p, x, y, phi)
         self.terrain = terrain
+        self.coulomb = coulomb  # N m: the drivetrain's dry friction (smoothed at 0.1 rad/s)
 
     def step(self, dt: float, T_l: float, T_r: float) -> None:
-        p = self.p
+        p, c = self.p, self.coulomb
         self._lag(dt, T_l, T_r)
-        self.w_l += dt * (self.T_l - p.mu_w * self.w_l) / p.J
-        self.w_r += dt * (self.T_r - p.mu_w * self.w_r) / p.J
+        self.w_l += dt * (self.T_l - p.mu_w * self.w_l - c * math.tanh(10.0 * self.w_l)) / p.J
+        self.w_r += dt * (self.T_r - p.mu_w * self.w_r - c * math.tanh(10.0 * self.w_r)) / p.J
         self.v_x = self.v_y = self.w = 0.0
         self.s_l = self.s_r = 0.0
         self._pose(dt)

@@ -17,28 +17,19 @@ from __future__ import annotations
 
 import math
 
+from tmrctl.firmware.control.robot import wrap_angle
+
 WGS84_A = 6378137.0  # semi-major axis, m
 WGS84_F = 1.0 / 298.257223563  # flattening
 WGS84_B = WGS84_A * (1.0 - WGS84_F)  # semi-minor axis, m
 WGS84_E2 = WGS84_F * (2.0 - WGS84_F)  # first eccentricity squared
-
-_TWO_PI = 2.0 * math.pi
-
-
-def wrap_pi(angle: float) -> float:
-    """Wrap an angle in radians to (-pi, pi]."""
-    a = math.fmod(angle + math.pi, _TWO_PI)
-    if a <= 0.0:
-        a += _TWO_PI
-    return a - math.pi
-
 
 def compass_deg_to_enu_yaw(heading_deg: float) -> float:
     """True-north-clockwise degrees (NMEA HDT, RMC/VTG course) -> ENU yaw in (-pi, pi].
 
     0 deg (north) -> pi/2, 90 deg (east) -> 0, 180 deg (south) -> -pi/2, 270 deg -> pi.
     """
-    return wrap_pi(0.5 * math.pi - math.radians(heading_deg))
+    return wrap_angle(0.5 * math.pi - math.radians(heading_deg))
 
 
 def enu_yaw_to_compass_deg(yaw_rad: float) -> float:

@@ -347,7 +347,7 @@ def test_a_burst_of_implausible_frames_stops_the_robot_like_stale_data():
             # before each genuine one, so the genuine data never goes stale
             now = m.t0 + m.k * m.period
             m.emu.offset_l += k
-            m.emu.publish(now - m.t0 - 1e-4, m.plant.theta[0], m.plant.theta[1], None)
+            m.emu.publish(now - m.t0 - 1e-4, m.plant.theta_l, m.plant.theta_r, None)
             m.emu.offset_l -= k
             cmd = m.tick()
             if m.state() != "RUNNING":

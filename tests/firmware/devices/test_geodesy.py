@@ -6,6 +6,7 @@ import random
 import pytest
 from pynmeagps.nmeahelpers import ecef2llh, llh2ecef
 
+from tmrctl.firmware.control.robot import wrap_angle
 from tmrctl.firmware.devices.gnss.geodesy import (
     WGS84_A,
     WGS84_B,
@@ -14,7 +15,6 @@ from tmrctl.firmware.devices.gnss.geodesy import (
     ecef_to_geodetic,
     enu_yaw_to_compass_deg,
     geodetic_to_ecef,
-    wrap_pi,
 )
 
 
@@ -106,9 +106,9 @@ def test_compass_to_enu_yaw(deg, yaw):
 
 
 def test_wrap_pi_range():
-    assert wrap_pi(math.pi) == pytest.approx(math.pi)
-    assert wrap_pi(-math.pi) == pytest.approx(math.pi)
-    assert wrap_pi(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+    assert wrap_angle(math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(-math.pi) == pytest.approx(math.pi)
+    assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
     for k in range(-20, 21):
-        a = wrap_pi(k * 0.7)
+        a = wrap_angle(k * 0.7)
         assert -math.pi < a <= math.pi

@@ -151,8 +151,8 @@ def _stall(m: FakeClockService, stall_ticks: int, backlog_late: bool) -> None:
     backlog = []
     for _ in range(stall_ticks):
         m.k += 1
-        backlog.append((m.k * p, m.plant.theta[0], m.plant.theta[1]))
-        m.plant.step(m.svc.plc.command.torque_l, m.svc.plc.command.torque_r, p)
+        backlog.append((m.k * p, m.plant.theta_l, m.plant.theta_r))
+        m.plant.step(p, m.svc.plc.command.torque_l, m.svc.plc.command.torque_r)
     if not backlog_late:
         for t, a, b in backlog:
             m.emu.publish(t, a, b, None)

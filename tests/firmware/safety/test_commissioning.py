@@ -76,7 +76,7 @@ def test_jog_is_limited_and_its_deadman_stops_then_brakes(s7_peer):
                 last = m.k
             cmd = m.tick()
             assert cmd.brake_release and cmd.enable
-        speed = m.plant.speed
+        speed = m.plant.v_x
         assert 0.15 <= speed <= 0.21, speed  # at the jog limit, not the asked 1 m/s
         deadline_k = last + round(0.1 * RATE)  # the tick at which the refresh is missed
         stop_k = None
@@ -90,7 +90,7 @@ def test_jog_is_limited_and_its_deadman_stops_then_brakes(s7_peer):
         assert m.state() == "ARMED"
         cmd = rep["last_command"]  # the task ends at standstill with the brakes on
         assert not cmd.brake_release and cmd.torque_l == 0.0 and cmd.torque_r == 0.0
-        assert abs(m.plant.speed) <= 0.01
+        assert abs(m.plant.v_x) <= 0.01
     finally:
         m.close()
 
@@ -121,7 +121,9 @@ def test_commissioning_is_refused_unless_armed(s7_peer):
 
 @pytest.mark.parametrize("sign_l", [1, -1])
 def test_encoder_check_finds_a_backwards_left_encoder(s7_peer, sign_l):
-    m = armed(s7_peer, gyro=True, encoder_sign_l=sign_l)
+    # on the ground: one track alone pivots the robot on lawn at 3 N m (1 N m does not)
+    m = armed(s7_peer, sections={"commission": {"test_torque": 3.0}}, gyro=True,
+              encoder_sign_l=sign_l)
     try:
         assert commission(m, "encoders")["ok"]
         rep = run_until_report(m)
@@ -161,6 +163,7 @@ def test_torque_test_on_lifted_tracks_estimates_J_and_friction(s7_peer):
     m = armed(s7_peer, lifted=True, sections={"robot": {"J": J_true, "mu_w": 0.05},
                                               "commission": {"test_torque": 0.5,
                                                              "test_s": 0.4}})
+    m.plant.coulomb = 0.3  # the rig's drivetrain: dry friction beside the viscous mu_w
     try:
         assert commission(m, "torque")["ok"]
         rep = run_until_report(m)
