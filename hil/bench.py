@@ -48,11 +48,11 @@ from tmrctl.firmware.cli import args as cliargs
 from tmrctl.firmware.cli.args import output_dir_problem, output_file_problem, seconds
 from tmrctl.firmware.devices.encoder.frames import open_bus
 from tmrctl.firmware.devices.gnss.geodesy import LocalTangentPlane
-from tmrctl.firmware.devices.gnss.receiver import Quality
-from tmrctl.firmware.runtime.lockstep import BenchLockstep
+from tmrctl.firmware.devices.gnss.quality import Quality
 from tmrctl.firmware.runtime.timing import FixedRateClock
 from tmrctl.hil import sim
 from tmrctl.hil.benchtiming import BenchTiming
+from tmrctl.hil.lockstep import BenchLockstep
 from tmrctl.hil.peers.encoder.can_card import EncoderCardEmulator
 from tmrctl.hil.peers.gnss import nmea as nmea_emitter
 from tmrctl.hil.peers.gnss.f9p import F9pEmulator

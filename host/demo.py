@@ -32,6 +32,7 @@ import numpy as np
 from tmrctl.firmware import config, metrics
 from tmrctl.firmware.cli import args as cliargs
 from tmrctl.firmware.control import reference
+from tmrctl.firmware.io.telemetry import FLAG_RUNNING, FLAG_SATURATED
 from tmrctl.firmware.runtime.realtime import die_with_parent
 from tmrctl.hil import sim
 from tmrctl.hil.bench import (
@@ -46,8 +47,6 @@ from tmrctl.host.log.mcap_log import iter_messages
 
 FAULT_STATES = ("DEGRADED", "SAFE_STOP", "CONTROLLED_STOP", "FAULT")
 NORMAL_ENDS = ("shutdown", "trajectory done", "stop requested by operator")
-FLAG_SATURATED = 1
-FLAG_RUNNING = 2
 
 
 class DemoFindings(RuntimeError):

@@ -39,6 +39,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from tmrctl.firmware.devices.base import DeviceError
+from tmrctl.firmware.safety.supervisor import State
 
 MAGIC = b"TMRT"
 VERSION = 2  # 2: TIMING has the wire/own split (cost_wire_us, cost_own_*)
@@ -107,6 +108,16 @@ TICK_LAYOUT: tuple[tuple[str, str], ...] = (
 )
 TICK_FIELDS: tuple[str, ...] = tuple(name for name, _ in TICK_LAYOUT)
 TICK_OPTIONAL: tuple[str, ...] = ("s_l", "s_r", "x_true", "y_true", "phi_true")
+
+# TICK ``flags`` bits (docs/telemetry.md)
+FLAG_SATURATED = 1  # a torque command saturated
+FLAG_RUNNING = 2  # a trajectory is being tracked
+FLAG_GNSS_FIX = 4  # a GNSS fix arrived this tick
+FLAG_SPEED_LIMITED = 8  # the upper command was at the wheel-speed limit
+
+STATE_CODE: dict[State, int] = {s: i for i, s in enumerate(State)}
+"""Supervisor state -> TICK ``supervisor`` code (docs/telemetry.md)."""
+STATE_NAME: dict[int, str] = {i: s.value for s, i in STATE_CODE.items()}
 
 TIMING_LAYOUT: tuple[tuple[str, str], ...] = (
     ("t", "d"),  # loop time of the snapshot, s

@@ -11,8 +11,8 @@ bench sends from its own bound address), little-endian, version 1:
 ``t`` is the simulated time of tick ``k``. Before it sends TICK k the bench has published
 that tick's sensor data; ``enc_samples`` and ``gnss_epochs`` say how many encoder cycles
 and GNSS epochs it has delivered so far, and the service's read stage waits until its
-adapters have taken that many (``LockstepBarrier``), so each tick reads exactly the data
-of its time. The service answers ACK k after its write stage; the bench then reads the
+adapters have taken that many (``RobotIO``'s lockstep wait), so each tick reads exactly
+the data of its time. The service answers ACK k after its write stage; the bench then reads the
 PLC command block and advances the plant. STOP (or a closed bench) ends the loop.
 """
 
@@ -22,7 +22,6 @@ import os
 import socket
 import stat
 import struct
-import time
 
 from tmrctl.firmware.runtime.timing import LoopClock, Tick
 
@@ -80,7 +79,7 @@ def stale_socket_problem(path: str, what: str) -> str | None:
     return None
 
 
-def _remove_stale_socket(path: str, what: str) -> None:
+def remove_stale_socket(path: str, what: str) -> None:
     problem = stale_socket_problem(path, what)
     if problem:
         raise LockstepError(problem)
@@ -96,7 +95,7 @@ class SocketLockstepClock(LoopClock):
 
     def __init__(self, path: str, period_s: float, timeout_s: float = 30.0) -> None:
         super().__init__(period_s)
-        _remove_stale_socket(path, "service.lockstep_socket")
+        remove_stale_socket(path, "service.lockstep_socket")
         self.path = path
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(path)
@@ -157,56 +156,5 @@ class SocketLockstepClock(LoopClock):
         self.sock.close()
         try:
             os.unlink(self.path)
-        except OSError:
-            pass
-
-
-class BenchLockstep:
-    """The bench's side: send TICK k and wait for ACK k."""
-
-    def __init__(self, service_path: str, own_path: str, timeout_s: float = 10.0) -> None:
-        _remove_stale_socket(own_path, "bench lockstep socket")
-        self.own_path = own_path
-        self.service_path = service_path
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(own_path)
-        self.sock.settimeout(timeout_s)
-
-    def wait_for_service(self, timeout_s: float = 30.0) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if os.path.exists(self.service_path):
-                return True
-            time.sleep(0.02)
-        return False
-
-    def step(self, k: int, t: float, enc_samples: int, gnss_epochs: int) -> bool:
-        """Run tick k on the service; False when it did not answer in time."""
-        try:
-            self.sock.sendto(pack_tick(k, t, enc_samples, gnss_epochs), self.service_path)
-        except OSError:
-            return False
-        while True:
-            try:
-                data = self.sock.recv(64)
-            except (TimeoutError, OSError):
-                return False
-            try:
-                kind, f = parse(data)
-            except LockstepError:
-                continue
-            if kind == T_ACK and f[0] == k:
-                return True
-
-    def stop(self) -> None:
-        try:
-            self.sock.sendto(pack_stop(), self.service_path)
-        except OSError:
-            pass
-
-    def close(self) -> None:
-        self.sock.close()
-        try:
-            os.unlink(self.own_path)
         except OSError:
             pass

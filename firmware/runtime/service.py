@@ -41,11 +41,17 @@ from tmrctl.firmware.control import reference
 from tmrctl.firmware.control.step import ControlStack, StepInput
 from tmrctl.firmware.devices.base import DeviceError, Health, create
 from tmrctl.firmware.devices.gnss.field import GnssField, check_ntrip_config, configure_at_start
+from tmrctl.firmware.devices.gnss.quality import Quality, quality_from_name
 from tmrctl.firmware.io.control_socket import ControlSocketServer
 from tmrctl.firmware.io.telemetry import (
+    FLAG_GNSS_FIX,
+    FLAG_RUNNING,
+    FLAG_SATURATED,
+    FLAG_SPEED_LIMITED,
     RAW_CAN,
     RAW_NMEA,
     RAW_PLC,
+    STATE_CODE,
     WARNING,
     TelemetryPublisher,
 )
@@ -79,15 +85,6 @@ from tmrctl.firmware.safety.supervisor import (
 
 log = logging.getLogger("tmrctl.run")
 
-# GnssFix.quality (ordinal) -> NMEA GGA quality code, as the supervisor ranks them
-GGA_CODE = (0, 1, 2, 5, 4)
-STATE_CODE = {s: i for i, s in enumerate(State)}
-"""Supervisor state -> the integer carried by telemetry (documented in docs/telemetry.md)."""
-
-FLAG_SATURATED = 1
-FLAG_RUNNING = 2
-FLAG_GNSS_FIX = 4
-FLAG_SPEED_LIMITED = 8  # the upper command was at the wheel-speed limit
 
 
 def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
@@ -200,8 +197,7 @@ class Service:
         self.exit_code = 0
         self._status_every = max(1, int(svc["status_period"] / self.period))
         self.link_grace = cfg["plc"]["link_grace"]
-        self.min_quality = ("single", "dgps", "float", "fixed").index(
-            cfg["gnss"]["min_quality"]) + 1
+        self.min_quality = quality_from_name(cfg["gnss"]["min_quality"])
         self._fix_t = -math.inf
         self._pending_start: reference.Trajectory | None = None
         # trajectory files: loaded off the loop thread (firmware/trajectory_loader.py)
@@ -697,7 +693,7 @@ class Service:
             gnss.read(now)
             fix = gnss.latest
             if fix is not None:
-                sin.gnss_quality = GGA_CODE[fix.quality]
+                sin.gnss_quality = fix.quality
                 if gnss.new_fix:
                     self.field.on_fix(fix.t_utc, fix.lat_deg, fix.lon_deg,
                                       getattr(fix, "diff_age", None))
@@ -720,7 +716,7 @@ class Service:
                     inp.fix_heading = fix.heading_rad
                 sin.gnss_age_s = t - self._fix_t
         else:
-            sin.gnss_quality, sin.gnss_age_s = 4, 0.0  # no GNSS fitted: odometry only
+            sin.gnss_quality, sin.gnss_age_s = Quality.FIXED, 0.0  # no GNSS fitted
         c1 = pc()
         started = self._pending_start
         heading0 = math.nan
@@ -869,7 +865,7 @@ class Service:
         """Arm, then start ``service.autostart`` once the robot can (HIL demo, tests)."""
         state = self.sup.state
         rtk_wait = (self.field.ntrip and self.gnss is not None  # RTK expected: wait for it
-                    and (self.gnss.latest is None or self.gnss.latest.quality < 4))
+                    and (self.gnss.latest is None or self.gnss.latest.quality < Quality.FIXED))
         if state is State.DISARMED and (self.gnss is None or self._fix_t > -math.inf) \
                 and not rtk_wait:
             self.handle_request("arm", {})

@@ -88,12 +88,9 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+from tmrctl.firmware.devices.gnss.quality import Quality
+
 __all__ = [
-    "GNSS_DGPS",
-    "GNSS_FIXED",
-    "GNSS_FLOAT",
-    "GNSS_NONE",
-    "GNSS_SINGLE",
     "CommandLimiter",
     "Event",
     "LimitFilter",
@@ -105,36 +102,20 @@ __all__ = [
     "Supervisor",
     "SupervisorInputs",
     "SupervisorOutput",
-    "gnss_rank",
 ]
 
 _NAN = math.nan
 
-# NMEA GGA fix quality codes.
-GNSS_NONE = 0
-GNSS_SINGLE = 1
-GNSS_DGPS = 2
-GNSS_FIXED = 4
-GNSS_FLOAT = 5
-
-# Index = GGA quality, value = rank (higher is better); 3 (PPS), 6 (dead reckoning),
-# 7 (manual), 8 (simulation) rank as no fix.
-_GNSS_RANK = (0, 1, 2, 0, 4, 3, 0, 0, 0)
+def _valid(q: object) -> int:
+    """A Quality as given; anything else (a bad input) counts as no fix."""
+    return q if q.__class__ is Quality or (q.__class__ is int and 0 <= q <= 4) else 0
 
 
-def gnss_rank(quality: int) -> int:
-    """Rank of an NMEA GGA fix quality: fixed (4) > float (5) > dgps (2) > single (1) > none.
-
-    Unknown codes (3, 6, 7, 8, anything else) rank as no fix (0).
-    """
-    if quality.__class__ is not int:
-        try:
-            quality = int(quality)
-        except (TypeError, ValueError, OverflowError):
-            return 0
-    if 0 <= quality < 9:
-        return _GNSS_RANK[quality]
-    return 0
+def _qname(q: int) -> str:
+    try:
+        return Quality(q).name.lower()
+    except ValueError:
+        return repr(q)
 
 
 class State(enum.Enum):
@@ -204,7 +185,7 @@ class SafetyLimits:
 
     encoder_stale_ticks: int = 3  # inner ticks without fresh encoder data -> SAFE_STOP
     gnss_degraded_timeout_s: float = 2.0  # DEGRADED this long -> CONTROLLED_STOP
-    gnss_min_quality: int = GNSS_FLOAT  # fixes ranking below this are degraded
+    gnss_min_quality: Quality = Quality.FLOAT  # fixes ranking below this are degraded
     gnss_max_age_s: float = 0.5  # a GNSS fix older than this counts as lost
     tracking_error_limit_m: float = 1.0
     torque_saturation_limit_s: float = 1.0
@@ -224,9 +205,10 @@ class SafetyLimits:
             raise ValueError(
                 f"encoder_stale_ticks must be an int >= 1, got {self.encoder_stale_ticks!r}"
             )
-        if gnss_rank(self.gnss_min_quality) == 0:
+        if not isinstance(self.gnss_min_quality, int) or not (
+                Quality.NONE < self.gnss_min_quality <= Quality.FIXED):
             raise ValueError(
-                f"gnss_min_quality must be a GGA quality with a fix (1, 2, 4, 5), "
+                f"gnss_min_quality must be a Quality with a fix (SINGLE .. FIXED), "
                 f"got {self.gnss_min_quality!r}"
             )
         for name in (
@@ -277,7 +259,7 @@ class SupervisorInputs:
         self.encoder_age_s = math.inf  # s since the newest encoder sample
         self.encoder_distrusted = False  # the card sent a burst of implausible frames
         self.inner_period_s = 0.002  # s, the inner loop period
-        self.gnss_quality = GNSS_NONE  # NMEA GGA quality code
+        self.gnss_quality = Quality.NONE
         self.gnss_age_s = math.inf  # s since the newest GNSS fix
         self.plc_link_up = False
         self.plc_estop = False
@@ -367,7 +349,6 @@ class Supervisor:
         self._stop_trigger_t = _NAN
         self._stop_reason = ""
         self._shutdown = False
-        self._min_rank = gnss_rank(self.limits.gnss_min_quality)
 
     # ------------------------------------------------------------------ per tick
     def step(self, t: float, inputs: SupervisorInputs) -> SupervisorOutput:
@@ -460,7 +441,7 @@ class Supervisor:
             self._begin_controlled_stop(t, "trajectory done", State.ARMED)
             return
         gnss_ok = (
-            gnss_rank(inputs.gnss_quality) >= self._min_rank
+            _valid(inputs.gnss_quality) >= lim.gnss_min_quality
             and inputs.gnss_age_s <= lim.gnss_max_age_s
         )
         corr_age = inputs.correction_age_s
@@ -482,7 +463,7 @@ class Supervisor:
                 self._transition(
                     t,
                     State.DEGRADED,
-                    f"GNSS degraded (quality {inputs.gnss_quality}, age "
+                    f"GNSS degraded (quality {_qname(inputs.gnss_quality)}, age "
                     f"{inputs.gnss_age_s:.3f} s): odometry + gyro for up to "
                     f"{lim.gnss_degraded_timeout_s:.1f} s",
                 )
@@ -499,7 +480,7 @@ class Supervisor:
             self._transition(
                 t,
                 State.RUNNING,
-                f"GNSS recovered (quality {inputs.gnss_quality}) after "
+                f"GNSS recovered (quality {_qname(inputs.gnss_quality)}) after "
                 f"{t - self._degraded_since:.3f} s",
             )
         elif t - self._degraded_since >= lim.gnss_degraded_timeout_s - 1e-9:
@@ -733,12 +714,12 @@ class Supervisor:
         if inp is None:
             return False, "start refused: no inputs yet"
         if not (
-            gnss_rank(inp.gnss_quality) >= self._min_rank
+            _valid(inp.gnss_quality) >= self.limits.gnss_min_quality
             and inp.gnss_age_s <= self.limits.gnss_max_age_s
         ):
             return False, (
-                f"start refused: GNSS quality {inp.gnss_quality} (age {inp.gnss_age_s:.3f} s) "
-                f"below RTK float"
+                f"start refused: GNSS quality {_qname(inp.gnss_quality)} (age "
+                f"{inp.gnss_age_s:.3f} s) below {_qname(self.limits.gnss_min_quality)}"
             )
         self._sat_since = _NAN
         self._transition(self._now(t), State.RUNNING, "started by operator")

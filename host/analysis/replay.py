@@ -21,6 +21,7 @@ from typing import Any
 
 from tmrctl.firmware.cli import args as cliargs
 from tmrctl.firmware.cli.args import finite, output_dir_problem, output_file_problem
+from tmrctl.firmware.io.telemetry import STATE_NAME
 from tmrctl.host.log.load import LogRun
 from tmrctl.host.toolrun import ToolError, run_tool
 
@@ -362,7 +363,7 @@ def format_summary(s: dict[str, Any]) -> str:
         row("ticks", text)
     ch = s["supervisor_changes"]
     if ch:
-        names = _state_names()
+        names = STATE_NAME
         first = ch[0]
         lines = [f"t={first['t']:9.3f} s  {names.get(first['to'], first['to'])} (first tick)"]
         lines += [f"t={c['t']:9.3f} s  {names.get(c['from'], c['from'])} -> "
@@ -417,15 +418,6 @@ def format_summary(s: dict[str, Any]) -> str:
         row("recorder", f"received {r.get('received')}, dropped by sender "
             f"{r.get('sender_dropped')}, lost in transit {r.get('gaps')}, bad {r.get('bad')}")
     return "\n".join(out)
-
-
-def _state_names() -> dict[int, str]:
-    """Supervisor state code -> name, as the service numbers them (if importable)."""
-    try:
-        from tmrctl.firmware.runtime.service import STATE_CODE
-    except Exception:  # noqa: BLE001 - names are a nicety; codes are printed otherwise
-        return {}
-    return {code: state.value for state, code in STATE_CODE.items()}
 
 
 def format_rerun(res: Any) -> str:

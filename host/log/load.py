@@ -31,6 +31,7 @@ import numpy as np
 
 from tmrctl.firmware import config as fw_config
 from tmrctl.firmware import metrics as fw_metrics
+from tmrctl.firmware.io.telemetry import FLAG_SATURATED, FLAG_SPEED_LIMITED
 from tmrctl.host.log import scan as logscan
 from tmrctl.host.log import schemas
 from tmrctl.host.log.mcap_log import LOG_METADATA, segment_paths
@@ -50,8 +51,6 @@ TICK_COLUMNS: tuple[str, ...] = (
 at 500 Hz; phi_d for the cross-track metrics). Everything else stays on disk (export it
 with --csv)."""
 
-FLAG_SATURATED = 1  # tmrctl.Tick flags bit 0: a torque command saturated
-FLAG_SPEED_LIMITED = 8  # bit 3: the upper command was at the wheel-speed limit
 MAX_EVENTS = 10_000  # events kept in memory; the rest are only counted
 _BLOCK = 8192  # ticks per numpy block while streaming
 

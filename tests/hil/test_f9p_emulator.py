@@ -7,7 +7,8 @@ import re
 from pyrtcm import RTCMReader
 from pyubx2 import UBXMessage, UBXReader
 
-from tmrctl.firmware.devices.gnss.receiver import Quality, parse_stream
+from tmrctl.firmware.devices.gnss.quality import Quality
+from tmrctl.firmware.devices.gnss.receiver import parse_stream
 from tmrctl.firmware.devices.gnss.rtcm3 import Rtcm3Framer
 from tmrctl.hil.peers.gnss.f9p import F9pEmulator
 from tmrctl.hil.peers.gnss.nmea import SimFix

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from tmrctl.firmware import config
-from tmrctl.firmware.runtime.service import FLAG_RUNNING, STATE_CODE
+from tmrctl.firmware.io.telemetry import FLAG_RUNNING, STATE_CODE
 from tmrctl.firmware.safety.supervisor import SafetyLimits, State
 from tmrctl.host.demo import run_demo
 from tmrctl.host.log.mcap_log import iter_messages

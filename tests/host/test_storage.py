@@ -355,7 +355,7 @@ def test_disarmed_the_raw_traffic_is_decimated_and_armed_it_is_not(rig, tmp_path
             states[round(t, 4)] = m["supervisor"]
         else:
             plc[round(t, 4)] = plc.get(round(t, 4), 0) + 1
-    from tmrctl.firmware.runtime.service import STATE_CODE
+    from tmrctl.firmware.io.telemetry import STATE_CODE
     from tmrctl.firmware.safety.supervisor import State
 
     def share(disarmed: bool):

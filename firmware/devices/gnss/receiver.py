@@ -51,7 +51,6 @@ altitude (MSL) + geoid separation, i.e. height above the WGS-84 ellipsoid.
 
 from __future__ import annotations
 
-import enum
 import math
 import os
 import re
@@ -70,6 +69,7 @@ from pyubx2.ubxtypes_core import UBX_CLASSES as UBX_CLASS_NAMES
 
 from tmrctl.firmware.devices.base import DeviceError, HardwareComponent, Health, register
 from tmrctl.firmware.devices.gnss.geodesy import LocalTangentPlane, compass_deg_to_enu_yaw
+from tmrctl.firmware.devices.gnss.quality import Quality, from_gga, quality_from_name
 
 KNOT_MPS = 1852.0 / 3600.0
 KMH_MPS = 1.0 / 3.6
@@ -130,27 +130,6 @@ COUNTER_NAMES = (
 )
 
 
-class Quality(enum.IntEnum):
-    """GNSS solution quality, ordered from worst to best (GGA quality 0, 1, 2, 5, 4)."""
-
-    NONE = 0
-    SINGLE = 1
-    DGPS = 2
-    FLOAT = 3
-    FIXED = 4
-
-
-# GGA quality indicator -> Quality; 3 (PPS), 6 (dead reckoning), 7 (manual), 8 (simulator)
-# are not GNSS positions the controller may trust: NONE.
-_GGA_QUALITY = {
-    0: Quality.NONE,
-    1: Quality.SINGLE,
-    2: Quality.DGPS,
-    4: Quality.FIXED,
-    5: Quality.FLOAT,
-}
-
-
 class GnssFix(NamedTuple):
     """One epoch's solution, immutable. Units SI; angles ENU yaw radians (see module)."""
 
@@ -174,16 +153,6 @@ class GnssFix(NamedTuple):
     v_north: float | None = None
     heading_rad: float | None = None  # ENU yaw, dual antenna (HDT/RELPOSNED), or None
     diff_age: float | None = None  # s, GGA's age of the differential corrections used
-
-
-def quality_from_name(name: str) -> Quality:
-    """'fixed' | 'float' | 'dgps' | 'single' | 'none' -> Quality; ValueError otherwise."""
-    try:
-        return Quality[str(name).upper()]
-    except KeyError:
-        raise ValueError(
-            f"unknown GNSS quality {name!r}; use one of fixed, float, dgps, single"
-        ) from None
 
 
 def _seconds_of_day(t: object) -> float | None:
@@ -762,7 +731,7 @@ class NmeaParser:
         if self.ltp is None:
             self.ltp = LocalTangentPlane(lat, lon, height)
         east, north, up = self.ltp.to_enu(lat, lon, height)
-        quality = _GGA_QUALITY.get(int(msg.quality or 0), Quality.NONE)
+        quality = from_gga(int(msg.quality or 0))
         p = self._pending
         fix = GnssFix(
             t_arrival=self._t_arrival,

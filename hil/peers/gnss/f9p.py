@@ -36,6 +36,7 @@ from typing import NamedTuple
 from pyubx2 import UBX_CONFIG_DATABASE
 
 from tmrctl.firmware.devices.gnss.geodesy import enu_yaw_to_compass_deg
+from tmrctl.firmware.devices.gnss.quality import Quality
 from tmrctl.firmware.devices.gnss.receiver import (
     GPS_UTC_LEAP_S,
     RELPOSNED,
@@ -43,7 +44,6 @@ from tmrctl.firmware.devices.gnss.receiver import (
     RELPOSNED_GNSS_FIX_OK,
     RELPOSNED_HEADING_VALID,
     RELPOSNED_REL_POS_VALID,
-    Quality,
 )
 from tmrctl.firmware.devices.gnss.rtcm3 import crc24q, message_type, station_id
 from tmrctl.firmware.devices.gnss.ubx_config import RELPOSNED_KEY

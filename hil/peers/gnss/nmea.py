@@ -21,7 +21,8 @@ from dataclasses import dataclass
 from pynmeagps import GET, NMEAMessage
 
 from tmrctl.firmware.devices.gnss.geodesy import enu_yaw_to_compass_deg
-from tmrctl.firmware.devices.gnss.receiver import KNOT_MPS, Quality
+from tmrctl.firmware.devices.gnss.quality import Quality
+from tmrctl.firmware.devices.gnss.receiver import KNOT_MPS
 
 DEFAULT_DATE = datetime.date(2024, 6, 1)
 

@@ -28,7 +28,7 @@ from collections.abc import Iterable
 from types import TracebackType
 
 from tmrctl.firmware.devices.gnss.geodesy import LocalTangentPlane
-from tmrctl.firmware.devices.gnss.receiver import Quality, quality_from_name
+from tmrctl.firmware.devices.gnss.quality import Quality, quality_from_name
 from tmrctl.hil.peers.gnss.nmea import SimFix, epoch_sentences
 
 

@@ -15,7 +15,8 @@ import pytest
 from tmrctl.firmware.cli import probe_gnss
 from tmrctl.firmware.devices.base import DeviceError, Health, create
 from tmrctl.firmware.devices.gnss.geodesy import LocalTangentPlane
-from tmrctl.firmware.devices.gnss.receiver import GnssReceiver, NmeaParser, Quality, parse_stream
+from tmrctl.firmware.devices.gnss.quality import Quality
+from tmrctl.firmware.devices.gnss.receiver import GnssReceiver, NmeaParser, parse_stream
 from tmrctl.hil.peers.gnss.nmea import (
     SimFix,
     corrupt_checksum,

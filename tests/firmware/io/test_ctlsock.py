@@ -16,8 +16,9 @@ import pytest
 
 from tmrctl.firmware.cli import ctl as ctl_client
 from tmrctl.firmware.devices.base import DeviceError
+from tmrctl.firmware.devices.gnss.quality import Quality
 from tmrctl.firmware.io.control_socket import ControlSocketServer
-from tmrctl.firmware.safety.supervisor import GNSS_FIXED, Supervisor, SupervisorInputs
+from tmrctl.firmware.safety.supervisor import Supervisor, SupervisorInputs
 
 
 def make_supervisor() -> Supervisor:
@@ -27,7 +28,7 @@ def make_supervisor() -> Supervisor:
     inp.encoder_age_s = 0.0
     inp.plc_link_up = True
     inp.plc_drive_ready = True
-    inp.gnss_quality = GNSS_FIXED
+    inp.gnss_quality = Quality.FIXED
     inp.gnss_age_s = 0.05
     sup.step(0.0, inp)
     return sup

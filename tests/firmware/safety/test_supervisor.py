@@ -8,12 +8,8 @@ import time
 
 import pytest
 
+from tmrctl.firmware.devices.gnss.quality import Quality, from_gga
 from tmrctl.firmware.safety.supervisor import (
-    GNSS_DGPS,
-    GNSS_FIXED,
-    GNSS_FLOAT,
-    GNSS_NONE,
-    GNSS_SINGLE,
     CommandLimiter,
     LimitFilter,
     Mode,
@@ -22,7 +18,6 @@ from tmrctl.firmware.safety.supervisor import (
     StopPhase,
     Supervisor,
     SupervisorInputs,
-    gnss_rank,
 )
 
 DT = 0.002  # 500 Hz
@@ -39,7 +34,7 @@ class Sim:
         self.inp.inner_period_s = DT
         self.inp.plc_link_up = True
         self.inp.plc_drive_ready = True
-        self.inp.gnss_quality = GNSS_FIXED
+        self.inp.gnss_quality = Quality.FIXED
         self.inp.gnss_age_s = 0.0
         self.k = 0
         self.t = 0.0
@@ -170,22 +165,27 @@ def test_nan_encoder_age_counts_as_stale():
     assert sim.sup.state is State.SAFE_STOP
 
 
-def test_gnss_rank_order():
-    assert gnss_rank(GNSS_FIXED) > gnss_rank(GNSS_FLOAT) > gnss_rank(GNSS_DGPS)
-    assert gnss_rank(GNSS_DGPS) > gnss_rank(GNSS_SINGLE) > gnss_rank(GNSS_NONE)
-    assert gnss_rank(6) == gnss_rank(99) == gnss_rank(-1) == gnss_rank("x") == 0
-    assert gnss_rank("4") == gnss_rank(GNSS_FIXED)
+def test_gnss_quality_is_ranked_worst_to_best_and_bad_input_is_no_fix():
+    assert Quality.FIXED > Quality.FLOAT > Quality.DGPS > Quality.SINGLE > Quality.NONE
+    assert [from_gga(c) for c in (0, 1, 2, 3, 4, 5, 6, 7, 8, 99)] == [
+        Quality.NONE, Quality.SINGLE, Quality.DGPS, Quality.NONE, Quality.FIXED,
+        Quality.FLOAT, Quality.NONE, Quality.NONE, Quality.NONE, Quality.NONE]
+    for bad in ("4", 4.0, 99, -1, None):  # a garbled input is judged as no fix
+        sim = Sim().running()
+        sim.inp.gnss_quality = bad
+        sim.run(0.05)
+        assert sim.sup.state is State.DEGRADED, bad
 
 
 def test_gnss_loss_of_one_second_continues_and_recovers():
     sim = Sim().running()
     sim.gnss_alive = False
-    sim.inp.gnss_quality = GNSS_NONE
+    sim.inp.gnss_quality = Quality.NONE
     start = len(sim.trace)
     sim.run(1.0)
     assert sim.sup.state is State.DEGRADED
     sim.gnss_alive = True
-    sim.inp.gnss_quality = GNSS_FIXED
+    sim.inp.gnss_quality = Quality.FIXED
     sim.run(0.2)
     assert sim.sup.state is State.RUNNING
     modes = {m for _, _, m, _ in sim.trace[start:]}
@@ -196,10 +196,10 @@ def test_gnss_loss_of_one_second_continues_and_recovers():
 
 def test_gnss_below_float_is_degraded_float_is_not():
     sim = Sim().running()
-    sim.inp.gnss_quality = GNSS_FLOAT
+    sim.inp.gnss_quality = Quality.FLOAT
     sim.run(0.5)
     assert sim.sup.state is State.RUNNING
-    sim.inp.gnss_quality = GNSS_DGPS
+    sim.inp.gnss_quality = Quality.DGPS
     sim.tick()
     assert sim.sup.state is State.DEGRADED
     assert "GNSS degraded" in sim.sup.output.reason
@@ -210,7 +210,7 @@ def test_gnss_loss_of_five_seconds_ramps_down_after_timeout_and_stays_stopped():
     lim = sim.sup.limits
     t_loss = sim.t
     sim.gnss_alive = False
-    sim.inp.gnss_quality = GNSS_SINGLE
+    sim.inp.gnss_quality = Quality.SINGLE
     # the fix goes stale after gnss_max_age_s at the latest; quality drops at once here
     took = sim.run_until(lambda s: s.sup.output.mode is Mode.RAMP_DOWN)
     assert took == pytest.approx(lim.gnss_degraded_timeout_s, abs=2 * DT)
@@ -222,7 +222,7 @@ def test_gnss_loss_of_five_seconds_ramps_down_after_timeout_and_stays_stopped():
     assert sim.sup.state is State.DISARMED and sim.sup.output.mode is Mode.ZERO_TORQUE
     sim.run(5.0 - (sim.t - t_loss))
     sim.gnss_alive = True
-    sim.inp.gnss_quality = GNSS_FIXED
+    sim.inp.gnss_quality = Quality.FIXED
     sim.run(0.5)
     assert sim.sup.state is State.DISARMED  # GNSS back: still stopped
     ok, msg = sim.sup.start()
@@ -237,7 +237,7 @@ def test_start_refused_with_degraded_gnss():
     sim = Sim()
     sim.run(0.01)
     sim.sup.arm()
-    sim.inp.gnss_quality = GNSS_SINGLE
+    sim.inp.gnss_quality = Quality.SINGLE
     ok, msg = sim.sup.start()
     assert not ok and "GNSS" in msg
     assert sim.sup.state is State.ARMED
@@ -523,7 +523,7 @@ def test_limits_validation():
     with pytest.raises(ValueError, match="max_torque"):
         SafetyLimits(max_torque=math.nan)
     with pytest.raises(ValueError, match="gnss_min_quality"):
-        SafetyLimits(gnss_min_quality=3)
+        SafetyLimits(gnss_min_quality=Quality.NONE)
 
 
 def test_limit_filter_clamps_value_and_rate():
@@ -695,13 +695,13 @@ def test_corrections_lost_degrades_within_a_tick_and_does_not_stop_by_itself():
     assert ev.reason.startswith("corrections lost: age 5.00")
     # the fix decays to float, still usable: DEGRADED for far longer than the GNSS
     # timeout, no stop (the fix-quality rules would stop it below float)
-    sim.inp.gnss_quality = GNSS_FLOAT
+    sim.inp.gnss_quality = Quality.FLOAT
     for _ in range(round(3 * sim.sup.limits.gnss_degraded_timeout_s / DT)):
         sim.inp.correction_age_s += DT
         sim.tick()
     assert sim.sup.state is State.DEGRADED and sim.sup.drain_events() == []
     sim.inp.correction_age_s = 0.1
-    sim.inp.gnss_quality = GNSS_FIXED
+    sim.inp.gnss_quality = Quality.FIXED
     sim.tick()
     assert sim.sup.state is State.RUNNING
     (ev,) = sim.sup.drain_events()
