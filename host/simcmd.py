@@ -9,9 +9,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tmrctl.firmware import config, metrics
+from tmrctl.firmware import config
 from tmrctl.firmware.cli.args import output_file_problem
 from tmrctl.hil import sim
+from tmrctl.host.analysis.evaluate import run_one
 
 HELP = "run the hierarchical controller on the simulated robot (one figure-8 lap by default)"
 
@@ -85,27 +86,6 @@ def _variants(cfg: dict[str, dict[str, Any]], compare: bool
 
 def _slug(name: str) -> str:
     return "".join(ch if ch.isalnum() else "_" for ch in name.split(":")[0]).strip("_").lower()
-
-
-def run_one(cfg: dict[str, dict[str, Any]], label: str, record_inputs: bool = False,
-            progress: bool = True) -> tuple[sim.SimResult, dict[str, Any]]:
-    """Build and run one scenario; returns the result and its metrics (the one evaluation
-    used by `tmrctl sim`, campaigns and tuning)."""
-    from tmrctl.host.progress import ProgressBar
-
-    sc = sim.build(cfg)
-    res = sim.run(sc, ProgressBar(f"sim {label}") if progress else None,
-                  record_inputs=record_inputs)
-    m = metrics.compute(res.signals, sc.robot.torque_max, sc.robot.r,
-                        cfg["observer"]["hold_speed"])
-    m.update(diverged=res.diverged, diverged_by=res.info.get("diverged_by"),
-             actuator_abuse=metrics.actuator_abuse(m, sc.robot.torque_max),
-             sim_s=res.sim_s, wall_s=res.wall_s,
-             controller=cfg["controller"]["type"], plant=cfg["sim"]["plant"],
-             terrain=res.info["terrain"], sensing=cfg["sim"]["sensing"],
-             trajectory=res.info["trajectory"], inner_rate=res.info["inner_rate"],
-             seed=cfg["sim"]["seed"])
-    return res, m
 
 
 def _campaign_config(a: argparse.Namespace) -> dict[str, dict[str, Any]]:

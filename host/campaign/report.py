@@ -159,11 +159,11 @@ def _run_figure(out: Path, run: int, variant: str) -> str | None:
     import matplotlib.pyplot as plt
 
     from tmrctl.hil import sim
-    from tmrctl.host import simcmd
+    from tmrctl.host.analysis import evaluate
 
     try:
         cfg, _ = campaign.run_config(out, run, variant)
-        res, _ = simcmd.run_one(cfg, variant, progress=False)
+        res, _ = evaluate.run_one(cfg, variant, progress=False)
     except (campaign.CampaignError, sim.ScenarioError):
         return None
     s = res.signals

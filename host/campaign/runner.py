@@ -46,14 +46,14 @@ def run_one(spec: CampaignSpec, run: int, variant: str) -> dict[str, Any]:
     """Simulate one (run, variant) and return its row: run, variant, seed, the draw
     (``draw.section.key`` columns) and every metric of `tmrctl sim`."""
     from tmrctl.hil import sim
-    from tmrctl.host import simcmd
+    from tmrctl.host.analysis import evaluate
 
     seed, values = spec.draw(run)
     row: dict[str, Any] = {"run": run, "variant": variant, "seed": seed, "error": ""}
     row.update({f"draw.{k}": v for k, v in values.items()})
     try:
         cfg = spec.config(run, variant)
-        _, m = simcmd.run_one(cfg, variant, progress=False)
+        _, m = evaluate.run_one(cfg, variant, progress=False)
     except (SpecError, sim.ScenarioError) as e:
         row["error"] = str(e)[:500]
         row["diverged"] = True

@@ -22,8 +22,7 @@ from mcap.writer import Writer
 
 from tmrctl.firmware import config, metrics
 from tmrctl.firmware.io import telemetry as tm
-from tmrctl.host import simcmd
-from tmrctl.host.analysis import replay
+from tmrctl.host.analysis import evaluate, replay
 from tmrctl.host.log import schemas
 from tmrctl.host.log import sim_log as simlog
 from tmrctl.host.log.mcap_log import McapLog, iter_messages
@@ -35,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def sim_log(path: Path, *sets: str, duration: float = 3.0):
     """Run the simulator in-process and write its log as `tmrctl sim` does."""
     cfg = config.load(overrides=[f"sim.duration={duration}", *sets])
-    res, m = simcmd.run_one(cfg, "test", record_inputs=True)
+    res, m = evaluate.run_one(cfg, "test", record_inputs=True)
     simlog.write(path, res.signals, res.cfg, res.info, m)
     return path, res, m
 

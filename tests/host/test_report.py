@@ -12,15 +12,14 @@ import pytest
 from mcap.writer import Writer
 
 from tmrctl.firmware import config
-from tmrctl.host import simcmd
-from tmrctl.host.analysis import report
+from tmrctl.host.analysis import evaluate, report
 from tmrctl.host.analysis.table import format_markdown
 from tmrctl.host.log import sim_log as simlog
 
 
 def sim_log(path: Path, *sets: str, duration: float = 3.0) -> tuple[Path, dict]:
     cfg = config.load(overrides=[f"sim.duration={duration}", *sets])
-    res, m = simcmd.run_one(cfg, "test", record_inputs=False)
+    res, m = evaluate.run_one(cfg, "test", record_inputs=False)
     simlog.write(path, res.signals, res.cfg, res.info, m)
     return path, m
 
