@@ -1,0 +1,3 @@
+"""Command-line tools that run on the robot: ctl, commission, probe gnss, config check, shared
+argument types.
+"""

@@ -1,0 +1,3 @@
+"""The loop's outside interfaces: the telemetry wire format and publisher, the operator control
+socket.
+"""

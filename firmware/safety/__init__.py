@@ -1,0 +1,3 @@
+"""Safety: the supervisor's state machine and rules, the controlled stop, device health and
+commissioning.
+"""

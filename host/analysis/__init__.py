@@ -1,0 +1,1 @@
+"""Analysis: run evaluation, replay, re-run, reports, figures and tables."""

@@ -1,0 +1,1 @@
+"""Logs: the one MCAP writer and reader, log loading, schemas, simulator logs, CSV export."""

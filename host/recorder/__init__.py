@@ -1,0 +1,1 @@
+"""The recorder: telemetry to MCAP, its taps and its disk limits."""

@@ -1,0 +1,1 @@
+"""Test rigs: the PLC rig and the service rig."""

@@ -1,0 +1,1 @@
+"""The CAN encoder counter card: its frames and the python-can adapter."""

@@ -1,0 +1,1 @@
+"""The CAN encoder counter card emulator."""

@@ -1,0 +1,1 @@
+"""The ZED-F9P emulator: NMEA on a pty, UBX configuration, RTCM3 base and NTRIP caster."""

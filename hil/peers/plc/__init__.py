@@ -1,0 +1,1 @@
+"""The PLC peer: the PLC program and its S7 and Modbus servers."""
