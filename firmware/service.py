@@ -20,7 +20,6 @@ PLC reconnector) are started before SCHED_FIFO is set, so they do not inherit it
 
 from __future__ import annotations
 
-import collections
 import json
 import logging
 import math
@@ -29,54 +28,48 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from typing import Any
 
-from tmrctl.firmware import approach as approach_mod
-from tmrctl.firmware import cliargs, reference
+from tmrctl.firmware import cliargs
 from tmrctl.firmware import config as config_mod
+from tmrctl.firmware.broadcaster import (  # noqa: F401 - the tools' names for them
+    FLAG_GNSS_FIX,
+    FLAG_RUNNING,
+    FLAG_SATURATED,
+    FLAG_SPEED_LIMITED,
+    STATE_CODE,
+    Broadcaster,
+    shout,
+)
 from tmrctl.firmware.cliargs import seconds
-from tmrctl.firmware.commissioning import TASKS, CommissionError, Commissioning, CommissionLimits
 from tmrctl.firmware.ctlsock import ControlSocketServer
-from tmrctl.firmware.devhealth import DeviceMonitor, plc_mismatch
+from tmrctl.firmware.devhealth import DeviceMonitor
 from tmrctl.firmware.devices.base import DeviceError, Health, create
 from tmrctl.firmware.gnss_field import GnssField, check_ntrip_config, configure_at_start
 from tmrctl.firmware.lockstep import SocketLockstepClock, stale_socket_problem
+from tmrctl.firmware.operator import Operator
 from tmrctl.firmware.recorder_monitor import RecorderMonitor
+from tmrctl.firmware.robot_io import GGA_CODE, RobotIO  # noqa: F401
 from tmrctl.firmware.rt import die_with_parent, freeze_gc, pin_to_cpu, setup_realtime
 from tmrctl.firmware.sdnotify import SdNotifier
-from tmrctl.firmware.stack import ControlStack, StepInput
-from tmrctl.firmware.stopping import SpeedRampStop
+from tmrctl.firmware.stack import ControlStack
 from tmrctl.firmware.supervisor import (
     Event,
-    Mode,
     SafetyLimits,
     State,
     Supervisor,
     SupervisorInputs,
 )
-from tmrctl.firmware.telemetry import (
-    RAW_CAN,
-    RAW_NMEA,
-    RAW_PLC,
-    WARNING,
-    TelemetryPublisher,
-)
+from tmrctl.firmware.telemetry import TelemetryPublisher
 from tmrctl.firmware.timing import FixedRateClock, LoopClock, TimingStats
-from tmrctl.firmware.trajectory_loader import BUILTIN, LoadError, TrajectoryLoader, lexical_check
+from tmrctl.firmware.trajectory_loader import BUILTIN, LoadError, TrajectoryLoader
 
 log = logging.getLogger("tmrctl.run")
 
-# GnssFix.quality (ordinal) -> NMEA GGA quality code, as the supervisor ranks them
-GGA_CODE = (0, 1, 2, 5, 4)
-STATE_CODE = {s: i for i, s in enumerate(State)}
-"""Supervisor state -> the integer carried by telemetry (documented in docs/telemetry.md)."""
-
-FLAG_SATURATED = 1
-FLAG_RUNNING = 2
-FLAG_GNSS_FIX = 4
-FLAG_SPEED_LIMITED = 8  # the upper command was at the wheel-speed limit
+# the states with the drives enabled: a PLC watchdog trip in them is a lost link
+ENABLED = frozenset({State.ARMED, State.RUNNING, State.DEGRADED, State.CONTROLLED_STOP,
+                     State.COMMISSIONING})
 
 
 def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
@@ -151,86 +144,75 @@ class Service:
         self.devices = (devices if devices is not None
                         else build_devices(cfg, self._now if self.lockstep else time.monotonic,
                                            self.lockstep))
-        self.plc = self.devices["plc"]
-        self.enc = self.devices["encoder"]
-        self.gnss = self.devices.get("gnss")
+        self.io = RobotIO(cfg, self.devices, self.period, self.lockstep, self.field)
+        self.plc = self.io.plc
+        self.enc = self.io.enc
+        self.gnss = self.io.gnss
         self.monitor = DeviceMonitor(self.devices)
         self._monitor_every = max(1, int(0.1 / self.period))
         self.limits = safety_limits(cfg)
         self.sup = Supervisor(self.limits)
-        self.sin = SupervisorInputs()
-        self.sin.inner_period_s = self.period
         self.stack = ControlStack(cfg, 0.0, 0.0, 0.0, pose_known=False)
-        self.commission = Commissioning(CommissionLimits.from_config(cfg))
-        p = self.stack.p
-        self.stopper = SpeedRampStop(p.r, self.limits.controlled_stop_decel,
-                                     1.0 + p.m * p.r * p.r / (2.0 * p.J))
-        self.inp = StepInput()
+        self._r = self.stack.p.r
         self.stats = TimingStats(self.period)
         udp = None
         if svc["telemetry_udp"]:
             host, _, port = svc["telemetry_udp"].rpartition(":")
             udp = (host, int(port))
         self._telemetry_args = (svc["telemetry_socket"] or None, udp)
-        self.telemetry = TelemetryPublisher(None)  # replaced once the recorder listens
-        self.ctl: ControlSocketServer | None = None
         self.notifier = SdNotifier()
+        self.broadcaster = Broadcaster(cfg, self.io, self.notifier)
+        self.ctl: ControlSocketServer | None = None
         self.recorder: subprocess.Popen[bytes] | None = None
         self.recmon = RecorderMonitor("service.record is false" if not svc["record"]
                                       else "no telemetry socket" if not svc["telemetry_socket"]
                                       else "recorder not started yet")
-        self.trajectory: reference.Trajectory | None = None
-        self.run_length = math.inf  # a run ends after reference.run_length(path, sim.duration)
-        self.t_start = 0.0
+        self.operator = Operator(cfg, self.sup, self.stack, self.io, self.broadcaster,
+                                 self.monitor, self.field, self._not_recording, self.status)
         self.t0_clock: float | None = None
         self.t = 0.0
         self.stop_requested = False
-        self.gnss_seq = -1
         self.exit_code = 0
         self._status_every = max(1, int(svc["status_period"] / self.period))
-        self.link_grace = cfg["plc"]["link_grace"]
-        self.min_quality = ("single", "dgps", "float", "fixed").index(
-            cfg["gnss"]["min_quality"]) + 1
-        self._fix_t = -math.inf
-        self._pending_start: reference.Trajectory | None = None
-        # trajectory files: loaded off the loop thread (firmware/trajectory_loader.py)
-        self.loader = TrajectoryLoader(svc["trajectory_dir"], cfg["trajectory"]["speed"])
-        self._preloaded: dict[str, reference.Trajectory] = {}  # autostart, before the loop
-        self.load_outcome: dict[str, Any] | None = None  # how the last file start ended
-        self._cancel_load = 0  # loads up to this seq were cancelled by stop/disarm
-        self._approach_job: tuple[threading.Thread, dict[str, Any], str] | None = None
-        self._after_approach = ""  # the trajectory to start once the approach is driven
-        self.barrier_waits = 0
-        self.barrier_timeouts = 0
-        self._t_ctl = (0.0, 0.0)
-        self.log_raw = svc["log_raw"]
-        self._raw_idle_every = cfg["record"]["idle_raw_decimation"]
-        self._raw_k = 0
-        self._can_raw: list[tuple[int, bytes]] = []
-        self._nmea_raw: collections.deque[bytes] = collections.deque(maxlen=256)
-        self._nmea_buf = bytearray()
-        if self.log_raw:
-            self.enc.raw_tap = self._can_raw
-            if self.gnss is not None:
-                self.gnss.raw_tap = self._nmea_raw
-        self.autostart = svc["autostart"]
-        self._all_events: list[Any] = []
-        self._autostart_next = 0.0
-        self._plc_up_t = -math.inf
-        self._plc_fail_t = -math.inf  # first failed exchange since the last good one
-        self._enc_samples_seen = -1
-        self._enc_empty_reads = 0
+        self._last_costs = (0.0, 0.0, 0.0, 0.0)
         self._prev_now = math.nan  # clock time of the previous tick
         # a tick more than 3 periods after the previous one is reported as a loop stall
         self._stall_report_s = 3.0 * self.period
         self._stall_event_t = -math.inf
         self.loop_stalls = 0
         self.loop_stall_max_s = 0.0
-        self._reset_until = -math.inf
-        self._reset_grace_until = -math.inf  # arm/reset: the PLC's latch may take a while
         self.rt_report = ""
         self.cpu_report = ""  # CPU affinity as set at start (service.cpu)
         self._cpus: set[int] | None = None  # CPUs allowed before pinning (the recorder's)
+
+    # the parts' state under the names the tests, the bench and the tools read
+    @property
+    def telemetry(self) -> TelemetryPublisher:
+        return self.broadcaster.telemetry
+
+    @telemetry.setter
+    def telemetry(self, pub: TelemetryPublisher) -> None:
+        self.broadcaster.telemetry = pub
+
+    @property
+    def sin(self) -> SupervisorInputs:
+        return self.io.sin
+
+    @property
+    def commission(self) -> Any:
+        return self.operator.commission
+
+    @property
+    def link_grace(self) -> float:
+        return self.io.link_grace
+
+    @property
+    def trajectory(self) -> Any:
+        return self.operator.trajectory
+
+    @property
+    def loader(self) -> TrajectoryLoader:
+        return self.operator.loader
 
     def _now(self) -> float:
         return self.now
@@ -323,105 +305,7 @@ class Service:
     # ------------------------------------------------------------------ operator
     def handle_request(self, cmd: str, args: dict[str, Any]) -> dict[str, Any]:
         """The control socket's handler (runs in the loop thread, between ticks)."""
-        t = self.t
-        if cmd == "status":
-            return {"ok": True, "status": self.status()}
-        no_log = self._not_recording() if cmd in ("arm", "start") else ""
-        if no_log:
-            ok, msg = False, no_log
-        elif cmd == "arm":
-            # the PLC latches its watchdog (it is tripped at power-up and after a lost
-            # link): a reset pulse while arming clears it
-            self._reset_until = self.now + 0.1
-            self._reset_grace_until = self.now + 1.0
-            why = self.arm_blockers()
-            ok, msg = (False, "cannot arm: " + "; ".join(why)) if why else self.sup.arm(t)
-        elif cmd == "disarm":
-            self._cancel_load = self.loader.seq  # a file still loading does not start
-            ok, msg = self.sup.disarm(t)
-            self.stack.stop()
-            self.commission.cancel()
-            self._after_approach = ""
-        elif cmd == "reset":
-            self._reset_until = self.now + 0.1  # clear the PLC's latches as well
-            self._reset_grace_until = self.now + 1.0
-            ok, msg = self.sup.reset(t)
-        elif cmd == "stop":
-            self._cancel_load = self.loader.seq  # a file still loading does not start
-            if self.commission.task is not None:
-                self.commission.task.abort("stop requested by operator")
-                ok, msg = True, f"stopping {self.commission.task.name}"
-            else:
-                ok, msg = self.sup.stop(t)
-            self._after_approach = ""
-        elif cmd == "start":
-            seq = self.loader.seq
-            ok, msg = self.start_trajectory(str(args.get("trajectory", "figure8")),
-                                            bool(args.get("approach", False)))
-            if ok and self.loader.seq != seq:  # a file: the start follows its load
-                self.telemetry.publish_event(t, "operator", f"{cmd}: {msg}")
-                return {"ok": True, "message": msg, "loading": self.loader.seq}
-        elif cmd == "commission":
-            return self.commission_request(args)
-        else:
-            return {"ok": False, "error": f"unknown command {cmd!r}"}
-        if ok:
-            self.telemetry.publish_event(t, "operator", f"{cmd}: {msg}")
-        else:  # the journal and the log's events say what was refused and why
-            log.warning("refused %s: %s", cmd, msg)
-            self.telemetry.publish_event(t, "refused", f"{cmd}: {msg}", level=WARNING)
-        return {"ok": ok, "message": msg} if ok else {"ok": False, "error": msg}
-
-    def commission_request(self, args: dict[str, Any]) -> dict[str, Any]:
-        """`tmrctl commission`: start a task, refresh a jog, or fetch the last report."""
-        what = args.get("task")
-        task = self.commission.task
-        if what == "report":
-            return {"ok": True, "running": task.name if task else None,
-                    "report": self.commission.last_report}
-        if what == "jog" and task is not None and task.name == "jog":
-            try:
-                return {"ok": True, "message": task.command(self.t, args)}  # deadman refresh
-            except CommissionError as e:
-                return {"ok": False, "error": str(e)}
-        if task is not None:
-            return {"ok": False, "error": f"{task.name} is running; stop it first"}
-        if what not in TASKS:
-            return {"ok": False, "error": f"unknown commissioning task {what!r}; one of "
-                    + ", ".join((*TASKS, "report"))}
-        if self.sup.state is not State.ARMED:
-            return {"ok": False, "error": f"commissioning needs ARMED (state "
-                    f"{self.sup.state.name}): arm first"}
-        blocker = self._not_recording()
-        if blocker:  # a commissioning drive is reviewed like any other
-            return {"ok": False, "error": blocker}
-        try:
-            _, started = self.commission.begin(str(what), self.t, args)
-        except CommissionError as e:
-            return {"ok": False, "error": str(e)}
-        ok, msg = self.sup.begin_commissioning(self.t, str(what))
-        if not ok:
-            self.commission.cancel()
-            return {"ok": False, "error": msg}
-        self.telemetry.publish_event(self.t, "operator", f"commission {what}: {started}")
-        return {"ok": True, "message": started}
-
-    def _commission_step(self, t: float, dt: float, inp: StepInput) -> tuple[float, float,
-                                                                              bool]:
-        """One tick of the commissioning task; ends it in the supervisor when done."""
-        m = self.commission.meas
-        st = self.plc.status
-        m.w_l, m.w_r = self.stack.w_l, self.stack.w_r
-        m.theta_l, m.theta_r, m.gyro = inp.theta_l, inp.theta_r, inp.gyro
-        m.drive_speed_l, m.drive_speed_r = st.speed_l, st.speed_r
-        m.drive_torque_l, m.drive_torque_r = st.torque_l, st.torque_r
-        T_l, T_r, release = self.commission.step(t, dt)
-        if self.commission.task is None:
-            rep = self.commission.last_report or {}
-            self.sup.end_commissioning(t, str(rep.get("ended", rep.get("aborted", "done"))))
-            self.telemetry.publish_event(t, "commission", json.dumps(rep, default=str)[:4000])
-            log.info("commissioning %s: %s", rep.get("task"), json.dumps(rep, default=str))
-        return T_l, T_r, release
+        return self.operator.handle_request(cmd, args)
 
     def _not_recording(self) -> str:
         """Why arm / start are refused for want of a log ("" if they are not)."""
@@ -444,168 +328,8 @@ class Service:
         log.error("%s; the loop goes on without a log", reason)
         st = self.sup.state
         self.sup.events.append(Event(self.t, st, st, reason))
-        self.notifier.status(f"{st.value}; {_shout(reason)}")
+        self.notifier.status(f"{st.value}; {shout(reason)}")
 
-
-    def arm_blockers(self) -> list[str]:
-        """What keeps the service from arming beyond the supervisor's own checks: a
-        required device that is not healthy, a PLC whose settings differ from ours."""
-        self.monitor.poll(self.t)
-        why = self.monitor.unhealthy()
-        if self.plc.link_up and self.plc.reads:  # the STATUS block is this PLC's
-            why += plc_mismatch(self.plc.status, self.cfg)
-        return why
-
-    def start_trajectory(self, name: str, approach: bool = False) -> tuple[bool, str]:
-        """Start a built-in path now, or hand a file to the loader (the start follows
-        in ``_poll_loader``; nothing here touches the file system)."""
-        ok, msg = self.sup.start_check()
-        if not ok:
-            return False, msg
-        blocker = self._not_recording()
-        if blocker:
-            return False, blocker
-        tr = self.cfg["trajectory"]
-        if name in self._preloaded:
-            return self._start_with(self._preloaded[name], name, approach)
-        if name not in BUILTIN:
-            why = lexical_check(name, self.loader.trajectory_dir)
-            if why is not None:
-                return False, f"trajectory {name}: {why}"
-            if self.loader.busy:
-                return False, "a trajectory file is still loading; try again"
-            self.loader.submit(name)
-            return True, f"loading {name}; the start follows (see status trajectory_load)"
-        try:
-            traj = reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"],
-                                  tr["precision"])
-            if isinstance(traj, reference.SampledTrajectory):
-                p = self.stack.p
-                reference.check_feasible(traj, p.r, p.b, p.wheel_speed_max)
-        except reference.TrajectoryError as e:
-            return False, str(e)
-        return self._start_with(traj, name, approach)
-
-    def _poll_loader(self) -> None:
-        """A finished file load (from the loop, never blocking): start it, or say why not."""
-        res = self.loader.poll()
-        if res is None:
-            return
-        if res.trajectory is None:
-            ok, msg = False, res.error
-        elif res.seq <= self._cancel_load:
-            ok, msg = False, f"{res.name} loaded after a stop or disarm: not started"
-        elif not self.sup.start_check()[0]:
-            ok, msg = False, f"{self.sup.start_check()[1]} (when {res.name} loaded)"
-        elif self._not_recording():  # the recorder may have stopped during the load
-            ok, msg = False, f"{self._not_recording()} (when {res.name} loaded)"
-        else:
-            ok, msg = self._start_with(res.trajectory, res.name)
-        self.load_outcome = {"seq": res.seq, "ok": ok, "message": msg,
-                             "load_s": round(res.seconds, 3)}
-        if ok:
-            self.telemetry.publish_event(self.t, "operator", f"start: {msg}")
-        else:
-            log.warning("start %s refused: %s", res.name, msg)
-
-    def _start_with(self, traj: reference.Trajectory, name: str,
-                    approach: bool = False) -> tuple[bool, str]:
-        # from standstill, without a step
-        traj = reference.soft_start(traj, self.cfg["trajectory"]["ramp_s"])
-        try:
-            run_length = reference.run_length(traj, self.cfg["sim"]["duration"])
-        except reference.TrajectoryError as e:
-            return False, str(e)
-        x0, y0, h0 = traj.sample(0.0)[:3]
-        d = math.hypot(self.stack.x - x0, self.stack.y - y0)
-        limit = self.cfg["safety"]["start_distance"]
-        if approach:
-            return self._plan_approach(name, x0, y0, h0, d)
-        if d > limit:
-            return False, (f"robot is {d:.2f} m from the start of {traj.name} "
-                           f"(allowed {limit:.2f} m): drive there with `tmrctl ctl start "
-                           f"--trajectory {name} --approach`, or place the robot at the start")
-        hlim = self.cfg["safety"]["start_heading"]
-        dh = abs(math.remainder(self.stack.phi - h0, math.tau))
-        if self.stack.est.heading_known and dh > hlim:
-            return False, (f"robot heading {self.stack.phi:.2f} rad differs from the start "
-                           f"heading of {traj.name}, {h0:.2f} rad, by {dh:.2f} rad "
-                           f"(allowed {hlim:.2f} rad): turn it, or `tmrctl ctl start "
-                           f"--trajectory {name} --approach`")
-        return self._begin(traj, name, run_length)
-
-    def _begin(self, traj: reference.Trajectory, name: str, run_length: float
-               ) -> tuple[bool, str]:
-        ok, msg = self.sup.start(self.t)
-        if ok:
-            # the controller is attached at the start of the next tick (the "start" input
-            # of that tick), so that a recorded run can be recomputed exactly
-            self._pending_start = traj
-            self.trajectory = traj
-            self.run_length = run_length
-            self.t_start = self.t
-            self.sin.trajectory_done = False
-            self.telemetry.publish_event(self.t, "start", name)
-            log.info("started %s at t=%.3f", traj.name, self.t)
-        return ok, msg
-
-    def _plan_approach(self, name: str, x0: float, y0: float, phi0: float, d: float
-                       ) -> tuple[bool, str]:
-        """start --approach: plan the path to the start in a short-lived thread (tens of
-        ms of numpy: never in the loop thread); :meth:`_approach_step` drives it, then
-        the trajectory."""
-        if self._approach_job is not None or self._after_approach:
-            return False, "an approach is planned or driven already"
-        if not self.stack.est.heading_known:
-            return False, ("cannot plan an approach: the heading is not known yet (no "
-                           "dual-antenna heading, and the robot has not driven): place the "
-                           "robot at the start facing along the path instead")
-        tr = self.cfg["trajectory"]
-        args = (self.stack.x, self.stack.y, self.stack.phi, x0, y0, phi0,
-                tr["approach_speed"], tr["approach_accel"], tr["approach_max_curvature"],
-                f"approach:{name}")
-        job: dict[str, Any] = {}
-
-        def work() -> None:
-            try:
-                job["path"] = approach_mod.plan(*args)
-            except Exception as e:  # noqa: BLE001 - any failure: the operator is told
-                job["error"] = str(e)
-
-        th = threading.Thread(target=work, name="approach-plan", daemon=True)
-        th.start()
-        self._approach_job = (th, job, name)
-        return True, (f"planning an approach to the start of {name} ({d:.2f} m away, at "
-                      f"{tr['approach_speed']:g} m/s); then {name}")
-
-    def _approach_step(self) -> None:
-        """Between ticks: take a finished plan and drive it; after it, start the run."""
-        job = self._approach_job
-        if job is not None and not job[0].is_alive():
-            self._approach_job = None
-            _, res, name = job
-            path = res.get("path")
-            ok, msg = (False, res.get("error", "no plan")) if path is None else (
-                self._begin(path, path.name, path.duration))
-            if ok:
-                self._after_approach = name
-                log.info("approach to %s: %.2f m, %.1f s", name, path.length, path.duration)
-            else:
-                log.warning("refused start --approach %s: %s", name, msg)
-                self.telemetry.publish_event(self.t, "refused", f"start --approach: {msg}",
-                                             level=WARNING)
-        elif self._after_approach:
-            state = self.sup.state
-            if state is State.ARMED and self.trajectory is None:  # the approach is done
-                name, self._after_approach = self._after_approach, ""
-                ok, msg = self.start_trajectory(name)
-                if not ok:
-                    log.warning("refused start %s after the approach: %s", name, msg)
-                    self.telemetry.publish_event(self.t, "refused", f"start: {msg}",
-                                                 level=WARNING)
-            elif state not in (State.RUNNING, State.DEGRADED, State.CONTROLLED_STOP,
-                               State.ARMED):
-                self._after_approach = ""  # stopped by a fault or the operator: no run
 
     def status(self) -> dict[str, Any]:
         st = self.sup.status()
@@ -634,7 +358,7 @@ class Service:
             "gnss": {**dict(getattr(self.gnss, "counters", None) or {}),
                      **self.field.status(self.t)},
             "recorder": self.recmon.status(),
-            "trajectory_load": {**self.loader.status(), "outcome": self.load_outcome},
+            "trajectory_load": {**self.loader.status(), "outcome": self.operator.load_outcome},
         }
 
     # ------------------------------------------------------------------ the tick
@@ -665,314 +389,55 @@ class Service:
             log.warning("t=%.3f %s", self.t, text)
 
     def tick(self, now: float, dt: float) -> None:
-        """One inner tick: read -> update -> write (+ telemetry)."""
+        """One inner tick: read -> supervise -> step -> write -> publish.
+
+        The supervisor judges this tick's estimate (the step's first half): a NaN pose
+        cuts the torque in this very tick. Necessarily one tick old in its inputs: the
+        tracking error and the torque saturation, outputs of the control it permits. A
+        NaN the controllers produce from a finite estimate is zeroed by the step's guard
+        and judged by the supervisor in the same tick as well."""
         pc = time.perf_counter
         c0 = pc()
-        plc, enc, gnss = self.plc, self.enc, self.gnss
-        wire0 = plc.wire_s
-        enc.read(now)
-        plc.read(now)
-        if self.lockstep:
-            self._barrier(now)
-        inp, sin, stack = self.inp, self.sin, self.stack
-        t = self.t
-        inp.t, inp.dt = t, dt
-        inp.theta_l, inp.theta_r = enc.theta_l, enc.theta_r
-        inp.gyro = enc.yaw_rate if enc.gyro_fresh(now) else None
-        inp.fix = False
-        fix_t_before = self._fix_t
-        if gnss is not None:
-            gnss.read(now)
-            fix = gnss.latest
-            if fix is not None:
-                sin.gnss_quality = GGA_CODE[fix.quality]
-                if gnss.new_fix:
-                    self.field.on_fix(fix.t_utc, fix.lat_deg, fix.lon_deg,
-                                      getattr(fix, "diff_age", None))
-                    # arrival in loop time (in lockstep: this tick, deterministically)
-                    self._fix_t = t if self.lockstep else min(t, fix.t_arrival - self.t0_clock)
-                    if fix.quality >= self.min_quality:
-                        inp.fix = True
-                        inp.fix_t = self._fix_t
-                        inp.fix_e, inp.fix_n = fix.east, fix.north
-                        inp.fix_ve, inp.fix_vn = fix.v_east, fix.v_north
-                        inp.fix_heading = fix.heading_rad
-                elif gnss.new_heading and fix.quality >= self.min_quality:
-                    # the epoch's heading came after its GGA (a serial line delivers an
-                    # epoch over several ticks): the same fix again, now with its heading
-                    # (the estimator takes only the heading of a fix time it has seen)
-                    inp.fix = True
-                    inp.fix_t = self._fix_t
-                    inp.fix_e, inp.fix_n = fix.east, fix.north
-                    inp.fix_ve, inp.fix_vn = fix.v_east, fix.v_north
-                    inp.fix_heading = fix.heading_rad
-                sin.gnss_age_s = t - self._fix_t
-        else:
-            sin.gnss_quality, sin.gnss_age_s = 4, 0.0  # no GNSS fitted: odometry only
+        io, stack, sup, op, t = self.io, self.stack, self.sup, self.operator, self.t
+        wire0 = io.plc.wire_s
+        inp, sin = io.read(now, t, dt, self.t0_clock, sup.state in ENABLED)   # read
+        op.before_step(t, now, inp)
         c1 = pc()
-        started = self._pending_start
-        heading0 = math.nan
-        if started is not None:
-            self._pending_start = None
-            if not stack.est.heading_known:
-                # no heading source yet (no dual antenna, not moved): the robot stands at
-                # the start facing along the path, as the operator placed it
-                heading0 = started.sample(0.0)[2]
-                stack.est.set_heading(heading0)
-            stack.start(started, t)
-        stack.estimate(inp)
-        if inp.fix and stack.est.rejected_in_row:
-            # the estimator's innovation gate refused this fix (a multipath outlier): it
-            # gives no position, so it does not refresh the GNSS age; a run of outliers
-            # degrades like a silent receiver (DEGRADED, then a controlled stop)
-            self._fix_t = fix_t_before
-            sin.gnss_age_s = t - fix_t_before
-        if self.field.ntrip:
-            sin.correction_age_s = self.field.age(t)
-        st = plc.status
-        sin.encoder_age_s = self._encoder_age(now)
-        sin.encoder_distrusted = enc.distrusted(now)
-        # the link counts as lost when the exchanges failed for link_grace (a reconnect
-        # after one slow reply is not a loss; time the loop was away, trying nothing, does
-        # not count), or when the PLC's own watchdog cut the drives while we were driving
-        # (outside the reset pulse that arming sends)
-        if plc.link_up:
-            self._plc_up_t = now
-            self._plc_fail_t = math.inf
-        elif self._plc_fail_t == math.inf:
-            self._plc_fail_t = now
-        resetting = now < self._reset_until
-        if st.watchdog_tripped and now < self._reset_grace_until and not resetting \
-                and now >= self._reset_until + 0.05:
-            # the PLC takes a reset only on a rising edge and with a moving life counter: a
-            # first pulse it did not see (a loaded PC, a PLC just back) is sent again
-            self._reset_until = now + 0.05
-            resetting = True
-        tripped = (st.watchdog_tripped and not resetting and now >= self._reset_grace_until
-                   and self.sup.state in (State.ARMED, State.RUNNING, State.DEGRADED,
-                                          State.CONTROLLED_STOP, State.COMMISSIONING))
-        sin.plc_link_up = now - self._plc_fail_t <= self.link_grace and not tripped
-        sin.plc_estop = st.estop_active
-        sin.plc_drive_ready = st.drive_ready
-        sin.brake_engaged = st.brake_engaged
-        wl, wr = abs(stack.w_l), abs(stack.w_r)
-        sin.track_speed_mps = stack.p.r * (wl if wl > wr else wr)
-        ctrl = stack.ctrl
-        if ctrl is not None:
-            up = ctrl.upper
-            sin.tracking_error_m = math.hypot(up.e_x, up.e_y)
-            sin.torque_saturated = ctrl.lower_l.saturated or ctrl.lower_r.saturated
-            if self.trajectory is not None and t - self.t_start > self.run_length:
-                sin.trajectory_done = True
-        else:
-            sin.tracking_error_m = 0.0
-            sin.torque_saturated = False
-        out = self.sup.step(t, sin)
-        if self.autostart and t >= self._autostart_next:
-            self._autostart_step(t)
-        if self._approach_job is not None or self._after_approach:
-            self._approach_step()
-        T_l = T_r = 0.0
-        ran = out.mode == Mode.RUN and ctrl is not None
-        stopper = self.stopper
-        if ran:
-            T_l, T_r = stack.control(inp)
-            self._t_ctl = (T_l, T_r)
-            k = out.torque_scale
-            T_l *= k
-            T_r *= k
-        elif out.mode == Mode.RAMP_DOWN and ctrl is not None:
-            # the controlled stop: the speed loops take the references down to zero
-            if not stopper.active:
-                stopper.begin(t, ctrl.w_l_ref, ctrl.w_r_ref, stack.v_meas)
-            T_l, T_r = stopper.torques(ctrl, t, dt, stack.w_l, stack.w_r)
-        elif ctrl is not None and self.sup.state in (State.DISARMED, State.ARMED,
-                                                     State.SAFE_STOP, State.FAULT):
-            stack.stop()
-            self.trajectory = None
-        if stopper.active and out.mode != Mode.RAMP_DOWN:
-            stopper.end()
-        release = out.brake_release  # only while driving (Supervisor.driving)
-        if self.commission.task is not None:
-            if self.sup.state is State.COMMISSIONING:
-                T_l, T_r, release = self._commission_step(t, dt, inp)
-            else:  # the supervisor stopped it (e-stop, stale data...): torque is cut
-                self.commission.cancel()
-        if not plc.link_up:  # nothing reaches the drives: command zero at once
-            T_l = T_r = 0.0
-        bad = not (T_l == T_l and T_r == T_r and stack.x == stack.x and stack.phi == stack.phi)
-        sin.any_nan = bad
-        if bad:
-            T_l = T_r = 0.0
-        tm = self.limits.max_torque
-        T_l = tm if T_l > tm else (-tm if T_l < -tm else T_l)
-        T_r = tm if T_r > tm else (-tm if T_r < -tm else T_r)
+        est = stack.estimate(inp)  # this tick's estimate, for the supervisor to judge
+        if est.fix_rejected:
+            io.fix_refused(t)
+        wl, wr = abs(est.w_l), abs(est.w_r)
+        sin.track_speed_mps = self._r * (wl if wl > wr else wr)
+        sin.any_nan = not (est.est_x == est.est_x and est.est_phi == est.est_phi)
+        sin.tracking_error_m = stack.tracking_error()  # the last control's (one tick old)
+        sin.torque_saturated = stack.torque_saturated()
+        op.judge(t, sin)
+        cmd = sup.step(t, sin)                                                 # supervise
+        release = op.after_supervise(t, dt, inp, cmd)
+        out = stack.control(inp)                                               # step
+        if out.nan:
+            sin.any_nan = True
+            sup.nan_in_step(t)
+        op.after_step(out)
         c2 = pc()
-        cmd = plc.command
-        cmd.enable = out.enable
-        cmd.brake_release = release
-        cmd.reset_faults = resetting
-        cmd.torque_l, cmd.torque_r = T_l, T_r
-        plc.write(now)
+        io.write(now, out, cmd.enable, release)                                # write
         c3 = pc()
-        self._publish(t, T_l, T_r, ctrl if ran else None, inp.fix)
-        nan = math.nan
-        gy, hd, ve, vn = inp.gyro, inp.fix_heading, inp.fix_ve, inp.fix_vn
-        tl, tr = self._t_ctl if ran else (nan, nan)
-        self.telemetry.publish_input(
-            t, inp.dt, inp.theta_l, inp.theta_r, nan if gy is None else gy, inp.fix,
-            inp.fix_t, inp.fix_e, inp.fix_n, nan if ve is None else ve,
-            nan if vn is None else vn, nan if hd is None else hd, ran,
-            started is not None, heading0, tl, tr)
-        if self.log_raw:
-            # disarmed nothing is driven: every Nth tick's PLC blocks and CAN frames tell
-            # the same story at a tenth of the log (/tick and /input, which the replay
-            # tools re-run from, stay at the full rate)
-            self._raw_k += 1
-            self._publish_raw(t, self.sup.state is not State.DISARMED
-                              or self._raw_k % self._raw_idle_every == 0)
-        self._last_costs = (c1 - c0, c2 - c1, c3 - c2, plc.wire_s - wire0)
-
-    def _encoder_age(self, now: float) -> float:
-        """Encoder data age judged by arrival: the reads that brought no new sample, in
-        periods, not the wall time since the last sample (a loop that was away, or woke
-        before the card's next frame, did not see the card fall silent). Never more than
-        the wall-clock age. The card's timestamps are not used here: read without the
-        kernel's receive time, a timestamp's host-side age would include the time the
-        loop was away, the very thing not to blame on the card."""
-        enc = self.enc
-        n = enc.samples
-        if n == 0:
-            return enc.age(now)  # nothing arrived yet (inf)
-        if n != self._enc_samples_seen:
-            self._enc_samples_seen = n
-            self._enc_empty_reads = 0
-        else:
-            self._enc_empty_reads += 1
-        age = enc.age(now)
-        seen = self._enc_empty_reads * self.period
-        return seen if seen < age else age
-
-    def _autostart_step(self, t: float) -> None:
-        """Arm, then start ``service.autostart`` once the robot can (HIL demo, tests)."""
-        state = self.sup.state
-        rtk_wait = (self.field.ntrip and self.gnss is not None  # RTK expected: wait for it
-                    and (self.gnss.latest is None or self.gnss.latest.quality < 4))
-        if state is State.DISARMED and (self.gnss is None or self._fix_t > -math.inf) \
-                and not rtk_wait:
-            self.handle_request("arm", {})
-            self._autostart_next = t + 0.2  # let the PLC's reset pulse clear its latches
-        elif state is State.ARMED and self.autostart == "arm":  # arm only: stand armed
-            self.autostart = ""
-        elif state is State.ARMED and not self.plc.status.watchdog_tripped:
-            ok, msg = self.start_trajectory(self.autostart,
-                                            self.cfg["service"]["autostart_approach"])
-            if ok:
-                self.autostart = ""
-            else:
-                log.warning("autostart %s: %s", self.autostart, msg)
-                self._autostart_next = t + 0.5
-
-    def _barrier(self, now: float) -> None:
-        """Lockstep: wait until the adapters hold the data the bench sent for this tick."""
-        clk, enc, gnss = self.clock, self.enc, self.gnss
-        want_e, want_g = clk.enc_samples, clk.gnss_epochs
-        deadline = time.monotonic() + 0.5
-        while (enc.samples < want_e or (gnss is not None and gnss.parser.seq < want_g)) \
-                and time.monotonic() < deadline:
-            time.sleep(0.0001)
-            enc.read(now)
-            if gnss is not None:
-                gnss.poll(now)  # the loop reads the port itself (no reader thread)
-            self.barrier_waits += 1
-        if time.monotonic() >= deadline:
-            self.barrier_timeouts += 1
-
-    def _publish(self, t: float, T_l: float, T_r: float, ctrl: Any, fix: bool) -> None:
-        s = self.stack
-        tel = self.telemetry
-        nan = math.nan
-        if ctrl is not None:
-            up, ref = ctrl.upper, ctrl.ref
-            obs = ctrl.observer
-            sl, sr = (obs.s_l, obs.s_r) if obs is not None else (nan, nan)
-            flags = FLAG_RUNNING | (FLAG_SATURATED if ctrl.lower_l.saturated
-                                    or ctrl.lower_r.saturated else 0) \
-                | (FLAG_SPEED_LIMITED if up.limited else 0)
-            tel.publish_tick(t, s.x, s.y, s.phi, ref[0], ref[1], ref[2], ref[3], ref[4],
-                             up.e_x, up.e_y, up.e_phi, s.w_l, s.w_r, ctrl.w_l_ref,
-                             ctrl.w_r_ref, T_l, T_r, sl, sr,
-                             supervisor=STATE_CODE[self.sup.state],
-                             flags=flags | (FLAG_GNSS_FIX if fix else 0))
-        else:
-            tel.publish_tick(t, s.x, s.y, s.phi, nan, nan, nan, nan, nan, nan, nan, nan,
-                             s.w_l, s.w_r, nan, nan, T_l, T_r, nan, nan,
-                             supervisor=STATE_CODE[self.sup.state],
-                             flags=FLAG_GNSS_FIX if fix else 0)
-
-    def _publish_raw(self, t: float, blocks: bool = True) -> None:
-        """This tick's device traffic: PLC blocks and CAN frames (unless ``blocks`` is
-        False), complete NMEA sentences."""
-        tel, plc = self.telemetry, self.plc
-        can_raw = self._can_raw
-        if blocks:
-            tel.publish_raw(t, RAW_PLC, plc.command_raw, tx=True)
-            tel.publish_raw(t, RAW_PLC, plc.status_raw)
-            for fid, data in can_raw:
-                tel.publish_raw(t, RAW_CAN, data, aux=fid)
-        can_raw.clear()
-        q = self._nmea_raw
-        if q:
-            buf = self._nmea_buf
-            while q:
-                buf += q.popleft()
-            *lines, rest = bytes(buf).split(b"\n")
-            self._nmea_buf = bytearray(rest[-512:])
-            for line in lines:
-                if line.strip():
-                    tel.publish_raw(t, RAW_NMEA, line)
+        self.broadcaster.publish(t, inp, out, sup.state)                       # publish
+        self._last_costs = (c1 - c0, c2 - c1, c3 - c2, io.plc.wire_s - wire0)
 
     def _drain_events(self) -> None:
-        for ev in self.sup.drain_events():
-            self._all_events.append(ev)
-            reason = ev.reason
-            self.telemetry.publish_event(ev.t, "state", reason, ev.from_state.value,
-                                         ev.to_state.value)
-            log.warning("t=%.3f %s -> %s: %s", ev.t, ev.from_state.value, ev.to_state.value,
-                        reason)
+        self.broadcaster.drain_events(self.sup)
 
     def _poll_field(self) -> None:
         """The NTRIP companion's news (a non-blocking pipe read) into events."""
         field = self.field
         field.poll(self.t)
         if field.events:
-            self._field_events()
-
-    def _field_events(self) -> None:
-        field = self.field
-        while field.events:
-            kind, text, level = field.events.popleft()
-            self.telemetry.publish_event(self.t, kind, text, level=level)
+            self.broadcaster.field_events(self.t, field)
 
     def _publish_timing(self) -> None:
-        if self.field.events:  # the start-up fix check's verdict, without NTRIP too
-            self._field_events()
-        if self.field.ntrip:  # the correction age etc. into the log every status period
-            self.telemetry.publish_event(self.t, "gnss_corrections",
-                                         self.field.status_line(self.t))
-        snap = self.stats.snapshot()
-        lat, stg = snap["lateness"], snap["stages"]
-        self.telemetry.publish_timing(
-            self.t, snap["period_s"], snap["ticks"], snap["overruns"], lat["p50_us"],
-            lat["p99_us"], lat["max_us"], stg["read"]["p50_us"], stg["update"]["p50_us"],
-            stg["write"]["p50_us"], stg["wire"]["p50_us"], stg["own"]["p50_us"],
-            stg["own"]["p99_us"], stg["work"]["p50_us"], stg["work"]["p99_us"])
-        rec = "" if self.recmon.recording else f"{_shout(self.recmon.reason)}; "
-        self.notifier.status(f"{self.sup.state.value}; {self.monitor.summary()}; {rec}"
-                             f"overruns {snap['overruns']}; "
-                             f"lateness p50 {lat['p50_us']:.0f} us; tick work p50 "
-                             f"{stg['own']['p50_us']:.0f} us + PLC wire "
-                             f"{stg['wire']['p50_us']:.0f} us")
+        self.broadcaster.publish_timing(self.t, self.stats, self.field, self.sup.state,
+                                        self.monitor, self.recmon)
 
     # ------------------------------------------------------------------ main loop
     def run(self, max_ticks: int | None = None) -> int:
@@ -981,9 +446,10 @@ class Service:
         self._cpus = os.sched_getaffinity(0)  # before pinning: the recorder's choice
         self.cpu_report = pin_to_cpu(self.cfg["service"]["cpu"])
         log.info("service: %s", self.cpu_report)
-        if self.autostart and self.autostart not in (*BUILTIN, "arm"):
+        op = self.operator
+        if op.autostart and op.autostart not in (*BUILTIN, "arm"):
             try:  # before the loop runs: the only load that may wait
-                self._preloaded[self.autostart] = self.loader.load_now(self.autostart)
+                op._preloaded[op.autostart] = op.loader.load_now(op.autostart)
             except LoadError as e:
                 raise DeviceError(f"service.autostart: {e}") from None
         self.start_devices()
@@ -991,6 +457,7 @@ class Service:
         if self.clock is None:  # bind only now: the bench starts stepping when we exist
             self.clock = SocketLockstepClock(self.cfg["service"]["lockstep_socket"],
                                              self.period)
+        self.io.clock = self.clock
         path, udp = self._telemetry_args
         # large batches, sent at least every 0.1 s: the kernel queues only ~11 datagrams
         # per Unix socket, so this gives the recorder about a second of slack
@@ -1042,7 +509,7 @@ class Service:
                 self._drain_events()
             if self.ctl is not None and n % 5 == 0:
                 self.ctl.poll()
-                self._poll_loader()
+                self.operator._poll_loader()
             if n % 50 == 25:
                 self._check_recorder()
             if self.field.ntrip:  # every tick: the age is then right to a tick
@@ -1069,14 +536,14 @@ class Service:
         """What the run's report needs: timing, stops, events, drops, clocks."""
         snap = self.stats.snapshot()
         return {"t": self.t, "t0_clock": self.t0_clock, "lockstep": self.lockstep,
-                "timing": snap, "t_start": self.t_start,
+                "timing": snap, "t_start": self.operator.t_start,
                 "stops": [s._asdict() for s in self.sup.stops],
                 "events": [{"t": e.t, "from": e.from_state.value, "to": e.to_state.value,
-                            "reason": e.reason} for e in self._all_events],
+                            "reason": e.reason} for e in self.broadcaster.events],
                 "telemetry": {"records": self.telemetry.records, "dropped": self.telemetry.dropped},
-                "barrier_waits": self.barrier_waits,
+                "barrier_waits": self.io.barrier_waits,
                 "loop_stalls": self.loop_stalls, "loop_stall_max_s": self.loop_stall_max_s,
-                "barrier_timeouts": self.barrier_timeouts, "realtime": self.rt_report,
+                "barrier_timeouts": self.io.barrier_timeouts, "realtime": self.rt_report,
                 "cpu": self.cpu_report, "devices": self.device_counters(),
                 "recorder": self.recmon.status(),
                 "gnss": self.field.summary()}
@@ -1145,12 +612,6 @@ class Service:
         self._remove_meta()
         if self.clock is not None:
             self.clock.close()
-
-
-def _shout(reason: str) -> str:
-    """"recorder stopped: why" as STATUS shows it: the first words in capitals."""
-    head, sep, rest = reason.partition(": ")
-    return head.upper() + sep + rest
 
 
 def main(argv: list[str] | None = None) -> int:

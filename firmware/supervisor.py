@@ -432,6 +432,15 @@ class Supervisor:
             self._record_stop(t)
         return self.output
 
+    def nan_in_step(self, t: float) -> None:
+        """A NaN the control step produced in this tick (its guard already commanded zero
+        torque): rule 2's NaN, judged in the same tick (after :meth:`step`)."""
+        if self.state in _ACTIVE and self.state is not State.STARTING:
+            self._transition(t, State.SAFE_STOP,
+                             "NaN in control data: torque cut at once (no ramp)")
+            if self._stop_trigger_t == self._stop_trigger_t:
+                self._record_stop(t)
+
     def _check_running(self, t: float, inputs: SupervisorInputs, state: State) -> None:
         lim = self.limits
         te = inputs.tracking_error_m

@@ -168,6 +168,8 @@ INPUT_LAYOUT: tuple[tuple[str, str], ...] = (
 INPUT_FIELDS: tuple[str, ...] = tuple(name for name, _ in INPUT_LAYOUT)
 INPUT_STRUCT = _struct(INPUT_LAYOUT)
 MAX_RECORD = max(RAW_STRUCT.size + RAW_MAX, EVENT_STRUCT.size + EVENT_TEXT_MAX)
+_TICK_SIZE, _INPUT_SIZE = TICK_STRUCT.size, INPUT_STRUCT.size
+_STEP_SIZE = _TICK_SIZE + _INPUT_SIZE  # publish_step: one tick's TICK + INPUT
 
 _DISCONNECT_ERRNOS = frozenset(
     (errno.ENOENT, errno.ECONNREFUSED, errno.ENOTCONN, errno.ECONNRESET, errno.EPIPE)
@@ -289,6 +291,43 @@ class TelemetryPublisher:
         except Exception:  # noqa: BLE001 - never raise into the loop
             self.dropped += 1
             self.errors += 1
+
+    def publish_step(self, t: float, inp: Any, out: Any, supervisor: int, flags: int) -> None:
+        """Publish one tick's TICK and INPUT records, back to back in the batch, from the
+        control step's input and output records (tmrctl.firmware.stack.StepInput and
+        StepOutput): one reservation and two ``pack_into`` calls."""
+        self.records += 2
+        try:
+            size = _STEP_SIZE
+            if self._pending and self._fill + size > self.batch_bytes:
+                self._send_batch()
+            if not self._pending:
+                self._batch_t0 = time.monotonic()
+            buf, off = self._buf, self._fill
+            seq, dropped = self._seq + self._pending, self.dropped
+            gy, ve, vn, hd = inp.gyro, inp.fix_ve, inp.fix_vn, inp.fix_heading
+            TICK_STRUCT.pack_into(
+                buf, off, MAGIC, VERSION, TICK, _TICK_SIZE, seq, dropped,
+                t, out.est_x, out.est_y, out.est_phi, out.x_d, out.y_d, out.phi_d, out.v_d,
+                out.w_d, out.e_x, out.e_y, out.e_phi, out.w_l, out.w_r, out.w_l_ref,
+                out.w_r_ref, out.T_l, out.T_r, out.s_l_hat, out.s_r_hat,
+                NAN, NAN, NAN, NAN, NAN, supervisor, flags,
+            )  # fmt: skip
+            INPUT_STRUCT.pack_into(
+                buf, off + _TICK_SIZE, MAGIC, VERSION, INPUT, _INPUT_SIZE, seq + 1, dropped,
+                t, inp.dt, inp.theta_l, inp.theta_r, NAN if gy is None else gy, inp.fix,
+                inp.fix_t, inp.fix_e, inp.fix_n, NAN if ve is None else ve,
+                NAN if vn is None else vn, NAN if hd is None else hd, out.running,
+                out.started, out.heading0, out.T_ctl_l, out.T_ctl_r,
+            )  # fmt: skip
+        except Exception:  # noqa: BLE001 - never raise into the loop
+            self.dropped += 2
+            self.errors += 2
+            return
+        self._fill += size
+        self._pending += 2
+        if self._fill >= self.batch_bytes or time.monotonic() - self._batch_t0 >= self.max_delay_s:
+            self._send_batch()
 
     def publish_input(self, *values: float) -> None:
         """Publish one INPUT record: the numbers of INPUT_FIELDS, in that order."""

@@ -151,8 +151,6 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
     plant, stack, sens = sc.plant, sc.stack, sc.sensors
     ctrl, est = stack.ctrl, stack.est
     traj = sc.trajectory
-    obs = ctrl.observer
-    up = ctrl.upper
     n = int(round(sc.duration * inner_rate))
     rec: list[list[float]] = [[] for _ in SIGNALS]
     (a_t, a_x, a_y, a_phi, a_xh, a_yh, a_ph, a_xd, a_yd, a_pd, a_vd, a_wd, a_ex, a_ey,
@@ -182,41 +180,41 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
                 _, _, inp.fix_e, inp.fix_n, inp.fix_ve, inp.fix_vn, inp.fix_heading = fix
         if inputs is not None:
             inputs.append(inp.as_dict())
-        T_l, T_r = stack.step(inp)
-        x, y, phi, wl, wr = stack.x, stack.y, stack.phi, stack.w_l, stack.w_r
+        out = stack.step(inp)
+        T_l, T_r = out.T_l, out.T_r
         xd, yd, pd, vd, wd = traj.sample(t)[:5]
         a_t(t)
         a_x(plant.x)
         a_y(plant.y)
         a_phi(plant.phi)
-        a_xh(x)
-        a_yh(y)
-        a_ph(phi)
+        a_xh(out.est_x)
+        a_yh(out.est_y)
+        a_ph(out.est_phi)
         a_xd(xd)
         a_yd(yd)
         a_pd(pd)
         a_vd(vd)
         a_wd(wd)
-        a_ex(up.e_x)
-        a_ey(up.e_y)
-        a_ep(up.e_phi)
+        a_ex(out.e_x)
+        a_ey(out.e_y)
+        a_ep(out.e_phi)
         a_wl(plant.w_l)
         a_wr(plant.w_r)
-        a_wlh(wl)
-        a_wrh(wr)
-        a_wlr(ctrl.w_l_ref)
-        a_wrr(ctrl.w_r_ref)
+        a_wlh(out.w_l)
+        a_wrh(out.w_r)
+        a_wlr(out.w_l_ref)
+        a_wrr(out.w_r_ref)
         a_Tl(T_l)
         a_Tr(T_r)
         a_sl(plant.s_l)
         a_sr(plant.s_r)
-        a_slh(obs.s_l if obs is not None else math.nan)
-        a_srh(obs.s_r if obs is not None else math.nan)
+        a_slh(out.s_l_hat)
+        a_srh(out.s_r_hat)
         a_vx(plant.v_x)
         a_vy(plant.v_y)
         a_w(plant.w)
-        a_sat(1.0 if (ctrl.lower_l.saturated or ctrl.lower_r.saturated) else 0.0)
-        a_lim(1.0 if up.limited else 0.0)
+        a_sat(1.0 if out.saturated else 0.0)
+        a_lim(1.0 if out.speed_limited else 0.0)
         for _ in range(nsub):
             step(dtp, T_l, T_r)
         ex, ey = plant.x - xd, plant.y - yd

@@ -30,7 +30,7 @@ import numpy as np
 from tmrctl.firmware import config as fw_config
 from tmrctl.firmware import metrics as fw_metrics
 from tmrctl.firmware import reference
-from tmrctl.firmware.stack import ControlStack, StepInput
+from tmrctl.firmware.stack import RUN, ZERO_TORQUE, ControlStack, StepInput
 from tmrctl.host import logscan
 from tmrctl.host.logload import TICK_TOPIC, LogRun
 
@@ -192,7 +192,8 @@ def rerun(run: LogRun, overrides: Iterable[str] = ()) -> RerunResult:
                 except KeyError as e:
                     raise RerunError(f"{run.path}: {INPUT_TOPIC} at t={t_ns / 1e9:.3f} s "
                                      f"lacks field {e}") from None
-                new = step(inp)
+                out = step(inp)
+                new = (out.T_l, out.T_r)
                 steps += 1
                 rec = pending_tick.pop(t_ns, None)
                 if rec is None:
@@ -273,6 +274,8 @@ def _rerun_service(run: LogRun, overrides: list[str]) -> RerunResult:
             raise RerunError(f"{run.path}: {INPUT_TOPIC} records lack the service's "
                              "controller fields; cannot re-run")
         inp.load(msg)
+        inp.start = None
+        inp.heading0 = math.nan
         if msg["start"]:
             if not names:
                 raise RerunError(f"{run.path}: a start at t={inp.t:.3f} s has no 'start' "
@@ -287,14 +290,18 @@ def _rerun_service(run: LogRun, overrides: list[str]) -> RerunResult:
                                       tr["line_length"])
             except reference.TrajectoryError as e:
                 raise RerunError(f"trajectory: {e}") from None
-            traj = reference.soft_start(traj, ramp_s)
-            if isinstance(msg.get("heading0"), float):
-                stack.est.set_heading(msg["heading0"])
-            stack.start(traj, inp.t)
-        stack.estimate(inp)
+            inp.start = reference.soft_start(traj, ramp_s)
+            h0 = msg.get("heading0")
+            if isinstance(h0, float):  # the heading the service set (NaN: it kept its own)
+                inp.heading0 = h0
+        # the recorded run flag stands for the supervisor's mode (a controller that stopped
+        # running is never stepped again before the next start: detaching it at once is
+        # the same); the controller's own torques (before the supervisor's scale) compared
+        inp.mode = RUN if msg["running"] else ZERO_TORQUE
+        out = stack.step(inp)
         if not msg["running"]:
             continue
-        new = stack.control(inp)
+        new = (out.T_ctl_l, out.T_ctl_r)
         res.steps += 1
         if t_ns < lo:
             continue

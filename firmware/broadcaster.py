@@ -1,0 +1,136 @@
+"""The loop's publishing side, as ros2_controllers' broadcasters: telemetry, status, summary.
+
+:meth:`Broadcaster.publish` packs the tick's TICK and INPUT records from the step's input
+and output records (:class:`~tmrctl.firmware.stack.StepInput`,
+:class:`~tmrctl.firmware.stack.StepOutput`) and this tick's raw device traffic; the
+supervisor's events, the periodic TIMING record and the sd_notify STATUS line go out from
+here too. It never blocks the loop (see firmware/telemetry.py).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+from tmrctl.firmware.stack import StepInput, StepOutput
+from tmrctl.firmware.supervisor import State
+from tmrctl.firmware.telemetry import RAW_CAN, RAW_NMEA, RAW_PLC, TelemetryPublisher
+
+log = logging.getLogger("tmrctl.run")
+
+STATE_CODE = {s: i for i, s in enumerate(State)}
+"""Supervisor state -> the integer carried by telemetry (documented in docs/telemetry.md)."""
+
+FLAG_SATURATED = 1
+FLAG_RUNNING = 2
+FLAG_GNSS_FIX = 4
+FLAG_SPEED_LIMITED = 8  # the upper command was at the wheel-speed limit
+
+
+def shout(reason: str) -> str:
+    """"recorder stopped: why" as STATUS shows it: the first words in capitals."""
+    head, sep, rest = reason.partition(": ")
+    return head.upper() + sep + rest
+
+
+class Broadcaster:
+    """Telemetry records, events and status lines of the loop."""
+
+    def __init__(self, cfg: dict[str, dict[str, Any]], io: Any, notifier: Any) -> None:
+        self.telemetry = TelemetryPublisher(None)  # replaced once the recorder listens
+        self.io = io
+        self.notifier = notifier
+        self.log_raw = cfg["service"]["log_raw"]
+        self._raw_idle_every = cfg["record"]["idle_raw_decimation"]
+        self._raw_k = 0
+        self._nmea_buf = bytearray()
+        self.events: list[Any] = []  # every supervisor event of the run (the summary's)
+
+    # ------------------------------------------------------------------ per tick
+    def publish(self, t: float, inp: StepInput, out: StepOutput, state: State) -> None:
+        """This tick's TICK and INPUT records (and raw traffic with service.log_raw)."""
+        code = STATE_CODE[state]
+        fix = inp.fix
+        self.telemetry.publish_step(
+            t, inp, out, code,
+            (FLAG_RUNNING | (FLAG_SATURATED if out.saturated else 0)
+             | (FLAG_SPEED_LIMITED if out.speed_limited else 0) if out.running else 0)
+            | (FLAG_GNSS_FIX if fix else 0))
+        if self.log_raw:
+            # disarmed nothing is driven: every Nth tick's PLC blocks and CAN frames tell
+            # the same story at a tenth of the log (/tick and /input, which the replay
+            # tools re-run from, stay at the full rate)
+            self._raw_k += 1
+            self.publish_raw(t, state is not State.DISARMED
+                             or self._raw_k % self._raw_idle_every == 0)
+
+    def publish_raw(self, t: float, blocks: bool = True) -> None:
+        """This tick's device traffic: PLC blocks and CAN frames (unless ``blocks`` is
+        False), complete NMEA sentences."""
+        tel, io = self.telemetry, self.io
+        plc = io.plc
+        can_raw = io.can_raw
+        if blocks:
+            tel.publish_raw(t, RAW_PLC, plc.command_raw, tx=True)
+            tel.publish_raw(t, RAW_PLC, plc.status_raw)
+            for fid, data in can_raw:
+                tel.publish_raw(t, RAW_CAN, data, aux=fid)
+        can_raw.clear()
+        q = io.nmea_raw
+        if q:
+            buf = self._nmea_buf
+            while q:
+                buf += q.popleft()
+            *lines, rest = bytes(buf).split(b"\n")
+            self._nmea_buf = bytearray(rest[-512:])
+            for line in lines:
+                if line.strip():
+                    tel.publish_raw(t, RAW_NMEA, line)
+
+    # ------------------------------------------------------------------ events
+    def event(self, t: float, kind: str, text: str, level: int | None = None) -> None:
+        if level is None:
+            self.telemetry.publish_event(t, kind, text)
+        else:
+            self.telemetry.publish_event(t, kind, text, level=level)
+
+    def drain_events(self, sup: Any) -> None:
+        """The supervisor's state changes into the log and the journal."""
+        for ev in sup.drain_events():
+            self.events.append(ev)
+            reason = ev.reason
+            self.telemetry.publish_event(ev.t, "state", reason, ev.from_state.value,
+                                         ev.to_state.value)
+            log.warning("t=%.3f %s -> %s: %s", ev.t, ev.from_state.value, ev.to_state.value,
+                        reason)
+
+    def field_events(self, t: float, field: Any) -> None:
+        """The NTRIP companion's news (taken by ``field.poll``) into events."""
+        while field.events:
+            kind, text, level = field.events.popleft()
+            self.telemetry.publish_event(t, kind, text, level=level)
+
+    def publish_timing(self, t: float, stats: Any, field: Any, state: State, monitor: Any,
+                       recmon: Any) -> None:
+        """The TIMING record and the sd_notify STATUS line (every status period)."""
+        if field.events:  # the start-up fix check's verdict, without NTRIP too
+            self.field_events(t, field)
+        if field.ntrip:  # the correction age etc. into the log every status period
+            self.telemetry.publish_event(t, "gnss_corrections", field.status_line(t))
+        snap = stats.snapshot()
+        lat, stg = snap["lateness"], snap["stages"]
+        self.telemetry.publish_timing(
+            t, snap["period_s"], snap["ticks"], snap["overruns"], lat["p50_us"],
+            lat["p99_us"], lat["max_us"], stg["read"]["p50_us"], stg["update"]["p50_us"],
+            stg["write"]["p50_us"], stg["wire"]["p50_us"], stg["own"]["p50_us"],
+            stg["own"]["p99_us"], stg["work"]["p50_us"], stg["work"]["p99_us"])
+        rec = "" if recmon.recording else f"{shout(recmon.reason)}; "
+        self.notifier.status(f"{state.value}; {monitor.summary()}; {rec}"
+                             f"overruns {snap['overruns']}; "
+                             f"lateness p50 {lat['p50_us']:.0f} us; tick work p50 "
+                             f"{stg['own']['p50_us']:.0f} us + PLC wire "
+                             f"{stg['wire']['p50_us']:.0f} us")
+
+
+NAN = math.nan
