@@ -1,0 +1,62 @@
+"""The tick's order, read -> supervise -> step -> write -> publish: the supervisor judges
+this tick's estimate and this tick's step, so a NaN is zero torque and a SAFE_STOP in the
+very tick it appears (the loop service on a fake clock, real S7 and CAN card adapters)."""
+
+import math
+
+import pytest
+
+from tmrctl.hil.devices.s7_peer import S7Peer
+from tmrctl.hil.fakeclock import FakeClockService
+
+
+@pytest.fixture
+def running():
+    peer = S7Peer().start()
+    m = FakeClockService(peer.port, tracking_error_limit=100.0)
+    try:
+        m.bring_up_running(100)
+        m.svc.sup.drain_events()
+        yield m
+    finally:
+        m.close()
+        peer.stop()
+
+
+def _tick_and_events(m: FakeClockService):
+    """One tick; the command it wrote and the supervisor's events of that tick."""
+    svc = m.svc
+    svc.sup.drain_events()
+    now = m.t0 + m.k * m.period
+    t = now - svc.t0_clock  # this tick's loop time
+    m.emu.publish(now - m.t0, m.plant.theta[0], m.plant.theta[1], None)
+    svc.step(now, m.period)
+    m.k += 1
+    return svc.plc.command, list(svc.sup.events), t
+
+
+def test_a_nan_pose_is_zero_torque_and_a_safe_stop_in_the_same_tick(running):
+    m = running
+    cmd, events, _ = _tick_and_events(m)
+    assert cmd.torque_l != 0.0 and m.state() == "RUNNING"  # driving before
+    m.svc.stack.est.x = math.nan  # the estimate blows up (between two ticks)
+    cmd, events, t = _tick_and_events(m)
+    assert cmd.torque_l == 0.0 and cmd.torque_r == 0.0
+    assert not cmd.enable
+    assert m.state() == "SAFE_STOP"
+    assert [e.to_state.name for e in events] == ["SAFE_STOP"]
+    assert "NaN" in events[0].reason and events[0].t == pytest.approx(t)
+    assert m.svc.sup.stops[-1].latency_s == 0.0  # triggered and zero in one tick
+
+
+def test_a_nan_torque_from_a_finite_estimate_is_judged_in_the_same_tick(running):
+    m = running
+    m.svc.stack.ctrl.lower_l.x2 = math.nan  # the speed loop's integral blows up
+    cmd, events, t = _tick_and_events(m)
+    assert math.isfinite(m.svc.stack.x)
+    assert cmd.torque_l == 0.0 and cmd.torque_r == 0.0  # the step's guard
+    assert m.state() == "SAFE_STOP"  # and the supervisor's reaction, this tick
+    assert [e.to_state.name for e in events] == ["SAFE_STOP"]
+    assert events[0].t == pytest.approx(t)
+    cmd, _, _ = _tick_and_events(m)  # latched: still zero, drives disabled
+    assert cmd.torque_l == 0.0 and not cmd.enable
