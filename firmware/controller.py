@@ -83,11 +83,6 @@ class ChainedController:
         self.T_r = lr.update(t, dt, wr_ref, up.dw_r_ref, w_r)
         return self.T_l, self.T_r
 
-    @property
-    def slip_estimate(self) -> tuple[float, float]:
-        o = self.observer
-        return (o.s_l, o.s_r) if o is not None else (0.0, 0.0)
-
 
 def build_controller(cfg: dict[str, dict[str, Any]], trajectory: Trajectory,
                      kappa: float | None = None) -> ChainedController:

@@ -11,7 +11,7 @@ bench sends from its own bound address), little-endian, version 1:
 ``t`` is the simulated time of tick ``k``. Before it sends TICK k the bench has published
 that tick's sensor data; ``enc_samples`` and ``gnss_epochs`` say how many encoder cycles
 and GNSS epochs it has delivered so far, and the service's read stage waits until its
-adapters have taken that many (``LockstepBarrier``), so each tick reads exactly the data
+adapters have taken that many (``RobotIO._barrier``), so each tick reads exactly the data
 of its time. The service answers ACK k after its write stage; the bench then reads the
 PLC command block and advances the plant. STOP (or a closed bench) ends the loop.
 """

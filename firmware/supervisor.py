@@ -76,8 +76,9 @@ for operator commands (the last step's time unless ``t`` is given), and for stal
 the time of the last fresh encoder sample (so the figure includes the detection delay).
 The loop reports it as ``safe_stop_latency_ms``.
 
-:class:`LimitFilter` and :class:`CommandLimiter` clamp wheel-speed references (value and
-rate) and torque commands with plain floats.
+The torque clamp and the NaN guard are the control step's
+(:meth:`tmrctl.firmware.stack.ControlStack.control`), applied after the supervisor's
+torque scale.
 """
 
 from __future__ import annotations
@@ -94,9 +95,7 @@ __all__ = [
     "GNSS_FLOAT",
     "GNSS_NONE",
     "GNSS_SINGLE",
-    "CommandLimiter",
     "Event",
-    "LimitFilter",
     "Mode",
     "SafetyLimits",
     "State",
@@ -200,7 +199,7 @@ class StopPhase(enum.IntEnum):
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    """Limits the supervisor and the command limiter enforce (SI units, radians)."""
+    """Limits the supervisor enforces (SI units, radians)."""
 
     encoder_stale_ticks: int = 3  # inner ticks without fresh encoder data -> SAFE_STOP
     gnss_degraded_timeout_s: float = 2.0  # DEGRADED this long -> CONTROLLED_STOP
@@ -798,11 +797,6 @@ class Supervisor:
         return True, "torque is zero"
 
     @property
-    def shutdown_requested(self) -> bool:
-        """True once shutdown() was called."""
-        return self._shutdown
-
-    @property
     def shutdown_done(self) -> bool:
         """True once shutdown() was called and the output is ZERO_TORQUE (the ramp ended)."""
         return self._shutdown and self.output.mode is Mode.ZERO_TORQUE
@@ -836,92 +830,3 @@ class Supervisor:
             "shutdown": self._shutdown,
             "ticks": self.ticks,
         }
-
-
-class LimitFilter:
-    """Clamp a reference to +-``max_value`` and its rate of change to +-``max_rate`` /s.
-
-    ``step(ref, dt)`` returns the limited value and remembers it. A NaN reference is
-    replaced by 0.0 (counted in ``nan_inputs``); dt <= 0 or NaN holds the previous value.
-    """
-
-    __slots__ = ("max_value", "max_rate", "value", "clamped", "rate_limited", "nan_inputs")
-
-    def __init__(self, max_value: float, max_rate: float = math.inf, initial: float = 0.0) -> None:
-        if not (max_value > 0.0) or not (max_rate > 0.0):
-            raise ValueError(
-                f"max_value and max_rate must be > 0, got {max_value!r}, {max_rate!r}"
-            )
-        self.max_value = float(max_value)
-        self.max_rate = float(max_rate)
-        self.value = float(initial)
-        self.clamped = 0
-        self.rate_limited = 0
-        self.nan_inputs = 0
-
-    def reset(self, value: float = 0.0) -> None:
-        """Set the remembered value (e.g. to the measured speed when starting)."""
-        self.value = value if value == value else 0.0
-
-    def step(self, ref: float, dt: float) -> float:
-        """Limit one reference sample taken dt seconds after the previous one."""
-        if ref != ref:
-            self.nan_inputs += 1
-            ref = 0.0
-        mv = self.max_value
-        if ref > mv:
-            ref = mv
-            self.clamped += 1
-        elif ref < -mv:
-            ref = -mv
-            self.clamped += 1
-        prev = self.value
-        if not (dt > 0.0):
-            return prev
-        max_step = self.max_rate * dt
-        delta = ref - prev
-        if delta > max_step:
-            ref = prev + max_step
-            self.rate_limited += 1
-        elif delta < -max_step:
-            ref = prev - max_step
-            self.rate_limited += 1
-        self.value = ref
-        return ref
-
-
-class CommandLimiter:
-    """Wheel-speed (value + rate) and torque limits for the left/right tracks."""
-
-    __slots__ = ("left", "right", "max_torque", "torque_clamped", "torque_nan")
-
-    def __init__(self, limits: SafetyLimits | None = None) -> None:
-        lim = limits if limits is not None else SafetyLimits()
-        self.left = LimitFilter(lim.max_wheel_speed, lim.max_wheel_accel)
-        self.right = LimitFilter(lim.max_wheel_speed, lim.max_wheel_accel)
-        self.max_torque = float(lim.max_torque)
-        self.torque_clamped = 0
-        self.torque_nan = 0
-
-    def reset(self, left: float = 0.0, right: float = 0.0) -> None:
-        """Restart both rate limiters from the given wheel speeds (rad/s)."""
-        self.left.reset(left)
-        self.right.reset(right)
-
-    def wheel_speeds(self, left: float, right: float, dt: float) -> tuple[float, float]:
-        """Limit the left/right wheel-speed references (rad/s) for a step of dt seconds."""
-        return self.left.step(left, dt), self.right.step(right, dt)
-
-    def torque(self, tau: float) -> float:
-        """Clamp a torque command (N m) to +-max_torque; NaN becomes 0.0 (counted)."""
-        if tau != tau:
-            self.torque_nan += 1
-            return 0.0
-        mt = self.max_torque
-        if tau > mt:
-            self.torque_clamped += 1
-            return mt
-        if tau < -mt:
-            self.torque_clamped += 1
-            return -mt
-        return tau

@@ -14,8 +14,6 @@ from tmrctl.firmware.supervisor import (
     GNSS_FLOAT,
     GNSS_NONE,
     GNSS_SINGLE,
-    CommandLimiter,
-    LimitFilter,
     Mode,
     SafetyLimits,
     State,
@@ -524,28 +522,6 @@ def test_limits_validation():
         SafetyLimits(max_torque=math.nan)
     with pytest.raises(ValueError, match="gnss_min_quality"):
         SafetyLimits(gnss_min_quality=3)
-
-
-def test_limit_filter_clamps_value_and_rate():
-    f = LimitFilter(25.0, 100.0)
-    assert f.step(10.0, DT) == pytest.approx(0.2)  # 100 rad/s^2 * 2 ms
-    for _ in range(1000):
-        f.step(40.0, DT)
-    assert f.value == 25.0 and f.clamped > 0
-    assert f.step(-40.0, DT) == pytest.approx(24.8)
-    assert f.step(math.nan, DT) == pytest.approx(24.6) and f.nan_inputs == 1
-    assert f.step(0.0, 0.0) == pytest.approx(24.6)  # dt 0 holds
-
-
-def test_command_limiter():
-    lim = CommandLimiter(SafetyLimits())
-    left, right = lim.wheel_speeds(30.0, -30.0, 1.0)
-    assert (left, right) == (25.0, -25.0)
-    assert lim.torque(12.0) == 10.0 and lim.torque(-12.0) == -10.0
-    assert lim.torque(3.5) == 3.5
-    assert lim.torque(math.nan) == 0.0 and lim.torque_nan == 1
-    lim.reset(1.0, -1.0)
-    assert lim.wheel_speeds(1.0, 5.0, DT) == pytest.approx((1.0, -0.8))
 
 
 # ---------------------------------------------------------------- stops that stop (issue 12)

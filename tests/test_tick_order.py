@@ -60,3 +60,26 @@ def test_a_nan_torque_from_a_finite_estimate_is_judged_in_the_same_tick(running)
     assert events[0].t == pytest.approx(t)
     cmd, _, _ = _tick_and_events(m)  # latched: still zero, drives disabled
     assert cmd.torque_l == 0.0 and not cmd.enable
+
+
+def test_the_steps_torque_clamp_nan_guard_and_unreachable_drives():
+    """One torque clamp: the step's, after the scale and a commissioning task's torques."""
+    from tmrctl.firmware import config as config_mod
+    from tmrctl.firmware.stack import ControlStack, StepInput
+
+    cfg = config_mod.load()
+    tm = cfg["robot"]["torque_max"]
+    stack = ControlStack(cfg, 0.0, 0.0, 0.0)
+    inp = StepInput()
+    inp.dt = 0.002
+    inp.direct = True
+    for given, want in (((2 * tm, -3 * tm), (tm, -tm)), ((0.5, -0.25), (0.5, -0.25)),
+                        ((math.nan, 1.0), (0.0, 0.0))):
+        inp.T_direct_l, inp.T_direct_r = given
+        out = stack.step(inp)
+        assert (out.T_l, out.T_r) == want
+        assert out.nan is (given[0] != given[0])
+    inp.T_direct_l = inp.T_direct_r = 1.0
+    inp.drives_reachable = False
+    out = stack.step(inp)
+    assert (out.T_l, out.T_r) == (0.0, 0.0) and not out.nan
