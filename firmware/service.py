@@ -45,7 +45,7 @@ from tmrctl.firmware.broadcaster import (  # noqa: F401 - the tools' names for t
 from tmrctl.firmware.cliargs import seconds
 from tmrctl.firmware.ctlsock import ControlSocketServer
 from tmrctl.firmware.devhealth import DeviceMonitor
-from tmrctl.firmware.devices.base import DeviceError, Health, create
+from tmrctl.firmware.devices.base import DeviceError, Health, create_from_config
 from tmrctl.firmware.gnss_field import GnssField, check_ntrip_config, configure_at_start
 from tmrctl.firmware.lockstep import SocketLockstepClock, stale_socket_problem
 from tmrctl.firmware.operator import Operator
@@ -74,37 +74,20 @@ ENABLED = frozenset({State.ARMED, State.RUNNING, State.DEGRADED, State.CONTROLLE
 
 def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
                   lockstep: bool = False) -> dict[str, Any]:
-    """The hardware components named by the config (DeviceError on a bad one).
+    """The hardware components named by the config (DeviceError on a bad one): each
+    backend gets its config section as keyword arguments (``create_from_config``).
 
     In lockstep the wall-clock I/O timeout of the PLC exchange means nothing (simulated
     time stands still while the machine is busy), so it is raised to 0.5 s there."""
-    p, e, g = dict(cfg["plc"]), cfg["encoder"], cfg["gnss"]
+    p, robot = dict(cfg["plc"]), cfg["robot"]
     if lockstep:
         p["timeout"] = max(p["timeout"], 0.5)
-    if p["interface"] == "s7":
-        plc = create("plc", "s7", host=p["host"], port=p["port"], rack=p["rack"],
-                     slot=p["slot"], db_command=p["db_command"], db_status=p["db_status"],
-                     timeout_s=p["timeout"], pipeline=p["one_exchange"])
-    else:
-        plc = create("plc", "modbus", host=p["host"], port=p["port"], device_id=p["unit"],
-                     timeout_s=p["timeout"], fc23=p["one_exchange"])
-    bus_kwargs: dict[str, Any] = {}
-    if e["interface"] == "udp_multicast":
-        bus_kwargs = {"port": e["port"]}
-    enc = create("encoder", "can_card", interface=e["interface"], channel=e["channel"],
-                 counts_per_rev=cfg["robot"]["counts_per_rev"], bus_kwargs=bus_kwargs,
-                 stale_after_s=e["stale_after"], direct_socket=e["direct_socket"],
-                 sign_l=-1 if e["left_direction"] == "reversed" else 1,
-                 sign_r=-1 if e["right_direction"] == "reversed" else 1,
-                 gyro_sign=-1 if e["gyro_direction"] == "reversed" else 1,
-                 max_wheel_speed=cfg["robot"]["wheel_speed_max"])
-    devices = {"plc": plc, "encoder": enc}
-    if g["enabled"]:
-        devices["gnss"] = create("gnss", "nmea_serial", port=g["port"], baudrate=g["baudrate"],
-                                 origin=(g["origin_lat"], g["origin_lon"], g["origin_h"]),
-                                 min_quality=g["min_quality"], clock=clock,
-                                 max_bytes_per_tick=g["max_bytes_per_tick"],
-                                 max_speed=g["max_speed"])
+    devices = {"plc": create_from_config("plc", p["interface"], p),
+               "encoder": create_from_config("encoder", "can_card", cfg["encoder"],
+                                             counts_per_rev=robot["counts_per_rev"],
+                                             max_wheel_speed=robot["wheel_speed_max"])}
+    if cfg["gnss"]["enabled"]:
+        devices["gnss"] = create_from_config("gnss", "nmea_serial", cfg["gnss"], clock=clock)
     return devices
 
 

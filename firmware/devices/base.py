@@ -15,7 +15,7 @@ from __future__ import annotations
 import enum
 import importlib
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 
@@ -86,14 +86,27 @@ def available(kind: str) -> list[str]:
     return sorted({n for k, n in _REGISTRY if k == kind} | {n for k, n in BUILTIN if k == kind})
 
 
-def create(kind: str, name: str, **params: Any) -> Any:
-    """Instantiate the implementation registered as ``name`` for ``kind``."""
+def _lookup(kind: str, name: str) -> type:
     if (kind, name) not in _REGISTRY and (kind, name) in BUILTIN:
         importlib.import_module(BUILTIN[(kind, name)])
     try:
-        cls = _REGISTRY[(kind, name)]
+        return _REGISTRY[(kind, name)]
     except KeyError:
         raise DeviceError(
             f"unknown {kind} interface {name!r}; available: {', '.join(available(kind)) or 'none'}"
         ) from None
-    return cls(**params)
+
+
+def create(kind: str, name: str, **params: Any) -> Any:
+    """Instantiate the implementation registered as ``name`` for ``kind``."""
+    return _lookup(kind, name)(**params)
+
+
+def create_from_config(kind: str, name: str, section: Mapping[str, Any], **shared: Any
+                       ) -> Any:
+    """The implementation ``name`` for ``kind`` built from its config section, as
+    python-can's ``Bus(channel, interface, **kwargs)``: the section's keys go to the
+    backend's ``from_config`` untouched as keyword arguments (with ``shared``, what the
+    backend needs from elsewhere: the robot's encoder resolution, the loop's clock), so
+    the loop never learns a backend's options."""
+    return _lookup(kind, name).from_config(**section, **shared)  # type: ignore[attr-defined]

@@ -158,6 +158,21 @@ class EncoderCard(HardwareComponent):
 
     name = "encoder_can_card"
 
+    @classmethod
+    def from_config(cls, *, interface: str, channel: str, port: int, stale_after: float,
+                    direct_socket: bool, left_direction: str, right_direction: str,
+                    gyro_direction: str, counts_per_rev: int, max_wheel_speed: float,
+                    **_other: Any) -> EncoderCard:
+        """From the ``[encoder]`` section as keyword arguments, with the robot's
+        ``counts_per_rev`` and ``max_wheel_speed``."""
+        return cls(interface=interface, channel=channel, counts_per_rev=counts_per_rev,
+                   bus_kwargs={"port": port} if interface == "udp_multicast" else {},
+                   stale_after_s=stale_after, direct_socket=direct_socket,
+                   sign_l=-1 if left_direction == "reversed" else 1,
+                   sign_r=-1 if right_direction == "reversed" else 1,
+                   gyro_sign=-1 if gyro_direction == "reversed" else 1,
+                   max_wheel_speed=max_wheel_speed)
+
     def __init__(
         self,
         interface: str = "socketcan",

@@ -917,6 +917,17 @@ class GnssReceiver(HardwareComponent):
 
     name = "gnss"
 
+    @classmethod
+    def from_config(cls, *, port: str, baudrate: int, origin_lat: float, origin_lon: float,
+                    origin_h: float, min_quality: str, max_bytes_per_tick: int,
+                    max_speed: float, clock: Callable[[], float] = time.monotonic,
+                    **_other: Any) -> GnssReceiver:
+        """From the ``[gnss]`` section as keyword arguments, with the loop's ``clock``
+        (the receiver set-up and NTRIP keys are not the reader's)."""
+        return cls(port=port, baudrate=baudrate, origin=(origin_lat, origin_lon, origin_h),
+                   min_quality=min_quality, clock=clock,
+                   max_bytes_per_tick=max_bytes_per_tick, max_speed=max_speed)
+
     def __init__(
         self,
         port: str,

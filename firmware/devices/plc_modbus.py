@@ -59,6 +59,13 @@ class ModbusPlc(PlcAdapterBase):
     name = "plc_modbus"
     protocol = "modbus"
 
+    @classmethod
+    def from_config(cls, *, host: str, port: int, unit: int, timeout: float,
+                    one_exchange: bool, **_other: Any) -> ModbusPlc:
+        """From the ``[plc]`` section as keyword arguments (the other backends' and the
+        loop's keys are not this adapter's)."""
+        return cls(host=host, port=port, device_id=unit, timeout_s=timeout, fc23=one_exchange)
+
     def __init__(self, host: str, port: int = 502, device_id: int = 1,
                  hr_command: int = HR_COMMAND_DEFAULT, hr_status: int = HR_STATUS_DEFAULT,
                  fc23: bool = False, timeout_s: float = 0.004,

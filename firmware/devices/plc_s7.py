@@ -211,6 +211,15 @@ class S7Plc(PlcAdapterBase):
     name = "plc_s7"
     protocol = "s7"
 
+    @classmethod
+    def from_config(cls, *, host: str, port: int, rack: int, slot: int, db_command: int,
+                    db_status: int, timeout: float, one_exchange: bool, **_other: Any
+                    ) -> S7Plc:
+        """From the ``[plc]`` section as keyword arguments (the other backends' and the
+        loop's keys are not this adapter's)."""
+        return cls(host=host, port=port, rack=rack, slot=slot, db_command=db_command,
+                   db_status=db_status, timeout_s=timeout, pipeline=one_exchange)
+
     def __init__(self, host: str, port: int = 102, rack: int = 0, slot: int = 1,
                  db_command: int = DB_COMMAND_DEFAULT, db_status: int = DB_STATUS_DEFAULT,
                  timeout_s: float = 0.004, backoff_initial_s: float = 0.05,
