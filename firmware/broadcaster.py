@@ -10,12 +10,11 @@ here too. It never blocks the loop (see firmware/telemetry.py).
 from __future__ import annotations
 
 import logging
-import math
 from typing import Any
 
 from tmrctl.firmware.stack import StepInput, StepOutput
 from tmrctl.firmware.supervisor import State
-from tmrctl.firmware.telemetry import RAW_CAN, RAW_NMEA, RAW_PLC, TelemetryPublisher
+from tmrctl.firmware.telemetry import RAW_NMEA, TelemetryPublisher
 
 log = logging.getLogger("tmrctl.run")
 
@@ -72,10 +71,7 @@ class Broadcaster:
         plc = io.plc
         can_raw = io.can_raw
         if blocks:
-            tel.publish_raw(t, RAW_PLC, plc.command_raw, tx=True)
-            tel.publish_raw(t, RAW_PLC, plc.status_raw)
-            for fid, data in can_raw:
-                tel.publish_raw(t, RAW_CAN, data, aux=fid)
+            tel.publish_device_traffic(t, plc.command_raw, plc.status_raw, can_raw)
         can_raw.clear()
         q = io.nmea_raw
         if q:
@@ -132,5 +128,3 @@ class Broadcaster:
                              f"{stg['own']['p50_us']:.0f} us + PLC wire "
                              f"{stg['wire']['p50_us']:.0f} us")
 
-
-NAN = math.nan

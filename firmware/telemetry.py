@@ -329,6 +329,39 @@ class TelemetryPublisher:
         if self._fill >= self.batch_bytes or time.monotonic() - self._batch_t0 >= self.max_delay_s:
             self._send_batch()
 
+    def publish_device_traffic(self, t: float, command: bytes, status: bytes,
+                               can_frames: list[tuple[int, bytes]]) -> None:
+        """Publish one tick's raw PLC blocks (the command sent, the status received) and
+        CAN frames as RAW records (as :meth:`publish_raw`), with one time check."""
+        buf = self._buf
+        pack = RAW_STRUCT.pack_into
+        head = RAW_STRUCT.size
+        for channel, flags, aux, data in ((RAW_PLC, RAW_TX, 0, command), (RAW_PLC, 0, 0, status),
+                                          *((RAW_CAN, 0, fid, d) for fid, d in can_frames)):
+            self.records += 1
+            try:
+                n = len(data)
+                if n > RAW_MAX:
+                    n = RAW_MAX
+                    flags |= RAW_TRUNCATED
+                size = head + n
+                if self._pending and self._fill + size > self.batch_bytes:
+                    self._send_batch()
+                if not self._pending:
+                    self._batch_t0 = time.monotonic()
+                off = self._fill
+                pack(buf, off, MAGIC, VERSION, RAW, size, self._seq + self._pending,
+                     self.dropped, t, channel, flags, aux, n)
+                buf[off + head : off + size] = data[:n]
+                self._fill += size
+                self._pending += 1
+            except Exception:  # noqa: BLE001 - never raise into the loop
+                self.dropped += 1
+                self.errors += 1
+        if self._pending and (self._fill >= self.batch_bytes
+                              or time.monotonic() - self._batch_t0 >= self.max_delay_s):
+            self._send_batch()
+
     def publish_input(self, *values: float) -> None:
         """Publish one INPUT record: the numbers of INPUT_FIELDS, in that order."""
         self.records += 1

@@ -248,3 +248,40 @@ def test_stale_socket_file_is_replaced(sock_path):
         pub.flush()
         assert rx.recv(0.5) is not None
     assert not os.path.exists(sock_path)
+
+
+def test_a_ticks_records_and_device_traffic_decode_as_published_across_batches(sock_path):
+    """publish_step (TICK + INPUT from the step's records) and publish_device_traffic (RAW)
+    give the records publish_tick / publish_input / publish_raw give, seq contiguous,
+    also where a batch fills up in between."""
+    from tmrctl.firmware.stack import StepInput, StepOutput
+
+    rx = tm.TelemetryReceiver(sock_path)
+    pub = tm.TelemetryPublisher(sock_path, batch_bytes=1000, max_delay_s=10.0)
+    inp, out = StepInput(), StepOutput()
+    inp.dt, inp.theta_l, inp.fix, inp.fix_e, inp.gyro = 0.002, 1.5, True, 3.25, None
+    out.est_x, out.e_y, out.T_l, out.running, out.T_ctl_r = 0.5, -0.01, 2.0, True, 7.0
+    got = []
+    for k in range(12):
+        inp.t = out.t = k * 0.002
+        pub.publish_step(inp.t, inp, out, 3, 2)
+        pub.publish_device_traffic(inp.t, b"\x01" * 30, b"\x02" * 40,
+                                   [(0x181, b"c" * 8), (0x281, b"s" * 8)])
+        while (d := rx.recv(0)) is not None:
+            got.extend(tm.decode_all(d))
+    pub.flush()
+    while (d := rx.recv(0.2)) is not None:
+        got.extend(tm.decode_all(d))
+    rx.close()
+    assert pub.dropped == 0 and pub.records == 12 * 6 == len(got)
+    assert [seq for _r, seq, _f in got] == list(range(len(got)))
+    kinds = [r for r, _s, _f in got]
+    assert kinds == [tm.TICK, tm.INPUT, tm.RAW, tm.RAW, tm.RAW, tm.RAW] * 12
+    tick, inp_rec, cmd, st, c1, _c2 = (f for _r, _s, f in got[-6:])
+    assert tick["t"] == 11 * 0.002 and tick["x"] == 0.5 and tick["e_y"] == -0.01
+    assert tick["T_l"] == 2.0 and tick["supervisor"] == 3 and tick["flags"] == 2
+    assert math.isnan(tick["x_true"]) and math.isnan(tick["x_d"])
+    assert inp_rec["theta_l"] == 1.5 and inp_rec["fix"] == 1 and inp_rec["fix_e"] == 3.25
+    assert math.isnan(inp_rec["gyro"]) and inp_rec["running"] == 1 and inp_rec["T_ctl_r"] == 7.0
+    assert cmd["flags"] == tm.RAW_TX and cmd["data"] == b"\x01" * 30 and st["flags"] == 0
+    assert c1["channel"] == tm.RAW_CAN and c1["aux"] == 0x181 and c1["data"] == b"c" * 8
