@@ -310,6 +310,7 @@ channel = "{CAN_GROUP}"
 port = {peers.can_port}
 [gnss]
 port = "{peers.pty.port}"
+configure = false  # a bare pty peer: it answers no UBX
 origin_lat = {ORIGIN[0]}
 origin_lon = {ORIGIN[1]}
 origin_h = {ORIGIN[2]}

@@ -45,11 +45,15 @@ class Broadcaster:
         self._raw_k = 0
         self._nmea_buf = bytearray()
         self.events: list[Any] = []  # every supervisor event of the run (the summary's)
+        self._state: State | None = None
+        self._code = 0
 
     # ------------------------------------------------------------------ per tick
     def publish(self, t: float, inp: StepInput, out: StepOutput, state: State) -> None:
         """This tick's TICK and INPUT records (and raw traffic with service.log_raw)."""
-        code = STATE_CODE[state]
+        if state is not self._state:  # (an Enum hashes in Python: once per change)
+            self._state, self._code = state, STATE_CODE[state]
+        code = self._code
         fix = inp.fix
         self.telemetry.publish_step(
             t, inp, out, code,

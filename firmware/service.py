@@ -57,7 +57,6 @@ from tmrctl.firmware.stack import ControlStack
 from tmrctl.firmware.supervisor import (
     Event,
     SafetyLimits,
-    State,
     Supervisor,
     SupervisorInputs,
 )
@@ -66,11 +65,6 @@ from tmrctl.firmware.timing import FixedRateClock, LoopClock, TimingStats
 from tmrctl.firmware.trajectory_loader import BUILTIN, LoadError, TrajectoryLoader
 
 log = logging.getLogger("tmrctl.run")
-
-# the states with the drives enabled: a PLC watchdog trip in them is a lost link
-ENABLED = frozenset({State.ARMED, State.RUNNING, State.DEGRADED, State.CONTROLLED_STOP,
-                     State.COMMISSIONING})
-
 
 def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
                   lockstep: bool = False) -> dict[str, Any]:
@@ -383,7 +377,7 @@ class Service:
         c0 = pc()
         io, stack, sup, op, t = self.io, self.stack, self.sup, self.operator, self.t
         wire0 = io.plc.wire_s
-        inp, sin = io.read(now, t, dt, self.t0_clock, sup.state in ENABLED)   # read
+        inp, sin = io.read(now, t, dt, self.t0_clock, sup.output.enable)     # read
         op.before_step(t, now, inp)
         c1 = pc()
         est = stack.estimate(inp)  # this tick's estimate, for the supervisor to judge
