@@ -69,7 +69,7 @@ def campaign(tmp: Path, runs: int, workers: int | None, tag: str) -> float:
     spec = tmp / f"{tag}.toml"
     spec.write_text(SPEC.format(runs=runs))
     out = tmp / f"{tag}-{time.monotonic_ns()}"
-    cmd = [sys.executable, "-m", "tmrctl.host.campaigncmd", str(spec), "--out", str(out),
+    cmd = [sys.executable, "-m", "tmrctl.host.campaign.command", str(spec), "--out", str(out),
            "--no-report"] + (["--workers", str(workers)] if workers else [])
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
@@ -84,7 +84,8 @@ def sec_engine(a: argparse.Namespace) -> None:
     """Per-core rates (CPU time) of the engine's closed loop, of a whole run on the engine
     (config, build, loop and metrics) and of the object path, on the same draws."""
     from tmrctl.hil import batch
-    from tmrctl.host import campaign_spec, simcmd
+    from tmrctl.host import simcmd
+    from tmrctl.host.campaign import spec as campaign_spec
 
     spec = campaign_spec.parse(SPEC.format(runs=100))
     cfgs = [spec.config(k, "SMC") for k in range(a.engine_runs)]
@@ -150,8 +151,8 @@ def _execute_time(runs: int, workers: int) -> float:
     """Wall time of the campaign's work on an already started cluster (no start-up)."""
     from distributed import Client, LocalCluster
 
-    from tmrctl.host import campaign as camp
-    from tmrctl.host import campaign_spec
+    from tmrctl.host.campaign import runner as camp
+    from tmrctl.host.campaign import spec as campaign_spec
 
     spec = campaign_spec.parse(SPEC.format(runs=runs))
     with tempfile.TemporaryDirectory() as d, \
@@ -184,8 +185,8 @@ def sec_memory(a: argparse.Namespace) -> None:
     import psutil
     from distributed import Client, LocalCluster
 
-    from tmrctl.host import campaign as camp
-    from tmrctl.host import campaign_spec
+    from tmrctl.host.campaign import runner as camp
+    from tmrctl.host.campaign import spec as campaign_spec
 
     spec = campaign_spec.parse(SPEC.format(runs=a.memory_runs))
     out = []
@@ -203,7 +204,7 @@ def sec_tune(a: argparse.Namespace, tmp: Path) -> None:
     spec = tmp / "tune.toml"
     spec.write_text(SPEC.format(runs=1) + "[tune]\ndraws = 16\nvalidation_draws = 16\n")
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "tmrctl.host.tune", str(spec), "--controller",
+    subprocess.run([sys.executable, "-m", "tmrctl.host.campaign.tune", str(spec), "--controller",
                     "pid", "--trials", str(a.trials), "--out", str(tmp / f"tune{t0}")],
                    check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wall = time.perf_counter() - t0

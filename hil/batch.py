@@ -35,11 +35,11 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from tmrctl.firmware import estimator as estimator_mod
 from tmrctl.firmware import metrics
-from tmrctl.firmware import upper as upper_mod
-from tmrctl.firmware.lower import SuperTwistingSpeedLoop
-from tmrctl.firmware.upper import IntegralSlidingModeKinematics
+from tmrctl.firmware.control import estimator as estimator_mod
+from tmrctl.firmware.control import kinematic as upper_mod
+from tmrctl.firmware.control.kinematic import IntegralSlidingModeKinematics
+from tmrctl.firmware.control.speed_loops import SuperTwistingSpeedLoop
 from tmrctl.hil import plant as plant_mod
 from tmrctl.hil import sim
 from tmrctl.hil.plant import TerrainPlant
@@ -47,7 +47,7 @@ from tmrctl.hil.plant import TerrainPlant
 JIT = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True}
 TWOPI = 2.0 * math.pi
 
-# --- state and parameter layouts (indices into float64 arrays) ----------------------------
+# --- state and parameter layouts (indices into float64 arrays) ---
 
 # plant state
 (P_X, P_Y, P_PHI, P_VX, P_VY, P_W, P_WL, P_WR, P_THL, P_THR, P_TL, P_TR, P_SL, P_SR, P_FL,
@@ -91,7 +91,7 @@ MT_N, MT_M = 624, 397
 RING = 64  # GNSS fixes in flight, at least (latency x rate + 2 is allocated)
 
 
-# --- CPython's random.Random, for the same noise as SimSensors ------------------------------
+# --- CPython's random.Random, for the same noise as SimSensors ---
 
 @njit(**JIT)
 def _mt_refill(mt: np.ndarray) -> None:
@@ -155,7 +155,7 @@ def rng_state(rng: random.Random) -> tuple[np.ndarray, np.ndarray]:
     return mt, rs
 
 
-# --- small functions shared by the parts (as in tmrctl.firmware.robot) --------------------
+# --- small functions shared by the parts (as in tmrctl.firmware.control.robot) ---
 
 @njit(**JIT)
 def wrap_angle(a: float) -> float:
@@ -174,7 +174,7 @@ def icr_offset(v_x: float, w: float, L: float, mu_t: float, G: float) -> float:
     return lim if eps > lim else (-lim if eps < -lim else eps)
 
 
-# --- the terrain plant (tmrctl.hil.plant.TerrainPlant) -------------------------------------
+# --- the terrain plant (tmrctl.hil.plant.TerrainPlant) ---
 
 @njit(**JIT)
 def janosi(j: float, K: float) -> float:
@@ -279,7 +279,7 @@ def plant_step(s: np.ndarray, q: np.ndarray, dt: float, T_l: float, T_r: float) 
     s[P_T] += dt
 
 
-# --- the simulated sensors (tmrctl.hil.sensors.SimSensors) ----------------------------------
+# --- the simulated sensors (tmrctl.hil.sensors.SimSensors) ---
 
 @njit(**JIT)
 def sensors_gnss(se: np.ndarray, ring: np.ndarray, mt: np.ndarray, rs: np.ndarray, t: float,
@@ -317,7 +317,7 @@ def sensors_gnss(se: np.ndarray, ring: np.ndarray, mt: np.ndarray, rs: np.ndarra
     return False
 
 
-# --- the estimator (tmrctl.firmware.estimator) and ControlStack.estimate -------------------
+# --- the estimator (tmrctl.firmware.control.estimator) and ControlStack.estimate ---
 
 @njit(**JIT)
 def tracker_update(tr: np.ndarray, dt: float, theta: float) -> float:
@@ -510,7 +510,7 @@ def estimate(st: np.ndarray, trl: np.ndarray, trr: np.ndarray, es: np.ndarray, e
     st[C_WMEAS] = gyro - es[E_GBIAS] if has_gyro else es[E_W]
 
 
-# --- slip observer (tmrctl.firmware.observer.SlipObserver) ---------------------------------
+# --- slip observer (tmrctl.firmware.control.observer.SlipObserver) ---
 
 @njit(**JIT)
 def observer_update(o: np.ndarray, dt: float, w_l: float, w_r: float, v_x: float, w: float,
@@ -548,7 +548,7 @@ def observer_update(o: np.ndarray, dt: float, w_l: float, w_r: float, v_x: float
         o[O_SR] = lo if s < lo else (hi if s > hi else s)
 
 
-# --- upper controllers (tmrctl.firmware.upper) ---------------------------------------------
+# --- upper controllers (tmrctl.firmware.control.kinematic) ---
 
 @njit(**JIT)
 def upper_crab(u: np.ndarray, ref: np.ndarray) -> None:
@@ -716,7 +716,7 @@ def upper_pid(u: np.ndarray, dt: float, x: float, y: float, phi: float, ref: np.
     upper_to_wheels(u, v, w, ref, 0.0, 0.0)
 
 
-# --- lower loops (tmrctl.firmware.lower) ---------------------------------------------------
+# --- lower loops (tmrctl.firmware.control.speed_loops) ---
 
 @njit(**JIT)
 def lower_st(lo: np.ndarray, dt: float, w_ref: float, dw_ref: float, w: float) -> float:
@@ -778,7 +778,7 @@ def lower_pi(lo: np.ndarray, dt: float, w_ref: float, dw_ref: float, w: float) -
     return T
 
 
-# --- the chained controller (tmrctl.firmware.controller.ChainedController) -----------------
+# --- the chained controller (tmrctl.firmware.control.chained.ChainedController) ---
 
 @njit(**JIT)
 def chained_update(kc: np.ndarray, u: np.ndarray, ll: np.ndarray, lr: np.ndarray,
@@ -821,7 +821,7 @@ def chained_update(kc: np.ndarray, u: np.ndarray, ll: np.ndarray, lr: np.ndarray
         kc[K_TR] = lower_pi(lr, dt, wr_ref, u[U_DWRREF], w_r)
 
 
-# --- the closed loop (tmrctl.hil.sim.run) ---------------------------------------------------
+# --- the closed loop (tmrctl.hil.sim.run) ---
 
 @njit(**JIT)
 def closed_loop(table: np.ndarray, n: int, dt: float, nsub: int, ideal: bool,
@@ -898,7 +898,7 @@ def closed_loop(table: np.ndarray, n: int, dt: float, nsub: int, ideal: bool,
     return n
 
 
-# --- Python side: what the engine runs, its state from the firmware's objects --------------
+# --- Python side: what the engine runs, its state from the firmware's objects ---
 
 def unsupported(cfg: dict[str, dict[str, Any]]) -> str | None:
     """Why the batch engine cannot run this config (the caller uses the object path), or

@@ -15,7 +15,10 @@ import pytest
 
 from tmrctl.firmware import config
 from tmrctl.hil import batch, sim
-from tmrctl.host import campaign, campaign_report, campaign_spec, simcmd
+from tmrctl.host import simcmd
+from tmrctl.host.campaign import report as campaign_report
+from tmrctl.host.campaign import runner as campaign
+from tmrctl.host.campaign import spec as campaign_spec
 
 REL = 1e-6
 
