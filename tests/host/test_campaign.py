@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tmrctl.host.campaign import command as campaigncmd
@@ -278,3 +279,34 @@ def test_example_spec_runs_as_it_is(tmp_path, capsys):
     # and its draws are what the spec says, reproducibly
     assert spec.draw(3) == campaign_spec.parse(text).draw(3)
     assert spec.draw(3) != spec.draw(4)
+
+
+TUNE_SPEC = """\
+[campaign]
+runs = 2
+[base]
+sim = { duration = 1.0 }
+[tune]
+draws = 2
+"""
+
+
+def test_tune_objective_is_the_steady_state_cross_track_metric(tmp_path, capfd):
+    _, ts = tune.parse_tune(TUNE_SPEC, "t")
+    assert ts.metric == "xt_ss_rms" and ts.metric in tune.metric_names()
+    rows = [{"xt_ss_rms": 0.01 * k, "ss_rms": 1.0, "torque_hp_rms": 0.0, "sat_frac": 0.0,
+             "diverged": False, "error": ""} for k in range(1, 11)]
+    assert tune.objective(rows, ts) == pytest.approx(np.percentile(
+        [0.01 * k for k in range(1, 11)], 90.0))
+    # a row without the metric (a run that could not be built) counts the penalty
+    assert tune.objective([{"ss_rms": 0.001, "error": "x"}], ts) == ts.penalty
+    # an unknown metric is refused when the spec is read, in one line, exit 2
+    with pytest.raises(campaign_spec.SpecError, match="tune.metric: got 'ss_cross_rms'"):
+        tune.parse_tune(TUNE_SPEC + 'metric = "ss_cross_rms"\n', "t")
+    p = tmp_path / "t.toml"
+    p.write_text(TUNE_SPEC + 'metric = "nope"\n')
+    assert tune.main([str(p), "--controller", "pid", "--trials", "1",
+                      "--out", str(tmp_path / "o")]) == 2
+    err = capfd.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "tune.metric" in err and "xt_ss_rms" in err
+    assert not (tmp_path / "o").exists()
