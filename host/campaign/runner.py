@@ -91,11 +91,19 @@ def run_batch(spec_text: str, items: Sequence[tuple[int, str]],
 
 # --- the results table --------------------------------------------------------------------
 
+TEXT_COLUMNS = ("variant", "error", "engine", "diverged_by", "actuator_abuse", "controller",
+                "plant", "terrain", "sensing", "trajectory")
+"""Columns that are text even in a batch where every value is missing (None), so that part
+files of different batches have the same types."""
+
+
 def _column_types(rows: Sequence[dict[str, Any]]) -> dict[str, str]:
     kinds: dict[str, str] = {}
     for row in rows:
         for k, v in row.items():
-            if v is None:
+            if k in TEXT_COLUMNS:
+                kinds[k] = "string"
+            elif v is None:
                 kinds.setdefault(k, "float")
             elif isinstance(v, bool):
                 kinds[k] = "bool" if kinds.get(k, "bool") == "bool" else "string"

@@ -310,3 +310,17 @@ def test_tune_objective_is_the_steady_state_cross_track_metric(tmp_path, capfd):
     err = capfd.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "tune.metric" in err and "xt_ss_rms" in err
     assert not (tmp_path / "o").exists()
+
+
+def test_part_files_of_different_batches_concatenate(tmp_path):
+    # a batch where no run abused the drives and one where one did: the text columns keep
+    # their type, so the dataset reads as one table
+    a = [{"run": 0, "variant": "A", "seed": 1, "e_max": 0.1, "actuator_abuse": None,
+          "diverged_by": None, "engine": "batch"}]
+    b = [{"run": 1, "variant": "A", "seed": 2, "e_max": None, "actuator_abuse": "actuator abuse",
+          "diverged_by": "stalled", "engine": "object: x"}]
+    campaign.write_part(tmp_path, [(0, "A")], a)
+    campaign.write_part(tmp_path, [(1, "A")], b)
+    rows = campaign.read_results(tmp_path).to_pylist()
+    assert [r["actuator_abuse"] for r in rows] == ["", "actuator abuse"]
+    assert rows[1]["diverged_by"] == "stalled" and rows[1]["e_max"] != rows[1]["e_max"]
