@@ -222,9 +222,25 @@ def sec_sim(a: argparse.Namespace, tmp: Path) -> None:
                             "--out", str(tmp / f"sim{k}")], capture_output=True, text=True,
                            check=True)
         rates.append(float(re.search(r"\((\d+) x real time\)", p.stdout).group(1)))
+    # the same lap in-process on CPU time: what the loop costs a core, load aside
+    from tmrctl.firmware import config
+    from tmrctl.hil import batch, sim
+
+    cfg = config.load(base={"sim": {"sensing": "rtk"}, "controller": {"inner_rate": 1000.0}})
+    obj, eng = [], []
+    for _ in range(a.repeat):
+        sc = sim.build(cfg)
+        c0 = time.process_time()
+        res = sim.run(sc, record_inputs=True)
+        obj.append(res.sim_s / (time.process_time() - c0))
+        r = batch.run(cfg)
+        eng.append(r.sim_s / r.info["loop_cpu_s"])
     print(f"[sim] {load()}")
     print(f"  tmrctl sim, one lap, 1 kHz inner, terrain plant, RTK, MCAP written: median "
-          f"{statistics.median(rates):.0f} x real time of {rates} (target >= 50)")
+          f"{statistics.median(rates):.0f} x real time (wall) of {rates} (target >= 50)")
+    print(f"  its loop on CPU time (object path, inputs recorded): median "
+          f"{statistics.median(obj):.0f} x real time of {[round(x) for x in obj]}; "
+          f"the same lap on the batch engine: {statistics.median(eng):.0f} x")
 
 
 def main() -> int:
