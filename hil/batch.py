@@ -1104,7 +1104,13 @@ def run(cfg: dict[str, dict[str, Any]]) -> sim.SimResult:
         mt, rs = rng_state(sc.sensors.rng)
     else:
         mt, rs = np.zeros(MT_N, dtype=np.int64), np.zeros(R_N)
-    a = _stack_arrays(sc)
+    try:
+        a = _stack_arrays(sc)
+    except AttributeError as e:
+        # the firmware's estimator or controllers have changed under the twin (a state the
+        # twin reads is gone): refuse rather than run the old equations
+        raise Unsupported(f"a changed firmware class (not ported to the engine: {e})"
+                          ) from None
     out = np.empty((len(sim.SIGNALS), n))
     wall0, cpu0 = time.perf_counter(), time.process_time()
     cnt = closed_loop(table, n, dt, nsub, sc.sensors is None, ps, q, se, ring, mt, rs,
