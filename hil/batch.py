@@ -1075,7 +1075,10 @@ def _stack_arrays(sc: sim.Scenario) -> dict[str, np.ndarray]:
         K_STARTED]] = (isinstance(ctrl.upper, IntegralSlidingModeKinematics),
                        ctrl.observer is not None, ctrl.outer_every, ctrl.tick, ctrl.t_outer,
                        ctrl.w_l_ref, ctrl.w_r_ref, ctrl.T_l, ctrl.T_r, ctrl._started)
-    es, eh = _estimator_arrays(stk.est)
+    if sc.sensors is None:  # ideal sensing: the estimator is never stepped
+        es, eh = np.zeros(E_N), np.zeros((H_N, 1))
+    else:
+        es, eh = _estimator_arrays(stk.est)
     return {"st": st, "kc": kc, "es": es, "eh": eh, "trl": _tracker_array(stk.trk_l),
             "trr": _tracker_array(stk.trk_r), "u": _upper_array(ctrl.upper),
             "ll": _lower_array(ctrl.lower_l), "lr": _lower_array(ctrl.lower_r),
