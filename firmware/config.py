@@ -124,10 +124,21 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "freeze_on_saturation": K(True, doc="freeze the estimate while a torque saturates"),
     },
     "estimator": {
-        "pos_gain": K(0.25, 0.0, 1.0, "share of a GNSS position innovation applied per fix"),
-        "speed_gain": K(0.05, 0.0, 1.0, "speed-scale correction gain per fix"),
-        "heading_gain": K(0.15, 0.0, 1.0, "share of a heading innovation applied per fix"),
-        "bias_gain": K(0.02, 0.0, 1.0, "gyro bias correction per fix, per rad of innovation"),
+        # the filter's noise model (docs/model.md section 9); defaults: the F9P's RTK
+        # fixed figures and the simulated sensors
+        "pos_sigma": K(0.01, 1e-4, 10.0, "GNSS position noise assumed, 1 sigma, m"),
+        "vel_sigma": K(0.02, 1e-4, 10.0, "GNSS velocity noise assumed, 1 sigma, m/s"),
+        "heading_sigma": K(0.005, 1e-4, 1.0, "dual-antenna heading noise assumed, rad"),
+        "gyro_arw": K(3e-4, 1e-6, 1.0, "gyro angle random walk, rad/sqrt(s)"),
+        "bias_rw": K(1e-4, 0.0, 1.0, "gyro bias random walk, rad/s/sqrt(s)"),
+        "speed_rw": K(0.01, 0.0, 1.0, "speed scale (longitudinal slip) random walk, 1/sqrt(s)"),
+        "slip_rw": K(0.0, 0.0, 10.0, "side-slip scale random walk, 1/sqrt(s); 0: eq 8's "
+                     "side slip taken as exact (on a steady turn the scale is unobservable)"),
+        "odo_along": K(0.01, 0.0, 1.0, "odometry speed noise along the track, per m/s of "
+                       "speed, 1/sqrt(Hz)"),
+        "odo_across": K(0.005, 0.0, 1.0, "odometry speed noise across the track, per m/s of "
+                        "speed, 1/sqrt(Hz)"),
+        "yaw_rel": K(0.02, 0.0, 1.0, "no gyro: relative error of the encoder yaw"),
         "speed_bandwidth": K(150.0, 1.0, 5000.0, "wheel-speed tracking observer bandwidth, rad/s"),
         "gnss_latency": K(0.05, 0.0, 1.0, "GNSS fix latency assumed by the estimator, s"),
         "min_course_speed": K(0.1, 0.0, 10.0, "use GNSS course for heading above this, m/s"),

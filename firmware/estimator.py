@@ -44,53 +44,82 @@ class WheelSpeedTracker:
         return self.w
 
 
-class PoseEstimator:
-    """Pose and body velocity from encoders, GNSS, optional gyro and optional heading."""
+# the error state of the filter, in this order
+_X, _Y, _P, _U, _K, _C = range(6)
+_N = 6
 
-    __slots__ = ("r", "b", "L", "mu_t", "has_gyro", "pos_gain", "speed_gain", "heading_gain",
-                 "bias_gain", "latency", "min_course_speed", "x", "y", "phi", "v_x", "v_y", "w",
-                 "speed_scale", "yaw_scale", "gyro_bias", "gnss_v_x", "gnss_ok", "blend_time",
-                 "_pend_x", "_pend_y", "_pend_p", "_cum_x", "_cum_y", "_cum_p", "_hist_t",
-                 "_hist_x", "_hist_y", "_hist_p", "_hist_v", "_hist_vy", "_hist_cx",
-                 "_hist_cy", "_hist_cp", "_hi", "_n", "fixes", "rejected", "rejected_in_row",
-                 "reinit_after", "heading_known", "gnss_v_enc", "_hn", "_last_fix")
+
+def _ftp(P: list[list[float]], F: list[list[float]]) -> list[list[float]]:
+    """F P F' for the 6 x 6 state (F dense enough here that no structure is worth it)."""
+    n = _N
+    FP = [[sum(Fi[k] * P[k][j] for k in range(n)) for j in range(n)] for Fi in F]
+    return [[sum(FPi[k] * F[j][k] for k in range(n)) for j in range(n)] for FPi in FP]
+
+
+class PoseEstimator:
+    """Pose and body velocity from encoders, GNSS, optional gyro and optional heading.
+
+    An error-state extended Kalman filter (docs/model.md section 9) over
+    ``(x, y, phi, u, k_v, k_y)``: position, heading, ``u`` the gyro bias (or, without a
+    gyro, the steering efficiency), ``k_v`` the speed scale (1 - mean longitudinal slip)
+    and ``k_y`` the scale of eq 8's side slip. The pose is dead-reckoned every inner tick
+    (plain floats); the covariance is predicted only at fusion times, from integrals of
+    the odometry accumulated per tick that give the exact first-order transition matrix
+    over the interval (the downsampled prediction of ArduPilot's EKF3). A fix is fused at
+    its own measurement time against the pose history ring (interpolated between ticks;
+    the delayed-state method), and the correction is carried forward to the present
+    through the same transition matrix.
+    """
+
+    __slots__ = ("r", "b", "L", "mu_t", "has_gyro", "latency", "min_course_speed", "x", "y",
+                 "phi", "v_x", "v_y", "w", "speed_scale", "yaw_scale", "gyro_bias",
+                 "slip_scale", "gnss_v_x", "gnss_ok", "blend_time", "_pend_x", "_pend_y",
+                 "_pend_p", "_cum_x", "_cum_y", "_cum_p", "_ring", "_hi", "_n", "fixes",
+                 "rejected", "rejected_in_row", "reinit_after", "heading_known",
+                 "gnss_v_enc", "_hn", "_last_fix", "P", "_t_f", "_a_f", "_acc",
+                 "pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
+                 "speed_rw", "slip_rw", "odo_along", "odo_across", "yaw_rel")
 
     HIST = 128  # the shortest pose history, ticks
+    NOISE_KEYS = ("pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
+                  "speed_rw", "slip_rw", "odo_along", "odo_across", "yaw_rel")
+    """The filter's noise settings: constructor keywords and estimator.* config keys."""
 
     def __init__(self, r: float, b: float, L: float, has_gyro: bool = True,
-                 mu_t: float = 0.5, pos_gain: float = 0.4, speed_gain: float = 0.05,
-                 heading_gain: float = 0.15, bias_gain: float = 0.02, latency: float = 0.05,
-                 min_course_speed: float = 0.3, blend_time: float = 0.1,
+                 mu_t: float = 0.5, *, pos_sigma: float = 0.01, vel_sigma: float = 0.02,
+                 heading_sigma: float = 0.005, gyro_arw: float = 3e-4, bias_rw: float = 1e-4,
+                 speed_rw: float = 0.01, slip_rw: float = 0.0, odo_along: float = 0.01,
+                 odo_across: float = 0.005, yaw_rel: float = 0.02, latency: float = 0.05,
+                 min_course_speed: float = 0.1, blend_time: float = 0.1,
                  history_s: float = 0.0, rate: float = 500.0) -> None:
         self.r, self.b, self.L, self.mu_t = r, b, L, mu_t
         self.has_gyro = has_gyro
-        self.pos_gain, self.speed_gain = pos_gain, speed_gain
-        self.heading_gain, self.bias_gain = heading_gain, bias_gain
+        self.pos_sigma, self.vel_sigma, self.heading_sigma = pos_sigma, vel_sigma, heading_sigma
+        self.gyro_arw, self.bias_rw, self.speed_rw, self.slip_rw = (gyro_arw, bias_rw,
+                                                                    speed_rw, slip_rw)
+        self.odo_along, self.odo_across, self.yaw_rel = odo_along, odo_across, yaw_rel
         self.latency, self.min_course_speed = latency, min_course_speed
         self.x = self.y = self.phi = 0.0
         self.v_x = self.v_y = self.w = 0.0
         self.speed_scale = 1.0
         self.yaw_scale = 1.0
         self.gyro_bias = 0.0
+        self.slip_scale = 1.0
         self.gnss_v_x = 0.0  # encoder-independent forward speed, for the slip observer
         self.gnss_v_enc = 0.0  # the encoders' zero-slip forward speed at that fix's time
         self.gnss_ok = False
         self.blend_time = blend_time
         self._pend_x = self._pend_y = self._pend_p = 0.0  # corrections not yet applied
         self._cum_x = self._cum_y = self._cum_p = 0.0  # corrections applied so far
+        # odometry integrals since the start, for the transition matrix (section 9):
+        # D_x, D_y, Theta, int Theta dx, int Theta dy, E_x, E_y, C_x, C_y
+        self._acc = [0.0] * 9
         # the pose history must reach back past the largest latency a fix can have, at
         # the inner rate: at 4 kHz 128 ticks are 32 ms, less than the F9P's 50 ms
         n = max(self.HIST, int(math.ceil(rate * history_s)) + 1)
         self._hn = n
-        self._hist_t = [0.0] * n
-        self._hist_x = [0.0] * n
-        self._hist_y = [0.0] * n
-        self._hist_p = [0.0] * n
-        self._hist_v = [0.0] * n
-        self._hist_vy = [0.0] * n
-        self._hist_cx = [0.0] * n
-        self._hist_cy = [0.0] * n
-        self._hist_cp = [0.0] * n
+        # each entry: (t, x, y, phi, v_enc, vy_model, cum_x, cum_y, cum_p, *acc)
+        self._ring: list[tuple[float, ...]] = [(0.0,) * 18] * n
         self._hi = 0
         self._n = 0
         self.fixes = 0
@@ -103,27 +132,57 @@ class PoseEstimator:
         self.reinit_after = 30
         self.heading_known = False  # a heading or course measurement has been applied
         self._last_fix = (math.nan, math.nan, math.nan)  # (t, e, n) of the last applied fix
+        self.P = [[0.0] * _N for _ in range(_N)]
+        self._t_f = math.nan  # the time the covariance P is valid at (the last fusion)
+        self._a_f = tuple(self._acc)  # the odometry integrals at that time
+        self._init_cov(heading_known=True)
+
+    def _init_cov(self, heading_known: bool) -> None:
+        P = self.P
+        for i in range(_N):
+            for j in range(_N):
+                P[i][j] = 0.0
+        P[_X][_X] = P[_Y][_Y] = 1e4  # unknown until the first fix
+        P[_P][_P] = 0.02 ** 2 if heading_known else math.pi ** 2
+        P[_U][_U] = 0.02 ** 2 if self.has_gyro else 0.1 ** 2
+        P[_K][_K] = 0.05 ** 2
+        P[_C][_C] = 0.5 ** 2 if self.slip_rw > 0.0 else 0.0
 
     def reset(self, x: float, y: float, phi: float, heading_known: bool = True) -> None:
         """Start from a known pose (the simulator knows it; the robot does not)."""
         self.x, self.y, self.phi = x, y, phi
         self._n = 0
         self.heading_known = heading_known
+        self.P[_P][_P] = 0.02 ** 2 if heading_known else math.pi ** 2
 
     def propagate(self, t: float, dt: float, w_l: float, w_r: float,
                   gyro: float | None = None) -> None:
-        """Dead-reckon one inner step from sprocket speeds and the gyro (if any)."""
+        """Dead-reckon one inner step from sprocket speeds and the gyro (if any).
+
+        The pose reached is the one of t, the time the speeds were measured (the step
+        from t - dt is taken at the speeds of t); the history stores it with that time,
+        and the controller compares it with the reference of t. (Taken as the pose of
+        t + dt it would lead the reference by v dt, and the robot lag by as much: 3 mm
+        at 1.56 m/s and 500 Hz.)
+        """
         r = self.r
-        v = 0.5 * r * (w_l + w_r) * self.speed_scale
+        ve = 0.5 * r * (w_l + w_r)  # eq 14: the zero-slip speed
+        v = ve * self.speed_scale
         if gyro is not None and self.has_gyro:
             w = gyro - self.gyro_bias
+            dth = -dt  # d phi / d u: the bias enters with -1
         else:
-            w = r * (w_r - w_l) / self.b * self.yaw_scale
+            we = r * (w_r - w_l) / self.b
+            w = we * self.yaw_scale
+            dth = we * dt  # d phi / d u: the steering efficiency scales the encoder rate
         eps = self.L * v * abs(w) / (2.0 * self.mu_t * G)  # eq 2 (corrected)
         lim = 0.5 * self.L
         eps = lim if eps > lim else (-lim if eps < -lim else eps)
-        vy = -w * eps  # eq 8
+        vym = -w * eps  # eq 8
+        vy = vym * self.slip_scale
         c, s = math.cos(self.phi), math.sin(self.phi)
+        dx = (v * c - vy * s) * dt
+        dy = (v * s + vy * c) * dt
         # GNSS corrections are blended in over blend_time instead of applied as steps
         a = dt / self.blend_time if dt < self.blend_time else 1.0
         ax, ay, ap = a * self._pend_x, a * self._pend_y, a * self._pend_p
@@ -133,42 +192,130 @@ class PoseEstimator:
         self._cum_x += ax
         self._cum_y += ay
         self._cum_p += ap
-        self.x += (v * c - vy * s) * dt + ax
-        self.y += (v * s + vy * c) * dt + ay
+        self.x += dx + ax
+        self.y += dy + ay
         self.phi = wrap_angle(self.phi + w * dt + ap)
         self.v_x, self.v_y, self.w = v, vy, w
+        A = self._acc
+        th = A[2]
+        A[0] += dx
+        A[1] += dy
+        A[2] = th + dth
+        A[3] += th * dx
+        A[4] += th * dy
+        A[5] += ve * c * dt
+        A[6] += ve * s * dt
+        A[7] -= vym * s * dt
+        A[8] += vym * c * dt
         i = self._hi
-        self._hist_t[i] = t
-        self._hist_x[i] = self.x
-        self._hist_y[i] = self.y
-        self._hist_p[i] = self.phi
-        self._hist_v[i] = v
-        self._hist_vy[i] = vy
-        self._hist_cx[i] = self._cum_x
-        self._hist_cy[i] = self._cum_y
-        self._hist_cp[i] = self._cum_p
+        self._ring[i] = (t, self.x, self.y, self.phi, ve, vym, self._cum_x, self._cum_y,
+                         self._cum_p, *A)
         self._hi = (i + 1) % self._hn
         if self._n < self._hn:
             self._n += 1
+
+    def _shift_history(self, dx: float, dy: float, dphi: float) -> None:
+        """Move the stored poses with a pose taken whole (first fix, a set heading)."""
+        ring = self._ring
+        for j in range(self._hn):
+            e = ring[j]
+            ring[j] = (e[0], e[1] + dx, e[2] + dy, wrap_angle(e[3] + dphi), *e[4:])
 
     def set_heading(self, phi: float) -> None:
         """Set the heading (and the history with it), e.g. from an operator's placement."""
         d = wrap_angle(phi - self.phi)
         self.phi = wrap_angle(phi)
-        hp = self._hist_p
-        for j in range(self._hn):
-            hp[j] = wrap_angle(hp[j] + d)
+        self._shift_history(0.0, 0.0, d)
 
-    def _at(self, t: float) -> int:
-        """Index of the history entry nearest to (not after) time t."""
-        n, h = self._n, self._hn
-        best = (self._hi - 1) % h
-        for k in range(1, n + 1):
-            j = (self._hi - k) % h
-            if self._hist_t[j] <= t:
-                return j
-            best = j
-        return best
+    def _at(self, t: float) -> tuple[float, ...]:
+        """The history interpolated at time t (the oldest or newest entry outside it);
+        without history, the present state."""
+        n, h, ring = self._n, self._hn, self._ring
+        if n == 0:
+            return (t, self.x, self.y, self.phi, 0.0, 0.0, self._cum_x, self._cum_y,
+                    self._cum_p, *self._acc)
+        newer = ring[(self._hi - 1) % h]
+        if newer[0] <= t:
+            return newer
+        for k in range(2, n + 1):
+            e = ring[(self._hi - k) % h]
+            if e[0] <= t:
+                f = (t - e[0]) / (newer[0] - e[0])
+                out = [a + f * (b - a) for a, b in zip(e, newer, strict=True)]
+                out[3] = wrap_angle(e[3] + f * wrap_angle(newer[3] - e[3]))
+                return tuple(out)
+            newer = e
+        return newer  # older than the history: its oldest entry
+
+    def _transition(self, a0: tuple[float, ...] | list[float], a1: tuple[float, ...] |
+                    list[float]) -> list[list[float]]:
+        """The error-state transition matrix from integrals a0 to a1 (section 9)."""
+        dx, dy = a1[0] - a0[0], a1[1] - a0[1]
+        th0 = a0[2]
+        F = [[1.0 if i == j else 0.0 for j in range(_N)] for i in range(_N)]
+        F[_X][_P] = -dy
+        F[_Y][_P] = dx
+        F[_X][_U] = -((a1[4] - a0[4]) - th0 * dy)
+        F[_Y][_U] = (a1[3] - a0[3]) - th0 * dx
+        F[_P][_U] = a1[2] - th0
+        F[_X][_K] = a1[5] - a0[5]
+        F[_Y][_K] = a1[6] - a0[6]
+        F[_X][_C] = a1[7] - a0[7]
+        F[_Y][_C] = a1[8] - a0[8]
+        return F
+
+    def _predict_cov(self, t: float, acc: tuple[float, ...]) -> None:
+        """Predict P from the last fusion time to t (integrals acc at t)."""
+        tau = t - self._t_f
+        a0 = self._a_f
+        self._t_f, self._a_f = t, acc
+        if not tau > 0.0:  # first fusion, or a fix not newer than the last: P as it is
+            return
+        P = _ftp(self.P, self._transition(a0, acc))
+        dx, dy = acc[0] - a0[0], acc[1] - a0[1]
+        dist = math.hypot(dx, dy)
+        v = dist / tau
+        # odometry noise along and across the direction of travel (slip jitter), as
+        # densities growing with speed, plus a floor for standing still
+        qa = (self.odo_along * v) ** 2 + 1e-6
+        qc = (self.odo_across * v) ** 2 + 1e-6
+        if dist > 1e-9:
+            c, s = dx / dist, dy / dist
+        else:
+            c, s = 1.0, 0.0
+        P[_X][_X] += (qa * c * c + qc * s * s) * tau
+        P[_Y][_Y] += (qa * s * s + qc * c * c) * tau
+        P[_X][_Y] += (qa - qc) * c * s * tau
+        P[_Y][_X] = P[_X][_Y]
+        if self.has_gyro:
+            P[_P][_P] += self.gyro_arw ** 2 * tau
+        else:
+            dphi = acc[2] - a0[2]  # the encoder yaw over the interval
+            P[_P][_P] += (self.yaw_rel * dphi) ** 2 + self.gyro_arw ** 2 * tau
+        P[_U][_U] += self.bias_rw ** 2 * tau if self.has_gyro else 1e-6 * tau
+        P[_K][_K] += self.speed_rw ** 2 * tau
+        P[_C][_C] += self.slip_rw ** 2 * tau
+        self.P = P
+
+    def _update(self, d: list[float], h: list[float], nu: float, rr: float,
+                gate: float = 0.0) -> bool:
+        """One scalar measurement: innovation nu (against the prior), row h, variance rr;
+        refused if gate > 0 and nu^2 > gate^2 S."""
+        P = self.P
+        n = _N
+        idx = [j for j in range(n) if h[j] != 0.0]
+        ph = [sum(P[i][j] * h[j] for j in idx) for i in range(n)]
+        S = sum(h[i] * ph[i] for i in idx) + rr
+        nu -= sum(h[i] * d[i] for i in idx)  # what the corrections so far already explain
+        if gate > 0.0 and nu * nu > gate * gate * S:
+            return False
+        k = [p / S for p in ph]
+        for i in range(n):
+            d[i] += k[i] * nu
+            Pi, ki = P[i], k[i]
+            for j in range(n):
+                Pi[j] -= ki * ph[j]
+        return True
 
     def correct_gnss(self, t_fix: float, e: float, n: float, v_e: float | None = None,
                      v_n: float | None = None, heading: float | None = None,
@@ -186,17 +333,18 @@ class PoseEstimator:
             self.rejected += 1
             self.rejected_in_row = max(1, self.rejected_in_row)
             return False
-        j = self._at(t_fix)
+        hst = self._at(t_fix)
         # what we now believe the pose was at t_fix: the estimate then, plus every
         # correction applied or pending since
-        px = self._hist_x[j] + self._cum_x - self._hist_cx[j] + self._pend_x
-        py = self._hist_y[j] + self._cum_y - self._hist_cy[j] + self._pend_y
-        pp = self._hist_p[j] + self._cum_p - self._hist_cp[j] + self._pend_p
+        px = hst[1] + self._cum_x - hst[6] + self._pend_x
+        py = hst[2] + self._cum_y - hst[7] + self._pend_y
+        pp = wrap_angle(hst[3] + self._cum_p - hst[8] + self._pend_p)
+        acc = hst[9:]
         if (t_fix, e, n) == self._last_fix:
             # the same epoch again, now with its heading (a heading sentence or frame that
             # arrived after the epoch's GGA): its position is in already, take the heading
             if heading is not None:
-                self._apply_heading(wrap_angle(heading - pp), True)
+                self._fuse(t_fix, acc, [(None, 0.0)], wrap_angle(heading - pp), hst)
             self.rejected_in_row = 0
             return True
         dx, dy = e - px, n - py
@@ -212,55 +360,83 @@ class PoseEstimator:
         if self.fixes == 1 or reinit:  # first fix, or GNSS consistently elsewhere: take it
             self.x += dx
             self.y += dy
-            for h in range(self._hn):
-                self._hist_x[h] += dx
-                self._hist_y[h] += dy
+            self._shift_history(dx, dy, 0.0)
+            P = self.P
+            for i in range(_N):
+                P[_X][i] = P[i][_X] = P[_Y][i] = P[i][_Y] = 0.0
+            P[_X][_X] = P[_Y][_Y] = self.pos_sigma ** 2
+            self._t_f, self._a_f = t_fix, acc
             if heading is not None:  # a dual-antenna heading with the first fix
-                self._apply_heading(wrap_angle(heading - pp), True)
+                self._fuse(t_fix, acc, [], wrap_angle(heading - pp), hst)
             self.gnss_ok = True
             return True
-        k = self.pos_gain
-        self._pend_x += k * dx
-        self._pend_y += k * dy
-        dphi = 0.0
-        measured = False  # a heading or course measurement this fix (dphi may be 0.0)
-        if heading is not None:
-            dphi = wrap_angle(heading - pp)
-            measured = True
-        elif v_e is not None and v_n is not None:
-            speed = math.hypot(v_e, v_n)
-            vx_hist = self._hist_v[j]
-            if speed > self.min_course_speed and vx_hist > 0.0:
-                alpha = math.atan2(self._hist_vy[j], vx_hist)
-                dphi = wrap_angle(math.atan2(v_n, v_e) - alpha - pp)
-                measured = True
+        ve = hst[4]
+        vel = None
         if v_e is not None and v_n is not None:
             c, s = math.cos(pp), math.sin(pp)
-            vbx = c * v_e + s * v_n
-            self.gnss_v_x = vbx
-            venc = self._hist_v[j] / self.speed_scale if self.speed_scale else 0.0
-            self.gnss_v_enc = venc
-            if abs(venc) > self.min_course_speed:
-                ratio = vbx / venc
-                if 0.2 < ratio < 1.5:
-                    self.speed_scale += self.speed_gain * (ratio - self.speed_scale)
-        self._apply_heading(dphi, measured)
+            self.gnss_v_x = c * v_e + s * v_n
+            self.gnss_v_enc = ve
+            vel = (v_e, v_n, c, s)
+        self._fuse(t_fix, acc, [(dx, dy)], None if heading is None else
+                   wrap_angle(heading - pp), hst, vel, pp)
         self.gnss_ok = True
         return True
 
-    def _apply_heading(self, dphi: float, measured: bool) -> None:
-        """A heading innovation dphi (rad) at the fix's time: the first one is taken whole
-        (the heading becomes known), later ones through the heading gain and the gyro bias
-        (or the yaw scale without a gyro)."""
-        if measured and not self.heading_known:  # the first heading: take it whole
-            self.heading_known = True
-            self.set_heading(wrap_angle(self.phi + dphi))
-            return
-        if dphi != 0.0:
-            kh = self.heading_gain if self.has_gyro else min(1.0, 2.0 * self.heading_gain)
-            self._pend_p += kh * dphi
-            if self.has_gyro:
-                self.gyro_bias -= self.bias_gain * dphi
-            elif abs(self.w) > 0.1:
-                ys = self.yaw_scale + 0.5 * self.bias_gain * dphi / self.w * 10.0
-                self.yaw_scale = 0.5 if ys < 0.5 else (1.2 if ys > 1.2 else ys)
+    def _fuse(self, t_fix: float, acc: tuple[float, ...], pos: list, dpsi: float | None,
+              hst: tuple[float, ...], vel: tuple[float, float, float, float] | None = None,
+              pp: float = 0.0) -> None:
+        """Predict P to t_fix, fuse position, velocity and heading innovations there, and
+        carry the correction to the present."""
+        self._predict_cov(t_fix, acc)
+        d = [0.0] * _N
+        if not self.heading_known:
+            if dpsi is not None:  # the first heading: take it whole
+                self._take_heading(dpsi, self.heading_sigma)
+                dpsi = None
+            elif vel is not None:
+                v_e, v_n = vel[0], vel[1]
+                speed = math.hypot(v_e, v_n)
+                if speed > self.min_course_speed and hst[4] > 0.0:
+                    alpha = math.atan2(hst[5] * self.slip_scale, hst[4] * self.speed_scale)
+                    self._take_heading(wrap_angle(math.atan2(v_n, v_e) - alpha - pp),
+                                       self.vel_sigma / speed)
+                vel = None  # not linearised about an unknown heading
+        rp = self.pos_sigma ** 2
+        for dx, dy in pos:
+            if dx is None:
+                continue
+            self._update(d, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], dx, rp)
+            self._update(d, [0.0, 1.0, 0.0, 0.0, 0.0, 0.0], dy, rp)
+        if vel is not None:
+            v_e, v_n, c, s = vel
+            ve, vym = hst[4], hst[5]
+            k, kc = self.speed_scale, self.slip_scale
+            bx, by = k * ve, kc * vym
+            pe, pn = c * bx - s * by, s * bx + c * by  # predicted world velocity
+            rv = self.vel_sigma ** 2
+            self._update(d, [0.0, 0.0, -pn, 0.0, ve * c, -vym * s], v_e - pe, rv, 5.0)
+            self._update(d, [0.0, 0.0, pe, 0.0, ve * s, vym * c], v_n - pn, rv, 5.0)
+        if dpsi is not None:
+            self._update(d, [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], dpsi, self.heading_sigma ** 2,
+                         5.0)
+        # carry the correction from t_fix to now through the odometry since
+        F = self._transition(acc, self._acc)
+        dn = [sum(F[i][j] * d[j] for j in range(_N)) for i in range(_N)]
+        self._pend_x += dn[_X]
+        self._pend_y += dn[_Y]
+        self._pend_p += dn[_P]
+        if self.has_gyro:
+            self.gyro_bias = min(0.5, max(-0.5, self.gyro_bias + dn[_U]))
+        else:
+            self.yaw_scale = min(1.5, max(0.3, self.yaw_scale + dn[_U]))
+        self.speed_scale = min(1.5, max(0.2, self.speed_scale + dn[_K]))
+        self.slip_scale = min(4.0, max(0.0, self.slip_scale + dn[_C]))
+
+    def _take_heading(self, dphi: float, sigma: float) -> None:
+        """The first heading or course: taken whole, the heading becomes known."""
+        self.heading_known = True
+        self.set_heading(wrap_angle(self.phi + dphi))
+        P = self.P
+        for i in range(_N):
+            P[_P][i] = P[i][_P] = 0.0
+        P[_P][_P] = sigma * sigma

@@ -61,9 +61,10 @@ class ControlStack:
         self.cfg = cfg
         self.p = p = RobotParams.from_config(cfg["robot"])
         e = cfg["estimator"]
-        self.est = PoseEstimator(p.r, p.b, p.L, cfg["sensors"]["gyro"], 0.5, e["pos_gain"],
-                                 e["speed_gain"], e["heading_gain"], e["bias_gain"],
-                                 e["gnss_latency"], e["min_course_speed"],
+        self.est = PoseEstimator(p.r, p.b, p.L, cfg["sensors"]["gyro"], 0.5,
+                                 **{k: e[k] for k in PoseEstimator.NOISE_KEYS},
+                                 latency=e["gnss_latency"],
+                                 min_course_speed=e["min_course_speed"],
                                  history_s=e["gnss_latency"] + 2.0 / cfg["sensors"]["gnss_rate"],
                                  rate=cfg["controller"]["inner_rate"])
         self.est.reset(x0, y0, phi0, heading_known=pose_known)
