@@ -131,14 +131,19 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "heading_sigma": K(0.005, 1e-4, 1.0, "dual-antenna heading noise assumed, rad"),
         "gyro_arw": K(3e-4, 1e-6, 1.0, "gyro angle random walk, rad/sqrt(s)"),
         "bias_rw": K(1e-4, 0.0, 1.0, "gyro bias random walk, rad/s/sqrt(s)"),
-        "speed_rw": K(0.01, 0.0, 1.0, "speed scale (longitudinal slip) random walk, 1/sqrt(s)"),
-        "slip_rw": K(0.0, 0.0, 10.0, "side-slip scale random walk, 1/sqrt(s); 0: eq 8's "
-                     "side slip taken as exact (on a steady turn the scale is unobservable)"),
-        "odo_along": K(0.01, 0.0, 1.0, "odometry speed noise along the track, per m/s of "
+        "speed_rw": K(0.005, 0.0, 1.0, "speed scale (longitudinal slip) random walk, 1/sqrt(s)"),
+        "turn_rw": K(0.003, 0.0, 1.0, "random walk of the slip's growth with the turning "
+                     "rate, s/rad/sqrt(s)"),
+        "acc_rw": K(0.0, 0.0, 1.0, "random walk of the slip's growth with the "
+                    "acceleration, s^2/m/sqrt(s); 0: that term off (docs/model.md 9)"),
+        "odo_along": K(0.005, 0.0, 1.0, "odometry speed noise along the track, per m/s of "
                        "speed, 1/sqrt(Hz)"),
-        "odo_across": K(0.005, 0.0, 1.0, "odometry speed noise across the track, per m/s of "
+        "odo_across": K(0.002, 0.0, 1.0, "odometry speed noise across the track, per m/s of "
                         "speed, 1/sqrt(Hz)"),
-        "yaw_rel": K(0.02, 0.0, 1.0, "no gyro: relative error of the encoder yaw"),
+        "odo_turn": K(0.02, 0.0, 1.0, "odometry speed noise along the track, per m/s^2 of "
+                      "speed times turning rate, 1/sqrt(Hz)"),
+        "side_rel": K(0.1, 0.0, 10.0, "relative uncertainty of eq 8's side slip"),
+        "yaw_rel": K(0.1, 0.0, 1.0, "no gyro: relative error of the encoder yaw"),
         "speed_bandwidth": K(150.0, 1.0, 5000.0, "wheel-speed tracking observer bandwidth, rad/s"),
         "gnss_latency": K(0.05, 0.0, 1.0, "GNSS fix latency assumed by the estimator, s"),
         "min_course_speed": K(0.1, 0.0, 10.0, "use GNSS course for heading above this, m/s"),
