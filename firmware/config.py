@@ -134,8 +134,6 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "speed_rw": K(0.005, 0.0, 1.0, "speed scale (longitudinal slip) random walk, 1/sqrt(s)"),
         "turn_rw": K(0.003, 0.0, 1.0, "random walk of the slip's growth with the turning "
                      "rate, s/rad/sqrt(s)"),
-        "acc_rw": K(0.0, 0.0, 1.0, "random walk of the slip's growth with the "
-                    "acceleration, s^2/m/sqrt(s); 0: that term off (docs/model.md 9)"),
         "odo_along": K(0.005, 0.0, 1.0, "odometry speed noise along the track, per m/s of "
                        "speed, 1/sqrt(Hz)"),
         "odo_across": K(0.002, 0.0, 1.0, "odometry speed noise across the track, per m/s of "

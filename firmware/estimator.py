@@ -45,26 +45,36 @@ class WheelSpeedTracker:
 
 
 # the error state of the filter, in this order
-_X, _Y, _P, _U, _K, _KW, _KA = range(7)
-_N = 7
+_X, _Y, _P, _U, _K, _KW = range(6)
+_N = 6
 
 
-def _ftp(P: list[list[float]], F: list[list[float]]) -> list[list[float]]:
-    """F P F' for the 7 x 7 state (F dense enough here that no structure is worth it)."""
-    n = _N
-    FP = [[sum(Fi[k] * P[k][j] for k in range(n)) for j in range(n)] for Fi in F]
-    return [[sum(FPi[k] * F[j][k] for k in range(n)) for j in range(n)] for FPi in FP]
+def _ftp(P: list[list[float]], G: list[tuple[int, list[tuple[int, float]]]]
+         ) -> list[list[float]]:
+    """F P F' for F = I + G, G given by its non-zero rows: (row, [(column, value)])."""
+    FP = [row[:] for row in P]
+    for i, g in G:
+        r = FP[i]
+        for k, v in g:
+            pk = P[k]
+            for j in range(_N):
+                r[j] += v * pk[j]
+    out = [row[:] for row in FP]
+    for i in range(_N):
+        fi, oi = FP[i], out[i]
+        for j, g in G:
+            oi[j] += sum(v * fi[k] for k, v in g)
+    return out
 
 
 class PoseEstimator:
     """Pose and body velocity from encoders, GNSS, optional gyro and optional heading.
 
     An error-state extended Kalman filter (docs/model.md section 9) over
-    ``(x, y, phi, u, k_v, k_w, k_a)``: position, heading, ``u`` the gyro bias (or, without
-    a gyro, the steering efficiency), and the slip-aware speed model
-    ``v_x = v_enc (k_v + k_w abs(w) + k_a a)``: the mean longitudinal slip, its growth with
-    the turning rate (the tracks' turning resistance) and with the acceleration a of the
-    encoder speed (the tractive force). Eq 8 gives the side slip. The pose is
+    ``(x, y, phi, u, k_v, k_w)``: position, heading, ``u`` the gyro bias (or, without a
+    gyro, the steering efficiency), and the slip-aware speed model
+    ``v_x = v_enc (k_v + k_w abs(w))``: the mean longitudinal slip and its growth with the
+    turning rate (the tracks' turning resistance). Eq 8 gives the side slip. The pose is
     dead-reckoned every inner tick (plain floats); the covariance is predicted only at
     fusion times, from integrals of the odometry accumulated per tick that give the exact
     first-order transition matrix over the interval (the downsampled prediction of
@@ -75,25 +85,25 @@ class PoseEstimator:
 
     __slots__ = ("r", "b", "L", "mu_t", "has_gyro", "latency", "min_course_speed", "x", "y",
                  "phi", "v_x", "v_y", "w", "speed_scale", "yaw_scale", "gyro_bias",
-                 "speed_turn", "speed_acc", "_acc_f", "_ve_prev", "gnss_v_x", "gnss_ok",
+                 "speed_turn", "gnss_v_x", "gnss_ok",
                  "blend_time", "_pend_x", "_pend_y",
                  "_pend_p", "_cum_x", "_cum_y", "_cum_p", "_ring", "_hi", "_n", "fixes",
                  "rejected", "rejected_in_row", "reinit_after", "heading_known",
                  "gnss_v_enc", "_hn", "_last_fix", "P", "_t_f", "_a_f", "_acc",
                  "pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
-                 "speed_rw", "turn_rw", "acc_rw", "odo_along", "odo_across", "yaw_rel", "odo_turn",
+                 "speed_rw", "turn_rw", "odo_along", "odo_across", "yaw_rel", "odo_turn",
                  "side_rel")
 
     HIST = 128  # the shortest pose history, ticks
     NOISE_KEYS = ("pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
-                  "speed_rw", "turn_rw", "acc_rw", "odo_along", "odo_across", "yaw_rel",
+                  "speed_rw", "turn_rw", "odo_along", "odo_across", "yaw_rel",
                   "odo_turn", "side_rel")
     """The filter's noise settings: constructor keywords and estimator.* config keys."""
 
     def __init__(self, r: float, b: float, L: float, has_gyro: bool = True,
                  mu_t: float = 0.5, *, pos_sigma: float = 0.01, vel_sigma: float = 0.02,
                  heading_sigma: float = 0.005, gyro_arw: float = 3e-4, bias_rw: float = 1e-4,
-                 speed_rw: float = 0.005, turn_rw: float = 0.003, acc_rw: float = 0.0,
+                 speed_rw: float = 0.005, turn_rw: float = 0.003,
                  odo_along: float = 0.005,
                  odo_across: float = 0.002, yaw_rel: float = 0.1, odo_turn: float = 0.02,
                  side_rel: float = 0.1, latency: float = 0.05,
@@ -103,7 +113,7 @@ class PoseEstimator:
         self.has_gyro = has_gyro
         self.pos_sigma, self.vel_sigma, self.heading_sigma = pos_sigma, vel_sigma, heading_sigma
         self.gyro_arw, self.bias_rw, self.speed_rw = gyro_arw, bias_rw, speed_rw
-        self.turn_rw, self.acc_rw = turn_rw, acc_rw
+        self.turn_rw = turn_rw
         self.odo_along, self.odo_across, self.yaw_rel = odo_along, odo_across, yaw_rel
         self.odo_turn, self.side_rel = odo_turn, side_rel
         self.latency, self.min_course_speed = latency, min_course_speed
@@ -113,9 +123,6 @@ class PoseEstimator:
         self.yaw_scale = 1.0
         self.gyro_bias = 0.0
         self.speed_turn = 0.0  # k_w, s/rad
-        self.speed_acc = 0.0  # k_a, s^2/m
-        self._acc_f = 0.0  # the encoder speed's acceleration, low-passed, m/s^2
-        self._ve_prev = math.nan
         self.gnss_v_x = 0.0  # encoder-independent forward speed, for the slip observer
         self.gnss_v_enc = 0.0  # the encoders' zero-slip forward speed at that fix's time
         self.gnss_ok = False
@@ -123,15 +130,15 @@ class PoseEstimator:
         self._pend_x = self._pend_y = self._pend_p = 0.0  # corrections not yet applied
         self._cum_x = self._cum_y = self._cum_p = 0.0  # corrections applied so far
         # odometry integrals since the start, for the transition matrix (section 9):
-        # D_x, D_y, Theta, int Theta dx, int Theta dy, E_x, E_y, W_x, W_y, A_x, A_y,
+        # D_x, D_y, Theta, int Theta dx, int Theta dy, E_x, E_y, W_x, W_y,
         # int (v w)^2 dt, int v_y^2 dt (for the process noise)
-        self._acc = [0.0] * 13
+        self._acc = [0.0] * 11
         # the pose history must reach back past the largest latency a fix can have, at
         # the inner rate: at 4 kHz 128 ticks are 32 ms, less than the F9P's 50 ms
         n = max(self.HIST, int(math.ceil(rate * history_s)) + 1)
         self._hn = n
-        # each entry: (t, x, y, phi, v_enc, vy_model, cum_x, cum_y, cum_p, abs(w), a, *acc)
-        self._ring: list[tuple[float, ...]] = [(0.0,) * 24] * n
+        # each entry: (t, x, y, phi, v_enc, vy_model, cum_x, cum_y, cum_p, abs(w), *acc)
+        self._ring: list[tuple[float, ...]] = [(0.0,) * 21] * n
         self._hi = 0
         self._n = 0
         self.fixes = 0
@@ -160,7 +167,6 @@ class PoseEstimator:
         P[_K][_K] = 0.05 ** 2
         # a random walk of 0 freezes that coefficient at 0 (the model without it)
         P[_KW][_KW] = 0.05 ** 2 if self.turn_rw > 0.0 else 0.0
-        P[_KA][_KA] = 0.02 ** 2 if self.acc_rw > 0.0 else 0.0
 
     def reset(self, x: float, y: float, phi: float, heading_known: bool = True) -> None:
         """Start from a known pose (the simulator knows it; the robot does not)."""
@@ -188,13 +194,8 @@ class PoseEstimator:
             we = r * (w_r - w_l) / self.b
             w = we * self.yaw_scale
             dth = we * dt  # d phi / d u: the steering efficiency scales the encoder rate
-        vp = self._ve_prev
-        if vp == vp and dt > 0.0:  # the encoder speed's derivative through a 50 ms low-pass
-            ga = dt / 0.05 if dt < 0.05 else 1.0
-            self._acc_f += ga * ((ve - vp) / dt - self._acc_f)
-        self._ve_prev = ve
-        fw, fa = abs(w), self._acc_f
-        v = ve * (self.speed_scale + self.speed_turn * fw + self.speed_acc * fa)
+        fw = abs(w)
+        v = ve * (self.speed_scale + self.speed_turn * fw)
         eps = self.L * v * abs(w) / (2.0 * self.mu_t * G)  # eq 2 (corrected)
         lim = 0.5 * self.L
         eps = lim if eps > lim else (-lim if eps < -lim else eps)
@@ -228,14 +229,12 @@ class PoseEstimator:
         A[6] += vs
         A[7] += fw * vc
         A[8] += fw * vs
-        A[9] += fa * vc
-        A[10] += fa * vs
         vw = ve * w
-        A[11] += vw * vw * dt
-        A[12] += vym * vym * dt
+        A[9] += vw * vw * dt
+        A[10] += vym * vym * dt
         i = self._hi
         self._ring[i] = (t, self.x, self.y, self.phi, ve, vym, self._cum_x, self._cum_y,
-                         self._cum_p, fw, fa, *A)
+                         self._cum_p, fw, *A)
         self._hi = (i + 1) % self._hn
         if self._n < self._hn:
             self._n += 1
@@ -259,7 +258,7 @@ class PoseEstimator:
         n, h, ring = self._n, self._hn, self._ring
         if n == 0:
             return (t, self.x, self.y, self.phi, 0.0, 0.0, self._cum_x, self._cum_y,
-                    self._cum_p, 0.0, 0.0, *self._acc)
+                    self._cum_p, 0.0, *self._acc)
         newer = ring[(self._hi - 1) % h]
         if newer[0] <= t:
             return newer
@@ -274,23 +273,16 @@ class PoseEstimator:
         return newer  # older than the history: its oldest entry
 
     def _transition(self, a0: tuple[float, ...] | list[float], a1: tuple[float, ...] |
-                    list[float]) -> list[list[float]]:
-        """The error-state transition matrix from integrals a0 to a1 (section 9)."""
+                    list[float]) -> list[tuple[int, list[tuple[int, float]]]]:
+        """The error-state transition matrix F = I + G from integrals a0 to a1 (section 9),
+        as G's non-zero rows."""
         dx, dy = a1[0] - a0[0], a1[1] - a0[1]
         th0 = a0[2]
-        F = [[1.0 if i == j else 0.0 for j in range(_N)] for i in range(_N)]
-        F[_X][_P] = -dy
-        F[_Y][_P] = dx
-        F[_X][_U] = -((a1[4] - a0[4]) - th0 * dy)
-        F[_Y][_U] = (a1[3] - a0[3]) - th0 * dx
-        F[_P][_U] = a1[2] - th0
-        F[_X][_K] = a1[5] - a0[5]
-        F[_Y][_K] = a1[6] - a0[6]
-        F[_X][_KW] = a1[7] - a0[7]
-        F[_Y][_KW] = a1[8] - a0[8]
-        F[_X][_KA] = a1[9] - a0[9]
-        F[_Y][_KA] = a1[10] - a0[10]
-        return F
+        return [(_X, [(_P, -dy), (_U, -((a1[4] - a0[4]) - th0 * dy)), (_K, a1[5] - a0[5]),
+                      (_KW, a1[7] - a0[7])]),
+                (_Y, [(_P, dx), (_U, (a1[3] - a0[3]) - th0 * dx), (_K, a1[6] - a0[6]),
+                      (_KW, a1[8] - a0[8])]),
+                (_P, [(_U, a1[2] - th0)])]
 
     def _predict_cov(self, t: float, acc: tuple[float, ...]) -> None:
         """Predict P from the last fusion time to t (integrals acc at t)."""
@@ -305,8 +297,8 @@ class PoseEstimator:
         v = dist / tau
         # odometry noise along and across the direction of travel (slip jitter), as
         # densities growing with speed, plus a floor for standing still
-        qa = (self.odo_along * v) ** 2 + 1e-6 + self.odo_turn ** 2 * (acc[11] - a0[11]) / tau
-        qc = (self.odo_across * v) ** 2 + 1e-6 + self.side_rel ** 2 * (acc[12] - a0[12]) / tau
+        qa = (self.odo_along * v) ** 2 + 1e-6 + self.odo_turn ** 2 * (acc[9] - a0[9]) / tau
+        qc = (self.odo_across * v) ** 2 + 1e-6 + self.side_rel ** 2 * (acc[10] - a0[10]) / tau
         if dist > 1e-9:
             c, s = dx / dist, dy / dist
         else:
@@ -323,7 +315,6 @@ class PoseEstimator:
         P[_U][_U] += self.bias_rw ** 2 * tau if self.has_gyro else 1e-6 * tau
         P[_K][_K] += self.speed_rw ** 2 * tau
         P[_KW][_KW] += self.turn_rw ** 2 * tau
-        P[_KA][_KA] += self.acc_rw ** 2 * tau
         self.P = P
 
     def _update(self, d: list[float], h: list[float], nu: float, rr: float,
@@ -331,18 +322,17 @@ class PoseEstimator:
         """One scalar measurement: innovation nu (against the prior), row h, variance rr;
         refused if gate > 0 and nu^2 > gate^2 S."""
         P = self.P
-        n = _N
-        idx = [j for j in range(n) if h[j] != 0.0]
-        ph = [sum(P[i][j] * h[j] for j in idx) for i in range(n)]
-        S = sum(h[i] * ph[i] for i in idx) + rr
-        nu -= sum(h[i] * d[i] for i in idx)  # what the corrections so far already explain
+        hs = [(j, hj) for j, hj in enumerate(h) if hj != 0.0]
+        ph = [sum(Pi[j] * hj for j, hj in hs) for Pi in P]
+        S = sum(hj * ph[j] for j, hj in hs) + rr
+        nu -= sum(hj * d[j] for j, hj in hs)  # what the corrections so far already explain
         if gate > 0.0 and nu * nu > gate * gate * S:
             return False
-        k = [p / S for p in ph]
-        for i in range(n):
-            d[i] += k[i] * nu
-            Pi, ki = P[i], k[i]
-            for j in range(n):
+        for i in range(_N):
+            ki = ph[i] / S
+            d[i] += ki * nu
+            Pi = P[i]
+            for j in range(_N):
                 Pi[j] -= ki * ph[j]
         return True
 
@@ -368,7 +358,7 @@ class PoseEstimator:
         px = hst[1] + self._cum_x - hst[6] + self._pend_x
         py = hst[2] + self._cum_y - hst[7] + self._pend_y
         pp = wrap_angle(hst[3] + self._cum_p - hst[8] + self._pend_p)
-        acc = hst[11:]
+        acc = hst[10:]
         if (t_fix, e, n) == self._last_fix:
             # the same epoch again, now with its heading (a heading sentence or frame that
             # arrived after the epoch's GGA): its position is in already, take the heading
@@ -434,12 +424,12 @@ class PoseEstimator:
         for dx, dy in pos:
             if dx is None:
                 continue
-            self._update(d, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dx, rp)
-            self._update(d, [0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0], dy, rp)
+            self._update(d, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], dx, rp)
+            self._update(d, [0.0, 1.0, 0.0, 0.0, 0.0, 0.0], dy, rp)
         if vel is not None:
             v_e, v_n, c, s = vel
-            ve, vym, fw, fa = hst[4], hst[5], hst[9], hst[10]
-            bx = ve * (self.speed_scale + self.speed_turn * fw + self.speed_acc * fa)
+            ve, vym, fw = hst[4], hst[5], hst[9]
+            bx = ve * (self.speed_scale + self.speed_turn * fw)
             by = vym
             # in the body frame of the heading believed at t_fix, where the model's errors
             # are independent: along, the slip's, across, eq 8's
@@ -447,14 +437,15 @@ class PoseEstimator:
             rv = self.vel_sigma ** 2
             rx = rv + (self.odo_turn * ve * fw) ** 2
             ry = rv + (self.side_rel * vym) ** 2
-            self._update(d, [0.0, 0.0, -by, 0.0, ve, ve * fw, ve * fa], zx - bx, rx, 5.0)
-            self._update(d, [0.0, 0.0, bx, 0.0, 0.0, 0.0, 0.0], zy - by, ry, 5.0)
+            self._update(d, [0.0, 0.0, -by, 0.0, ve, ve * fw], zx - bx, rx, 5.0)
+            self._update(d, [0.0, 0.0, bx, 0.0, 0.0, 0.0], zy - by, ry, 5.0)
         if dpsi is not None:
-            self._update(d, [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0], dpsi, self.heading_sigma ** 2,
+            self._update(d, [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], dpsi, self.heading_sigma ** 2,
                          5.0)
         # carry the correction from t_fix to now through the odometry since
-        F = self._transition(acc, self._acc)
-        dn = [sum(F[i][j] * d[j] for j in range(_N)) for i in range(_N)]
+        dn = d[:]
+        for i, g in self._transition(acc, self._acc):
+            dn[i] += sum(v * d[k] for k, v in g)
         self._pend_x += dn[_X]
         self._pend_y += dn[_Y]
         self._pend_p += dn[_P]
@@ -464,7 +455,6 @@ class PoseEstimator:
             self.yaw_scale = min(1.5, max(0.3, self.yaw_scale + dn[_U]))
         self.speed_scale = min(1.5, max(0.2, self.speed_scale + dn[_K]))
         self.speed_turn = min(0.5, max(-0.5, self.speed_turn + dn[_KW]))
-        self.speed_acc = min(0.5, max(-0.5, self.speed_acc + dn[_KA]))
 
     def _take_heading(self, dphi: float, sigma: float) -> None:
         """The first heading or course: taken whole, the heading becomes known."""

@@ -187,3 +187,58 @@ def test_4_khz_inner_rate_tracks_as_1_khz_with_50_ms_gnss_latency():
     slow = run("sim.sensing=rtk", "controller.inner_rate=1000")
     assert not fast["diverged"]
     assert abs(fast["ss_rms"] - slow["ss_rms"]) <= 0.2 * slow["ss_rms"]
+
+
+@pytest.mark.parametrize("terrain", ["asphalt", "lawn", "dry_sand", "wet_clay", "lawn_slope10",
+                                     "mud"])
+def test_every_terrain_rtk_within_1_2_cm(terrain):
+    m = run("sim.sensing=rtk", f"sim.terrain={terrain}")
+    assert not m["diverged"] and m["ss_rms"] <= 0.012  # mud before the EKF: 1.64 cm
+
+
+def test_the_estimator_fuses_a_fix_at_its_own_time_between_ticks():
+    # a fix measured between two ticks is compared with the pose interpolated there: a
+    # robot at 1 m/s, a fix of its true position 0.5 tick before the latest tick
+    from tmrctl.firmware.estimator import PoseEstimator
+    dt = 0.002
+    est = PoseEstimator(0.1, 0.65, 0.681, rate=500.0, history_s=0.25)
+    est.reset(0.0, 0.0, 0.0)
+    w = 1.0 / 0.1  # sprocket speed for 1 m/s
+    for k in range(100):
+        est.propagate(k * dt, dt, w, w, 0.0)
+        if k % 50 == 25:
+            t_fix = k * dt - 0.0303  # 15.15 ticks back
+            assert est.correct_gnss(t_fix, t_fix, 0.0, 1.0, 0.0)
+    # the true position of the last tick's time, (99 dt) m: no lag of a tick
+    assert est.x == pytest.approx(99 * dt, abs=2e-4) and est.y == pytest.approx(0.0, abs=1e-9)
+    assert est._at(0.1503)[1] == pytest.approx(0.1503, abs=1e-9)  # interpolated
+
+
+def test_the_estimators_covariance_follows_its_information():
+    # the filter's own position uncertainty after fixes is below the fix noise (odometry
+    # carries the estimate between fixes) and grows while fixes are missing
+    from tmrctl.firmware.estimator import PoseEstimator
+    dt = 0.002
+    est = PoseEstimator(0.1, 0.65, 0.681, rate=500.0, history_s=0.25)
+    est.reset(0.0, 0.0, 0.0)
+    w = 1.0 / 0.1
+    for k in range(5000):
+        t = k * dt
+        est.propagate(t, dt, w, w, 0.0)
+        if k % 50 == 0 and k < 4000:
+            est.correct_gnss(t - 0.05, t - 0.05, 0.0, 1.0, 0.0)
+    sd_fix = math.sqrt(est.P[0][0] + est.P[1][1])
+    assert sd_fix < 0.01
+    est.correct_gnss(5000 * dt - 0.05, 5000 * dt - 0.05, 0.0)  # after 2 s without fixes
+    sd_gap = math.sqrt(est.P[0][0] + est.P[1][1])
+    assert sd_fix < sd_gap < 0.01 * math.sqrt(2.0)  # more uncertain, then one fix's worth
+
+
+def test_lockstep_demo_with_a_1_m_gnss_jump(tmp_path):
+    # the whole lap of the service on the lockstep bench, a multipath jump of 1 m at 12 s
+    # for 1 s (10 fixes), refused by the estimator's gate (before the EKF: 5.7 cm)
+    from tmrctl.host.demo import run_demo
+    cfg = config.load()
+    m = run_demo(cfg, tmp_path, True, ["gnss-jump@12"], [], quiet=True)
+    assert m["diverged_by"] is None
+    assert m["ss_max"] <= 0.05
