@@ -28,6 +28,7 @@ and the service's adapters reconnect by themselves.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -644,7 +645,11 @@ def main(argv: list[str] | None = None) -> int:
         if truth_error:
             end["truth_error"] = truth_error
             print(f"tmrctl hil: {truth_error}", file=sys.stderr)
-        print(json.dumps(end), flush=True)
+        try:
+            print(json.dumps(end), flush=True)
+        except BrokenPipeError:  # whoever started the bench is gone: the run still ends
+            with contextlib.suppress(OSError):
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     finally:
         bench.close()
         for s, h in prev.items():
