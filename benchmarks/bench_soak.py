@@ -89,13 +89,16 @@ def request(ctl: Path, cmd: str, **args: Any) -> dict[str, Any]:
 
 
 class Driver:
-    """Arms and starts laps one after the other once driving begins."""
+    """Arms and starts laps one after the other once driving begins. A latched FAULT or
+    SAFE_STOP is reset as an operator would (once its cause is gone, the service decides)
+    and counted with its reason, so one lost link does not end the soak's driving."""
 
     def __init__(self, ctl: Path, trajectory: str) -> None:
         self.ctl = ctl
         self.trajectory = trajectory
         self.laps = 0
         self.refusals: list[str] = []
+        self.resets: list[str] = []
         self._next = 0.0
 
     def step(self, st: dict[str, Any]) -> None:
@@ -103,7 +106,12 @@ class Driver:
         if now < self._next:
             return
         state = st["supervisor"]["state"]
-        if state in ("DISARMED", "FAULT", "SAFE_STOP"):
+        if state in ("FAULT", "SAFE_STOP"):
+            r = request(self.ctl, "reset")
+            self._next = now + 1.0
+            if r.get("ok"):
+                self.resets.append(f"{state}: {st['supervisor'].get('reason')}")
+        elif state == "DISARMED":
             r = request(self.ctl, "arm")
             self._next = now + 0.5
             if not r.get("ok"):
@@ -308,6 +316,8 @@ def report(a: argparse.Namespace, samples: list[dict[str, Any]], bench_end: dict
           f"(streamed; the bench's RSS above)")
     print(f"laps started: {driver.laps}; refusals: {len(driver.refusals)}"
           + (f" (first: {driver.refusals[0]})" if driver.refusals else ""))
+    print(f"faults reset by the operator: {len(driver.resets)}"
+          + (f" (first: {driver.resets[0]})" if driver.resets else ""))
     bt = bench_end.get("bench_timing")
     if bt:
         print(f"bench timing: valid {bt['valid']} {bt['reason']}; plant {bt['plant']}; "
