@@ -115,7 +115,7 @@ class ControlStack:
 
     __slots__ = ("p", "cfg", "ctrl", "t0", "est", "trk_l", "trk_r", "x", "y", "phi", "w_l",
                  "w_r", "v_meas", "w_meas", "T_l", "T_r", "v_enc", "out", "stopper",
-                 "torque_max")
+                 "torque_max", "_filled")
 
     def __init__(self, cfg: dict[str, dict[str, Any]], x0: float, y0: float, phi0: float,
                  trajectory: Trajectory | None = None, kappa: float | None = None,
@@ -140,6 +140,7 @@ class ControlStack:
         self.stopper = SpeedRampStop(p.r, cfg["safety"]["controlled_stop_decel"],
                                      1.0 + p.m * p.r * p.r / (2.0 * p.J))
         self.out = StepOutput()
+        self._filled: ChainedController | None = None  # the controller out's fields are of
         self.out.est_x, self.out.est_y, self.out.est_phi = x0, y0, phi0
         self.ctrl: ChainedController | None = None
         self.t0 = 0.0
@@ -241,18 +242,24 @@ class ControlStack:
         if stopper.active and mode != RAMP_DOWN:
             stopper.end()
         if out.running:
-            up, ref, obs = c.upper, c.ref, c.observer  # type: ignore[union-attr]
-            out.x_d, out.y_d, out.phi_d, out.v_d, out.w_d = ref[0], ref[1], ref[2], ref[3], \
-                ref[4]
-            out.e_x, out.e_y, out.e_phi = up.e_x, up.e_y, up.e_phi
+            ll, lr = c.lower_l, c.lower_r  # type: ignore[union-attr]
             out.w_l_ref, out.w_r_ref = c.w_l_ref, c.w_r_ref  # type: ignore[union-attr]
+            out.saturated = ll.saturated or lr.saturated
+            obs = c.observer  # type: ignore[union-attr]
             if obs is not None:
-                out.s_l_hat, out.s_r_hat, out.kappa = obs.s_l, obs.s_r, obs.kappa
-            else:
-                out.s_l_hat = out.s_r_hat = out.kappa = NAN
-            out.saturated = c.lower_l.saturated or c.lower_r.saturated  # type: ignore[union-attr]
-            out.speed_limited = up.limited
-        else:
+                out.s_l_hat, out.s_r_hat = obs.s_l, obs.s_r
+            if self._filled is not c or (c.tick - 1) % c.outer_every == 0:  # type: ignore[union-attr]
+                # what changes at the outer rate only: the reference, the errors, the limit
+                self._filled = c
+                up, ref = c.upper, c.ref  # type: ignore[union-attr]
+                out.x_d, out.y_d, out.phi_d, out.v_d, out.w_d = ref[:5]
+                out.e_x, out.e_y, out.e_phi = up.e_x, up.e_y, up.e_phi
+                out.speed_limited = up.limited
+                out.kappa = obs.kappa if obs is not None else NAN
+                if obs is None:
+                    out.s_l_hat = out.s_r_hat = NAN
+        elif self._filled is not None:
+            self._filled = None
             out.x_d = out.y_d = out.phi_d = out.v_d = out.w_d = NAN
             out.e_x = out.e_y = out.e_phi = out.w_l_ref = out.w_r_ref = NAN
             out.s_l_hat = out.s_r_hat = out.kappa = out.T_ctl_l = out.T_ctl_r = NAN
