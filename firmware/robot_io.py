@@ -93,7 +93,19 @@ class RobotIO:
         field = self.field
         if field.ntrip:
             sin.correction_age_s = field.age(t)
-        sin.encoder_age_s = self._encoder_age(now)
+        # encoder data age judged by arrival (see _encoder_age), inline: it runs every tick
+        age = enc.age(now)
+        n = enc.samples
+        if n == 0:
+            sin.encoder_age_s = age  # nothing arrived yet (inf)
+        else:
+            if n != self._enc_samples_seen:
+                self._enc_samples_seen = n
+                self._enc_empty_reads = 0
+            else:
+                self._enc_empty_reads += 1
+            seen = self._enc_empty_reads * self.period
+            sin.encoder_age_s = seen if seen < age else age
         sin.encoder_distrusted = enc.distrusted(now)
         st = plc.status
         # the link counts as lost when the exchanges failed for link_grace (a reconnect
@@ -156,25 +168,12 @@ class RobotIO:
         self.fix_t = self._fix_t_before
         self.sin.gnss_age_s = t - self.fix_t
 
-    def _encoder_age(self, now: float) -> float:
-        """Encoder data age judged by arrival: the reads that brought no new sample, in
-        periods, not the wall time since the last sample (a loop that was away, or woke
-        before the card's next frame, did not see the card fall silent). Never more than
-        the wall-clock age. The card's timestamps are not used here: read without the
-        kernel's receive time, a timestamp's host-side age would include the time the
-        loop was away, the very thing not to blame on the card."""
-        enc = self.enc
-        n = enc.samples
-        if n == 0:
-            return enc.age(now)  # nothing arrived yet (inf)
-        if n != self._enc_samples_seen:
-            self._enc_samples_seen = n
-            self._enc_empty_reads = 0
-        else:
-            self._enc_empty_reads += 1
-        age = enc.age(now)
-        seen = self._enc_empty_reads * self.period
-        return seen if seen < age else age
+    # Encoder data age (in read): judged by arrival, the reads that brought no new sample,
+    # in periods, not the wall time since the last sample (a loop that was away, or woke
+    # before the card's next frame, did not see the card fall silent); never more than the
+    # wall-clock age. The card's timestamps are not used: read without the kernel's receive
+    # time, a timestamp's host-side age would include the time the loop was away, the very
+    # thing not to blame on the card.
 
     def _barrier(self, now: float) -> None:
         """Lockstep: wait until the adapters hold the data the bench sent for this tick."""

@@ -130,7 +130,6 @@ class Service:
         self.limits = safety_limits(cfg)
         self.sup = Supervisor(self.limits)
         self.stack = ControlStack(cfg, 0.0, 0.0, 0.0, pose_known=False)
-        self._r = self.stack.p.r
         self.stats = TimingStats(self.period)
         udp = None
         if svc["telemetry_udp"]:
@@ -383,11 +382,10 @@ class Service:
         est = stack.estimate(inp)  # this tick's estimate, for the supervisor to judge
         if est.fix_rejected:
             io.fix_refused(t)
-        wl, wr = abs(est.w_l), abs(est.w_r)
-        sin.track_speed_mps = self._r * (wl if wl > wr else wr)
+        sin.track_speed_mps = est.track_speed
         sin.any_nan = not (est.est_x == est.est_x and est.est_phi == est.est_phi)
-        sin.tracking_error_m = stack.tracking_error()  # the last control's (one tick old)
-        sin.torque_saturated = stack.torque_saturated()
+        sin.tracking_error_m = est.tracking_error  # the last control's (one tick old)
+        sin.torque_saturated = est.ctl_saturated  # (one tick old)
         op.judge(t, sin)
         cmd = sup.step(t, sin)                                                 # supervise
         release = op.after_supervise(t, dt, inp, cmd)

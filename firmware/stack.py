@@ -83,6 +83,7 @@ class StepOutput:
     simulator's, never here); NaN where a controller quantity does not exist this tick."""
 
     __slots__ = ("t", "est_x", "est_y", "est_phi", "w_l", "w_r", "v_meas", "fix_rejected",
+                 "track_speed", "tracking_error", "ctl_saturated",
                  "x_d", "y_d", "phi_d", "v_d", "w_d", "e_x", "e_y", "e_phi",
                  "w_l_ref", "w_r_ref", "s_l_hat", "s_r_hat", "kappa", "saturated",
                  "speed_limited", "running", "started", "heading0", "detached",
@@ -94,6 +95,9 @@ class StepOutput:
         self.w_l = self.w_r = 0.0  # estimated sprocket speeds, rad/s
         self.v_meas = 0.0  # encoder-independent body speed (observer), m/s
         self.fix_rejected = False  # this tick's fix refused by the innovation gate
+        self.track_speed = 0.0  # max |r w| of the two tracks, m/s
+        self.tracking_error = 0.0  # |e| of the controller's last step, m (0: none)
+        self.ctl_saturated = False  # a lower loop at its limit in the last step
         self.x_d = self.y_d = self.phi_d = self.v_d = self.w_d = NAN  # reference
         self.e_x = self.e_y = self.e_phi = NAN  # tracking errors, m, m, rad
         self.w_l_ref = self.w_r_ref = NAN  # sprocket speed references, rad/s
@@ -115,7 +119,7 @@ class ControlStack:
 
     __slots__ = ("p", "cfg", "ctrl", "t0", "est", "trk_l", "trk_r", "x", "y", "phi", "w_l",
                  "w_r", "v_meas", "w_meas", "T_l", "T_r", "v_enc", "out", "stopper",
-                 "torque_max", "_filled")
+                 "torque_max", "_filled", "_r")
 
     def __init__(self, cfg: dict[str, dict[str, Any]], x0: float, y0: float, phi0: float,
                  trajectory: Trajectory | None = None, kappa: float | None = None,
@@ -136,6 +140,7 @@ class ControlStack:
         self.v_enc = math.nan  # encoder speed at the GNSS velocity's time (observer)
         self.T_l = self.T_r = 0.0
         self.torque_max = p.torque_max  # the clamp: the PLC's torque range
+        self._r = p.r
         # the controlled stop (Mode.RAMP_DOWN): the speed loops ramp to zero
         self.stopper = SpeedRampStop(p.r, cfg["safety"]["controlled_stop_decel"],
                                      1.0 + p.m * p.r * p.r / (2.0 * p.J))
@@ -208,7 +213,19 @@ class ControlStack:
             self.v_enc = est.gnss_v_enc if fixes else math.nan
             self.w_meas = gy - est.gyro_bias if gy is not None else est.w
         out.est_x, out.est_y, out.est_phi = self.x, self.y, self.phi
-        out.w_l, out.w_r, out.v_meas = self.w_l, self.w_r, self.v_meas
+        wl, wr = self.w_l, self.w_r
+        out.w_l, out.w_r, out.v_meas = wl, wr, self.v_meas
+        # for the supervisor: the track speed, and the controller's tracking error and
+        # saturation as of its last step (one tick old here: the control comes after)
+        wl, wr = abs(wl), abs(wr)
+        out.track_speed = self._r * (wl if wl > wr else wr)
+        c = self.ctrl
+        if c is None:
+            out.tracking_error, out.ctl_saturated = 0.0, False
+        else:
+            up = c.upper
+            out.tracking_error = math.hypot(up.e_x, up.e_y)
+            out.ctl_saturated = c.lower_l.saturated or c.lower_r.saturated
         return out
 
     def control(self, i: StepInput) -> StepOutput:
@@ -276,15 +293,3 @@ class ControlStack:
         out.T_l = tm if T_l > tm else (-tm if T_l < -tm else T_l)
         out.T_r = tm if T_r > tm else (-tm if T_r < -tm else T_r)
         return out
-
-    def tracking_error(self) -> float:
-        """|e| of the last control step (m; 0 with no controller): the controller's state,
-        so one tick old when read before this tick's control."""
-        c = self.ctrl
-        return math.hypot(c.upper.e_x, c.upper.e_y) if c is not None else 0.0
-
-    def torque_saturated(self) -> bool:
-        """A lower loop at its torque limit in the last control step (one tick old when
-        read before this tick's control)."""
-        c = self.ctrl
-        return c is not None and (c.lower_l.saturated or c.lower_r.saturated)
