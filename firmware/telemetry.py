@@ -362,20 +362,6 @@ class TelemetryPublisher:
                               or time.monotonic() - self._batch_t0 >= self.max_delay_s):
             self._send_batch()
 
-    def publish_input(self, *values: float) -> None:
-        """Publish one INPUT record: the numbers of INPUT_FIELDS, in that order."""
-        self.records += 1
-        try:
-            off = self._reserve(INPUT_STRUCT.size)
-            INPUT_STRUCT.pack_into(
-                self._buf, off, MAGIC, VERSION, INPUT, INPUT_STRUCT.size,
-                self._seq + self._pending, self.dropped, *values,
-            )  # fmt: skip
-            self._commit(INPUT_STRUCT.size)
-        except Exception:  # noqa: BLE001 - never raise into the loop
-            self.dropped += 1
-            self.errors += 1
-
     def publish_timing(self, *values: float) -> None:
         """Publish one TIMING record: the numbers of TIMING_FIELDS, in that order."""
         self.records += 1

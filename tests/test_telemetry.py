@@ -252,7 +252,7 @@ def test_stale_socket_file_is_replaced(sock_path):
 
 def test_a_ticks_records_and_device_traffic_decode_as_published_across_batches(sock_path):
     """publish_step (TICK + INPUT from the step's records) and publish_device_traffic (RAW)
-    give the records publish_tick / publish_input / publish_raw give, seq contiguous,
+    give the records publish_tick / publish_raw give (and INPUT_LAYOUT), seq contiguous,
     also where a batch fills up in between."""
     from tmrctl.firmware.stack import StepInput, StepOutput
 
