@@ -161,6 +161,7 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
     inp.ideal = sens is None
     inputs: list[dict[str, Any]] | None = [] if record_inputs else None
     diverged = False
+    nan_at: float | None = None
     wall0 = time.perf_counter()
     step = plant.step
     every = max(1, n // 100)
@@ -217,6 +218,9 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
         a_lim(1.0 if out.speed_limited else 0.0)
         for _ in range(nsub):
             step(dtp, T_l, T_r)
+        if out.nan:  # the step's guard zeroed it: on the robot a SAFE_STOP; here the end
+            nan_at = t
+            break
         ex, ey = plant.x - xd, plant.y - yd
         lat = math.cos(pd) * ey - math.sin(pd) * ex  # lateral to the reference heading
         if not (abs(lat) < DIVERGE_M and ex * ex + ey * ey < RUNAWAY_M * RUNAWAY_M):
@@ -230,6 +234,8 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
     sig = {name: np.asarray(r, dtype=float) for name, r in zip(SIGNALS, rec, strict=True)}
     why = metrics.path_tracking(sig["t"], sig["x"], sig["y"], sig["x_d"], sig["y_d"],
                                 sig["phi_d"])["diverged_by"]
+    if nan_at is not None:
+        why = f"a NaN in the control step at t={nan_at:.3f} s (estimate or torque)"
     if diverged and why is None:
         why = f"left the path by more than {DIVERGE_M:g} m (or a non-finite state)"
     diverged = why is not None

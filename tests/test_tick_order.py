@@ -83,3 +83,14 @@ def test_the_steps_torque_clamp_nan_guard_and_unreachable_drives():
     inp.drives_reachable = False
     out = stack.step(inp)
     assert (out.T_l, out.T_r) == (0.0, 0.0) and not out.nan
+
+
+def test_a_nan_in_the_simulated_step_ends_the_run_as_diverged_naming_it():
+    from tmrctl.firmware import config as config_mod
+    from tmrctl.hil import sim
+
+    sc = sim.build(config_mod.load(base={"sim": {"duration": 1.0}}))
+    sc.stack.ctrl.lower_r.x2 = math.nan  # the speed loop's integral blows up at once
+    res = sim.run(sc)
+    assert res.diverged and "NaN in the control step" in res.info["diverged_by"]
+    assert len(res.signals["t"]) == 1 and res.signals["T_r"][0] == 0.0  # zeroed, then ended
