@@ -13,6 +13,7 @@ import logging
 from typing import Any
 
 from tmrctl.firmware.control.step import StepInput, StepOutput
+from tmrctl.firmware.devices.base import Health
 from tmrctl.firmware.io.telemetry import (
     FLAG_GNSS_FIX,
     FLAG_RUNNING,
@@ -25,7 +26,6 @@ from tmrctl.firmware.io.telemetry import (
 from tmrctl.firmware.safety.supervisor import State
 
 log = logging.getLogger("tmrctl.run")
-
 
 
 def shout(reason: str) -> str:
@@ -133,3 +133,70 @@ class Broadcaster:
                              f"{stg['own']['p50_us']:.0f} us + PLC wire "
                              f"{stg['wire']['p50_us']:.0f} us")
 
+    # ------------------------------------------------------------------ status, summary
+    def status(self, svc: Any) -> dict[str, Any]:
+        """The control socket's ``status`` reply: the service's parts as they stand."""
+        st = svc.sup.status()
+        snap = svc.stats.snapshot()
+        return {
+            "supervisor": st, "t": svc.t, "pose": [svc.stack.x, svc.stack.y, svc.stack.phi],
+            "trajectory": svc.trajectory.name if svc.trajectory else None,
+            "devices": {n: Health(d.health).name for n, d in svc.devices.items()},
+            "device_health": svc.monitor.report(svc.t),
+            "missing": svc.monitor.unhealthy(),
+            "timing": {"ticks": snap["ticks"], "overruns": snap["overruns"],
+                       "skipped": snap["skipped"],
+                       # overruns / ticks; skipped deadlines apart (both: missed_share)
+                       "overrun_share": snap["tick_overrun_share"],
+                       "skipped_share": snap["skipped_share"],
+                       "missed_share": snap["overrun_share"],
+                       "lateness_p50_us": snap["lateness"]["p50_us"],
+                       "lateness_p99_us": snap["lateness"]["p99_us"],
+                       "own_p50_us": snap["stages"]["own"]["p50_us"],
+                       "own_p99_us": snap["stages"]["own"]["p99_us"],
+                       "wire_p50_us": snap["stages"]["wire"]["p50_us"],
+                       "loop_stalls": svc.loop_stalls,
+                       "loop_stall_max_ms": round(svc.loop_stall_max_s * 1e3, 3)},
+            "telemetry_dropped": self.telemetry.dropped, "realtime": svc.rt_report,
+            # the GNSS adapter's counters: sentences, frames, refusals by reason
+            "gnss": {**dict(getattr(svc.gnss, "counters", None) or {}),
+                     **svc.field.status(svc.t)},
+            "recorder": svc.recmon.status(),
+            "trajectory_load": {**svc.loader.status(), "outcome": svc.operator.load_outcome},
+        }
+
+    def summary(self, svc: Any) -> dict[str, Any]:
+        """What the run's report needs: timing, stops, events, drops, clocks."""
+        snap = svc.stats.snapshot()
+        return {"t": svc.t, "t0_clock": svc.t0_clock, "lockstep": svc.lockstep,
+                "timing": snap, "t_start": svc.operator.t_start,
+                "stops": [s._asdict() for s in svc.sup.stops],
+                "events": [{"t": e.t, "from": e.from_state.value, "to": e.to_state.value,
+                            "reason": e.reason} for e in self.events],
+                "telemetry": {"records": self.telemetry.records, "dropped": self.telemetry.dropped},
+                "barrier_waits": svc.io.barrier_waits,
+                "loop_stalls": svc.loop_stalls, "loop_stall_max_s": svc.loop_stall_max_s,
+                "barrier_timeouts": svc.io.barrier_timeouts, "realtime": svc.rt_report,
+                "cpu": svc.cpu_report, "devices": self.device_counters(svc),
+                "recorder": svc.recmon.status(),
+                "gnss": svc.field.summary()}
+
+    def device_counters(self, svc: Any) -> dict[str, dict[str, Any]]:
+        """The adapters' and the estimator's counters (copies; for reports, not per tick)."""
+        def pick(dev: Any, names: tuple[str, ...]) -> dict[str, Any]:
+            return {n: getattr(dev, n) for n in names if hasattr(dev, n)}
+
+        est = svc.stack.est
+        out = {"plc": pick(svc.plc, ("writes", "reads", "errors", "command_errors",
+                                     "connects", "connect_failures", "last_error")),
+               "encoder": pick(svc.enc, ("frames", "samples", "lost", "duplicates",
+                                         "unpaired", "bad_frames", "card_resets",
+                                         "bus_errors", "resyncs", "bad_bursts",
+                                         "drain_limited")),
+               "estimator": {"fixes": est.fixes, "rejected": est.rejected}}
+        if isinstance(getattr(svc.enc, "bad_by_reason", None), dict):
+            out["encoder"]["bad_by_reason"] = dict(svc.enc.bad_by_reason)
+        counters = getattr(svc.gnss, "counters", None)
+        if isinstance(counters, dict):
+            out["gnss"] = dict(counters)
+        return out

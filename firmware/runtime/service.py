@@ -35,7 +35,7 @@ from tmrctl.firmware import config as config_mod
 from tmrctl.firmware.cli import args as cliargs
 from tmrctl.firmware.cli.args import seconds
 from tmrctl.firmware.control.step import ControlStack
-from tmrctl.firmware.devices.base import DeviceError, Health, create_from_config
+from tmrctl.firmware.devices.base import DeviceError, create_from_config
 from tmrctl.firmware.devices.gnss.field import GnssField, check_ntrip_config, configure_at_start
 from tmrctl.firmware.io.control_socket import ControlSocketServer
 from tmrctl.firmware.io.telemetry import TelemetryPublisher
@@ -301,34 +301,8 @@ class Service:
 
 
     def status(self) -> dict[str, Any]:
-        st = self.sup.status()
-        snap = self.stats.snapshot()
-        return {
-            "supervisor": st, "t": self.t, "pose": [self.stack.x, self.stack.y, self.stack.phi],
-            "trajectory": self.trajectory.name if self.trajectory else None,
-            "devices": {n: Health(d.health).name for n, d in self.devices.items()},
-            "device_health": self.monitor.report(self.t),
-            "missing": self.monitor.unhealthy(),
-            "timing": {"ticks": snap["ticks"], "overruns": snap["overruns"],
-                       "skipped": snap["skipped"],
-                       # overruns / ticks; skipped deadlines apart (both: missed_share)
-                       "overrun_share": snap["tick_overrun_share"],
-                       "skipped_share": snap["skipped_share"],
-                       "missed_share": snap["overrun_share"],
-                       "lateness_p50_us": snap["lateness"]["p50_us"],
-                       "lateness_p99_us": snap["lateness"]["p99_us"],
-                       "own_p50_us": snap["stages"]["own"]["p50_us"],
-                       "own_p99_us": snap["stages"]["own"]["p99_us"],
-                       "wire_p50_us": snap["stages"]["wire"]["p50_us"],
-                       "loop_stalls": self.loop_stalls,
-                       "loop_stall_max_ms": round(self.loop_stall_max_s * 1e3, 3)},
-            "telemetry_dropped": self.telemetry.dropped, "realtime": self.rt_report,
-            # the GNSS adapter's counters: sentences, frames, refusals by reason
-            "gnss": {**dict(getattr(self.gnss, "counters", None) or {}),
-                     **self.field.status(self.t)},
-            "recorder": self.recmon.status(),
-            "trajectory_load": {**self.loader.status(), "outcome": self.operator.load_outcome},
-        }
+        """The control socket's ``status`` reply (built by the broadcaster)."""
+        return self.broadcaster.status(self)
 
     # ------------------------------------------------------------------ the tick
     def step(self, now: float, dt: float) -> None:
@@ -501,40 +475,11 @@ class Service:
                 break
 
     def summary(self) -> dict[str, Any]:
-        """What the run's report needs: timing, stops, events, drops, clocks."""
-        snap = self.stats.snapshot()
-        return {"t": self.t, "t0_clock": self.t0_clock, "lockstep": self.lockstep,
-                "timing": snap, "t_start": self.operator.t_start,
-                "stops": [s._asdict() for s in self.sup.stops],
-                "events": [{"t": e.t, "from": e.from_state.value, "to": e.to_state.value,
-                            "reason": e.reason} for e in self.broadcaster.events],
-                "telemetry": {"records": self.telemetry.records, "dropped": self.telemetry.dropped},
-                "barrier_waits": self.io.barrier_waits,
-                "loop_stalls": self.loop_stalls, "loop_stall_max_s": self.loop_stall_max_s,
-                "barrier_timeouts": self.io.barrier_timeouts, "realtime": self.rt_report,
-                "cpu": self.cpu_report, "devices": self.device_counters(),
-                "recorder": self.recmon.status(),
-                "gnss": self.field.summary()}
+        """What the run's report needs (built by the broadcaster)."""
+        return self.broadcaster.summary(self)
 
     def device_counters(self) -> dict[str, dict[str, Any]]:
-        """The adapters' and the estimator's counters (copies; for reports, not per tick)."""
-        def pick(dev: Any, names: tuple[str, ...]) -> dict[str, Any]:
-            return {n: getattr(dev, n) for n in names if hasattr(dev, n)}
-
-        est = self.stack.est
-        out = {"plc": pick(self.plc, ("writes", "reads", "errors", "command_errors",
-                                      "connects", "connect_failures", "last_error")),
-               "encoder": pick(self.enc, ("frames", "samples", "lost", "duplicates",
-                                          "unpaired", "bad_frames", "card_resets",
-                                          "bus_errors", "resyncs", "bad_bursts",
-                                          "drain_limited")),
-               "estimator": {"fixes": est.fixes, "rejected": est.rejected}}
-        if isinstance(getattr(self.enc, "bad_by_reason", None), dict):
-            out["encoder"]["bad_by_reason"] = dict(self.enc.bad_by_reason)
-        counters = getattr(self.gnss, "counters", None)
-        if isinstance(counters, dict):
-            out["gnss"] = dict(counters)
-        return out
+        return self.broadcaster.device_counters(self)
 
     def _shutdown(self) -> None:
         self.notifier.stopping()
