@@ -292,6 +292,9 @@ def _wait_state(ctl: str, want: str, proc: subprocess.Popen, timeout: float) -> 
     raise RuntimeError(f"service state {want} not reached; last status {last}")
 
 
+SERVICE_SETS: list[str] = []  # --service-set: config overrides of the timing runs' service
+
+
 def service_run(peers: TimingPeers, rate: float, logging_on: bool, seconds: float,
                 run_dir: Path, radius: float) -> dict:
     """Start ``tmrctl run``, arm, run the circle for ``seconds``, read its status, stop."""
@@ -333,7 +336,8 @@ log_level = "warning"
     time.sleep(0.3)
     err = open(run_dir / "service.stderr", "w")  # noqa: SIM115 - closed below
     proc = subprocess.Popen([sys.executable, "-m", "tmrctl.host.cli", "run", "--config",
-                             str(cfg_path)], stdout=err, stderr=err,
+                             str(cfg_path), *(a for kv in SERVICE_SETS for a in ("--set", kv))],
+                            stdout=err, stderr=err,
                             stdin=subprocess.DEVNULL, start_new_session=True,
                             preexec_fn=die_with_parent())
     result: dict = {"rate": rate, "logging": logging_on}
@@ -937,6 +941,9 @@ def main() -> int:
     ap.add_argument("--tick-seconds", type=float, default=10.0,
                     help="RUNNING time of the in-process tick-cost run (s)")
     ap.add_argument("--trials", type=int, default=5, help="reaction trials")
+    ap.add_argument("--service-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override for the timing runs' service, e.g. "
+                         "service.cpu=1 (repeatable)")
     ap.add_argument("--plc-rt-priority", type=int, default=75,
                     help="SCHED_FIFO priority of the S7 peer's client threads in the timing "
                          "runs, below the service's 80 (a PLC answers promptly; 0: normal)")
@@ -949,6 +956,7 @@ def main() -> int:
         baseline_child(*a.baseline_child)
         return 0
     parts = set(a.only.split(","))
+    SERVICE_SETS.extend(a.service_set)
     cfg = config_mod.load()
     tmp = Path(tempfile.mkdtemp(prefix="bench_service_"))
     print(f"bench_service: {os.cpu_count()} CPUs, python {sys.version.split()[0]}, "
