@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from tmrctl.firmware import config
-from tmrctl.firmware.stack import ControlStack, StepInput
+from tmrctl.firmware.control.step import ControlStack, StepInput
 from tmrctl.hil import sim
 
 BASELINE_COMMIT = "0d9f9c0"
@@ -38,7 +38,8 @@ def old_estimator_module() -> Any:
                          cwd=root, capture_output=True, text=True, check=True).stdout
     d = Path(tempfile.mkdtemp(prefix="tmrctl-bench-"))
     f = d / "old_estimator.py"
-    f.write_text(src)
+    # the modules it imports have moved since (issue 14)
+    f.write_text(src.replace("tmrctl.firmware.robot", "tmrctl.firmware.control.robot"))
     spec = importlib.util.spec_from_file_location("old_estimator", f)
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
@@ -85,9 +86,9 @@ def main(argv: list[str] | None = None) -> int:
     sc = sim.build(cfg)
     inputs = sim.run(sc, record_inputs=True).info["inputs"]
     old = old_estimator_module()
-    rows = {"EKF (firmware/estimator.py)": [], f"fixed gains ({BASELINE_COMMIT})": []}
+    rows = {"EKF (firmware/control/estimator.py)": [], f"fixed gains ({BASELINE_COMMIT})": []}
     for _ in range(a.repeat):  # interleaved, so that the machine's load hits both alike
-        rows["EKF (firmware/estimator.py)"].append(cost(cfg, sc, inputs, None))
+        rows["EKF (firmware/control/estimator.py)"].append(cost(cfg, sc, inputs, None))
         rows[f"fixed gains ({BASELINE_COMMIT})"].append(cost(cfg, sc, inputs, old))
     print(f"control step per tick, {len(inputs)} ticks of a figure-8 lap, lawn RTK, "
           f"best of {a.repeat} (us):")
@@ -95,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, rs in rows.items():
         mean, med, fix = min(r[0] for r in rs), min(r[1] for r in rs), min(r[2] for r in rs)
         best[name] = mean
-        print(f"  {name:32s} mean {mean:7.1f}  median {med:7.1f}  fix ticks {fix:7.1f}")
+        print(f"  {name:38s} mean {mean:7.1f}  median {med:7.1f}  fix ticks {fix:7.1f}")
     new, base = best.values()
     ratio = new / base
     print(f"ratio EKF / baseline (mean per tick): {ratio:.2f} (target <= {TARGET_RATIO})")

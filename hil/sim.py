@@ -17,9 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from tmrctl.firmware import metrics, reference
-from tmrctl.firmware.robot import RobotParams
-from tmrctl.firmware.stack import ControlStack, StepInput
+from tmrctl.firmware import metrics
+from tmrctl.firmware.control import reference
+from tmrctl.firmware.control.robot import RobotParams
+from tmrctl.firmware.control.step import ControlStack, StepInput
 from tmrctl.hil import terrain as terrain_mod
 from tmrctl.hil.plant import Plant, PrescribedSlipPlant, TerrainPlant
 from tmrctl.hil.sensors import SimSensors
@@ -151,8 +152,6 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
     plant, stack, sens = sc.plant, sc.stack, sc.sensors
     ctrl, est = stack.ctrl, stack.est
     traj = sc.trajectory
-    obs = ctrl.observer
-    up = ctrl.upper
     n = int(round(sc.duration * inner_rate))
     rec: list[list[float]] = [[] for _ in SIGNALS]
     (a_t, a_x, a_y, a_phi, a_xh, a_yh, a_ph, a_xd, a_yd, a_pd, a_vd, a_wd, a_ex, a_ey,
@@ -163,6 +162,7 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
     inp.ideal = sens is None
     inputs: list[dict[str, Any]] | None = [] if record_inputs else None
     diverged = False
+    nan_at: float | None = None
     wall0 = time.perf_counter()
     step = plant.step
     every = max(1, n // 100)
@@ -182,43 +182,46 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
                 _, _, inp.fix_e, inp.fix_n, inp.fix_ve, inp.fix_vn, inp.fix_heading = fix
         if inputs is not None:
             inputs.append(inp.as_dict())
-        T_l, T_r = stack.step(inp)
-        x, y, phi, wl, wr = stack.x, stack.y, stack.phi, stack.w_l, stack.w_r
+        out = stack.step(inp)
+        T_l, T_r = out.T_l, out.T_r
         xd, yd, pd, vd, wd = traj.sample(t)[:5]
         a_t(t)
         a_x(plant.x)
         a_y(plant.y)
         a_phi(plant.phi)
-        a_xh(x)
-        a_yh(y)
-        a_ph(phi)
+        a_xh(out.est_x)
+        a_yh(out.est_y)
+        a_ph(out.est_phi)
         a_xd(xd)
         a_yd(yd)
         a_pd(pd)
         a_vd(vd)
         a_wd(wd)
-        a_ex(up.e_x)
-        a_ey(up.e_y)
-        a_ep(up.e_phi)
+        a_ex(out.e_x)
+        a_ey(out.e_y)
+        a_ep(out.e_phi)
         a_wl(plant.w_l)
         a_wr(plant.w_r)
-        a_wlh(wl)
-        a_wrh(wr)
-        a_wlr(ctrl.w_l_ref)
-        a_wrr(ctrl.w_r_ref)
+        a_wlh(out.w_l)
+        a_wrh(out.w_r)
+        a_wlr(out.w_l_ref)
+        a_wrr(out.w_r_ref)
         a_Tl(T_l)
         a_Tr(T_r)
         a_sl(plant.s_l)
         a_sr(plant.s_r)
-        a_slh(obs.s_l if obs is not None else math.nan)
-        a_srh(obs.s_r if obs is not None else math.nan)
+        a_slh(out.s_l_hat)
+        a_srh(out.s_r_hat)
         a_vx(plant.v_x)
         a_vy(plant.v_y)
         a_w(plant.w)
-        a_sat(1.0 if (ctrl.lower_l.saturated or ctrl.lower_r.saturated) else 0.0)
-        a_lim(1.0 if up.limited else 0.0)
+        a_sat(1.0 if out.saturated else 0.0)
+        a_lim(1.0 if out.speed_limited else 0.0)
         for _ in range(nsub):
             step(dtp, T_l, T_r)
+        if out.nan:  # the step's guard zeroed it: on the robot a SAFE_STOP; here the end
+            nan_at = t
+            break
         ex, ey = plant.x - xd, plant.y - yd
         lat = math.cos(pd) * ey - math.sin(pd) * ex  # lateral to the reference heading
         if not (abs(lat) < DIVERGE_M and ex * ex + ey * ey < RUNAWAY_M * RUNAWAY_M):
@@ -232,6 +235,8 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
     sig = {name: np.asarray(r, dtype=float) for name, r in zip(SIGNALS, rec, strict=True)}
     why = metrics.path_tracking(sig["t"], sig["x"], sig["y"], sig["x_d"], sig["y_d"],
                                 sig["phi_d"])["diverged_by"]
+    if nan_at is not None:
+        why = f"a NaN in the control step at t={nan_at:.3f} s (estimate or torque)"
     if diverged and why is None:
         why = f"left the path by more than {DIVERGE_M:g} m (or a non-finite state)"
     diverged = why is not None
