@@ -39,7 +39,7 @@ def old_estimator_module() -> Any:
     d = Path(tempfile.mkdtemp(prefix="tmrctl-bench-"))
     f = d / "old_estimator.py"
     # the modules it imports have moved since (issue 14)
-    f.write_text(src.replace("tmrctl.firmware.robot", "tmrctl.firmware.control.robot"))
+    f.write_text(src.replace("tmrctl.firmware.control.robot", "tmrctl.firmware.control.robot"))
     spec = importlib.util.spec_from_file_location("old_estimator", f)
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
