@@ -244,11 +244,17 @@ class PoseEstimator:
             e = ring[j]
             ring[j] = (e[0], e[1] + dx, e[2] + dy, wrap_angle(e[3] + dphi), *e[4:])
 
+    PLACEMENT_SIGMA = 0.15  # rad: a robot placed facing along the path, by eye
+
     def set_heading(self, phi: float) -> None:
-        """Set the heading (and the history with it), e.g. from an operator's placement."""
+        """Set the heading (and the history with it), e.g. from an operator's placement.
+        While no heading has been measured, it is taken as a placement of
+        PLACEMENT_SIGMA, which the GNSS course then refines."""
         d = wrap_angle(phi - self.phi)
         self.phi = wrap_angle(phi)
         self._shift_history(0.0, 0.0, d)
+        if not self.heading_known:
+            self._heading_cov(self.PLACEMENT_SIGMA)
 
     def _at(self, t: float) -> tuple[float, ...]:
         """The history interpolated at time t (the oldest or newest entry outside it);
@@ -407,6 +413,7 @@ class PoseEstimator:
         self._predict_cov(t_fix, acc)
         d = [0.0] * _N
         if not self.heading_known:
+            placed = self.P[_P][_P] < 1.0  # a placement (set_heading) is a prior
             if dpsi is not None:  # the first heading: take it whole
                 self._take_heading(dpsi, self.heading_sigma)
                 dpsi = None
@@ -414,10 +421,18 @@ class PoseEstimator:
                 v_e, v_n = vel[0], vel[1]
                 speed = math.hypot(v_e, v_n)
                 if speed > self.min_course_speed and hst[4] > 0.0:
-                    alpha = math.atan2(hst[5], hst[4] * self.speed_scale)
-                    self._take_heading(wrap_angle(math.atan2(v_n, v_e) - alpha - pp),
-                                       self.vel_sigma / speed)
-                vel = None  # not linearised about an unknown heading
+                    if placed:  # refine the placement through the velocity update
+                        self.heading_known = True
+                    else:
+                        alpha = math.atan2(hst[5], hst[4] * self.speed_scale)
+                        self._take_heading(wrap_angle(math.atan2(v_n, v_e) - alpha - pp),
+                                           math.hypot(self.vel_sigma / speed, 0.1))
+                        vel = None
+                else:
+                    vel = None  # not linearised about an unmeasured heading
+            if not self.heading_known:
+                # nor may a position innovation turn a heading nobody has measured
+                self._heading_cov(math.sqrt(self.P[_P][_P]))
         rp = self.pos_sigma ** 2
         for dx, dy in pos:
             if dx is None:
@@ -454,11 +469,15 @@ class PoseEstimator:
         self.speed_scale = min(1.5, max(0.2, self.speed_scale + dn[_K]))
         self.speed_turn = min(0.5, max(-0.5, self.speed_turn + dn[_KW]))
 
-    def _take_heading(self, dphi: float, sigma: float) -> None:
-        """The first heading or course: taken whole, the heading becomes known."""
-        self.heading_known = True
-        self.set_heading(wrap_angle(self.phi + dphi))
+    def _heading_cov(self, sigma: float) -> None:
+        """The heading uncorrelated with the rest, of standard deviation sigma."""
         P = self.P
         for i in range(_N):
             P[_P][i] = P[i][_P] = 0.0
         P[_P][_P] = sigma * sigma
+
+    def _take_heading(self, dphi: float, sigma: float) -> None:
+        """The first heading or course: taken whole, the heading becomes known."""
+        self.heading_known = True
+        self.set_heading(wrap_angle(self.phi + dphi))
+        self._heading_cov(sigma)
