@@ -62,13 +62,12 @@ TWOPI = 2.0 * math.pi
 (R_INDEX, R_HASNEXT, R_NEXT, R_N) = range(4)
 # wheel-speed tracker
 (T_THETA, T_W, T_DT, T_L1, T_L2, T_STARTED, T_BW, T_N) = range(8)
-# pose estimator: parameters and state
-(E_R, E_B, E_L, E_MUT, E_HASGYRO, E_POSG, E_SPEEDG, E_HEADG, E_BIASG, E_LAT, E_MINCOURSE,
- E_BLEND, E_REINIT, E_HN, E_X, E_Y, E_PHI, E_VX, E_VY, E_W, E_SSCALE, E_YSCALE, E_GBIAS,
- E_GVX, E_GVENC, E_GOK, E_PX, E_PY, E_PP, E_CX, E_CY, E_CP, E_HI, E_NH, E_FIXES, E_REJ,
- E_REJROW, E_HKNOWN, E_LFT, E_LFE, E_LFN, E_G, E_N) = range(43)
-# estimator history rows
-(H_T, H_X, H_Y, H_P, H_V, H_VY, H_CX, H_CY, H_CP, H_N) = range(10)
+# pose estimator (the EKF): parameters and state
+(E_R, E_B, E_L, E_MUT, E_HASGYRO, E_LAT, E_MINCOURSE, E_BLEND, E_REINIT, E_HN, E_X, E_Y,
+ E_PHI, E_VX, E_VY, E_W, E_SSCALE, E_YSCALE, E_GBIAS, E_STURN, E_GVX, E_GVENC, E_GOK, E_PX,
+ E_PY, E_PP, E_CX, E_CY, E_CP, E_HI, E_NH, E_FIXES, E_REJ, E_REJROW, E_HKNOWN, E_LFT, E_LFE,
+ E_LFN, E_TF, E_PSIG, E_VSIG, E_HSIG, E_ARW, E_BIASRW, E_SPEEDRW, E_TURNRW, E_ODOA, E_ODOC,
+ E_YAWREL, E_ODOT, E_SIDE, E_G, E_TWO, E_N) = range(54)
 # the stack's outputs to the controller
 (C_X, C_Y, C_PHI, C_WL, C_WR, C_VMEAS, C_WMEAS, C_VENC, C_N) = range(9)
 # slip observer
@@ -86,6 +85,9 @@ TWOPI = 2.0 * math.pi
 # chained controller
 (K_SMC, K_HASOBS, K_OUTER, K_TICK, K_TOUTER, K_WLREF, K_WRREF, K_TL, K_TR, K_STARTED,
  K_N) = range(11)
+
+# the EKF's error state (x, y, phi, u, k_v, k_w)
+(X_X, X_Y, X_P, X_U, X_K, X_KW) = range(6)
 
 MT_N, MT_M = 624, 397
 RING = 64  # GNSS fixes in flight, at least (latency x rate + 2 is allocated)
@@ -337,22 +339,102 @@ def tracker_update(tr: np.ndarray, dt: float, theta: float) -> float:
 
 
 @njit(**JIT)
-def est_propagate(es: np.ndarray, eh: np.ndarray, t: float, dt: float, w_l: float, w_r: float,
-                  has_gyro: bool, gyro: float) -> None:
+def _dl_mul(x: float, y: float) -> tuple[float, float]:
+    t = x * 134217729.0
+    xh = t - (t - x)
+    xl = x - xh
+    t = y * 134217729.0
+    yh = t - (t - y)
+    yl = y - yh
+    p = xh * yh
+    q = xh * yl + xl * yh
+    z = p + q
+    return z, p - z + q + xl * yl
+
+
+@njit(**JIT)
+def hypot(x: float, y: float) -> float:
+    """math.hypot(x, y) as CPython 3.11 computes it (its vector_norm: lossless scaling
+    and squaring, compensated sums, one differential correction), not libm's hypot."""
+    ax, ay = abs(x), abs(y)
+    mx = ax if ax > ay else ay
+    if math.isinf(mx):
+        return mx
+    if math.isnan(x) or math.isnan(y):
+        return math.nan
+    if mx == 0.0:
+        return mx
+    _, max_e = math.frexp(mx)
+    if max_e < -1023:
+        return math.hypot(x, y)  # subnormal: not met in a run
+    scale = math.ldexp(1.0, -max_e)
+    csum, frac1, frac2 = 1.0, 0.0, 0.0
+    for v in (x, y):
+        v *= scale
+        hi, lo = _dl_mul(v, v)
+        sm = csum + hi
+        frac2 += (csum - sm) + hi
+        csum = sm
+        frac1 += lo
+    h = math.sqrt(csum - 1.0 + (frac1 + frac2))
+    hi, lo = _dl_mul(-h, h)
+    sm = csum + hi
+    frac2 += (csum - sm) + hi
+    csum = sm
+    frac1 += lo
+    v = csum - 1.0 + (frac1 + frac2)
+    h += v / (2.0 * h)
+    return h / scale
+
+
+@njit(**JIT)
+def sq(x: float, two: float) -> float:
+    """x ** 2 as CPython computes it: libm's pow(x, 2.0), which may differ from x * x in
+    the last bit (the exponent comes at run time, so the compiler cannot make it x * x)."""
+    return math.pow(x, two)
+
+
+@njit(**JIT)
+def est_shift_history(es: np.ndarray, eh: np.ndarray, dx: float, dy: float, dphi: float
+                      ) -> None:
+    for j in range(int(es[E_HN])):
+        eh[j, 1] = eh[j, 1] + dx
+        eh[j, 2] = eh[j, 2] + dy
+        eh[j, 3] = wrap_angle(eh[j, 3] + dphi)
+
+
+@njit(**JIT)
+def est_set_heading(es: np.ndarray, eh: np.ndarray, phi: float) -> None:
+    d = wrap_angle(phi - es[E_PHI])
+    es[E_PHI] = wrap_angle(phi)
+    est_shift_history(es, eh, 0.0, 0.0, d)
+
+
+@njit(**JIT)
+def est_propagate(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, dt: float,
+                  w_l: float, w_r: float, has_gyro: bool, gyro: float) -> None:
     """PoseEstimator.propagate."""
     r = es[E_R]
-    v = 0.5 * r * (w_l + w_r) * es[E_SSCALE]
+    ve = 0.5 * r * (w_l + w_r)
     if has_gyro and es[E_HASGYRO] != 0.0:
         w = gyro - es[E_GBIAS]
+        dth = -dt
     else:
-        w = r * (w_r - w_l) / es[E_B] * es[E_YSCALE]
+        we = r * (w_r - w_l) / es[E_B]
+        w = we * es[E_YSCALE]
+        dth = we * dt
+    fw = abs(w)
+    v = ve * (es[E_SSCALE] + es[E_STURN] * fw)
     L = es[E_L]
     eps = L * v * abs(w) / (2.0 * es[E_MUT] * es[E_G])
     lim = 0.5 * L
     eps = lim if eps > lim else (-lim if eps < -lim else eps)
-    vy = -w * eps
+    vym = -w * eps
+    vy = vym
     phi = es[E_PHI]
     c, s = math.cos(phi), math.sin(phi)
+    dx = (v * c - vy * s) * dt
+    dy = (v * s + vy * c) * dt
     bt = es[E_BLEND]
     a = dt / bt if dt < bt else 1.0
     ax, ay, ap = a * es[E_PX], a * es[E_PY], a * es[E_PP]
@@ -362,20 +444,31 @@ def est_propagate(es: np.ndarray, eh: np.ndarray, t: float, dt: float, w_l: floa
     es[E_CX] += ax
     es[E_CY] += ay
     es[E_CP] += ap
-    es[E_X] += (v * c - vy * s) * dt + ax
-    es[E_Y] += (v * s + vy * c) * dt + ay
+    es[E_X] += dx + ax
+    es[E_Y] += dy + ay
     es[E_PHI] = wrap_angle(phi + w * dt + ap)
     es[E_VX], es[E_VY], es[E_W] = v, vy, w
+    A = ek[0]
+    th = A[2]
+    A[0] += dx
+    A[1] += dy
+    A[2] = th + dth
+    A[3] += th * dx
+    A[4] += th * dy
+    vc, vs = ve * c * dt, ve * s * dt
+    A[5] += vc
+    A[6] += vs
+    A[7] += fw * vc
+    A[8] += fw * vs
+    vw = ve * w
+    A[9] += vw * vw * dt
+    A[10] += vym * vym * dt
     i = int(es[E_HI])
-    eh[H_T, i] = t
-    eh[H_X, i] = es[E_X]
-    eh[H_Y, i] = es[E_Y]
-    eh[H_P, i] = es[E_PHI]
-    eh[H_V, i] = v
-    eh[H_VY, i] = vy
-    eh[H_CX, i] = es[E_CX]
-    eh[H_CY, i] = es[E_CY]
-    eh[H_CP, i] = es[E_CP]
+    e = eh[i]
+    e[0], e[1], e[2], e[3], e[4] = t, es[E_X], es[E_Y], es[E_PHI], ve
+    e[5], e[6], e[7], e[8], e[9] = vym, es[E_CX], es[E_CY], es[E_CP], fw
+    for k in range(11):
+        e[10 + k] = A[k]
     hn = int(es[E_HN])
     es[E_HI] = (i + 1) % hn
     if es[E_NH] < hn:
@@ -383,46 +476,222 @@ def est_propagate(es: np.ndarray, eh: np.ndarray, t: float, dt: float, w_l: floa
 
 
 @njit(**JIT)
-def est_set_heading(es: np.ndarray, eh: np.ndarray, phi: float) -> None:
-    d = wrap_angle(phi - es[E_PHI])
-    es[E_PHI] = wrap_angle(phi)
-    for j in range(int(es[E_HN])):
-        eh[H_P, j] = wrap_angle(eh[H_P, j] + d)
-
-
-@njit(**JIT)
-def est_at(es: np.ndarray, eh: np.ndarray, t: float) -> int:
+def est_at(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, out: np.ndarray
+           ) -> None:
+    """The history interpolated at t, into out (21 values)."""
     n, h, hi = int(es[E_NH]), int(es[E_HN]), int(es[E_HI])
-    best = (hi - 1) % h
-    for k in range(1, n + 1):
-        j = (hi - k) % h
-        if eh[H_T, j] <= t:
-            return j
-        best = j
-    return best
-
-
-@njit(**JIT)
-def est_apply_heading(es: np.ndarray, eh: np.ndarray, dphi: float, measured: bool) -> None:
-    if measured and es[E_HKNOWN] == 0.0:
-        es[E_HKNOWN] = 1.0
-        est_set_heading(es, eh, wrap_angle(es[E_PHI] + dphi))
+    if n == 0:
+        out[0], out[1], out[2], out[3], out[4] = t, es[E_X], es[E_Y], es[E_PHI], 0.0
+        out[5], out[6], out[7], out[8], out[9] = 0.0, es[E_CX], es[E_CY], es[E_CP], 0.0
+        for k in range(11):
+            out[10 + k] = ek[0, k]
         return
-    if dphi != 0.0:
-        gyro = es[E_HASGYRO] != 0.0
-        kh = es[E_HEADG] if gyro else min(1.0, 2.0 * es[E_HEADG])
-        es[E_PP] += kh * dphi
-        if gyro:
-            es[E_GBIAS] -= es[E_BIASG] * dphi
-        elif abs(es[E_W]) > 0.1:
-            ys = es[E_YSCALE] + 0.5 * es[E_BIASG] * dphi / es[E_W] * 10.0
-            es[E_YSCALE] = 0.5 if ys < 0.5 else (1.2 if ys > 1.2 else ys)
+    newer = eh[(hi - 1) % h]
+    if newer[0] <= t:
+        out[:] = newer
+        return
+    for k in range(2, n + 1):
+        e = eh[(hi - k) % h]
+        if e[0] <= t:
+            f = (t - e[0]) / (newer[0] - e[0])
+            for m in range(21):
+                out[m] = e[m] + f * (newer[m] - e[m])
+            out[3] = wrap_angle(e[3] + f * wrap_angle(newer[3] - e[3]))
+            return
+        newer = e
+    out[:] = newer
 
 
 @njit(**JIT)
-def est_correct_gnss(es: np.ndarray, eh: np.ndarray, t_fix: float, e: float, n: float,
-                     has_v: bool, v_e: float, v_n: float, has_hd: bool, heading: float,
-                     gate: float) -> bool:
+def est_transition(a0: np.ndarray, a1: np.ndarray, gv: np.ndarray) -> None:
+    """G's non-zero values: rows X, Y over columns (P, U, K, KW), row P over (U)."""
+    dx, dy = a1[0] - a0[0], a1[1] - a0[1]
+    th0 = a0[2]
+    gv[0, 0] = -dy
+    gv[0, 1] = -((a1[4] - a0[4]) - th0 * dy)
+    gv[0, 2] = a1[5] - a0[5]
+    gv[0, 3] = a1[7] - a0[7]
+    gv[1, 0] = dx
+    gv[1, 1] = (a1[3] - a0[3]) - th0 * dx
+    gv[1, 2] = a1[6] - a0[6]
+    gv[1, 3] = a1[8] - a0[8]
+    gv[2, 0] = a1[2] - th0
+
+
+@njit(**JIT)
+def est_ftp(P: np.ndarray, gv: np.ndarray) -> np.ndarray:
+    """_ftp: F P F' for F = I + G (the same sums in the same order)."""
+    cols = ((X_P, X_U, X_K, X_KW), (X_P, X_U, X_K, X_KW))
+    rows = (X_X, X_Y)
+    FP = P.copy()
+    for ri in range(2):
+        i = rows[ri]
+        for ci in range(4):
+            k = cols[ri][ci]
+            v = gv[ri, ci]
+            for j in range(6):
+                FP[i, j] += v * P[k, j]
+    v = gv[2, 0]
+    for j in range(6):
+        FP[X_P, j] += v * P[X_U, j]
+    out = FP.copy()
+    for i in range(6):
+        for ri in range(2):
+            j = rows[ri]
+            s = 0.0
+            for ci in range(4):
+                s += gv[ri, ci] * FP[i, cols[ri][ci]]
+            out[i, j] += s
+        out[i, X_P] += 0.0 + gv[2, 0] * FP[i, X_U]
+    return out
+
+
+@njit(**JIT)
+def est_predict_cov(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, t: float,
+                    acc: np.ndarray) -> None:
+    tau = t - es[E_TF]
+    a0 = ek[1].copy()
+    es[E_TF] = t
+    ek[1, :] = acc
+    if not tau > 0.0:
+        return
+    gv = np.zeros((3, 4))
+    est_transition(a0, acc, gv)
+    P = est_ftp(eP, gv)
+    dx, dy = acc[0] - a0[0], acc[1] - a0[1]
+    dist = hypot(dx, dy)
+    v = dist / tau
+    qa = sq(es[E_ODOA] * v, es[E_TWO]) + 1e-6 + sq(es[E_ODOT], es[E_TWO]) * (acc[9] - a0[9]) / tau
+    qc = sq(es[E_ODOC] * v, es[E_TWO]) + 1e-6 + sq(es[E_SIDE], es[E_TWO]) * (acc[10] - a0[10]) / tau
+    if dist > 1e-9:
+        c, s = dx / dist, dy / dist
+    else:
+        c, s = 1.0, 0.0
+    P[X_X, X_X] += (qa * c * c + qc * s * s) * tau
+    P[X_Y, X_Y] += (qa * s * s + qc * c * c) * tau
+    P[X_X, X_Y] += (qa - qc) * c * s * tau
+    P[X_Y, X_X] = P[X_X, X_Y]
+    gyro = es[E_HASGYRO] != 0.0
+    if gyro:
+        P[X_P, X_P] += sq(es[E_ARW], es[E_TWO]) * tau
+    else:
+        dphi = acc[2] - a0[2]
+        P[X_P, X_P] += sq(es[E_YAWREL] * dphi, es[E_TWO]) + sq(es[E_ARW], es[E_TWO]) * tau
+    P[X_U, X_U] += sq(es[E_BIASRW], es[E_TWO]) * tau if gyro else 1e-6 * tau
+    P[X_K, X_K] += sq(es[E_SPEEDRW], es[E_TWO]) * tau
+    P[X_KW, X_KW] += sq(es[E_TURNRW], es[E_TWO]) * tau
+    eP[:, :] = P
+
+
+@njit(**JIT)
+def est_update(eP: np.ndarray, d: np.ndarray, h: np.ndarray, nu: float, rr: float,
+               gate: float) -> bool:
+    P = eP
+    ph = np.zeros(6)
+    for i in range(6):
+        s = 0.0
+        for j in range(6):
+            if h[j] != 0.0:
+                s += P[i, j] * h[j]
+        ph[i] = s
+    S = 0.0
+    for j in range(6):
+        if h[j] != 0.0:
+            S += h[j] * ph[j]
+    S = S + rr
+    s = 0.0
+    for j in range(6):
+        if h[j] != 0.0:
+            s += h[j] * d[j]
+    nu -= s
+    if gate > 0.0 and nu * nu > gate * gate * S:
+        return False
+    for i in range(6):
+        ki = ph[i] / S
+        d[i] += ki * nu
+        for j in range(6):
+            P[i, j] -= ki * ph[j]
+    return True
+
+
+@njit(**JIT)
+def est_take_heading(es: np.ndarray, eh: np.ndarray, eP: np.ndarray, dphi: float,
+                     sigma: float) -> None:
+    es[E_HKNOWN] = 1.0
+    est_set_heading(es, eh, wrap_angle(es[E_PHI] + dphi))
+    for i in range(6):
+        eP[X_P, i] = 0.0
+        eP[i, X_P] = 0.0
+    eP[X_P, X_P] = sigma * sigma
+
+
+@njit(**JIT)
+def est_fuse(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndarray, t_fix: float,
+             acc: np.ndarray, has_pos: bool, pdx: float, pdy: float, has_dpsi: bool,
+             dpsi: float, hst: np.ndarray, has_vel: bool, v_e: float, v_n: float, c: float,
+             s: float, pp: float) -> None:
+    est_predict_cov(es, ek, eP, t_fix, acc)
+    d = np.zeros(6)
+    if es[E_HKNOWN] == 0.0:
+        if has_dpsi:
+            est_take_heading(es, eh, eP, dpsi, es[E_HSIG])
+            has_dpsi = False
+        elif has_vel:
+            speed = hypot(v_e, v_n)
+            if speed > es[E_MINCOURSE] and hst[4] > 0.0:
+                alpha = math.atan2(hst[5], hst[4] * es[E_SSCALE])
+                est_take_heading(es, eh, eP, wrap_angle(math.atan2(v_n, v_e) - alpha - pp),
+                                 es[E_VSIG] / speed)
+            has_vel = False
+    rp = sq(es[E_PSIG], es[E_TWO])
+    h = np.zeros(6)
+    if has_pos:
+        h[X_X] = 1.0
+        est_update(eP, d, h, pdx, rp, 0.0)
+        h[X_X] = 0.0
+        h[X_Y] = 1.0
+        est_update(eP, d, h, pdy, rp, 0.0)
+        h[X_Y] = 0.0
+    if has_vel:
+        ve, vym, fw = hst[4], hst[5], hst[9]
+        bx = ve * (es[E_SSCALE] + es[E_STURN] * fw)
+        by = vym
+        zx, zy = c * v_e + s * v_n, -s * v_e + c * v_n
+        rv = sq(es[E_VSIG], es[E_TWO])
+        rx = rv + sq(es[E_ODOT] * ve * fw, es[E_TWO])
+        ry = rv + sq(es[E_SIDE] * vym, es[E_TWO])
+        h[X_P], h[X_K], h[X_KW] = -by, ve, ve * fw
+        est_update(eP, d, h, zx - bx, rx, 5.0)
+        h[X_K] = h[X_KW] = 0.0
+        h[X_P] = bx
+        est_update(eP, d, h, zy - by, ry, 5.0)
+        h[X_P] = 0.0
+    if has_dpsi:
+        h[X_P] = 1.0
+        est_update(eP, d, h, dpsi, sq(es[E_HSIG], es[E_TWO]), 5.0)
+    gv = np.zeros((3, 4))
+    est_transition(acc, ek[0], gv)
+    dn = d.copy()
+    dn[X_X] += 0.0 + gv[0, 0] * d[X_P] + gv[0, 1] * d[X_U] + gv[0, 2] * d[X_K] \
+        + gv[0, 3] * d[X_KW]
+    dn[X_Y] += 0.0 + gv[1, 0] * d[X_P] + gv[1, 1] * d[X_U] + gv[1, 2] * d[X_K] \
+        + gv[1, 3] * d[X_KW]
+    dn[X_P] += 0.0 + gv[2, 0] * d[X_U]
+    es[E_PX] += dn[X_X]
+    es[E_PY] += dn[X_Y]
+    es[E_PP] += dn[X_P]
+    if es[E_HASGYRO] != 0.0:
+        es[E_GBIAS] = min(0.5, max(-0.5, es[E_GBIAS] + dn[X_U]))
+    else:
+        es[E_YSCALE] = min(1.5, max(0.3, es[E_YSCALE] + dn[X_U]))
+    es[E_SSCALE] = min(1.5, max(0.2, es[E_SSCALE] + dn[X_K]))
+    es[E_STURN] = min(0.5, max(-0.5, es[E_STURN] + dn[X_KW]))
+
+
+@njit(**JIT)
+def est_correct_gnss(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndarray,
+                     t_fix: float, e: float, n: float, has_v: bool, v_e: float, v_n: float,
+                     has_hd: bool, heading: float, gate: float) -> bool:
     """PoseEstimator.correct_gnss (a missing velocity or heading: has_v / has_hd False)."""
     if not (math.isfinite(t_fix) and math.isfinite(e) and math.isfinite(n)) or (
             has_v and not (math.isfinite(v_e) and math.isfinite(v_n))) or (
@@ -430,13 +699,16 @@ def est_correct_gnss(es: np.ndarray, eh: np.ndarray, t_fix: float, e: float, n: 
         es[E_REJ] += 1.0
         es[E_REJROW] = max(1.0, es[E_REJROW])
         return False
-    j = est_at(es, eh, t_fix)
-    px = eh[H_X, j] + es[E_CX] - eh[H_CX, j] + es[E_PX]
-    py = eh[H_Y, j] + es[E_CY] - eh[H_CY, j] + es[E_PY]
-    pp = eh[H_P, j] + es[E_CP] - eh[H_CP, j] + es[E_PP]
+    hst = np.empty(21)
+    est_at(es, ek, eh, t_fix, hst)
+    px = hst[1] + es[E_CX] - hst[6] + es[E_PX]
+    py = hst[2] + es[E_CY] - hst[7] + es[E_PY]
+    pp = wrap_angle(hst[3] + es[E_CP] - hst[8] + es[E_PP])
+    acc = hst[10:].copy()
     if t_fix == es[E_LFT] and e == es[E_LFE] and n == es[E_LFN]:
         if has_hd:
-            est_apply_heading(es, eh, wrap_angle(heading - pp), True)
+            est_fuse(es, ek, eP, eh, t_fix, acc, False, 0.0, 0.0, True,
+                     wrap_angle(heading - pp), hst, False, 0.0, 0.0, 0.0, 0.0, 0.0)
         es[E_REJROW] = 0.0
         return True
     dx, dy = e - px, n - py
@@ -452,55 +724,44 @@ def est_correct_gnss(es: np.ndarray, eh: np.ndarray, t_fix: float, e: float, n: 
     if es[E_FIXES] == 1.0 or reinit:
         es[E_X] += dx
         es[E_Y] += dy
-        for h in range(int(es[E_HN])):
-            eh[H_X, h] += dx
-            eh[H_Y, h] += dy
+        est_shift_history(es, eh, dx, dy, 0.0)
+        for i in range(6):
+            eP[X_X, i] = 0.0
+            eP[i, X_X] = 0.0
+            eP[X_Y, i] = 0.0
+            eP[i, X_Y] = 0.0
+        eP[X_X, X_X] = eP[X_Y, X_Y] = sq(es[E_PSIG], es[E_TWO])
+        es[E_TF] = t_fix
+        ek[1, :] = acc
         if has_hd:
-            est_apply_heading(es, eh, wrap_angle(heading - pp), True)
+            est_fuse(es, ek, eP, eh, t_fix, acc, False, 0.0, 0.0, True,
+                     wrap_angle(heading - pp), hst, False, 0.0, 0.0, 0.0, 0.0, 0.0)
         es[E_GOK] = 1.0
         return True
-    k = es[E_POSG]
-    es[E_PX] += k * dx
-    es[E_PY] += k * dy
-    dphi = 0.0
-    measured = False
-    if has_hd:
-        dphi = wrap_angle(heading - pp)
-        measured = True
-    elif has_v:
-        speed = math.hypot(v_e, v_n)
-        vx_hist = eh[H_V, j]
-        if speed > es[E_MINCOURSE] and vx_hist > 0.0:
-            alpha = math.atan2(eh[H_VY, j], vx_hist)
-            dphi = wrap_angle(math.atan2(v_n, v_e) - alpha - pp)
-            measured = True
+    ve = hst[4]
+    c = s = 0.0
     if has_v:
         c, s = math.cos(pp), math.sin(pp)
-        vbx = c * v_e + s * v_n
-        es[E_GVX] = vbx
-        sc = es[E_SSCALE]
-        venc = eh[H_V, j] / sc if sc != 0.0 else 0.0
-        es[E_GVENC] = venc
-        if abs(venc) > es[E_MINCOURSE]:
-            ratio = vbx / venc
-            if 0.2 < ratio < 1.5:
-                es[E_SSCALE] += es[E_SPEEDG] * (ratio - es[E_SSCALE])
-    est_apply_heading(es, eh, dphi, measured)
+        es[E_GVX] = c * v_e + s * v_n
+        es[E_GVENC] = ve
+    est_fuse(es, ek, eP, eh, t_fix, acc, True, dx, dy, has_hd,
+             wrap_angle(heading - pp) if has_hd else 0.0, hst, has_v, v_e, v_n, c, s, pp)
     es[E_GOK] = 1.0
     return True
 
 
 @njit(**JIT)
-def estimate(st: np.ndarray, trl: np.ndarray, trr: np.ndarray, es: np.ndarray, eh: np.ndarray,
-             t: float, dt: float, theta_l: float, theta_r: float, has_gyro: bool, gyro: float,
-             fix: bool, fix_t: float, fx: np.ndarray) -> None:
+def estimate(st: np.ndarray, trl: np.ndarray, trr: np.ndarray, es: np.ndarray,
+             ek: np.ndarray, eP: np.ndarray, eh: np.ndarray, t: float, dt: float,
+             theta_l: float, theta_r: float, has_gyro: bool, gyro: float, fix: bool,
+             fix_t: float, fx: np.ndarray) -> None:
     """ControlStack.estimate with sensors: pose, sprocket speeds and observer inputs."""
     wl = tracker_update(trl, dt, theta_l)
     wr = tracker_update(trr, dt, theta_r)
-    est_propagate(es, eh, t, dt, wl, wr, has_gyro, gyro)
+    est_propagate(es, ek, eh, t, dt, wl, wr, has_gyro, gyro)
     if fix:
         hd = fx[4]
-        est_correct_gnss(es, eh, fix_t - es[E_LAT], fx[0], fx[1], True, fx[2], fx[3],
+        est_correct_gnss(es, ek, eP, eh, fix_t - es[E_LAT], fx[0], fx[1], True, fx[2], fx[3],
                          hd == hd, hd, 0.5)
     st[C_X], st[C_Y], st[C_PHI] = es[E_X], es[E_Y], es[E_PHI]
     st[C_WL], st[C_WR] = wl, wr
@@ -827,7 +1088,8 @@ def chained_update(kc: np.ndarray, u: np.ndarray, ll: np.ndarray, lr: np.ndarray
 def closed_loop(table: np.ndarray, n: int, dt: float, nsub: int, ideal: bool,
                 ps: np.ndarray, q: np.ndarray, se: np.ndarray, ring: np.ndarray,
                 mt: np.ndarray, rs: np.ndarray, trl: np.ndarray, trr: np.ndarray,
-                es: np.ndarray, eh: np.ndarray, st: np.ndarray, kc: np.ndarray,
+                es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndarray,
+                st: np.ndarray, kc: np.ndarray,
                 u: np.ndarray, ll: np.ndarray, lr: np.ndarray, o: np.ndarray,
                 out: np.ndarray, diverge_m: float, runaway_m: float) -> int:
     """Run to the end or to divergence; every tick's signals (sim.SIGNALS) into the
@@ -852,8 +1114,8 @@ def closed_loop(table: np.ndarray, n: int, dt: float, nsub: int, ideal: bool,
             if has_gyro:
                 gyro = ps[P_W] + se[S_GBIAS] + rng_gauss(mt, rs, 0.0, se[S_GNOISE])
             fix = sensors_gnss(se, ring, mt, rs, t, ps, fx)
-            estimate(st, trl, trr, es, eh, t, dt, theta_l, theta_r, has_gyro, gyro, fix, t,
-                     fx)
+            estimate(st, trl, trr, es, ek, eP, eh, t, dt, theta_l, theta_r, has_gyro, gyro,
+                     fix, t, fx)
         chained_update(kc, u, ll, lr, o, ref, t, dt, st)
         T_l, T_r = kc[K_TL], kc[K_TR]
         out[0, k] = t
@@ -991,26 +1253,31 @@ def _tracker_array(trk: Any) -> np.ndarray:
     return tr
 
 
-def _estimator_arrays(est: Any) -> tuple[np.ndarray, np.ndarray]:
+def _estimator_arrays(est: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     es = np.zeros(E_N)
     fields = ((E_R, "r"), (E_B, "b"), (E_L, "L"), (E_MUT, "mu_t"), (E_HASGYRO, "has_gyro"),
-              (E_POSG, "pos_gain"), (E_SPEEDG, "speed_gain"), (E_HEADG, "heading_gain"),
-              (E_BIASG, "bias_gain"), (E_LAT, "latency"), (E_MINCOURSE, "min_course_speed"),
-              (E_BLEND, "blend_time"), (E_REINIT, "reinit_after"), (E_HN, "_hn"),
-              (E_X, "x"), (E_Y, "y"), (E_PHI, "phi"), (E_VX, "v_x"), (E_VY, "v_y"),
-              (E_W, "w"), (E_SSCALE, "speed_scale"), (E_YSCALE, "yaw_scale"),
-              (E_GBIAS, "gyro_bias"), (E_GVX, "gnss_v_x"), (E_GVENC, "gnss_v_enc"),
+              (E_LAT, "latency"), (E_MINCOURSE, "min_course_speed"), (E_BLEND, "blend_time"),
+              (E_REINIT, "reinit_after"), (E_HN, "_hn"), (E_X, "x"), (E_Y, "y"),
+              (E_PHI, "phi"), (E_VX, "v_x"), (E_VY, "v_y"), (E_W, "w"),
+              (E_SSCALE, "speed_scale"), (E_YSCALE, "yaw_scale"), (E_GBIAS, "gyro_bias"),
+              (E_STURN, "speed_turn"), (E_GVX, "gnss_v_x"), (E_GVENC, "gnss_v_enc"),
               (E_GOK, "gnss_ok"), (E_PX, "_pend_x"), (E_PY, "_pend_y"), (E_PP, "_pend_p"),
               (E_CX, "_cum_x"), (E_CY, "_cum_y"), (E_CP, "_cum_p"), (E_HI, "_hi"),
               (E_NH, "_n"), (E_FIXES, "fixes"), (E_REJ, "rejected"),
-              (E_REJROW, "rejected_in_row"), (E_HKNOWN, "heading_known"))
+              (E_REJROW, "rejected_in_row"), (E_HKNOWN, "heading_known"), (E_TF, "_t_f"),
+              (E_PSIG, "pos_sigma"), (E_VSIG, "vel_sigma"), (E_HSIG, "heading_sigma"),
+              (E_ARW, "gyro_arw"), (E_BIASRW, "bias_rw"), (E_SPEEDRW, "speed_rw"),
+              (E_TURNRW, "turn_rw"), (E_ODOA, "odo_along"), (E_ODOC, "odo_across"),
+              (E_YAWREL, "yaw_rel"), (E_ODOT, "odo_turn"), (E_SIDE, "side_rel"))
     for i, name in fields:
         es[i] = float(getattr(est, name))
     es[E_LFT], es[E_LFE], es[E_LFN] = est._last_fix
     es[E_G] = estimator_mod.G
-    eh = np.array([est._hist_t, est._hist_x, est._hist_y, est._hist_p, est._hist_v,
-                   est._hist_vy, est._hist_cx, est._hist_cy, est._hist_cp], dtype=float)
-    return es, eh
+    es[E_TWO] = 2.0
+    ek = np.array([est._acc, est._a_f], dtype=float).reshape(2, 11)
+    eP = np.array(est.P, dtype=float).reshape(6, 6)
+    eh = np.array(est._ring, dtype=float).reshape(est._hn, 21)
+    return es, ek, eP, eh
 
 
 def _observer_array(obs: Any) -> np.ndarray:
@@ -1076,12 +1343,14 @@ def _stack_arrays(sc: sim.Scenario) -> dict[str, np.ndarray]:
                        ctrl.observer is not None, ctrl.outer_every, ctrl.tick, ctrl.t_outer,
                        ctrl.w_l_ref, ctrl.w_r_ref, ctrl.T_l, ctrl.T_r, ctrl._started)
     if sc.sensors is None:  # ideal sensing: the estimator is never stepped
-        es, eh = np.zeros(E_N), np.zeros((H_N, 1))
+        es, ek, eP = np.zeros(E_N), np.zeros((2, 11)), np.zeros((6, 6))
+        eh = np.zeros((1, 21))
     else:
-        es, eh = _estimator_arrays(stk.est)
-    return {"st": st, "kc": kc, "es": es, "eh": eh, "trl": _tracker_array(stk.trk_l),
-            "trr": _tracker_array(stk.trk_r), "u": _upper_array(ctrl.upper),
-            "ll": _lower_array(ctrl.lower_l), "lr": _lower_array(ctrl.lower_r),
+        es, ek, eP, eh = _estimator_arrays(stk.est)
+    return {"st": st, "kc": kc, "es": es, "ek": ek, "eP": eP, "eh": eh,
+            "trl": _tracker_array(stk.trk_l), "trr": _tracker_array(stk.trk_r),
+            "u": _upper_array(ctrl.upper), "ll": _lower_array(ctrl.lower_l),
+            "lr": _lower_array(ctrl.lower_r),
             "o": _observer_array(ctrl.observer)}
 
 
@@ -1117,8 +1386,9 @@ def run(cfg: dict[str, dict[str, Any]]) -> sim.SimResult:
     out = np.empty((len(sim.SIGNALS), n))
     wall0, cpu0 = time.perf_counter(), time.process_time()
     cnt = closed_loop(table, n, dt, nsub, sc.sensors is None, ps, q, se, ring, mt, rs,
-                      a["trl"], a["trr"], a["es"], a["eh"], a["st"], a["kc"], a["u"],
-                      a["ll"], a["lr"], a["o"], out, sim.DIVERGE_M, sim.RUNAWAY_M)
+                      a["trl"], a["trr"], a["es"], a["ek"], a["eP"], a["eh"], a["st"],
+                      a["kc"], a["u"], a["ll"], a["lr"], a["o"], out, sim.DIVERGE_M,
+                      sim.RUNAWAY_M)
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     sig = {name: np.ascontiguousarray(out[j, :cnt]) for j, name in enumerate(sim.SIGNALS)}
     info: dict[str, Any] = {**sc.start, "terrain": sc.plant.terrain.name,
