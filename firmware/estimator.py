@@ -19,7 +19,19 @@ from tmrctl.firmware.robot import G, wrap_angle
 
 
 class WheelSpeedTracker:
-    """Type-2 tracking loop on a sprocket angle: theta_hat' = w_hat + l1 e, w_hat' = l2 e."""
+    """Type-2 tracking loop on a sprocket angle: theta_hat' = w_hat + l1 e, w_hat' = l2 e.
+
+    Each update takes one angle sample with the time since the previous sample on the
+    encoder card's own clock (``sample_dt``), not the loop's tick: in real time the card's
+    cycles and the loop's ticks run on two clocks, so a tick can find no new sample (the
+    frame arrives just after it) or two. Differentiating by the tick's dt turned that
+    hopping into speed spikes of 100 % of the speed and torque chatter (docs/realtime.md).
+    ``sample_dt`` 0 means no new sample: the estimate is held. NaN means unknown (the
+    simulator, logs from before the card time was recorded): the tick's dt is taken.
+
+    ``theta`` is kept one sample step ahead (forward Euler); when the step changes, that
+    prediction is moved to the new step's end, so unequal steps give no false error.
+    """
 
     __slots__ = ("bandwidth", "theta", "w", "_dt", "_l1", "_l2", "_started")
 
@@ -30,8 +42,16 @@ class WheelSpeedTracker:
         self._l1 = self._l2 = 0.0
         self._started = False
 
-    def update(self, dt: float, theta: float) -> float:
-        """Feed the measured angle (rad); returns the speed estimate (rad/s)."""
+    def update(self, dt: float, theta: float, sample_dt: float = math.nan) -> float:
+        """Feed the measured angle (rad) and the sample's own step (s); returns the speed
+        estimate (rad/s)."""
+        if sample_dt == sample_dt:  # not NaN: the card's clock
+            if sample_dt <= 0.0:
+                return self.w  # no new sample this tick: hold the estimate
+            if sample_dt != self._dt and self._dt > 0.0:
+                # the prediction was for the previous step's length
+                self.theta += self.w * (sample_dt - self._dt)
+            dt = sample_dt
         if not self._started:
             self.theta, self._started = theta, True
         if dt != self._dt:

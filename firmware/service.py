@@ -678,6 +678,7 @@ class Service:
         t = self.t
         inp.t, inp.dt = t, dt
         inp.theta_l, inp.theta_r = enc.theta_l, enc.theta_r
+        inp.theta_dt = enc.take_sample()  # the card's clock, not the tick's (realtime.md)
         inp.gyro = enc.yaw_rate if enc.gyro_fresh(now) else None
         inp.fix = False
         fix_t_before = self._fix_t
@@ -823,7 +824,7 @@ class Service:
             t, inp.dt, inp.theta_l, inp.theta_r, nan if gy is None else gy, inp.fix,
             inp.fix_t, inp.fix_e, inp.fix_n, nan if ve is None else ve,
             nan if vn is None else vn, nan if hd is None else hd, ran,
-            started is not None, heading0, tl, tr)
+            started is not None, heading0, tl, tr, inp.theta_dt)
         if self.log_raw:
             # disarmed nothing is driven: every Nth tick's PLC blocks and CAN frames tell
             # the same story at a tenth of the log (/tick and /input, which the replay

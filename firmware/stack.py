@@ -4,10 +4,11 @@
 and its state: the loop service, the simulator and the replay tool's re-run all call it,
 so a recorded run can be recomputed exactly from its recorded inputs.
 
-Inputs per inner tick (``StepInput``): the time and measured dt, both sprocket angles
-(from the encoder counter card), the gyro yaw rate if any, the GNSS fix delivered this
-tick if any (its arrival time; the estimator subtracts the configured latency), and, in
-simulation with ideal sensing only, the true state instead.
+Inputs per inner tick (``StepInput``): the time and measured dt, both sprocket angles (from
+the encoder counter card) and the card-clock step of that sample (``theta_dt``: 0 when the
+tick brought no new sample, NaN when unknown), the gyro yaw rate if any, the GNSS fix
+delivered this tick if any (its arrival time; the estimator subtracts the configured
+latency), and, in simulation with ideal sensing only, the true state instead.
 
 The estimator runs all the time (the robot must know where it is before it is started);
 a controller is attached when a trajectory starts and runs on the trajectory's own time.
@@ -29,7 +30,7 @@ class StepInput:
 
     FIELDS = ("t", "dt", "theta_l", "theta_r", "gyro", "fix", "fix_t", "fix_e", "fix_n",
               "fix_ve", "fix_vn", "fix_heading", "ideal", "x", "y", "phi", "w_l", "w_r",
-              "v_x", "w")
+              "v_x", "w", "theta_dt")
     __slots__ = FIELDS
 
     def __init__(self) -> None:
@@ -39,13 +40,16 @@ class StepInput:
         self.fix = False
         self.fix_ve = self.fix_vn = self.fix_heading = None
         self.ideal = False
+        self.theta_dt = math.nan  # unknown: the speed trackers take dt
 
     def as_dict(self) -> dict[str, Any]:
         return {f: getattr(self, f) for f in self.FIELDS}
 
     def load(self, d: dict[str, Any]) -> StepInput:
-        for f in self.FIELDS:
+        for f in self.FIELDS[:-1]:
             setattr(self, f, d[f])
+        v = d.get("theta_dt")  # logs from before it was recorded: unknown
+        self.theta_dt = math.nan if v is None else v
         return self
 
 
@@ -97,8 +101,8 @@ class ControlStack:
             self.w_l, self.w_r, self.v_meas, self.w_meas = i.w_l, i.w_r, i.v_x, i.w
             return
         dt = i.dt
-        wl = self.trk_l.update(dt, i.theta_l)
-        wr = self.trk_r.update(dt, i.theta_r)
+        wl = self.trk_l.update(dt, i.theta_l, i.theta_dt)
+        wr = self.trk_r.update(dt, i.theta_r, i.theta_dt)
         est = self.est
         gy = i.gyro
         est.propagate(i.t, dt, wl, wr, gy)

@@ -41,7 +41,7 @@ from typing import Any
 from tmrctl.firmware.devices.base import DeviceError
 
 MAGIC = b"TMRT"
-VERSION = 2  # 2: TIMING has the wire/own split (cost_wire_us, cost_own_*)
+VERSION = 3  # 2: TIMING has the wire/own split (cost_wire_us, cost_own_*); 3: INPUT theta_dt
 
 # Record types.
 TICK = 1
@@ -164,6 +164,7 @@ INPUT_LAYOUT: tuple[tuple[str, str], ...] = (
     ("start", "B"),  # a trajectory was started at this tick (name: the "start" event)
     ("heading0", "d"),  # heading set at the start (NaN: the estimate was kept)
     ("T_ctl_l", "d"), ("T_ctl_r", "d"),  # the controller's torques, before the supervisor
+    ("theta_dt", "d"),  # card-clock step of the angles' sample (0: none new; NaN: unknown)
 )  # fmt: skip
 INPUT_FIELDS: tuple[str, ...] = tuple(name for name, _ in INPUT_LAYOUT)
 INPUT_STRUCT = _struct(INPUT_LAYOUT)

@@ -469,6 +469,7 @@ class Bench:
         timing = self.timing
         k = 0
         t0 = None
+        plant_t = 0.0  # the time the plant has been integrated to
         try:
             while self.running:
                 tk = clock.wait()
@@ -479,6 +480,9 @@ class Bench:
                     self.t0_monotonic = t0
                 else:
                     timing.plant_step(tk.lateness, tk.skipped, dt_p)
+                    # the plant up to now first: the card latches the counts at the
+                    # time it stamps them (docs/realtime.md)
+                    plant_t = self._advance_plant(tk.now - t0 - plant_t, dt_p) + plant_t
                 self.t = tk.now - t0
                 if self.t >= duration:
                     self.stopped_by = "duration"
@@ -487,11 +491,24 @@ class Bench:
                     self._apply_faults()
                     self.publish_sensors()
                     self.record_truth()
-                T_l, T_r = self._torques()
-                self.plant.step(tk.clamped_dt, T_l, T_r)
                 k += 1
         finally:
             clock.close()
+
+    def _advance_plant(self, elapsed: float, dt_p: float) -> float:
+        """Integrate the plant over the wall time since its last step (steps of at most
+        2 plant periods), so that its angles are those of the time the card stamps; a
+        stall of more than 50 periods is caught up to that much only. Returns the time
+        integrated."""
+        if elapsed <= 0.0:
+            return 0.0
+        n = min(50, math.ceil(elapsed / (2.0 * dt_p) - 1e-9))
+        h = min(elapsed / n, 2.0 * dt_p)
+        T_l, T_r = self._torques()
+        step = self.plant.step
+        for _ in range(n):
+            step(h, T_l, T_r)
+        return n * h if n * h < elapsed else elapsed
 
     def save_truth(self) -> str:
         """Finish the truth stream (the .npz); "" or why it could not be written."""

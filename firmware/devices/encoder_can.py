@@ -137,14 +137,15 @@ class EncoderCard(HardwareComponent):
 
     Per-tick attributes (plain ints/floats): ``count_l``/``count_r`` (unwrapped counts),
     ``theta_l``/``theta_r`` (wheel angles, rad, positive = forward), ``card_time`` (s) and
-    ``card_time_us`` (unwrapped card clock of the counts), ``arrival`` (host time of the
-    last sample), ``status``, ``seq``, ``temperature_c``, ``yaw_rate`` (rad/s, NaN until a
-    GYRO frame arrives), ``gyro_time`` (s, card clock), ``gyro_arrival``, and the counters
-    ``frames``, ``samples``, ``lost``, ``duplicates``, ``unpaired``, ``bad_frames``,
-    ``foreign_frames``, ``error_frames``, ``gyro_frames``, ``gyro_lost``,
-    ``gyro_duplicates``, ``card_resets``, ``quad_errors``, ``bus_errors``, ``reopens``,
-    ``reopen_failures``, ``drain_limited``, ``resyncs``, ``bad_bursts`` and
-    ``bad_by_reason`` (``BAD_REASONS`` -> count; their sum is ``bad_frames``).
+    ``card_time_us`` (unwrapped card clock of the counts; ``take_sample`` gives the step the
+    speed trackers differentiate by), ``arrival`` (host time of the last sample),
+    ``status``, ``seq``, ``temperature_c``, ``yaw_rate`` (rad/s, NaN until a GYRO frame
+    arrives), ``gyro_time`` (s, card clock), ``gyro_arrival``, and the counters ``frames``,
+    ``samples``, ``lost``, ``duplicates``, ``unpaired``, ``bad_frames``, ``foreign_frames``,
+    ``error_frames``, ``gyro_frames``, ``gyro_lost``, ``gyro_duplicates``, ``card_resets``,
+    ``quad_errors``, ``bus_errors``, ``reopens``, ``reopen_failures``, ``drain_limited``,
+    ``resyncs``, ``bad_bursts`` and ``bad_by_reason`` (``BAD_REASONS`` -> count; their sum
+    is ``bad_frames``).
 
     ``max_wheel_speed`` (rad/s, the robot's physical sprocket limit; None: no speed
     rule) and ``speed_margin`` set the plausibility limit of a count step (module doc).
@@ -263,6 +264,8 @@ class EncoderCard(HardwareComponent):
         self.theta_r = 0.0
         self.card_time_us = 0
         self.card_time = 0.0
+        self._taken_n = 0  # samples, and card_time_us, when the loop last took one
+        self._taken_us: int | None = None
         self.arrival = -math.inf
         self.seq = -1
         self.status = 0
@@ -411,6 +414,18 @@ class EncoderCard(HardwareComponent):
         return now - self.gyro_arrival <= self.stale_after_s
 
     # ----------------------------------------------------------------- per tick
+    def take_sample(self) -> float:
+        """The loop takes this tick's angles: the card-clock time (s) from the sample it
+        took last to the latest one, 0.0 when no new sample came since (in real time the
+        card's cycles and the loop's ticks run on two clocks, so a tick finds none or two
+        now and then), NaN before a first step. Call once per tick, after the reads."""
+        us, prev = self.card_time_us, self._taken_us
+        if self.samples == self._taken_n:
+            return 0.0 if prev is not None else math.nan
+        self._taken_n = self.samples
+        self._taken_us = us
+        return math.nan if prev is None else (us - prev) * TIMESTAMP_SCALE
+
     def read(self, now: float) -> None:
         """Drain pending frames without blocking (at most ``max_frames_per_read``)."""
         if self._retry_at is not None:
