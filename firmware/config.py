@@ -156,6 +156,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
                               doc="bench: that encoder counts backwards (to test tmrctl "
                               "commission encoders)"),
         "lifted": K(False, doc="bench: tracks off the ground (tmrctl commission torque)"),
+        "encoder_rate": K(0.0, 0.0, 20000.0, "bench: the encoder card's cycle rate on its "
+                          "own clock, half a cycle off the ticks, Hz (hil/cardclock.py); 0: "
+                          "one cycle latched with each inner tick"),
         "seed": K(1, 0, 2**31 - 1, "random seed of the sensor noise"),
         "initial_offset": K([0.0, 0.1, 0.0], length=3,
                             doc="initial pose offset from the reference start, body frame "

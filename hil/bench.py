@@ -53,6 +53,7 @@ from tmrctl.firmware.lockstep import BenchLockstep
 from tmrctl.firmware.timing import FixedRateClock
 from tmrctl.hil import sim
 from tmrctl.hil.benchtiming import BenchTiming
+from tmrctl.hil.cardclock import CardClock
 from tmrctl.hil.devices import nmea_emitter
 from tmrctl.hil.devices.encoder_card import EncoderCardEmulator
 from tmrctl.hil.devices.f9p import F9pEmulator
@@ -156,6 +157,9 @@ class Bench:
         self.ltp = LocalTangentPlane(g["origin_lat"], g["origin_lon"], g["origin_h"])
         self.inner_dt = 1.0 / cfg["controller"]["inner_rate"]
         self.nsub = max(1, math.ceil(cfg["sim"]["plant_rate"] * self.inner_dt - 1e-9))
+        # the card on its own clock (hil/cardclock.py), or one cycle latched with each tick
+        rate = cfg["sim"]["encoder_rate"]
+        self.card = CardClock(rate) if rate > 0 else None
         self.plc_kind = cfg["plc"]["interface"]
         self.peer: Any = None
         self.bus: can.BusABC | None = None
@@ -346,8 +350,20 @@ class Bench:
             self.caster.garbage = self._faulty("rtcm-garbage")
 
     def publish_sensors(self) -> None:
-        """Encoder (and gyro) frames now; a GNSS epoch when one is delivered."""
-        p, emu = self.plant, self.emu
+        """Encoder (and gyro) frames now (unless the card runs on its own clock); a GNSS
+        epoch when one is delivered."""
+        p = self.plant
+        if self.card is None:
+            self._card_cycle(self.t, p.theta_l, p.theta_r)
+        if self.caster is not None:
+            self.caster.tick(self.t)
+        fix = self.sensors.gnss(self.t, p)
+        if fix is not None:
+            self._send_fix(fix)
+
+    def _card_cycle(self, t: float, theta_l: float, theta_r: float) -> None:
+        """One cycle of the encoder card latched at ``t`` (bench time) and these angles."""
+        emu = self.emu
         # encoder-loss: every other cycle is lost on the wire (by cycle number: counting
         # delivered samples instead would stop advancing and lose every cycle)
         self._enc_cycles += 1
@@ -356,20 +372,15 @@ class Bench:
             emu.drop_next(1)
         if self._faulty("encoder-dup"):
             emu.duplicate_next(1)
-        gyro = self.sensors.gyro(p)
+        gyro = self.sensors.gyro(self.plant)
         if not emu.silence:
-            emu.publish(self.t, p.theta_l, p.theta_r, gyro)
+            emu.publish(t, theta_l, theta_r, gyro)
             if self._measure:
                 self.timing.can_sent(time.monotonic())
             if not lost:
                 self.enc_samples += 1
         elif self._measure:
             self.timing.can_paused()
-        if self.caster is not None:
-            self.caster.tick(self.t)
-        fix = self.sensors.gnss(self.t, p)
-        if fix is not None:
-            self._send_fix(fix)
 
     def _send_fix(self, fix: GnssFixSim) -> None:
         if self._faulty("gnss-silence"):
@@ -409,8 +420,19 @@ class Bench:
     def step_plant(self, dt: float) -> None:
         T_l, T_r = self._torques()
         sub = dt / self.nsub
+        if self.card is not None:  # the card's cycles fall between the ticks
+            for i in range(self.nsub):
+                self._plant_step(self.t + i * sub, sub, T_l, T_r)
+            return
         for _ in range(self.nsub):
             self.plant.step(sub, T_l, T_r)
+
+    def _plant_step(self, t: float, h: float, T_l: float, T_r: float) -> None:
+        """One plant step from bench time t, with the card cycles latched within it."""
+        p = self.plant
+        before = (p.theta_l, p.theta_r)
+        p.step(h, T_l, T_r)
+        self.card.span(t, before, t + h, (p.theta_l, p.theta_r), self._card_cycle)
 
     def stream_truth(self, path: Path) -> None:
         """Stream the true plant state to ``path`` (.npz at the end; OSError now if the
@@ -482,7 +504,7 @@ class Bench:
                     timing.plant_step(tk.lateness, tk.skipped, dt_p)
                     # the plant up to now first: the card latches the counts at the
                     # time it stamps them (docs/realtime.md)
-                    plant_t = self._advance_plant(tk.now - t0 - plant_t, dt_p) + plant_t
+                    plant_t += self._advance_plant(plant_t, tk.now - t0 - plant_t, dt_p)
                 self.t = tk.now - t0
                 if self.t >= duration:
                     self.stopped_by = "duration"
@@ -495,7 +517,7 @@ class Bench:
         finally:
             clock.close()
 
-    def _advance_plant(self, elapsed: float, dt_p: float) -> float:
+    def _advance_plant(self, t: float, elapsed: float, dt_p: float) -> float:
         """Integrate the plant over the wall time since its last step (steps of at most
         2 plant periods), so that its angles are those of the time the card stamps; a
         stall of more than 50 periods is caught up to that much only. Returns the time
@@ -505,9 +527,13 @@ class Bench:
         n = min(50, math.ceil(elapsed / (2.0 * dt_p) - 1e-9))
         h = min(elapsed / n, 2.0 * dt_p)
         T_l, T_r = self._torques()
-        step = self.plant.step
-        for _ in range(n):
-            step(h, T_l, T_r)
+        if self.card is not None:
+            for i in range(n):
+                self._plant_step(t + i * h, h, T_l, T_r)
+        else:
+            step = self.plant.step
+            for _ in range(n):
+                step(h, T_l, T_r)
         return n * h if n * h < elapsed else elapsed
 
     def save_truth(self) -> str:

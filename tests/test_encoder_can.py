@@ -427,3 +427,28 @@ def test_udp_multicast_across_processes():
                                                     abs=3 * Q)
     assert first[3] < 0 < card.raw_l  # the left counter wrapped through 2**32 on the way
     assert card.yaw_rate == pytest.approx(0.25, abs=1e-6)
+
+
+def test_take_sample_gives_the_card_clock_step_since_the_sample_the_loop_took(card, emu):
+    """The speed trackers differentiate by the card's own clock: a tick that finds no new
+    sample gets 0 (hold), a tick that finds two gets both cycles' step, whatever the
+    tick's own time; reads within one tick (the lockstep barrier) do not split it."""
+    assert math.isnan(card.take_sample())  # nothing yet
+    emu.publish(1.0, 0.0, 0.0)
+    card.read(5.0)
+    assert math.isnan(card.take_sample())  # a first sample has no step
+    assert card.take_sample() == 0.0
+    emu.publish(1.002, Q, Q)
+    card.read(5.0021)
+    card.read(5.0022)  # another read in the same tick brings nothing: the step stays
+    assert card.take_sample() == pytest.approx(0.002, abs=1e-9)
+    card.read(5.004)  # the frame comes just after this tick
+    assert card.take_sample() == 0.0
+    emu.publish(1.004, 2 * Q, 2 * Q)
+    emu.publish(1.0061, 3 * Q, 3 * Q)
+    card.read(5.006)  # two cycles in one tick
+    assert card.take_sample() == pytest.approx(0.0041, abs=1e-9)
+    assert card.theta_l == theta_of(3)
+    emu.publish(1.0081, 4 * Q, 4 * Q)
+    card.read(5.008)
+    assert card.take_sample() == 0.002  # the integer-us step: exactly the nominal period

@@ -153,6 +153,26 @@ def test_lockstep_at_1khz_inner_rate(tmp_path, rate):
     assert np.isfinite(m["e_mean"])
 
 
+def test_encoder_cycles_between_the_ticks_give_no_torque_chatter(tmp_path):
+    """The card on its own clock, 2 % slower than the loop and latched half a cycle off
+    the ticks (sim.encoder_rate), as a real card is: now and then a tick finds no new
+    sample, the samples are 1 ms old and their steps are not the tick's. The speed
+    trackers differentiate by the card's clock, so the torque is as smooth as with one
+    sample latched at each tick (by the tick's dt it had 28 x the torque above 10 Hz:
+    docs/realtime.md). Deterministic: lockstep."""
+    aligned = demo(tmp_path, "aligned", True, "sim.duration=12")
+    card = demo(tmp_path, "card", True, "sim.duration=12", "sim.encoder_rate=490")
+    for m in (aligned, card):
+        assert not m["diverged"] and m["faults"] == [] and m["ss_rms"] <= 0.02
+    assert card["torque_hp_rms"] <= 1.5 * aligned["torque_hp_rms"]
+    files = sorted((tmp_path / "card" / "logs").glob("*.mcap"))
+    steps = [m["theta_dt"] for _t, _s, _n, m in iter_messages(files, topics=["/input"])]
+    held = sum(1 for s in steps if s == 0.0)
+    assert 0.01 * len(steps) <= held <= 0.03 * len(steps)  # 1 tick in 50 found none
+    # the card's own steps (whole us of 1/490 s), never the tick's 2 ms
+    assert all(s == 0.0 or abs(s - 1 / 490) <= 1e-6 for s in steps if s is not None)
+
+
 def test_robot_log_reruns_exactly(tmp_path):
     demo(tmp_path, "r", True, "sim.duration=6")
     log = sorted((tmp_path / "r" / "logs").glob("*.mcap"))[0]
