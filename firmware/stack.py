@@ -43,7 +43,10 @@ class StepInput:
         self.theta_dt = math.nan  # unknown: the speed trackers take dt
 
     def as_dict(self) -> dict[str, Any]:
-        return {f: getattr(self, f) for f in self.FIELDS}
+        d = {f: getattr(self, f) for f in self.FIELDS}
+        if d["theta_dt"] != d["theta_dt"]:
+            d["theta_dt"] = None  # unknown (NaN is no JSON)
+        return d
 
     def load(self, d: dict[str, Any]) -> StepInput:
         for f in self.FIELDS[:-1]:

@@ -417,8 +417,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-figures", action="store_true")
 
 
+def _prewarm() -> None:
+    """Import what the evaluation and the figures need while the lap runs (the demo
+    itself only waits then): matplotlib and scipy take seconds to import."""
+    try:
+        import scipy.spatial  # noqa: F401 - metrics.path_errors
+
+        from tmrctl.host import figures  # noqa: F401 - matplotlib
+    except ImportError:  # reported where it is used
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
-    from tmrctl.host import figures
+    import threading
+
     from tmrctl.host.table import format_table
 
     ap = cliargs.ArgumentParser(prog="tmrctl demo", description=__doc__.splitlines()[0])
@@ -449,6 +461,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{cfg['sim']['terrain']}, {cfg['controller']['type'].upper()}, {mode}"
           + (f", faults {', '.join(a.fault)}" if a.fault else ""), flush=True)
     t0 = time.perf_counter()
+    warm = threading.Thread(target=_prewarm, name="demo-prewarm", daemon=True)
+    warm.start()
     try:
         m = run_demo(cfg, out, a.lockstep, a.fault, sets)
     except DemoFindings as e:
@@ -496,12 +510,16 @@ def main(argv: list[str] | None = None) -> int:
               + ", ".join(f"{x:.1f}" for x in m["safe_stop_latency_ms"]))
     print(f"lap: {m['sim_s']:.1f} s in {wall:.1f} s wall; log dropped {m['log_dropped']} "
           f"records")
+    warm.join()  # no import half done in another thread when the figures fork
+    from tmrctl.host import figures
+
     try:
         (out / "metrics.json").write_text(json.dumps(m, indent=2, default=str) + "\n")
         if a.json:
             Path(a.json).write_text(json.dumps(m, indent=2, default=str) + "\n")
         if not a.no_figures and len(sig["t"]):
-            figures.all_figures({"HIL " + cfg["controller"]["type"].upper(): sig}, out)
+            figures.all_figures({"HIL " + cfg["controller"]["type"].upper(): sig}, out,
+                                jobs=len(os.sched_getaffinity(0)))
     except OSError as e:
         print(f"tmrctl demo: error: cannot write the results: {e}", file=sys.stderr)
         return 1

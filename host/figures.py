@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import multiprocessing
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -111,9 +112,31 @@ def torques(runs: Mapping[str, Signals], path: Path) -> Path:
     return _save(fig, path)
 
 
-def all_figures(runs: Mapping[str, Signals], out: Path) -> list[Path]:
-    """Write every figure of a run (or of several runs overlaid) into ``out``."""
+FIGURES = (("trajectory.png", trajectory), ("tracking_xy.png", tracking),
+           ("slip.png", slip), ("wheel_speeds.png", wheels), ("torques.png", torques))
+_RUNS: Mapping[str, Signals] = {}  # the runs a forked worker draws (inherited, not sent)
+
+
+def _draw(i: int, path: Path) -> Path:
+    return FIGURES[i][1](_RUNS, path)
+
+
+def all_figures(runs: Mapping[str, Signals], out: Path, jobs: int = 1) -> list[Path]:
+    """Write every figure of a run (or of several runs overlaid) into ``out``; with
+    ``jobs`` > 1 in as many forked processes (matplotlib spends a second or more on the
+    text and ticks of each figure, the same in each process)."""
+    global _RUNS
     out.mkdir(parents=True, exist_ok=True)
-    return [trajectory(runs, out / "trajectory.png"), tracking(runs, out / "tracking_xy.png"),
-            slip(runs, out / "slip.png"), wheels(runs, out / "wheel_speeds.png"),
-            torques(runs, out / "torques.png")]
+    paths = [out / name for name, _ in FIGURES]
+    jobs = min(jobs, len(FIGURES))
+    if jobs <= 1 or "fork" not in multiprocessing.get_all_start_methods():
+        return [draw(runs, p) for (_, draw), p in zip(FIGURES, paths, strict=True)]
+    _RUNS = runs
+    try:
+        # the slowest (three panels) first, so that it does not come last
+        order = [1, 2, 0, 3, 4]
+        with multiprocessing.get_context("fork").Pool(jobs) as pool:
+            done = pool.starmap(_draw, [(i, paths[i]) for i in order], chunksize=1)
+    finally:
+        _RUNS = {}
+    return [done[order.index(i)] for i in range(len(FIGURES))]
