@@ -75,6 +75,10 @@ def rt_vs_lockstep(tmp: Path, runs: int, sets: list[str]) -> None:
           + " (target <= 1.5)", flush=True)
 
 
+def cfg_rate(sets: list[str]) -> float:
+    return float(config.load(overrides=sets)["controller"]["inner_rate"])
+
+
 def e2e(tmp: Path, runs: int, sets: list[str]) -> None:
     walls, speeds, laps = [], [], []
     for k in range(runs):
@@ -89,13 +93,18 @@ def e2e(tmp: Path, runs: int, sets: list[str]) -> None:
             return
         m = json.loads((out / "metrics.json").read_text())
         speed = float(re.search(r"the loop ran ([\d.]+) x", p.stdout).group(1))
+        run_wall = float(re.search(r"; ([\d.]+) s wall in all", p.stdout).group(1))
         lap = m["sim_s"]
+        loop = m["lap_ticks"] / cfg_rate(sets) / speed  # the running ticks' share
         walls.append(wall)
         speeds.append(speed)
         laps.append(lap)
         print(f"lockstep demo {k + 1}: lap {lap:.1f} s in {wall:.1f} s wall end to end "
               f"(start-up, lap, evaluation, figures) = {lap / wall:.2f} x real time "
-              f"(target >= 5); the loop alone {speed:.1f} x", flush=True)
+              f"(target >= 5); the loop alone {speed:.1f} x; of the wall: the lap's ticks "
+              f"{loop:.1f} s, the rest of the bench run, start-ups, shutdowns and the "
+              f"evaluation {run_wall - loop:.1f} s, the command's imports and the figures "
+              f"{wall - run_wall:.1f} s", flush=True)
     med = statistics.median(lap / w for lap, w in zip(laps, walls, strict=True))
     print(f"lockstep demo end to end: median {med:.2f} x real time over {runs} runs, loop "
           f"alone median {statistics.median(speeds):.1f} x", flush=True)
