@@ -307,15 +307,17 @@ def evaluate(cfg: dict[str, dict[str, Any]], out: Path, truth_path: Path,
         "t", "x_d", "y_d", "phi_d", "T_l", "T_r", "s_l_hat", "s_r_hat", "w_l_ref", "w_r_ref",
         "flags", "x_hat", "y_hat")}
     events, recorder = [], {}
+    cols = [(rows[k].append, {"x_hat": "x", "y_hat": "y"}.get(k, k)) for k in rows]
+    nan = float("nan")
     for topic, _schema, _t, msg in iter_messages(mcaps, topics=["/tick", "/events",
                                                                    "/recorder"]):
         if topic == "/tick":
             if not msg["flags"] & FLAG_RUNNING:
                 continue
-            for k in rows:
-                src = {"x_hat": "x", "y_hat": "y"}.get(k, k)
-                v = msg.get(src)
-                rows[k].append(float("nan") if v is None else float(v))
+            get = msg.get
+            for append, src in cols:
+                v = get(src)
+                append(nan if v is None else float(v))
         elif topic == "/events":
             events.append(msg)
         else:
