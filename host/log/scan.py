@@ -247,14 +247,7 @@ def _scan_file(path: Path, wanted: set[str] | None, start_ns: int | None,
         f.seek(len(MAGIC))
         try:
             while True:
-                head = f.read(9)
-                if not head:
-                    raise _Cut("file ends without a footer")
-                if len(head) < 9:
-                    raise _Cut("file ends inside a record header")
-                op, n = _REC.unpack(head)
-                if n > MAX_RECORD:
-                    raise _Cut(f"record of {n} bytes (damaged length)")
+                op, n = _record_header(f)
                 if op == _OP_CHUNK:
                     fixed = _read(f, _CHUNK.size)
                     c_start, c_end, usize, crc, clen = _CHUNK.unpack(fixed)
@@ -398,6 +391,19 @@ def read_metadata(path: str | os.PathLike) -> dict[str, dict[str, str]]:
     return out
 
 
+def _record_header(f: IO[bytes]) -> tuple[int, int]:
+    """(opcode, length) of the next record; _Cut at the file's end or a damaged length."""
+    rec = f.read(9)
+    if not rec:
+        raise _Cut("file ends without a footer")
+    if len(rec) < 9:
+        raise _Cut("file ends inside a record header")
+    op, n = _REC.unpack(rec)
+    if n > MAX_RECORD:
+        raise _Cut(f"record of {n} bytes (damaged length)")
+    return op, n
+
+
 def _walk_metadata(f: IO[bytes], out: dict[str, dict[str, str]], stop_at_data: bool
                    ) -> int | None:
     """Collect metadata records into ``out``, seeking over everything else; with
@@ -405,14 +411,7 @@ def _walk_metadata(f: IO[bytes], out: dict[str, dict[str, str]], stop_at_data: b
     None at the end of the data section; raises _Cut at damage."""
     f.seek(len(MAGIC))
     while True:
-        rec = f.read(9)
-        if not rec:
-            raise _Cut("file ends without a footer")
-        if len(rec) < 9:
-            raise _Cut("file ends inside a record header")
-        op, n = _REC.unpack(rec)
-        if n > MAX_RECORD:
-            raise _Cut(f"record of {n} bytes (damaged length)")
+        op, n = _record_header(f)
         if op == _OP_METADATA:
             body = _read(f, n)
             name, o = _str(body, 0)
