@@ -31,7 +31,7 @@ from pathlib import Path
 
 from tmrctl.firmware import config
 from tmrctl.host.demo import run_demo
-from tmrctl.host.mcaplog import iter_messages
+from tmrctl.host.log.mcap_log import iter_messages
 
 
 def anatomy(out: Path, period: float) -> tuple[float, float]:

@@ -21,7 +21,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from tmrctl.firmware.metrics import HP_CUTOFF, high_pass  # noqa: E402
-from tmrctl.host.mcaplog import iter_messages  # noqa: E402
+from tmrctl.host.log.mcap_log import iter_messages  # noqa: E402
 
 STATUS_ID = 0x182  # ENCODER_STATUS: one per card cycle
 
