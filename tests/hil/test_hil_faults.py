@@ -298,7 +298,7 @@ def test_gnss_single_for_3s_degrades_then_stops_after_the_timeout(bench):
     run = bench(f"gnss-single@{T_FAULT}:3")
     (d0, d1), = degraded_spells(run)
     (deg,) = run.to("DEGRADED")
-    assert "quality 1" in deg["reason"]
+    assert "quality single" in deg["reason"]
     assert T_FAULT < d0 <= T_FAULT + GNSS_LATENCY + 0.1  # the first single fix degrades
     (cs,) = run.to("CONTROLLED_STOP")
     assert "GNSS degraded" in cs["reason"]
