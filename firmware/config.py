@@ -270,7 +270,6 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "gnss_degraded_timeout": K(2.0, 0.0, 60.0, "run on odometry this long, s"),
         "tracking_error_limit": K(1.0, 0.01, 100.0, "tracking error limit, m"),
         "torque_saturation_limit": K(1.0, 0.01, 60.0, "torque at its limit this long, s"),
-        "max_wheel_accel": K(100.0, 1.0, 10000.0, "sprocket speed reference rate, rad/s^2"),
         "controlled_stop_decel": K(1.0, 0.05, 10.0, "controlled stop: deceleration of the "
                                    "speed references to standstill, m/s^2"),
         "standstill_speed": K(0.02, 0.001, 0.5, "standstill: encoder track speeds at or "

@@ -78,13 +78,11 @@ def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
 
 
 def safety_limits(cfg: dict[str, dict[str, Any]]) -> SafetyLimits:
-    s, r = cfg["safety"], cfg["robot"]
+    s = cfg["safety"]
     return SafetyLimits(encoder_stale_ticks=s["encoder_stale_ticks"],
                         gnss_degraded_timeout_s=max(1e-3, s["gnss_degraded_timeout"]),
                         tracking_error_limit_m=s["tracking_error_limit"],
                         torque_saturation_limit_s=s["torque_saturation_limit"],
-                        max_wheel_speed=r["wheel_speed_max"],
-                        max_wheel_accel=s["max_wheel_accel"], max_torque=r["torque_max"],
                         controlled_stop_decel=s["controlled_stop_decel"],
                         standstill_speed_mps=s["standstill_speed"],
                         standstill_hold_s=s["standstill_hold"],

@@ -188,9 +188,6 @@ class SafetyLimits:
     gnss_max_age_s: float = 0.5  # a GNSS fix older than this counts as lost
     tracking_error_limit_m: float = 1.0
     torque_saturation_limit_s: float = 1.0
-    max_wheel_speed: float = 25.0  # rad/s
-    max_wheel_accel: float = 100.0  # rad/s^2
-    max_torque: float = 10.0  # N m
     controlled_stop_decel: float = 1.0  # m/s^2, the loop's speed-reference ramp to zero
     standstill_speed_mps: float = 0.02  # track speed at or below this counts as still
     standstill_hold_s: float = 0.04  # ... for this long: standstill
@@ -215,9 +212,6 @@ class SafetyLimits:
             "gnss_max_age_s",
             "tracking_error_limit_m",
             "torque_saturation_limit_s",
-            "max_wheel_speed",
-            "max_wheel_accel",
-            "max_torque",
             "controlled_stop_decel",
             "standstill_speed_mps",
             "standstill_hold_s",
@@ -265,7 +259,7 @@ class SupervisorInputs:
         self.plc_drive_ready = False
         self.tracking_error_m = 0.0  # m, path-tracking error
         self.any_nan = False  # a NaN anywhere in the estimate or the commands
-        self.torque_saturated = False  # a torque command hit max_torque this tick
+        self.torque_saturated = False  # a torque command hit robot.torque_max this tick
         self.trajectory_done = False
         self.track_speed_mps = 0.0  # max |r w| of the two tracks, from the encoders
         self.brake_engaged = True  # the PLC status reports the holding brakes applied

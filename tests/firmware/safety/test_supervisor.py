@@ -518,8 +518,8 @@ def test_stop_latency_records():
 def test_limits_validation():
     with pytest.raises(ValueError, match="encoder_stale_ticks"):
         SafetyLimits(encoder_stale_ticks=0)
-    with pytest.raises(ValueError, match="max_torque"):
-        SafetyLimits(max_torque=math.nan)
+    with pytest.raises(ValueError, match="controlled_stop_decel"):
+        SafetyLimits(controlled_stop_decel=math.nan)
     with pytest.raises(ValueError, match="gnss_min_quality"):
         SafetyLimits(gnss_min_quality=Quality.NONE)
 
