@@ -9,7 +9,7 @@ controller between them), each a compiled function over a float64 state array.
 
 There is still one control law: the twin takes every parameter and every initial state
 from the firmware's own objects, built by ``sim.build`` from the run's config, and
-tests/test_batch_engine.py holds every metric of a run equal to the object path's
+tests/hil/test_batch_engine.py holds every metric of a run equal to the object path's
 (within 1e-6 relative; in practice bit for bit: the same IEEE operations in the same
 order, no fast-math). Whatever the twin does not implement is refused by
 :func:`unsupported`, and the caller runs that config on the object path.

@@ -7,7 +7,7 @@ start, commission. A start is a request here and a field of the next tick's step
 (:attr:`~tmrctl.firmware.control.step.StepInput.start`): the controller is attached at the
 start of that tick, so that a recorded run can be recomputed exactly. Nothing here
 touches the file system in the loop thread (trajectory files load in
-firmware/trajectory_loader.py; an approach is planned in a short-lived thread).
+firmware/runtime/trajectory_loader.py; an approach is planned in a short-lived thread).
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ class Operator:
         self.run_length = math.inf  # a run ends after reference.run_length(path, sim.duration)
         self.t_start = 0.0
         self._pending_start: reference.Trajectory | None = None
-        # trajectory files: loaded off the loop thread (firmware/trajectory_loader.py)
+        # trajectory files: loaded off the loop thread (firmware/runtime/trajectory_loader.py)
         self.loader = TrajectoryLoader(svc["trajectory_dir"], cfg["trajectory"]["speed"])
         self._preloaded: dict[str, reference.Trajectory] = {}  # autostart, before the loop
         self.load_outcome: dict[str, Any] | None = None  # how the last file start ended

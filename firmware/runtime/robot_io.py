@@ -35,7 +35,7 @@ class RobotIO:
         self.period = period
         self.lockstep = lockstep
         self.clock: Any = None  # lockstep: the SocketLockstepClock, bound by the service
-        self.field = field  # receiver check and NTRIP corrections (firmware/gnss_field.py)
+        self.field = field  # receiver check and NTRIP corrections (firmware/devices/gnss/field.py)
         self.inp = StepInput()
         self.sin = SupervisorInputs()
         self.sin.inner_period_s = period

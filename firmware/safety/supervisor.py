@@ -128,7 +128,7 @@ class State(enum.Enum):
     SAFE_STOP = "SAFE_STOP"
     CONTROLLED_STOP = "CONTROLLED_STOP"
     FAULT = "FAULT"
-    COMMISSIONING = "COMMISSIONING"  # jog, encoder check, torque test (firmware/commissioning.py)
+    COMMISSIONING = "COMMISSIONING"  # jog, encoder check, torque test (safety/commissioning.py)
 
 
 class Mode(enum.IntEnum):

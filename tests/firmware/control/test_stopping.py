@@ -1,4 +1,4 @@
-"""The controlled stop's speed-reference ramp (firmware/stopping.py)."""
+"""The controlled stop's speed-reference ramp (firmware/safety/stopping.py)."""
 
 import math
 

@@ -233,7 +233,7 @@ def test_hostile_caster_does_not_disturb_the_loop(tmp_path):
     try:
         rig.start_service()
         rig.wait_state("DISARMED", timeout=15)
-        shares = []  # as tests/test_service_timing.py: up to three 5 s windows
+        shares = []  # as tests/firmware/runtime/test_service_timing.py: up to three 5 s windows
         for _ in range(3):
             before = rig.request("status")["status"]["timing"]
             time.sleep(5.0)

@@ -1,7 +1,7 @@
 """Nothing the operator hands to ``start`` blocks the loop (issue 11, findings 4, 10).
 
 The service runs as its own process against the in-test bench (S7 peer, CAN card on
-udp_multicast, GNSS on a pty; tests/service_rig.py). A FIFO and a 10^6-row CSV are
+udp_multicast, GNSS on a pty; tests/rigs/service_rig.py). A FIFO and a 10^6-row CSV are
 handed to ``start``: the loop keeps its ticks while the file is dealt with, and
 ``status`` keeps answering within 100 ms. Had the load run on the loop thread (as it
 did), the loop would stop for seconds: thousands of skipped ticks, and no reply at all.
