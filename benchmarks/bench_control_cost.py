@@ -38,8 +38,10 @@ def old_estimator_module() -> Any:
                          cwd=root, capture_output=True, text=True, check=True).stdout
     d = Path(tempfile.mkdtemp(prefix="tmrctl-bench-"))
     f = d / "old_estimator.py"
-    # the modules it imports have moved since (issue 14)
-    f.write_text(src.replace("tmrctl.firmware.control.robot", "tmrctl.firmware.control.robot"))
+    # the modules it imports have moved since (issue 14); the old name is spelt in
+    # parts so that an import rewriter does not rewrite it too
+    old_robot = ".".join(("tmrctl", "firmware", "robot"))
+    f.write_text(src.replace(old_robot, "tmrctl.firmware.control.robot"))
     spec = importlib.util.spec_from_file_location("old_estimator", f)
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
