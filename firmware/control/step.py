@@ -8,11 +8,12 @@ observer, the reference, the upper and both lower controllers (or the controlled
 speed ramp), the supervisor's torque scale, the NaN guard and the torque clamp.
 
 Inputs per inner tick (``StepInput``): the time and measured dt, both sprocket angles
-(from the encoder counter card), the gyro yaw rate if any, the GNSS fix delivered this
-tick if any (its arrival time; the estimator subtracts the configured latency), and, in
-simulation with ideal sensing only, the true state instead; then the command part: a
-trajectory to start with its initial heading, the supervisor's mode and torque scale,
-whether the drives are reachable, and direct torques (commissioning).
+(from the encoder counter card) and the card-clock step of that sample (``theta_dt``: 0
+when the tick brought no new sample, NaN when unknown), the gyro yaw rate if any, the GNSS
+fix delivered this tick if any (its arrival time; the estimator subtracts the configured
+latency), and, in simulation with ideal sensing only, the true state instead; then the
+command part: a trajectory to start with its initial heading, the supervisor's mode and
+torque scale, whether the drives are reachable, and direct torques (commissioning).
 
 The step is two halves, :meth:`ControlStack.estimate` and :meth:`ControlStack.control`,
 ``step`` being both: the loop service calls the supervisor between them, so that it
@@ -48,7 +49,7 @@ class StepInput:
 
     FIELDS = ("t", "dt", "theta_l", "theta_r", "gyro", "fix", "fix_t", "fix_e", "fix_n",
               "fix_ve", "fix_vn", "fix_heading", "ideal", "x", "y", "phi", "w_l", "w_r",
-              "v_x", "w")
+              "v_x", "w", "theta_dt")
     COMMAND = ("start", "heading0", "mode", "torque_scale", "drives_reachable", "direct",
                "T_direct_l", "T_direct_r")
     __slots__ = FIELDS + COMMAND
@@ -60,6 +61,7 @@ class StepInput:
         self.fix = False
         self.fix_ve = self.fix_vn = self.fix_heading = None
         self.ideal = False
+        self.theta_dt = NAN  # unknown: the speed trackers take dt
         self.start: Trajectory | None = None  # a trajectory to start at this tick
         self.heading0 = NAN  # its initial heading (NaN: the estimate's, or the path's)
         self.mode = RUN  # the supervisor's Mode
@@ -69,11 +71,16 @@ class StepInput:
         self.T_direct_l = self.T_direct_r = 0.0
 
     def as_dict(self) -> dict[str, Any]:
-        return {f: getattr(self, f) for f in self.FIELDS}
+        d = {f: getattr(self, f) for f in self.FIELDS}
+        if d["theta_dt"] != d["theta_dt"]:
+            d["theta_dt"] = None  # unknown (NaN is no JSON)
+        return d
 
     def load(self, d: dict[str, Any]) -> StepInput:
-        for f in self.FIELDS:
+        for f in self.FIELDS[:-1]:
             setattr(self, f, d[f])
+        v = d.get("theta_dt")  # logs from before it was recorded: unknown
+        self.theta_dt = NAN if v is None else v
         return self
 
 
@@ -196,8 +203,8 @@ class ControlStack:
             out.fix_rejected = False
         else:
             dt = i.dt
-            wl = self.trk_l.update(dt, i.theta_l)
-            wr = self.trk_r.update(dt, i.theta_r)
+            wl = self.trk_l.update(dt, i.theta_l, i.theta_dt)
+            wr = self.trk_r.update(dt, i.theta_r, i.theta_dt)
             est = self.est
             gy = i.gyro
             est.propagate(i.t, dt, wl, wr, gy)

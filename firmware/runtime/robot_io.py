@@ -80,6 +80,7 @@ class RobotIO:
         inp, sin = self.inp, self.sin
         inp.t, inp.dt = t, dt
         inp.theta_l, inp.theta_r = enc.theta_l, enc.theta_r
+        inp.theta_dt = enc.take_sample()  # the card's clock, not the tick's (realtime.md)
         inp.gyro = enc.yaw_rate if enc.gyro_fresh(now) else None
         inp.fix = False
         self._fix_t_before = self.fix_t
