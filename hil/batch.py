@@ -902,10 +902,16 @@ def closed_loop(table: np.ndarray, n: int, dt: float, nsub: int, ideal: bool,
 
 def unsupported(cfg: dict[str, dict[str, Any]]) -> str | None:
     """Why the batch engine cannot run this config (the caller uses the object path), or
-    None. The engine implements the terrain plant, ideal and RTK sensing (gyro or not,
-    dual-antenna heading or not, any latency) and both controllers, on any trajectory."""
+    None. The engine implements the terrain plant, ideal sensing and both controllers, on
+    any trajectory. Its estimator group (``est_propagate``, ``est_correct_gnss``) is the
+    fixed-gain filter of before the firmware's EKF (issue 13) and is not used: RTK runs
+    take the object path until the EKF is ported."""
     if cfg["sim"]["plant"] != "terrain":
         return f"the {cfg['sim']['plant']} plant (a slip expression)"
+    if cfg["sim"]["sensing"] != "ideal":
+        # the twin's estimator group is the fixed-gain filter the firmware had before its
+        # EKF (issue 13); until the EKF is ported, RTK runs take the object path
+        return "RTK sensing: the firmware's EKF estimator is not ported to the engine"
     return None
 
 
@@ -1075,7 +1081,8 @@ def _stack_arrays(sc: sim.Scenario) -> dict[str, np.ndarray]:
         K_STARTED]] = (isinstance(ctrl.upper, IntegralSlidingModeKinematics),
                        ctrl.observer is not None, ctrl.outer_every, ctrl.tick, ctrl.t_outer,
                        ctrl.w_l_ref, ctrl.w_r_ref, ctrl.T_l, ctrl.T_r, ctrl._started)
-    es, eh = _estimator_arrays(stk.est)
+    # ideal sensing never reaches the estimator (unsupported() keeps RTK off the engine)
+    es, eh = np.zeros(E_N), np.zeros((9, stk.est._hn))
     return {"st": st, "kc": kc, "es": es, "eh": eh, "trl": _tracker_array(stk.trk_l),
             "trr": _tracker_array(stk.trk_r), "u": _upper_array(ctrl.upper),
             "ll": _lower_array(ctrl.lower_l), "lr": _lower_array(ctrl.lower_r),

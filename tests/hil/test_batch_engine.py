@@ -98,7 +98,29 @@ def test_twin_draws_the_noise_of_python_random():
         assert batch.rng_random(mt, rs) == r.random()
 
 
-@pytest.mark.parametrize("name,over", CASES, ids=[c[0] for c in CASES])
+def _sensing(over: dict) -> str:
+    return over.get("sim", {}).get("sensing", "ideal")
+
+
+# the engine's estimator group is the fixed-gain filter of before the firmware's EKF
+# (issue 13): until the EKF is ported, RTK runs take the object path
+ENGINE_CASES = [c for c in CASES if _sensing(c[1]) == "ideal"]
+RTK_CASES = [c for c in CASES if _sensing(c[1]) == "rtk"]
+
+
+@pytest.mark.parametrize("name,over", RTK_CASES[:2], ids=[c[0] for c in RTK_CASES[:2]])
+def test_rtk_runs_take_the_object_path_until_the_ekf_is_ported(name, over):
+    cfg = _cfg(name, over)
+    assert "EKF" in batch.unsupported(cfg)
+    with pytest.raises(batch.Unsupported):
+        batch.run(cfg)
+    m, engine = campaign.evaluate(cfg, name)
+    assert engine.startswith("object: ") and "EKF" in engine
+    _, m_obj = simcmd.run_one(cfg, "x", progress=False)
+    assert all(_close(m[k], m_obj[k]) for k in m if k != "wall_s")
+
+
+@pytest.mark.parametrize("name,over", ENGINE_CASES, ids=[c[0] for c in ENGINE_CASES])
 def test_engine_equals_the_object_path(name, over):
     cfg = _cfg(name, over)
     assert batch.unsupported(cfg) is None
@@ -127,7 +149,7 @@ def test_engine_equals_the_object_path(name, over):
 def test_engine_follows_a_csv_path(tmp_path: Path):
     path = tmp_path / "path.csv"
     path.write_text("x,y\n0,0\n3,0\n5,2\n5,5\n2,6\n")
-    cfg = config.load(base={"sim": {"trajectory": str(path), "sensing": "rtk"},
+    cfg = config.load(base={"sim": {"trajectory": str(path), "sensing": "ideal"},
                             "trajectory": {"speed": 0.6}})
     _, m_obj = simcmd.run_one(cfg, "csv", progress=False)
     m_eng = batch.evaluate(cfg)
@@ -140,7 +162,7 @@ runs = 2
 seed = 3
 controllers = ["smc"]
 [base]
-sim = { sensing = "rtk", duration = 5.5 }
+sim = { sensing = "ideal", duration = 5.5 }
 [vary]
 "sim.terrain" = { dist = "choice", values = ["lawn", "mud"] }
 [[variant]]
