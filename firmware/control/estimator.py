@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 
-from tmrctl.firmware.control.robot import G, wrap_angle
+from tmrctl.firmware.control.robot import icr_offset, wrap_angle
 
 
 class WheelSpeedTracker:
@@ -214,10 +214,7 @@ class PoseEstimator:
             dth = we * dt  # d phi / d u: the steering efficiency scales the encoder rate
         fw = abs(w)
         v = ve * (self.speed_scale + self.speed_turn * fw)
-        eps = self.L * v * abs(w) / (2.0 * self.mu_t * G)  # eq 2 (corrected)
-        lim = 0.5 * self.L
-        eps = lim if eps > lim else (-lim if eps < -lim else eps)
-        vym = -w * eps  # eq 8
+        vym = -w * icr_offset(v, w, self.L, self.mu_t)  # eqs 2 and 8
         vy = vym
         c, s = math.cos(self.phi), math.sin(self.phi)
         dx = (v * c - vy * s) * dt
