@@ -170,6 +170,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                               doc="bench: that encoder counts backwards (to test tmrctl "
                               "commission encoders)"),
         "lifted": K(False, doc="bench: tracks off the ground (tmrctl commission torque)"),
+        "encoder_rate": K(0.0, 0.0, 20000.0, "bench: the encoder card's cycle rate on its "
+                          "own clock, half a cycle off the ticks, Hz "
+                          "(hil/peers/encoder/card_clock.py); 0: one cycle latched with each "
+                          "inner tick"),
         "seed": K(1, 0, 2**31 - 1, "random seed of the sensor noise"),
         "initial_offset": K([0.0, 0.1, 0.0], length=3,
                             doc="initial pose offset from the reference start, body frame "
@@ -280,7 +284,6 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "gnss_degraded_timeout": K(2.0, 0.0, 60.0, "run on odometry this long, s"),
         "tracking_error_limit": K(1.0, 0.01, 100.0, "tracking error limit, m"),
         "torque_saturation_limit": K(1.0, 0.01, 60.0, "torque at its limit this long, s"),
-        "max_wheel_accel": K(100.0, 1.0, 10000.0, "sprocket speed reference rate, rad/s^2"),
         "controlled_stop_decel": K(1.0, 0.05, 10.0, "controlled stop: deceleration of the "
                                    "speed references to standstill, m/s^2"),
         "standstill_speed": K(0.02, 0.001, 0.5, "standstill: encoder track speeds at or "
