@@ -36,8 +36,8 @@ import numpy as np
 from numba import njit
 
 from tmrctl.firmware import metrics
-from tmrctl.firmware.control import estimator as estimator_mod
 from tmrctl.firmware.control import kinematic as upper_mod
+from tmrctl.firmware.control import robot as robot_mod
 from tmrctl.firmware.control.kinematic import IntegralSlidingModeKinematics
 from tmrctl.firmware.control.speed_loops import SuperTwistingSpeedLoop
 from tmrctl.hil import plant as plant_mod
@@ -425,11 +425,7 @@ def est_propagate(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, dt: 
         dth = we * dt
     fw = abs(w)
     v = ve * (es[E_SSCALE] + es[E_STURN] * fw)
-    L = es[E_L]
-    eps = L * v * abs(w) / (2.0 * es[E_MUT] * es[E_G])
-    lim = 0.5 * L
-    eps = lim if eps > lim else (-lim if eps < -lim else eps)
-    vym = -w * eps
+    vym = -w * icr_offset(v, w, es[E_L], es[E_MUT], es[E_G])  # eqs 2 and 8
     vy = vym
     phi = es[E_PHI]
     c, s = math.cos(phi), math.sin(phi)
@@ -1272,7 +1268,7 @@ def _estimator_arrays(est: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     for i, name in fields:
         es[i] = float(getattr(est, name))
     es[E_LFT], es[E_LFE], es[E_LFN] = est._last_fix
-    es[E_G] = estimator_mod.G
+    es[E_G] = robot_mod.G  # the estimator's eq 2 is robot.icr_offset
     es[E_TWO] = 2.0
     ek = np.array([est._acc, est._a_f], dtype=float).reshape(2, 11)
     eP = np.array(est.P, dtype=float).reshape(6, 6)
