@@ -21,7 +21,9 @@ call of the compiled loop. The metrics are ``tmrctl.firmware.metrics.compute`` o
 recorded signals, as in `tmrctl sim`.
 
 The estimator is one group of functions (``tracker_update``, ``est_propagate``,
-``est_correct_gnss`` and ``estimate``), so that a new estimator is ported in one place.
+``est_correct_gnss``, ``est_fuse`` and ``estimate``: the firmware's error-state EKF), so
+that a new estimator is ported in one place. Where CPython's ``math`` differs from libm
+in the last bit, the twin computes as CPython does (``hypot``, ``sq``).
 """
 
 from __future__ import annotations
