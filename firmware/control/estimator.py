@@ -110,7 +110,7 @@ class PoseEstimator:
                  "gnss_v_enc", "_hn", "_last_fix", "P", "_t_f", "_a_f", "_acc",
                  "pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
                  "speed_rw", "turn_rw", "odo_along", "odo_across", "yaw_rel", "odo_turn",
-                 "side_rel")
+                 "side_rel", "_fix_var")
 
     HIST = 128  # the shortest pose history, ticks
     NOISE_KEYS = ("pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
@@ -130,6 +130,7 @@ class PoseEstimator:
         self.r, self.b, self.L, self.mu_t = r, b, L, mu_t
         self.has_gyro = has_gyro
         self.pos_sigma, self.vel_sigma, self.heading_sigma = pos_sigma, vel_sigma, heading_sigma
+        self._fix_var = pos_sigma * pos_sigma  # this fix's position variance, m^2
         self.gyro_arw, self.bias_rw, self.speed_rw = gyro_arw, bias_rw, speed_rw
         self.turn_rw = turn_rw
         self.odo_along, self.odo_across, self.yaw_rel = odo_along, odo_across, yaw_rel
@@ -359,13 +360,19 @@ class PoseEstimator:
 
     def correct_gnss(self, t_fix: float, e: float, n: float, v_e: float | None = None,
                      v_n: float | None = None, heading: float | None = None,
-                     gate: float = 0.5) -> bool:
+                     gate: float = 0.5, std: float = math.nan) -> bool:
         """Apply one GNSS fix measured at t_fix (ENU metres; velocity in m/s; heading rad).
+
+        ``std`` is the fix's own 1-sigma horizontal error (the receiver's GST, m): a fix
+        worse than ``pos_sigma`` (RTK float, DGPS) weighs as what it is; NaN or anything
+        smaller: ``pos_sigma``.
 
         Returns False when the fix is rejected by the innovation gate (e.g. a multipath
         jump), True when it was applied. After ``reinit_after`` fixes in a row are rejected,
         GNSS is trusted again and the position re-initialised from the fix.
         """
+        self._fix_var = std * std if std > self.pos_sigma and std < math.inf \
+            else self.pos_sigma ** 2
         if not (math.isfinite(t_fix) and math.isfinite(e) and math.isfinite(n)) or any(
                 v is not None and not math.isfinite(v) for v in (v_e, v_n, heading)):
             # NaN passes the gate below (every comparison with NaN is False): refuse it
@@ -404,7 +411,7 @@ class PoseEstimator:
             P = self.P
             for i in range(_N):
                 P[_X][i] = P[i][_X] = P[_Y][i] = P[i][_Y] = 0.0
-            P[_X][_X] = P[_Y][_Y] = self.pos_sigma ** 2
+            P[_X][_X] = P[_Y][_Y] = self._fix_var
             self._t_f, self._a_f = t_fix, acc
             if heading is not None:  # a dual-antenna heading with the first fix
                 self._fuse(t_fix, acc, [], wrap_angle(heading - pp), hst)
@@ -450,7 +457,7 @@ class PoseEstimator:
             if not self.heading_known:
                 # nor may a position innovation turn a heading nobody has measured
                 self._heading_cov(math.sqrt(self.P[_P][_P]))
-        rp = self.pos_sigma ** 2
+        rp = self._fix_var
         for dx, dy in pos:
             if dx is None:
                 continue

@@ -49,7 +49,7 @@ class StepInput:
 
     FIELDS = ("t", "dt", "theta_l", "theta_r", "gyro", "fix", "fix_t", "fix_e", "fix_n",
               "fix_ve", "fix_vn", "fix_heading", "ideal", "x", "y", "phi", "w_l", "w_r",
-              "v_x", "w", "theta_dt")
+              "v_x", "w", "theta_dt", "fix_std")
     COMMAND = ("start", "heading0", "mode", "torque_scale", "drives_reachable", "direct",
                "T_direct_l", "T_direct_r")
     __slots__ = FIELDS + COMMAND
@@ -62,6 +62,7 @@ class StepInput:
         self.fix_ve = self.fix_vn = self.fix_heading = None
         self.ideal = False
         self.theta_dt = NAN  # unknown: the speed trackers take dt
+        self.fix_std = NAN  # the fix's own 1-sigma horizontal error, m (NaN: not given)
         self.start: Trajectory | None = None  # a trajectory to start at this tick
         self.heading0 = NAN  # its initial heading (NaN: the estimate's, or the path's)
         self.mode = RUN  # the supervisor's Mode
@@ -72,15 +73,17 @@ class StepInput:
 
     def as_dict(self) -> dict[str, Any]:
         d = {f: getattr(self, f) for f in self.FIELDS}
-        if d["theta_dt"] != d["theta_dt"]:
-            d["theta_dt"] = None  # unknown (NaN is no JSON)
+        for f in ("theta_dt", "fix_std"):
+            if d[f] != d[f]:
+                d[f] = None  # unknown (NaN is no JSON)
         return d
 
     def load(self, d: dict[str, Any]) -> StepInput:
-        for f in self.FIELDS[:-1]:
+        for f in self.FIELDS[:-2]:
             setattr(self, f, d[f])
-        v = d.get("theta_dt")  # logs from before it was recorded: unknown
-        self.theta_dt = NAN if v is None else v
+        for f in ("theta_dt", "fix_std"):  # logs from before they were recorded: unknown
+            v = d.get(f)
+            setattr(self, f, NAN if v is None else v)
         return self
 
 
@@ -210,7 +213,7 @@ class ControlStack:
             est.propagate(i.t, dt, wl, wr, gy)
             if i.fix:
                 est.correct_gnss(i.fix_t - est.latency, i.fix_e, i.fix_n, i.fix_ve, i.fix_vn,
-                                 i.fix_heading)
+                                 i.fix_heading, std=i.fix_std)
                 out.fix_rejected = est.rejected_in_row > 0
             else:
                 out.fix_rejected = False

@@ -42,7 +42,8 @@ from tmrctl.firmware.devices.base import DeviceError
 from tmrctl.firmware.safety.supervisor import State
 
 MAGIC = b"TMRT"
-VERSION = 3  # 2: TIMING has the wire/own split (cost_wire_us, cost_own_*); 3: INPUT theta_dt
+VERSION = 4  # 2: TIMING has the wire/own split (cost_wire_us, cost_own_*); 3: INPUT theta_dt;
+# 4: INPUT fix_std
 
 # Record types.
 TICK = 1
@@ -176,6 +177,7 @@ INPUT_LAYOUT: tuple[tuple[str, str], ...] = (
     ("heading0", "d"),  # heading set at the start (NaN: the estimate was kept)
     ("T_ctl_l", "d"), ("T_ctl_r", "d"),  # the controller's torques, before the supervisor
     ("theta_dt", "d"),  # card-clock step of the angles' sample (0: none new; NaN: unknown)
+    ("fix_std", "d"),  # the fix's own 1-sigma horizontal error, m (NaN: not given)
 )  # fmt: skip
 INPUT_FIELDS: tuple[str, ...] = tuple(name for name, _ in INPUT_LAYOUT)
 INPUT_STRUCT = _struct(INPUT_LAYOUT)
@@ -330,7 +332,7 @@ class TelemetryPublisher:
                 t, inp.dt, inp.theta_l, inp.theta_r, NAN if gy is None else gy, inp.fix,
                 inp.fix_t, inp.fix_e, inp.fix_n, NAN if ve is None else ve,
                 NAN if vn is None else vn, NAN if hd is None else hd, out.running,
-                out.started, out.heading0, out.T_ctl_l, out.T_ctl_r, inp.theta_dt,
+                out.started, out.heading0, out.T_ctl_l, out.T_ctl_r, inp.theta_dt, inp.fix_std,
             )  # fmt: skip
         except Exception:  # noqa: BLE001 - never raise into the loop
             self.dropped += 2

@@ -23,6 +23,8 @@ from tmrctl.firmware.control.step import StepInput, StepOutput
 from tmrctl.firmware.devices.gnss.quality import Quality, quality_from_name
 from tmrctl.firmware.safety.supervisor import SupervisorInputs
 
+NAN = math.nan
+
 
 class RobotIO:
     """The devices behind two calls per tick; see the module docstring."""
@@ -158,6 +160,8 @@ class RobotIO:
         inp.fix_e, inp.fix_n = fix.east, fix.north
         inp.fix_ve, inp.fix_vn = fix.v_east, fix.v_north
         inp.fix_heading = fix.heading_rad
+        se, sn = fix.std_east, fix.std_north
+        inp.fix_std = NAN if se is None or sn is None else (se if se > sn else sn)
 
     def fix_refused(self, t: float) -> None:
         """The estimator's innovation gate refused this tick's fix (a multipath outlier):

@@ -236,12 +236,12 @@ STEP_INPUT = _obj(
     "so that a run can be recomputed exactly: time and dt (s), sprocket angles (rad), gyro "
     "(rad/s or null), the card-clock step of the angles' sample (theta_dt s: 0 none new "
     "this tick, null unknown), the GNSS fix delivered this tick (fix true: fix_t s, ENU m, "
-    "m/s, "
-    "heading rad or null), and in ideal-sensing simulation the true state used instead.",
+    "m/s, heading rad or null, fix_std its own 1-sigma horizontal error m or null), and in "
+    "ideal-sensing simulation the true state used instead.",
     {**{name: ({"type": "boolean"} if name in ("fix", "ideal") else _NUM_NULL_ANY)
      for name in ("t", "dt", "theta_l", "theta_r", "gyro", "fix", "fix_t", "fix_e", "fix_n",
                   "fix_ve", "fix_vn", "fix_heading", "ideal", "x", "y", "phi", "w_l", "w_r",
-                  "v_x", "w", "theta_dt")},
+                  "v_x", "w", "theta_dt", "fix_std")},
      # written by the robot service only: what it did with its controller this tick
      "running": {"type": "boolean"}, "start": {"type": "boolean"},
      "heading0": _NUM_NULL_ANY, "T_ctl_l": _NUM_NULL_ANY, "T_ctl_r": _NUM_NULL_ANY},

@@ -235,6 +235,36 @@ def test_the_estimators_covariance_follows_its_information():
     assert sd_fix < sd_gap < 0.01 * math.sqrt(2.0)  # more uncertain, then one fix's worth
 
 
+def test_a_fix_weighs_as_its_own_reported_error():
+    # an RTK-float fix (GST 15 cm) 10 cm off pulls the estimate far less than the same fix
+    # taken at the filter's pos_sigma; a std below pos_sigma changes nothing
+    from tmrctl.firmware.control.estimator import PoseEstimator
+
+    def pulled(std: float) -> float:
+        dt = 0.002
+        est = PoseEstimator(0.1, 0.65, 0.681, rate=500.0, history_s=0.25)
+        est.reset(0.0, 0.0, 0.0)
+        w = 1.0 / 0.1
+        for k in range(2000):
+            t = k * dt
+            est.propagate(t, dt, w, w, 0.0)
+            if k % 50 == 0:
+                est.correct_gnss(t - 0.05, t - 0.05, 0.0, 1.0, 0.0)
+        t = 2000 * dt
+        est.propagate(t, dt, w, w, 0.0)
+        y0 = est.y
+        est.correct_gnss(t - 0.05, t - 0.05, 0.10, 1.0, 0.0, std=std)
+        est.propagate(t + dt, dt, w, w, 0.0)
+        for _ in range(200):  # let the blended correction land
+            t += dt
+            est.propagate(t, dt, w, w, 0.0)
+        return est.y - y0
+
+    at_sigma, as_float = pulled(math.nan), pulled(0.15)
+    assert at_sigma > 0.01 and 0.0 < as_float < 0.25 * at_sigma
+    assert pulled(0.001) == at_sigma
+
+
 def test_lockstep_demo_with_a_1_m_gnss_jump(tmp_path):
     # the whole lap of the service on the lockstep bench, a multipath jump of 1 m at 12 s
     # for 1 s (10 fixes), refused by the estimator's gate (before the EKF: 5.7 cm)
