@@ -117,7 +117,9 @@ class Driver:
             if not r.get("ok"):
                 self.refusals.append(f"arm: {r.get('error')}")
         elif state == "ARMED" and st["trajectory"] is None:
-            r = request(self.ctl, "start", trajectory=self.trajectory)
+            # a lap's controlled stop coasts about 1.3 m past the start: the next lap
+            # drives back to it first, as an operator would (start --approach)
+            r = request(self.ctl, "start", trajectory=self.trajectory, approach=True)
             self._next = now + 1.0
             if r.get("ok"):
                 self.laps += 1
@@ -197,10 +199,7 @@ def main() -> int:
                     f'service.telemetry_socket="{work / "tel.sock"}"',
                     f'service.log_dir="{logs}"', f'service.summary_file="{tmp / "summary.json"}"',
                     "service.status_period=1.0", f"record.keep_mb={a.keep_mb}",
-                    "safety.encoder_stale_ticks=10", "service.log_level=warning",
-                    # a controlled stop at the end of a lap coasts ~0.9 m past the start:
-                    # allow the next lap to start from there
-                    "safety.start_distance=2.0"]
+                    "safety.encoder_stale_ticks=10", "service.log_level=warning"]
         svc = subprocess.Popen(_tmrctl("run", "--config", os.devnull,
                                        *sum((["--set", s] for s in svc_sets), [])),
                                stderr=open(tmp / "service_stderr.log", "w"),  # noqa: SIM115

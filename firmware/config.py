@@ -611,6 +611,12 @@ def load(config_file: str | Path | None = None, robot_file: str | Path | None = 
     o = cfg["observer"]
     if o["s_min"] >= o["s_max"]:
         problems.append("observer.s_min must be below observer.s_max")
+    sf = cfg["safety"]
+    if sf["start_distance"] > sf["tracking_error_limit"]:
+        problems.append(f"safety.start_distance: got {sf['start_distance']}; allowed: at most "
+                        f"safety.tracking_error_limit ({sf['tracking_error_limit']}), or a "
+                        "start that far from the path trips the tracking limit in its first "
+                        "tick (farther away: start --approach)")
     problems += address_problems(cfg)
     if problems:
         raise ConfigError(problems)

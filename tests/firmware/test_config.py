@@ -59,3 +59,11 @@ def test_malformed_toml(tmp_path):
     f.write_text("[robot\nm = 1")
     with pytest.raises(config.ConfigError, match="cannot read TOML"):
         config.load(f)
+
+
+def test_a_start_distance_beyond_the_tracking_limit_is_refused():
+    # such a start would trip the tracking limit in its first tick (the soak found it)
+    with pytest.raises(config.ConfigError, match="safety.start_distance.*tracking_error_limit"):
+        config.load(overrides=["safety.start_distance=2.0"])
+    cfg = config.load(overrides=["safety.start_distance=2.0", "safety.tracking_error_limit=3"])
+    assert cfg["safety"]["start_distance"] == 2.0
