@@ -48,8 +48,12 @@ def path_errors(x: np.ndarray, y: np.ndarray, x_d: np.ndarray, y_d: np.ndarray,
 
     Cross-track does not depend on timing: a robot that lags behind on the path has
     none. Where a path crosses itself (the figure-8's centre) the nearest branch is
-    taken, which can only understate the error there."""
-    from scipy.spatial import cKDTree
+    taken, which can only understate the error there.
+
+    The nearest sample is the one a k-d tree over the samples finds; a compiled grid
+    search (``tmrctl.firmware.nearest``) finds it for almost every point and leaves the
+    rest (ties, points far from the path) to the k-d tree itself."""
+    from tmrctl.firmware import nearest
 
     n = len(x)
     if n == 0:
@@ -60,21 +64,25 @@ def path_errors(x: np.ndarray, y: np.ndarray, x_d: np.ndarray, y_d: np.ndarray,
     if ok.sum() < 2:
         return np.hypot(x - x_d, y - y_d), along
     pts = pts[ok]
-    _, i = cKDTree(pts).query(np.stack([x, y], 1))
-    i = np.asarray(i)
-    best = np.full(n, np.inf)
-    p = np.stack([x, y], 1)
-    for j0 in (i - 1, i):  # the segments on either side of the nearest sample
-        j0 = np.clip(j0, 0, len(pts) - 2)
-        a, b = pts[j0], pts[j0 + 1]
-        ab = b - a
-        L2 = np.einsum("ij,ij->i", ab, ab)
-        u = np.where(L2 > 0, np.einsum("ij,ij->i", p - a, ab) / np.where(L2 > 0, L2, 1), 0)
-        u = np.clip(u, 0.0, 1.0)
-        d = np.hypot(*(p - a - u[:, None] * ab).T)
-        best = np.minimum(best, d)
-    best[~np.isfinite(x) | ~np.isfinite(y)] = np.inf
+    i = nearest_sample(pts, x, y, np.cumsum(ok) - 1)
+    # the segments on either side of the nearest sample
+    best = nearest.segment_distance(pts[:, 0], pts[:, 1], i, x, y)
     return best, along
+
+
+def nearest_sample(pts: np.ndarray, x: np.ndarray, y: np.ndarray,
+                   guess: np.ndarray | None = None) -> np.ndarray:
+    """Index of the sample of ``pts`` (m x 2, finite) nearest to each point (x, y): the
+    index ``scipy.spatial.cKDTree(pts).query`` gives. ``guess`` (per point, optional):
+    a sample likely near it, which only speeds the search up."""
+    from tmrctl.firmware import nearest
+
+    i, flag = nearest.nearest_vertex(pts[:, 0], pts[:, 1], x, y, guess)
+    if flag.any():
+        from scipy.spatial import cKDTree
+
+        i[flag] = cKDTree(pts).query(np.stack([x[flag], y[flag]], 1))[1]
+    return i
 
 
 def path_tracking(t: np.ndarray, x: np.ndarray, y: np.ndarray, x_d: np.ndarray,

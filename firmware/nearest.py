@@ -1,0 +1,179 @@
+"""The nearest vertex of a polyline for every query point, compiled (for the cross-track
+error of ``tmrctl.firmware.metrics.path_errors``, which owns the metric).
+
+A uniform grid over the vertices (a counting sort by cell, O(n)) and, per query point, a
+scan of every vertex in the cells that a square of half-width R around the point
+touches, R being the distance to the previous answer's neighbours (any vertex gives an
+upper bound on the nearest distance; the robot moves little from one tick to the next,
+so this one is tight). Every vertex nearer than R lies in those cells, so the answer is
+the exact nearest vertex wherever the path runs, its crossings included (a local search
+along the path would keep to the branch it is on).
+
+Where the answer would depend on how a tie is broken (a second vertex within a relative
+``TIE`` of the nearest squared distance: duplicate vertices, a point exactly between
+two) or the square spans more than ``MAX_CELLS`` cells (a point far from the path), the
+point is flagged and the caller asks a k-d tree: so the index is always the one the k-d
+tree gives, bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+TIE = 1e-9  # relative, on squared distances: far beyond any rounding difference
+MAX_CELLS = 256  # cells scanned for one point before it is left to the k-d tree
+CELL_SPACINGS = 16.0  # grid cell = this many median vertex spacings
+MAX_GRID = 1 << 22  # cells in the grid at most (the cell grows for a long, sparse path)
+HINT = 2  # the previous answer's neighbours on either side that bound R
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _query(sx: np.ndarray, sy: np.ndarray, sidx: np.ndarray, start: np.ndarray,
+           px: np.ndarray, py: np.ndarray, x0: float, y0: float, inv_h: float, nx: int,
+           ny: int, qx: np.ndarray, qy: np.ndarray, guess: np.ndarray, out: np.ndarray,
+           flag: np.ndarray) -> int:
+    n = len(px)
+    m = len(qx)
+    hint = 0
+    flagged = 0
+    for k in range(m):
+        x, y = qx[k], qy[k]
+        if not (math.isfinite(x) and math.isfinite(y)):
+            out[k] = 0
+            flag[k] = False  # the caller marks non-finite points itself
+            continue
+        # R^2: the nearest of the previous answer's neighbours and the caller's guess
+        g = guess[k]
+        r2 = math.inf
+        if 0 <= g < n:
+            dx = x - px[g]
+            dy = y - py[g]
+            r2 = dx * dx + dy * dy
+        for j in range(max(0, hint - HINT), min(n, hint + HINT + 1)):
+            dx = x - px[j]
+            dy = y - py[j]
+            d2 = dx * dx + dy * dy
+            if d2 < r2:
+                r2 = d2
+        # widened past every rounding of the cell arithmetic below
+        r = (math.sqrt(r2 * (1.0 + 4.0 * TIE)) * (1.0 + 1e-9)
+             + 1e-12 * (1.0 + abs(x) + abs(y) + abs(x0) + abs(y0)))
+        fx0 = math.floor((x - r - x0) * inv_h)
+        fx1 = math.floor((x + r - x0) * inv_h)
+        fy0 = math.floor((y - r - y0) * inv_h)
+        fy1 = math.floor((y + r - y0) * inv_h)
+        cx0 = int(max(0.0, fx0))
+        cx1 = int(min(nx - 1.0, fx1))
+        cy0 = int(max(0.0, fy0))
+        cy1 = int(min(ny - 1.0, fy1))
+        if (cx1 - cx0 + 1) * (cy1 - cy0 + 1) > MAX_CELLS:
+            out[k] = hint
+            flag[k] = True
+            flagged += 1
+            continue
+        best = math.inf
+        second = math.inf
+        bi = -1
+        for cy in range(cy0, cy1 + 1):
+            row = cy * nx
+            for c in range(row + cx0, row + cx1 + 1):
+                for s in range(start[c], start[c + 1]):
+                    dx = x - sx[s]
+                    dy = y - sy[s]
+                    d2 = dx * dx + dy * dy
+                    if d2 < best:
+                        second = best
+                        best = d2
+                        bi = sidx[s]
+                    elif d2 < second:
+                        second = d2
+        if bi < 0 or second <= best * (1.0 + TIE):
+            out[k] = hint
+            flag[k] = True
+            flagged += 1
+            continue
+        out[k] = bi
+        flag[k] = False
+        hint = bi
+    return flagged
+
+
+def nearest_vertex(px: np.ndarray, py: np.ndarray, qx: np.ndarray, qy: np.ndarray,
+                   guess: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """For each query point (qx, qy), the index of the nearest vertex (px, py) (finite
+    vertices, at least one), and a flag where the caller must ask a k-d tree instead (a
+    tie within ``TIE``, or a point too far from the path for the grid); non-finite points
+    get index 0, unflagged. ``guess`` (optional, per point) is a vertex likely near it
+    (the reference point of the same tick): it only makes the search smaller."""
+    px = np.ascontiguousarray(px, dtype=float)
+    py = np.ascontiguousarray(py, dtype=float)
+    qx = np.ascontiguousarray(qx, dtype=float)
+    qy = np.ascontiguousarray(qy, dtype=float)
+    x0, x1 = float(px.min()), float(px.max())
+    y0, y1 = float(py.min()), float(py.max())
+    seg = np.hypot(np.diff(px), np.diff(py))
+    seg = seg[seg > 0]
+    h = CELL_SPACINGS * float(np.median(seg)) if len(seg) else 1.0
+    span = max(x1 - x0, y1 - y0, 1e-9)
+    h = max(h, span * 1e-6, math.sqrt((x1 - x0 + span * 1e-3) * (y1 - y0 + span * 1e-3)
+                                      / MAX_GRID))
+    nx = int((x1 - x0) // h) + 1
+    ny = int((y1 - y0) // h) + 1
+    # the same cell arithmetic as the query's (floor of (v - v0) * inv_h)
+    inv_h = 1.0 / h
+    cx = np.minimum(np.floor((px - x0) * inv_h), nx - 1).astype(np.int64)
+    cy = np.minimum(np.floor((py - y0) * inv_h), ny - 1).astype(np.int64)
+    cell = cy * nx + cx
+    order = np.argsort(cell, kind="stable")
+    start = np.zeros(nx * ny + 1, dtype=np.int64)
+    np.cumsum(np.bincount(cell, minlength=nx * ny), out=start[1:])
+    if guess is None:
+        guess = np.full(len(qx), -1, dtype=np.int64)
+    guess = np.ascontiguousarray(guess, dtype=np.int64)
+    out = np.empty(len(qx), dtype=np.int64)
+    flag = np.empty(len(qx), dtype=np.bool_)
+    _query(px[order], py[order], order.astype(np.int64), start, px, py, x0, y0, inv_h, nx, ny,
+           qx, qy, guess, out, flag)
+    return out, flag
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _segment_distance(px: np.ndarray, py: np.ndarray, near: np.ndarray, qx: np.ndarray,
+                      qy: np.ndarray, out: np.ndarray) -> None:
+    last = len(px) - 2
+    for k in range(len(qx)):
+        x, y = qx[k], qy[k]
+        if not (math.isfinite(x) and math.isfinite(y)):
+            out[k] = math.inf
+            continue
+        best = math.inf
+        for j0 in (near[k] - 1, near[k]):
+            j0 = min(max(j0, 0), last)
+            ax, ay = px[j0], py[j0]
+            abx, aby = px[j0 + 1] - ax, py[j0 + 1] - ay
+            L2 = abx * abx + aby * aby
+            u = 0.0
+            if L2 > 0:
+                u = ((x - ax) * abx + (y - ay) * aby) / L2
+                u = min(max(u, 0.0), 1.0)
+            d = math.hypot((x - ax) - u * abx, (y - ay) - u * aby)
+            if d < best:
+                best = d
+        out[k] = best
+
+
+def segment_distance(px: np.ndarray, py: np.ndarray, near: np.ndarray, qx: np.ndarray,
+                     qy: np.ndarray) -> np.ndarray:
+    """For each query point, the distance to the nearer of the two segments of the
+    polyline (px, py) that meet at its vertex ``near`` (a projection clipped to the
+    segment); inf for a non-finite point."""
+    out = np.empty(len(qx))
+    _segment_distance(np.ascontiguousarray(px, dtype=float),
+                      np.ascontiguousarray(py, dtype=float),
+                      np.ascontiguousarray(near, dtype=np.int64),
+                      np.ascontiguousarray(qx, dtype=float),
+                      np.ascontiguousarray(qy, dtype=float), out)
+    return out
