@@ -147,37 +147,61 @@ def baseline(tmp: Path, runs: int) -> float:
     return time.perf_counter() - t0
 
 
-def _execute_time(runs: int, workers: int) -> float:
-    """Wall time of the campaign's work on an already started cluster (no start-up)."""
-    from distributed import Client, LocalCluster
+EXEC_CPU: list[tuple[float, float]] = []  # (workers' CPU s, command's CPU s) per pass
 
+
+def _execute_time(runs: int, workers: int) -> float:
+    """Wall time of the campaign's work on an already started embedded cluster (the
+    command's own ``connect``; no start-up). The CPU time of the workers and of this
+    process (client, scheduler, nannies) is appended to EXEC_CPU."""
     from tmrctl.host.campaign import runner as camp
     from tmrctl.host.campaign import spec as campaign_spec
 
     spec = campaign_spec.parse(SPEC.format(runs=runs))
-    with tempfile.TemporaryDirectory() as d, \
-            LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=None,
-                         host="127.0.0.1") as c, Client(c) as cl:
-        cl.run(lambda: __import__("tmrctl.hil.batch"))  # compiled code loaded everywhere
-        camp.prepare_out(Path(d) / "w", spec.with_runs(workers * 2), False)
-        camp.execute(spec.with_runs(workers * 2), Path(d) / "w", cl)  # warm
-        camp.prepare_out(Path(d) / "o", spec, False)
-        t0 = time.perf_counter()
-        camp.execute(spec, Path(d) / "o", cl)
-        return time.perf_counter() - t0
+    client, cluster = camp.connect(None, workers)
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            client.run(lambda: __import__("tmrctl.hil.batch"))  # compiled code loaded
+            camp.prepare_out(Path(d) / "w", spec.with_runs(workers * 2), False)
+            camp.execute(spec.with_runs(workers * 2), Path(d) / "w", client)  # warm
+            camp.prepare_out(Path(d) / "o", spec, False)
+            w0 = sum(client.run(time.process_time).values())
+            c0 = time.process_time()
+            t0 = time.perf_counter()
+            camp.execute(spec, Path(d) / "o", client)
+            wall = time.perf_counter() - t0
+            EXEC_CPU.append((sum(client.run(time.process_time).values()) - w0,
+                             time.process_time() - c0))
+            return wall
+    finally:
+        client.close()
+        cluster.close()
 
 
 def sec_scaling(a: argparse.Namespace, tmp: Path) -> None:
     n = a.scaling_runs
+    EXEC_CPU.clear()
     w1, x1 = median_of(a.repeat, _execute_time, n, 1)
+    cpu1 = EXEC_CPU[:]
+    EXEC_CPU.clear()
     w2, x2 = median_of(a.repeat, _execute_time, n, 2)
-    c1, _ = median_of(a.repeat, campaign, tmp, n, 1, "w1")
-    c2, _ = median_of(a.repeat, campaign, tmp, n, 2, "w2")
+    cpu2 = EXEC_CPU[:]
+    c1, y1 = median_of(a.repeat, campaign, tmp, n, 1, "w1")
+    c2, y2 = median_of(a.repeat, campaign, tmp, n, 2, "w2")
+
+    def per_run(cpu: list[tuple[float, float]]) -> str:
+        wk = statistics.median(c[0] for c in cpu) / n * 1e3
+        cmd = statistics.median(c[1] for c in cpu)
+        return f"workers {wk:.1f} ms CPU a run, the command's process {cmd:.1f} s CPU"
+
     print(f"[scaling] {load()}")
-    print(f"  {n} runs on a started cluster: 1 worker {w1:.1f} s {x1}, 2 workers {w2:.1f} s "
-          f"{x2}: {w1 / w2:.2f} x (target >= 1.8)")
-    print(f"  the same as `tmrctl campaign` with start-up: 1 worker {c1:.1f} s, 2 workers "
-          f"{c2:.1f} s: {c1 / c2:.2f} x")
+    print(f"  {n} runs on a started cluster: 1 worker {w1:.1f} s {[round(x, 1) for x in x1]},"
+          f" 2 workers {w2:.1f} s {[round(x, 1) for x in x2]}: {w1 / w2:.2f} x "
+          "(target >= 1.8)")
+    print(f"  CPU, 1 worker: {per_run(cpu1)}; 2 workers: {per_run(cpu2)}")
+    print(f"  the same as `tmrctl campaign` with start-up: 1 worker {c1:.1f} s "
+          f"{[round(x, 1) for x in y1]}, 2 workers {c2:.1f} s {[round(x, 1) for x in y2]}: "
+          f"{c1 / c2:.2f} x")
 
 
 def sec_memory(a: argparse.Namespace) -> None:
@@ -251,7 +275,7 @@ def main() -> int:
     p.add_argument("--runs", type=int, default=1000)
     p.add_argument("--baseline-runs", type=int, default=20)
     p.add_argument("--engine-runs", type=int, default=40)
-    p.add_argument("--scaling-runs", type=int, default=200)
+    p.add_argument("--scaling-runs", type=int, default=1000)
     p.add_argument("--memory-runs", type=int, default=300)
     p.add_argument("--trials", type=int, default=100)
     p.add_argument("--repeat", type=int, default=3)

@@ -202,11 +202,31 @@ def connect(scheduler: str | None, workers: int | None) -> tuple[Any, Any]:
         except (OSError, TimeoutError) as e:
             raise CampaignError(f"--scheduler {address}: cannot reach the scheduler: "
                                 f"{str(e).splitlines()[0][:200]}") from None
+    import dask
+
     n = workers or len(os.sched_getaffinity(0))
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=None, silence_logs=logging.ERROR,
-                           host="127.0.0.1")
+    with dask.config.set(EMBEDDED_DASK_CONFIG):  # the nannies pass it on to their workers
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=logging.ERROR,
+                               host="127.0.0.1")
     return Client(cluster), cluster
+
+
+EMBEDDED_DASK_CONFIG = {
+    # each worker's event loop samples the task thread's stack every 10 ms for the
+    # dashboard's profile, which the embedded cluster does not serve: about 2 % of a core
+    "distributed.worker.profile.enabled": False,
+    # host and process statistics for the dashboard (psutil, every 0.5 s), memory checks
+    # (every 0.1 s, in the workers and in their nannies) and the event loop's health
+    # check (every 20 ms): together another 2 % of a core in each worker and in the
+    # command's process; a campaign's workers hold a few hundred MB, so checked every
+    # second is soon enough
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.tick.interval": "500ms",
+}
+"""Dask settings of the embedded cluster (a cluster given by ``--scheduler`` keeps its
+own; docs/campaigns.md gives them for ``dask worker``)."""
 
 
 def _probe(address: str, timeout_s: float = 5.0) -> None:
@@ -226,15 +246,19 @@ def _probe(address: str, timeout_s: float = 5.0) -> None:
                             f"{getattr(e, 'strerror', None) or e}") from None
 
 
-def batches(items: Sequence[tuple[int, str]], size_runs: int
+def batches(items: Sequence[tuple[int, str]], size_runs: int, taper_workers: int = 0
             ) -> list[list[tuple[int, str]]]:
     """Group items by run into batches of ``size_runs`` runs (all variants of a run stay
-    together, so a worker builds each draw once)."""
+    together, so a worker builds each draw once). With ``taper_workers``, the last
+    batches shrink (see :func:`taper`) so that that many workers finish together."""
+    order = list(dict.fromkeys(r for r, _ in items))
+    sizes = taper(len(order), size_runs, taper_workers) if taper_workers else None
     out: list[list[tuple[int, str]]] = []
     cur: list[tuple[int, str]] = []
     runs: set[int] = set()
     for it in items:
-        if it[0] not in runs and len(runs) >= size_runs:
+        limit = sizes[min(len(out), len(sizes) - 1)] if sizes else size_runs
+        if it[0] not in runs and len(runs) >= limit:
             out.append(cur)
             cur, runs = [], set()
         cur.append(it)
@@ -244,7 +268,25 @@ def batches(items: Sequence[tuple[int, str]], size_runs: int
     return out
 
 
-TASK_RUNS_BATCH = 50  # batch engine: ~30 ms a run, so a task of ~1.5 s
+TAPER_MIN_RUNS = 2  # a task's own cost (scheduling, its part file) is a few ms
+
+
+def taper(runs: int, size_runs: int, workers: int) -> list[int]:
+    """Runs per task for ``runs`` runs: ``size_runs`` each until the last ones, which
+    hold at most the remaining runs over twice the workers (guided self-scheduling), down
+    to TAPER_MIN_RUNS. Equal tasks would leave a worker idle for up to a whole task at
+    the end while another finishes its last; tapered, the idle time is a small task's."""
+    out: list[int] = []
+    left = runs
+    while left > 0:
+        k = min(size_runs, max(TAPER_MIN_RUNS, math.ceil(left / (2 * max(1, workers)))),
+                left)
+        out.append(k)
+        left -= k
+    return out
+
+
+TASK_RUNS_BATCH = 50  # batch engine: ~20 ms a run, so a task of ~1 s
 TASK_RUNS_OBJECT = 10  # object path: ~1 s a run
 TASKS_PER_WORKER = 4  # at least, so that workers finish together and a loss costs little
 
@@ -314,7 +356,9 @@ def execute(spec: CampaignSpec, out: Path, client: Any,
         progress(len(done), total, failures)
     if not todo:
         return 0
-    groups = batches(todo, task_runs(spec, len(todo), _workers(client)))
+    workers = _workers(client)
+    groups = batches(todo, task_runs(spec, len(todo), workers),
+                     0 if spec.batch_size is not None else workers)
     futures = {}
     for g in groups:
         key = f"tmrctl-campaign-{spec.digest}-{_part_name(g)}"

@@ -324,3 +324,30 @@ def test_part_files_of_different_batches_concatenate(tmp_path):
     rows = campaign.read_results(tmp_path).to_pylist()
     assert [r["actuator_abuse"] for r in rows] == ["", "actuator abuse"]
     assert rows[1]["diverged_by"] == "stalled" and rows[1]["e_max"] != rows[1]["e_max"]
+
+
+def test_last_tasks_taper_and_every_run_is_in_one_task():
+    sizes = campaign.taper(1000, 50, 2)
+    assert sum(sizes) == 1000 and max(sizes) == 50
+    assert sizes == sorted(sizes, reverse=True)
+    # the last round is small: a worker idles at most a small task's time at the end
+    assert sizes[-4:] == [campaign.TAPER_MIN_RUNS] * 3 + [1]
+    assert sum(s == 50 for s in sizes) >= 16
+    items = [(r, v) for r in range(37) for v in ("A", "B")]
+    groups = campaign.batches(items, 8, taper_workers=2)
+    assert [it for g in groups for it in g] == items  # each once, in order
+    assert [len({r for r, _ in g}) for g in groups] == campaign.taper(37, 8, 2)
+    assert all(len(g) % 2 == 0 for g in groups)  # a run's variants stay together
+
+
+def test_embedded_workers_run_without_the_dashboards_sampling():
+    client, cluster = campaign.connect(None, 1)
+    try:
+        got = client.run(lambda dask_worker: {k: pc.callback_time for k, pc
+                                              in dask_worker.periodic_callbacks.items()})
+        (ms,) = got.values()
+        assert "profile" not in ms and "heartbeat" in ms
+        assert ms["monitor"] >= 5000 and ms["memory_monitor"] >= 1000 and ms["tick"] >= 500
+    finally:
+        client.close()
+        cluster.close()
