@@ -59,29 +59,33 @@ def path_errors(x: np.ndarray, y: np.ndarray, x_d: np.ndarray, y_d: np.ndarray,
     if n == 0:
         return np.zeros(0), np.zeros(0)
     along = np.cos(phi_d) * (x - x_d) + np.sin(phi_d) * (y - y_d)
-    pts = np.stack([x_d, y_d], 1)
-    ok = np.isfinite(pts).all(1)
-    if ok.sum() < 2:
+    ok = np.isfinite(x_d) & np.isfinite(y_d)
+    finite = int(ok.sum())
+    if finite < 2:
         return np.hypot(x - x_d, y - y_d), along
-    pts = pts[ok]
-    i = nearest_sample(pts, x, y, np.cumsum(ok) - 1)
+    if finite == len(ok):
+        px, py, guess = x_d, y_d, None  # the guess: the same tick's sample
+    else:
+        px, py, guess = x_d[ok], y_d[ok], np.cumsum(ok) - 1
+    i = nearest_sample(px, py, x, y, guess)
     # the segments on either side of the nearest sample
-    best = nearest.segment_distance(pts[:, 0], pts[:, 1], i, x, y)
+    best = nearest.segment_distance(px, py, i, x, y)
     return best, along
 
 
-def nearest_sample(pts: np.ndarray, x: np.ndarray, y: np.ndarray,
+def nearest_sample(px: np.ndarray, py: np.ndarray, x: np.ndarray, y: np.ndarray,
                    guess: np.ndarray | None = None) -> np.ndarray:
-    """Index of the sample of ``pts`` (m x 2, finite) nearest to each point (x, y): the
-    index ``scipy.spatial.cKDTree(pts).query`` gives. ``guess`` (per point, optional):
-    a sample likely near it, which only speeds the search up."""
+    """Index of the sample (px, py) (finite) nearest to each point (x, y): the index
+    ``scipy.spatial.cKDTree(np.stack([px, py], 1)).query`` gives. ``guess`` (per point,
+    optional; by default the point's own index): a sample likely near it, which only
+    speeds the search up."""
     from tmrctl.firmware import nearest
 
-    i, flag = nearest.nearest_vertex(pts[:, 0], pts[:, 1], x, y, guess)
+    i, flag = nearest.nearest_vertex(px, py, x, y, guess)
     if flag.any():
         from scipy.spatial import cKDTree
 
-        i[flag] = cKDTree(pts).query(np.stack([x[flag], y[flag]], 1))[1]
+        i[flag] = cKDTree(np.stack([px, py], 1)).query(np.stack([x[flag], y[flag]], 1))[1]
     return i
 
 

@@ -25,9 +25,56 @@ from numba import njit
 
 TIE = 1e-9  # relative, on squared distances: far beyond any rounding difference
 MAX_CELLS = 256  # cells scanned for one point before it is left to the k-d tree
-CELL_SPACINGS = 16.0  # grid cell = this many median vertex spacings
+CELL_SPACINGS = 16.0  # grid cell = this many mean vertex spacings
 MAX_GRID = 1 << 22  # cells in the grid at most (the cell grows for a long, sparse path)
-HINT = 2  # the previous answer's neighbours on either side that bound R
+HINT = 1  # the previous answer's neighbours on either side that bound R
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _grid(px: np.ndarray, py: np.ndarray, spacings: float, max_grid: int
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float, float,
+                     int, int]:
+    """The vertices sorted by grid cell (counting sort): their coordinates and indices,
+    each cell's first entry, and the grid (origin, 1 / cell size, cells in x and y). The
+    cell is ``spacings`` mean vertex spacings (it only sets the speed, not the answer)."""
+    n = len(px)
+    x0, x1, y0, y1 = px[0], px[0], py[0], py[0]
+    length = 0.0
+    steps = 0
+    for j in range(n):
+        x0, x1 = min(x0, px[j]), max(x1, px[j])
+        y0, y1 = min(y0, py[j]), max(y1, py[j])
+        if j:
+            d = math.hypot(px[j] - px[j - 1], py[j] - py[j - 1])
+            if d > 0:
+                length += d
+                steps += 1
+    span = max(x1 - x0, y1 - y0, 1e-9)
+    h = spacings * length / steps if steps else span
+    h = max(h, span * 1e-6, math.sqrt((x1 - x0 + span * 1e-3) * (y1 - y0 + span * 1e-3)
+                                      / max_grid))
+    inv_h = 1.0 / h
+    # cells of the vertices: the same arithmetic as the query's, floor((v - v0) * inv_h)
+    nx = int(math.floor((x1 - x0) * inv_h)) + 1
+    ny = int(math.floor((y1 - y0) * inv_h)) + 1
+    cell = np.empty(n, dtype=np.int64)
+    start = np.zeros(nx * ny + 1, dtype=np.int64)
+    for j in range(n):
+        cx = min(int(math.floor((px[j] - x0) * inv_h)), nx - 1)
+        cy = min(int(math.floor((py[j] - y0) * inv_h)), ny - 1)
+        cell[j] = cy * nx + cx
+        start[cell[j] + 1] += 1
+    for c in range(nx * ny):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    sx = np.empty(n)
+    sy = np.empty(n)
+    sidx = np.empty(n, dtype=np.int64)
+    for j in range(n):
+        s = fill[cell[j]]
+        fill[cell[j]] = s + 1
+        sx[s], sy[s], sidx[s] = px[j], py[j], j
+    return sx, sy, sidx, start, x0, y0, inv_h, nx, ny
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -106,37 +153,20 @@ def nearest_vertex(px: np.ndarray, py: np.ndarray, qx: np.ndarray, qy: np.ndarra
     """For each query point (qx, qy), the index of the nearest vertex (px, py) (finite
     vertices, at least one), and a flag where the caller must ask a k-d tree instead (a
     tie within ``TIE``, or a point too far from the path for the grid); non-finite points
-    get index 0, unflagged. ``guess`` (optional, per point) is a vertex likely near it
-    (the reference point of the same tick): it only makes the search smaller."""
+    get index 0, unflagged. ``guess`` (per point; by default its own index, the
+    reference point of the same tick) is a vertex likely near it: it only makes the
+    search smaller, and may be out of range."""
     px = np.ascontiguousarray(px, dtype=float)
     py = np.ascontiguousarray(py, dtype=float)
     qx = np.ascontiguousarray(qx, dtype=float)
     qy = np.ascontiguousarray(qy, dtype=float)
-    x0, x1 = float(px.min()), float(px.max())
-    y0, y1 = float(py.min()), float(py.max())
-    seg = np.hypot(np.diff(px), np.diff(py))
-    seg = seg[seg > 0]
-    h = CELL_SPACINGS * float(np.median(seg)) if len(seg) else 1.0
-    span = max(x1 - x0, y1 - y0, 1e-9)
-    h = max(h, span * 1e-6, math.sqrt((x1 - x0 + span * 1e-3) * (y1 - y0 + span * 1e-3)
-                                      / MAX_GRID))
-    nx = int((x1 - x0) // h) + 1
-    ny = int((y1 - y0) // h) + 1
-    # the same cell arithmetic as the query's (floor of (v - v0) * inv_h)
-    inv_h = 1.0 / h
-    cx = np.minimum(np.floor((px - x0) * inv_h), nx - 1).astype(np.int64)
-    cy = np.minimum(np.floor((py - y0) * inv_h), ny - 1).astype(np.int64)
-    cell = cy * nx + cx
-    order = np.argsort(cell, kind="stable")
-    start = np.zeros(nx * ny + 1, dtype=np.int64)
-    np.cumsum(np.bincount(cell, minlength=nx * ny), out=start[1:])
+    sx, sy, sidx, start, x0, y0, inv_h, nx, ny = _grid(px, py, CELL_SPACINGS, MAX_GRID)
     if guess is None:
-        guess = np.full(len(qx), -1, dtype=np.int64)
+        guess = np.arange(len(qx), dtype=np.int64)
     guess = np.ascontiguousarray(guess, dtype=np.int64)
     out = np.empty(len(qx), dtype=np.int64)
     flag = np.empty(len(qx), dtype=np.bool_)
-    _query(px[order], py[order], order.astype(np.int64), start, px, py, x0, y0, inv_h, nx, ny,
-           qx, qy, guess, out, flag)
+    _query(sx, sy, sidx, start, px, py, x0, y0, inv_h, nx, ny, qx, qy, guess, out, flag)
     return out, flag
 
 

@@ -95,7 +95,7 @@ def test_ties_and_far_points_are_left_to_the_k_d_tree():
     yr = np.concatenate([yd[:11], yd[10:]])
     _, flag = nearest.nearest_vertex(xr, yr, x, y)
     assert flag[0] and flag[1]  # a duplicate sample; a point 10 m off the path
-    i = metrics.nearest_sample(np.stack([xr, yr], 1), x, y)
+    i = metrics.nearest_sample(xr, yr, x, y)
     assert np.array_equal(i, cKDTree(np.stack([xr, yr], 1)).query(np.stack([x, y], 1))[1])
     xt = nearest.segment_distance(xr, yr, i, x, y)
     assert np.array_equal(xt, kd_tree_cross_track(x, y, xr, yr))
