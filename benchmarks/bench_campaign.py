@@ -161,9 +161,10 @@ def _execute_time(runs: int, workers: int) -> float:
     client, cluster = camp.connect(None, workers)
     try:
         with tempfile.TemporaryDirectory() as d:
-            client.run(lambda: __import__("tmrctl.hil.batch"))  # compiled code loaded
+            # every worker warm: compiled code loaded, the reference table built
+            client.run(camp.run_batch, spec.text, [(0, "SMC")])
             camp.prepare_out(Path(d) / "w", spec.with_runs(workers * 2), False)
-            camp.execute(spec.with_runs(workers * 2), Path(d) / "w", client)  # warm
+            camp.execute(spec.with_runs(workers * 2), Path(d) / "w", client)
             camp.prepare_out(Path(d) / "o", spec, False)
             w0 = sum(client.run(time.process_time).values())
             c0 = time.process_time()
@@ -178,8 +179,48 @@ def _execute_time(runs: int, workers: int) -> float:
         cluster.close()
 
 
+def _plain_worker(text: str, runs: list[int], barrier, results) -> None:
+    from tmrctl.host.campaign import runner as camp
+
+    camp.run_batch(text, [(runs[0], "SMC")])  # compiled code loaded, reference table built
+    barrier.wait()
+    c0 = time.process_time()
+    camp.run_batch(text, [(r, "SMC") for r in runs])
+    results.put((time.process_time() - c0, time.monotonic()))
+
+
+def _plain_time(runs: int, procs: int) -> float:
+    """The machine's own scaling, no Dask: the campaign's runs split evenly over
+    ``procs`` plain processes started together. Returns the wall time of the slowest;
+    its CPU time per run is appended to PLAIN_CPU."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    barrier, results = ctx.Barrier(procs + 1), ctx.Queue()
+    text = SPEC.format(runs=runs)
+    ps = [ctx.Process(target=_plain_worker, args=(text, list(range(k, runs, procs)), barrier,
+                                                  results)) for k in range(procs)]
+    for p in ps:
+        p.start()
+    barrier.wait()
+    t0 = time.monotonic()
+    got = [results.get() for _ in ps]
+    for p in ps:
+        p.join()
+    PLAIN_CPU.append(sum(c for c, _ in got) / runs)
+    return max(t for _, t in got) - t0
+
+
+PLAIN_CPU: list[float] = []
+
+
 def sec_scaling(a: argparse.Namespace, tmp: Path) -> None:
     n = a.scaling_runs
+    PLAIN_CPU.clear()
+    p1, _ = median_of(a.repeat, _plain_time, n, 1)
+    p2, _ = median_of(a.repeat, _plain_time, n, 2)
+    pc1, pc2 = (statistics.median(PLAIN_CPU[:a.repeat]) * 1e3,
+                statistics.median(PLAIN_CPU[a.repeat:]) * 1e3)
     EXEC_CPU.clear()
     w1, x1 = median_of(a.repeat, _execute_time, n, 1)
     cpu1 = EXEC_CPU[:]
@@ -199,6 +240,9 @@ def sec_scaling(a: argparse.Namespace, tmp: Path) -> None:
           f" 2 workers {w2:.1f} s {[round(x, 1) for x in x2]}: {w1 / w2:.2f} x "
           "(target >= 1.8)")
     print(f"  CPU, 1 worker: {per_run(cpu1)}; 2 workers: {per_run(cpu2)}")
+    print(f"  the machine's own scaling (no Dask): the runs in 1 plain process {p1:.1f} s "
+          f"({pc1:.1f} ms CPU a run), split over 2 started together {p2:.1f} s ({pc2:.1f} ms "
+          f"CPU a run): {p1 / p2:.2f} x")
     print(f"  the same as `tmrctl campaign` with start-up: 1 worker {c1:.1f} s "
           f"{[round(x, 1) for x in y1]}, 2 workers {c2:.1f} s {[round(x, 1) for x in y2]}: "
           f"{c1 / c2:.2f} x")
