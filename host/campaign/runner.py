@@ -224,6 +224,12 @@ EMBEDDED_DASK_CONFIG = {
     "distributed.admin.system-monitor.interval": "5s",
     "distributed.worker.memory.monitor-interval": "1s",
     "distributed.admin.tick.interval": "500ms",
+    # Dask starts its workers with MALLOC_TRIM_THRESHOLD_=65536, to hand freed memory
+    # back to the system early; setting it fixes glibc's mmap threshold at 128 kB, so that
+    # every array of a run's signals (a lap is 15.7 k samples, 126 kB) is a fresh mmap
+    # and its pages faulted in again: a quarter more CPU a run. glibc's own adaptive
+    # threshold reuses that memory, and a worker's memory stays flat without it
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
 }
 """Dask settings of the embedded cluster (a cluster given by ``--scheduler`` keeps its
 own; docs/campaigns.md gives them for ``dask worker``)."""

@@ -340,7 +340,7 @@ def test_last_tasks_taper_and_every_run_is_in_one_task():
     assert all(len(g) % 2 == 0 for g in groups)  # a run's variants stay together
 
 
-def test_embedded_workers_run_without_the_dashboards_sampling():
+def test_embedded_workers_run_without_the_dashboards_sampling_and_malloc_trim():
     client, cluster = campaign.connect(None, 1)
     try:
         got = client.run(lambda dask_worker: {k: pc.callback_time for k, pc
@@ -348,6 +348,10 @@ def test_embedded_workers_run_without_the_dashboards_sampling():
         (ms,) = got.values()
         assert "profile" not in ms and "heartbeat" in ms
         assert ms["monitor"] >= 5000 and ms["memory_monitor"] >= 1000 and ms["tick"] >= 500
+        # glibc keeps its adaptive mmap threshold (Dask's default fixes it: every array of
+        # a run's signals would be a fresh mmap)
+        env = client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
+        assert list(env.values()) == [os.environ.get("MALLOC_TRIM_THRESHOLD_")]
     finally:
         client.close()
         cluster.close()
