@@ -249,22 +249,25 @@ def sec_scaling(a: argparse.Namespace, tmp: Path) -> None:
 
 
 def sec_memory(a: argparse.Namespace) -> None:
-    """RSS of one embedded worker (MB) after every block of runs."""
+    """RSS of one embedded worker (MB, the command's own cluster settings) after every
+    block of runs."""
     import psutil
-    from distributed import Client, LocalCluster
 
     from tmrctl.host.campaign import runner as camp
     from tmrctl.host.campaign import spec as campaign_spec
 
     spec = campaign_spec.parse(SPEC.format(runs=a.memory_runs))
     out = []
-    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None,
-                      host="127.0.0.1") as c, Client(c) as cl:
+    cl, c = camp.connect(None, 1)
+    try:
         for block in range(0, a.memory_runs, 50):
             items = [(r, "SMC") for r in range(block, min(a.memory_runs, block + 50))]
             cl.submit(camp.run_batch, spec.text, items, pure=False).result()
             rss = cl.run(lambda: psutil.Process().memory_info().rss / 1e6)
             out.append(round(next(iter(rss.values()))))
+    finally:
+        cl.close()
+        c.close()
     print(f"[memory] worker RSS after each 50 runs (MB): {out}")
 
 
