@@ -3,17 +3,18 @@ error of ``tmrctl.firmware.metrics.path_errors``, which owns the metric).
 
 A uniform grid over the vertices (a counting sort by cell, O(n)) and, per query point, a
 scan of every vertex in the cells that a square of half-width R around the point
-touches, R being the distance to the previous answer's neighbours (any vertex gives an
-upper bound on the nearest distance; the robot moves little from one tick to the next,
-so this one is tight). Every vertex nearer than R lies in those cells, so the answer is
-the exact nearest vertex wherever the path runs, its crossings included (a local search
-along the path would keep to the branch it is on).
+touches, R being the distance to the nearest of a few candidates: the previous point's
+answer and its neighbours, and the caller's guess (the reference sample of the same
+tick). Any vertex bounds the nearest distance from above, and the robot moves little
+from one tick to the next, so R is tight. Every vertex nearer than R lies in those
+cells, so the answer is the exact nearest vertex wherever the path runs, its crossings
+included (a local search along the path would keep to the branch it is on).
 
 Where the answer would depend on how a tie is broken (a second vertex within a relative
 ``TIE`` of the nearest squared distance: duplicate vertices, a point exactly between
-two) or the square spans more than ``MAX_CELLS`` cells (a point far from the path), the
-point is flagged and the caller asks a k-d tree: so the index is always the one the k-d
-tree gives, bit for bit.
+two) or the square holds more than ``MAX_SCAN`` vertices or spans more than ``MAX_CELLS``
+rows of cells (a point far from the path), the point is flagged and the caller asks a
+k-d tree: so the index is always the one the k-d tree gives, bit for bit.
 """
 
 from __future__ import annotations
@@ -24,9 +25,10 @@ import numpy as np
 from numba import njit
 
 TIE = 1e-9  # relative, on squared distances: far beyond any rounding difference
-MAX_CELLS = 256  # cells scanned for one point before it is left to the k-d tree
+MAX_CELLS = 64  # rows of cells, and vertices, scanned for one point at most: beyond,
+MAX_SCAN = 2048  # the point (far from the path, or in a crowded cell) is the k-d tree's
 CELL_SPACINGS = 16.0  # grid cell = this many mean vertex spacings
-MAX_GRID = 1 << 22  # cells in the grid at most (the cell grows for a long, sparse path)
+GRID_PER_VERTEX = 16  # cells in the grid at most, per vertex (the cell grows to fit)
 HINT = 1  # the previous answer's neighbours on either side that bound R
 
 
@@ -116,7 +118,12 @@ def _query(sx: np.ndarray, sy: np.ndarray, sidx: np.ndarray, start: np.ndarray,
         cx1 = int(min(nx - 1.0, fx1))
         cy0 = int(max(0.0, fy0))
         cy1 = int(min(ny - 1.0, fy1))
-        if (cx1 - cx0 + 1) * (cy1 - cy0 + 1) > MAX_CELLS:
+        # a row's cells [cx0, cx1] are one run of the sorted vertices
+        scan = 0
+        if cx1 >= cx0:
+            for cy in range(cy0, cy1 + 1):
+                scan += start[cy * nx + cx1 + 1] - start[cy * nx + cx0]
+        if (cy1 - cy0 + 1) > MAX_CELLS or scan > MAX_SCAN:
             out[k] = hint
             flag[k] = True
             flagged += 1
@@ -124,10 +131,9 @@ def _query(sx: np.ndarray, sy: np.ndarray, sidx: np.ndarray, start: np.ndarray,
         best = math.inf
         second = math.inf
         bi = -1
-        for cy in range(cy0, cy1 + 1):
-            row = cy * nx
-            for c in range(row + cx0, row + cx1 + 1):
-                for s in range(start[c], start[c + 1]):
+        if cx1 >= cx0:
+            for cy in range(cy0, cy1 + 1):
+                for s in range(start[cy * nx + cx0], start[cy * nx + cx1 + 1]):
                     dx = x - sx[s]
                     dy = y - sy[s]
                     d2 = dx * dx + dy * dy
@@ -160,7 +166,8 @@ def nearest_vertex(px: np.ndarray, py: np.ndarray, qx: np.ndarray, qy: np.ndarra
     py = np.ascontiguousarray(py, dtype=float)
     qx = np.ascontiguousarray(qx, dtype=float)
     qy = np.ascontiguousarray(qy, dtype=float)
-    sx, sy, sidx, start, x0, y0, inv_h, nx, ny = _grid(px, py, CELL_SPACINGS, MAX_GRID)
+    sx, sy, sidx, start, x0, y0, inv_h, nx, ny = _grid(px, py, CELL_SPACINGS,
+                                                     GRID_PER_VERTEX * len(px) + 4096)
     if guess is None:
         guess = np.arange(len(qx), dtype=np.int64)
     guess = np.ascontiguousarray(guess, dtype=np.int64)

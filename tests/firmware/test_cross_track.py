@@ -88,13 +88,14 @@ def test_equal_to_the_k_d_tree_bit_for_bit():
 
 
 def test_ties_and_far_points_are_left_to_the_k_d_tree():
-    t, xd, yd, _ = figure8(50.0)
-    x = np.array([xd[10], xd[10] + 8.0, (xd[20] + xd[21]) / 2])
-    y = np.array([yd[10], yd[10] + 6.0, (yd[20] + yd[21]) / 2])
+    t, xd, yd, _ = figure8()
+    x = np.array([xd[10], xd[10] + 80.0, (xd[20] + xd[21]) / 2])
+    y = np.array([yd[10], yd[10] + 60.0, (yd[20] + yd[21]) / 2])
     xr = np.concatenate([xd[:11], xd[10:]])  # sample 10 twice
     yr = np.concatenate([yd[:11], yd[10:]])
     _, flag = nearest.nearest_vertex(xr, yr, x, y)
-    assert flag[0] and flag[1]  # a duplicate sample; a point 10 m off the path
+    # a duplicate sample; a point 100 m off the path (the grid would scan every sample)
+    assert flag[0] and flag[1]
     i = metrics.nearest_sample(xr, yr, x, y)
     assert np.array_equal(i, cKDTree(np.stack([xr, yr], 1)).query(np.stack([x, y], 1))[1])
     xt = nearest.segment_distance(xr, yr, i, x, y)
