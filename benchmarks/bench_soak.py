@@ -117,14 +117,53 @@ class Driver:
             if not r.get("ok"):
                 self.refusals.append(f"arm: {r.get('error')}")
         elif state == "ARMED" and st["trajectory"] is None:
-            # a lap's controlled stop coasts about 1.3 m past the start: the next lap
-            # drives back to it first, as an operator would (start --approach)
-            r = request(self.ctl, "start", trajectory=self.trajectory, approach=True)
+            # the lap ends slowly at its own start (soak_lap), so the next one starts where
+            # the last stopped; a robot left off the start drives back to it first, as an
+            # operator would (start --approach)
+            r = request(self.ctl, "start", trajectory=self.trajectory)
+            if not r.get("ok") and "still loading" in str(r.get("error")):
+                self._next = now + 0.5  # the loader thread reads the file; ask again
+                return
+            if not r.get("ok"):
+                first = r.get("error")
+                r = request(self.ctl, "start", trajectory=self.trajectory, approach=True)
+                if not r.get("ok"):
+                    self.refusals.append(f"start: {first}; start --approach: "
+                                         f"{r.get('error')}")
             self._next = now + 1.0
             if r.get("ok"):
                 self.laps += 1
-            else:
-                self.refusals.append(f"start: {r.get('error')}")
+
+
+def soak_lap(folder: Path, ramp_s: float = 3.0, slow: float = 0.1) -> Path:
+    """The figure-8 lap (eq 65) as a CSV whose speed eases in from and out to ``slow`` of
+    its own over ``ramp_s``: a lap that ends at the start, slowly, so that the next lap
+    can start where this one stopped (the plain figure-8 ends at 1.6 m/s and its
+    controlled stop coasts past the start, where no smooth approach turns it round)."""
+
+    from tmrctl.firmware.control.reference import Figure8
+
+    f8 = Figure8()
+    dt = 0.05
+
+    def rate(t: float, total: float) -> float:  # d tau / d t
+        u = min(t, total - t, ramp_s) / ramp_s
+        return slow + (1.0 - slow) * u * u * (3.0 - 2.0 * u)
+
+    # the lap's own time grows until tau covers one figure-8
+    total = f8.duration + ramp_s * (1.0 - slow)
+    rows, t, tau = [], 0.0, 0.0
+    while tau < f8.duration:
+        x, y = f8.sample(tau)[:2]
+        rows.append(f"{t:.3f},{x:.6f},{y:.6f}")
+        tau += dt * rate(t, total)
+        t += dt
+    x, y = f8.sample(f8.duration)[:2]
+    rows.append(f"{t:.3f},{x:.6f},{y:.6f}")
+    path = folder / "soak_lap.csv"
+    folder.mkdir(parents=True, exist_ok=True)
+    path.write_text("t,x,y\n" + "\n".join(rows) + "\n")
+    return path
 
 
 def summarise(samples: list[dict[str, Any]], warmup_s: float) -> dict[str, Any]:
@@ -166,7 +205,9 @@ def main() -> int:
     ap.add_argument("--sample-s", type=float, default=10.0)
     ap.add_argument("--warmup-s", type=float, default=60.0,
                     help="RSS flatness is judged after this (imports, buffers, first laps)")
-    ap.add_argument("--trajectory", default="figure8")
+    ap.add_argument("--trajectory", default="soak_lap",
+                    help="soak_lap (the figure-8 easing in and out at its start, default), "
+                    "or a trajectory name or a CSV for `start`")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--out", metavar="DIR", help="keep the run here (default: a temp dir)")
     ap.add_argument("--json", metavar="FILE", help="write the samples and results here")
@@ -189,7 +230,11 @@ def main() -> int:
         preexec_fn=die_with_parent())
     svc = None
     samples: list[dict[str, Any]] = []
-    driver = Driver(work / "ctl.sock", a.trajectory)
+    trajectory = a.trajectory
+    if trajectory == "soak_lap":
+        trajectory = str(soak_lap(tmp / "trajectories"))
+        sets.append(f'service.trajectory_dir="{tmp / "trajectories"}"')
+    driver = Driver(work / "ctl.sock", trajectory)
     seen: dict[str, int] = {}
     bench_end: dict[str, Any] = {}
     try:
