@@ -4,6 +4,11 @@ Every key has a type, a default and an allowed range (or set of choices). Loadin
 in order: the built-in defaults, an optional robot file (``--robot``), an optional config
 file, and ``--set section.key=value`` overrides. Every problem found is collected and
 reported together as a :class:`ConfigError` whose lines name the key and what is allowed.
+
+``load`` returns a :class:`Config`: typed, frozen records, one per section
+(``cfg.robot.m``, ``cfg.gnss_ntrip.host``), generated from ``SCHEMA`` into
+``config_records.py`` by ``config_gen.py``. ``replace`` changes keys (re-validated),
+``as_dict`` serializes (MCAP metadata, JSON, TOML) and ``from_dict`` reads one back.
 """
 
 from __future__ import annotations
@@ -15,9 +20,14 @@ import os
 import stat
 import tomllib
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
+
+from tmrctl.firmware.config_records import SECTIONS, Config
+
+__all__ = ["SCHEMA", "SECTIONS", "Config", "ConfigError", "Key", "as_dict", "from_dict",
+           "load", "replace", "section", "section_kwargs", "to_toml"]
 
 # UART rates a u-blox (or Unicore) GNSS receiver supports; anything else is a typo.
 GNSS_BAUD_RATES = (4800, 9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
@@ -399,11 +409,12 @@ def toml_value(value: Any) -> str:
     return str(int(value))
 
 
-def to_toml(cfg: Mapping[str, Mapping[str, Any]] | None = None, header: str = "",
+def to_toml(cfg: Config | Mapping[str, Mapping[str, Any]] | None = None, header: str = "",
             comments: bool = True) -> str:
     """A config (default: every default) as a TOML document ``load`` takes back as it is;
-    with ``comments`` each key carries its allowed values and meaning."""
-    cfg = defaults() if cfg is None else cfg
+    with ``comments`` each key carries its allowed values and meaning. A mapping may hold
+    only some sections and keys (only those are written)."""
+    cfg = defaults() if cfg is None else as_dict(cfg) if isinstance(cfg, Config) else cfg
     lines = [f"# {header}", ""] if header else []
     for section, keys in SCHEMA.items():
         if section not in cfg:
@@ -579,12 +590,14 @@ def address_problems(cfg: Mapping[str, Mapping[str, Any]]) -> list[str]:
 
 
 def load(config_file: str | Path | None = None, robot_file: str | Path | None = None,
-         overrides: Iterable[str] = (), base: Mapping[str, Mapping[str, Any]] | None = None
-         ) -> dict[str, dict[str, Any]]:
+         overrides: Iterable[str] = (),
+         base: Config | Mapping[str, Mapping[str, Any]] | None = None) -> Config:
     """Build and validate a configuration; raise ConfigError listing every problem."""
     problems: list[str] = []
     cfg = defaults()
-    if base:
+    if isinstance(base, Config):
+        cfg = as_dict(base)
+    elif base:
         merge(cfg, base, "defaults", problems)
     if robot_file is not None:
         data = read_toml(robot_file, problems)
@@ -595,6 +608,63 @@ def load(config_file: str | Path | None = None, robot_file: str | Path | None = 
         merge(cfg, read_toml(config_file, problems), str(config_file), problems)
     for assignment in overrides:
         apply_set(cfg, assignment, problems)
+    return _validated(cfg, problems)
+
+
+def from_dict(data: Mapping[str, Mapping[str, Any]]) -> Config:
+    """A config read back (an MCAP log's metadata, a campaign's rows, JSON): validated as a
+    config file is, missing keys at their defaults; raise ConfigError."""
+    return load(base=data)
+
+
+def replace(cfg: Config, changes: Mapping[str, Any], origin: str = "--set") -> Config:
+    """``cfg`` with ``{"section.key": value}`` changed (``gnss.ntrip.host``: section
+    gnss.ntrip), re-validated with every cross-key check; raise ConfigError with the same
+    problem lines as ``--set``."""
+    problems: list[str] = []
+    d = as_dict(cfg)
+    for path, value in changes.items():
+        if "." not in path:
+            problems.append(f"{origin} {path!r}: expected section.key")
+            continue
+        name, key = path.rsplit(".", 1)
+        merge(d, {name: {key: value}}, origin, problems)
+    return _validated(d, problems)
+
+
+def as_dict(cfg: Config) -> dict[str, dict[str, Any]]:
+    """A fresh nested dict ``{section: {key: value}}`` of every key (lists for tuples):
+    for MCAP metadata, JSON and TOML; ``from_dict`` takes it back."""
+    out: dict[str, dict[str, Any]] = {}
+    for name in SCHEMA:
+        rec = getattr(cfg, _ATTR[name])
+        out[name] = {k: (list(v) if isinstance(v, tuple) else v)
+                     for k in SCHEMA[name] for v in (getattr(rec, k),)}
+    return out
+
+
+def section(cfg: Config, name: str) -> Any:
+    """A section's record by its TOML name (``"gnss.ntrip"``)."""
+    return getattr(cfg, _ATTR[name])
+
+
+def section_kwargs(record: Any) -> dict[str, Any]:
+    """A section record's keys and values, to forward as keyword arguments (as
+    ``can.Bus`` forwards a backend's options)."""
+    return {f.name: getattr(record, f.name) for f in fields(record)}
+
+
+_ATTR = {name: name.replace(".", "_") for name in SCHEMA}
+
+
+def _freeze(cfg: Mapping[str, Mapping[str, Any]]) -> Config:
+    return Config(**{_ATTR[name]: SECTIONS[name](**{
+        k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg[name].items()})
+        for name in SCHEMA})
+
+
+def _validated(cfg: dict[str, dict[str, Any]], problems: list[str]) -> Config:
+    """The cross-key checks, then the frozen records; raise ConfigError on any problem."""
     c = cfg["controller"]
     if c["outer_rate"] > c["inner_rate"]:
         problems.append(f"controller.outer_rate: got {c['outer_rate']:g}; allowed: at most "
@@ -620,4 +690,38 @@ def load(config_file: str | Path | None = None, robot_file: str | Path | None = 
     problems += address_problems(cfg)
     if problems:
         raise ConfigError(problems)
-    return cfg
+    return _freeze(cfg)
+
+
+# TEMPORARY (issue 14 conversion): a read-only mapping view, cfg["robot"]["m"], while the
+# consumers move to attributes. Removed once none indexes by name.
+def _rec_getitem(self: Any, key: str) -> Any:
+    try:
+        return getattr(self, key)
+    except AttributeError:
+        raise KeyError(key) from None
+
+
+def _rec_keys(self: Any) -> list[str]:
+    return [f.name for f in fields(self)]
+
+
+def _cfg_getitem(self: Config, key: str) -> Any:
+    if key not in _ATTR:
+        raise KeyError(key)
+    return getattr(self, _ATTR[key])
+
+
+for _cls in SECTIONS.values():
+    _cls.__getitem__ = _rec_getitem
+    _cls.keys = _rec_keys
+    _cls.__iter__ = lambda self: iter(_rec_keys(self))
+    _cls.__contains__ = lambda self, k: k in _rec_keys(self)
+    _cls.items = lambda self: [(k, getattr(self, k)) for k in _rec_keys(self)]
+    _cls.get = lambda self, k, d=None: getattr(self, k, d)
+Config.__getitem__ = _cfg_getitem
+Config.keys = lambda self: list(SCHEMA)
+Config.__iter__ = lambda self: iter(SCHEMA)
+Config.__contains__ = lambda self, k: k in SCHEMA
+Config.items = lambda self: [(k, _cfg_getitem(self, k)) for k in SCHEMA]
+Config.get = lambda self, k, d=None: _cfg_getitem(self, k) if k in SCHEMA else d
