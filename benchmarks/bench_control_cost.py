@@ -49,21 +49,21 @@ def old_estimator_module() -> Any:
     return mod
 
 
-def make_stack(cfg: dict[str, Any], sc: sim.Scenario, old: Any | None) -> ControlStack:
+def make_stack(cfg: config.Config, sc: sim.Scenario, old: Any | None) -> ControlStack:
     st = sc.start
     stack = ControlStack(cfg, st["x0"], st["y0"], st["phi0"], sc.trajectory)
     if old is not None:  # the old estimator with its defaults of that commit
-        p, e = stack.p, cfg["estimator"]
-        est = old.PoseEstimator(p.r, p.b, p.L, cfg["sensors"]["gyro"], 0.5, 0.25, 0.05, 0.15,
-                                0.02, e["gnss_latency"], e["min_course_speed"],
-                                history_s=e["gnss_latency"] + 2.0 / cfg["sensors"]["gnss_rate"],
-                                rate=cfg["controller"]["inner_rate"])
+        p, e = stack.p, cfg.estimator
+        est = old.PoseEstimator(p.r, p.b, p.L, cfg.sensors.gyro, 0.5, 0.25, 0.05, 0.15,
+                                0.02, e.gnss_latency, e.min_course_speed,
+                                history_s=e.gnss_latency + 2.0 / cfg.sensors.gnss_rate,
+                                rate=cfg.controller.inner_rate)
         est.reset(st["x0"], st["y0"], st["phi0"])
         stack.est = est
     return stack
 
 
-def cost(cfg: dict[str, Any], sc: sim.Scenario, inputs: list[dict[str, Any]],
+def cost(cfg: config.Config, sc: sim.Scenario, inputs: list[dict[str, Any]],
          old: Any | None) -> tuple[float, float, float]:
     """(mean, median, mean over fix ticks) cost per tick, microseconds."""
     stack = make_stack(cfg, sc, old)

@@ -158,7 +158,7 @@ def bench_probe(tmp: Path, mb: float) -> dict:
 # ------------------------------------------------------------------ 3. loop overruns
 def bench_loop(tmp: Path, seconds: float, repeat: int) -> dict:
     cfg = config_mod.load()
-    robot = cfg["robot"]
+    robot = cfg.robot
     radius = max(2.0, 1.0 * (2 * repeat * seconds + 20.0) / (2.0 * math.pi))
     peers = TimingPeers(tmp, robot, radius, plc_rt_priority=75)
     peers.set_rate(500.0)

@@ -64,7 +64,7 @@ def main() -> None:
             refix.append({"total": fixed[0] - back, "phase": t_avail - back,
                           "service": returns[0] - t_avail,
                           "converge": fixed[0] - returns[0],
-                          "configured": cfg["sim"]["rtk_converge"]})
+                          "configured": cfg.sim.rtk_converge})
     for name, v in shares.items():
         print(f"overrun share {name} NTRIP: " + ", ".join(f"{100 * x:.2f} %" for x in v))
     diff = 100 * (sum(shares["with"]) - sum(shares["without"])) / a.repeat

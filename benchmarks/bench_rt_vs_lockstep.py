@@ -48,7 +48,7 @@ def anatomy(out: Path, period: float) -> tuple[float, float]:
 
 def rt_vs_lockstep(tmp: Path, runs: int, sets: list[str]) -> None:
     cfg = config.load(overrides=sets)
-    period = 1.0 / cfg["controller"]["inner_rate"]
+    period = 1.0 / cfg.controller.inner_rate
     ls = run_demo(cfg, tmp / "lockstep", True, [], sets)
     print(f"lockstep lap: torque_hp_rms {ls['torque_hp_rms']:.4f} N m, ss_rms "
           f"{100 * ls['ss_rms']:.2f} cm", flush=True)
@@ -76,7 +76,7 @@ def rt_vs_lockstep(tmp: Path, runs: int, sets: list[str]) -> None:
 
 
 def cfg_rate(sets: list[str]) -> float:
-    return float(config.load(overrides=sets)["controller"]["inner_rate"])
+    return float(config.load(overrides=sets).controller.inner_rate)
 
 
 def e2e(tmp: Path, runs: int, sets: list[str]) -> None:

@@ -175,13 +175,13 @@ def encoder_card_process(rate: float, port: int, t_start: Any, stop: Any, radius
 class TimingPeers:
     """The peers of the subprocess runs: S7 process, CAN card process, GNSS pty thread."""
 
-    def __init__(self, tmp: Path, robot: dict, radius: float, plc_rt_priority: int) -> None:
+    def __init__(self, tmp: Path, robot: Any, radius: float, plc_rt_priority: int) -> None:
         self.tmp = tmp
         self.robot = robot
         self.radius = radius
         self.plc = PeerProcess(rt_priority=plc_rt_priority)
         self.can_port = can_port()
-        self.path = NominalCircle(radius, SPEED, robot["b"], robot["r"])
+        self.path = NominalCircle(radius, SPEED, robot.b, robot.r)
         self._mp = mp.get_context("spawn")
         self._t_start = self._mp.Value("d", math.nan, lock=False)
         self._enc_stop = self._mp.Event()
@@ -212,7 +212,7 @@ class TimingPeers:
         proc = self._mp.Process(
             target=encoder_card_process, daemon=True,
             args=(rate, self.can_port, self._t_start, self._enc_stop, self.radius,
-                  self.robot["b"], self.robot["r"]))
+                  self.robot.b, self.robot.r))
         proc.start()
         self._enc = proc
 
@@ -391,7 +391,7 @@ def read_log_timing(log_dir: Path) -> dict:
 
 
 def bench_timing(tmp: Path, seconds: float, rates: list[float], repeat: int,
-                 robot: dict, plc_rt_priority: int) -> dict[float, dict[str, list[dict]]]:
+                 robot: Any, plc_rt_priority: int) -> dict[float, dict[str, list[dict]]]:
     radius = max(2.0, SPEED * (seconds + 10.0) / (2.0 * math.pi))  # one lap > the run
     peers = TimingPeers(tmp, robot, radius, plc_rt_priority)
     out: dict[float, dict[str, list[dict]]] = {}
@@ -626,7 +626,7 @@ def bench_tick_bare(seconds: float = 6.0, rate: float = 500.0) -> dict:
     )
     from tmrctl.firmware.devices.plc.s7 import S7Jobs
 
-    p = RobotParams.from_config(config_mod.load()["robot"])
+    p = RobotParams.from_config(config_mod.load().robot)
     ids = dbc_ids()
     id_counts, id_status = ids["counts"], ids["status"]
     peer = PeerProcess()
@@ -968,7 +968,7 @@ def main() -> int:
             print(f"loop timing runs (S7 peer's client threads: "
                   f"{f'SCHED_FIFO {a.plc_rt_priority}' if a.plc_rt_priority else 'normal'}"
                   " where allowed):", flush=True)
-            timing = bench_timing(tmp, a.seconds, a.rates, a.repeat, cfg["robot"],
+            timing = bench_timing(tmp, a.seconds, a.rates, a.repeat, cfg.robot,
                                   a.plc_rt_priority)
         if "tick" in parts:
             print("tick cost run ...", flush=True)
@@ -979,7 +979,7 @@ def main() -> int:
         if "reaction" in parts:
             print("reaction trials ...", flush=True)
             rx = bench_reaction(tmp, a.trials)
-            exact = plc_watchdog_exact(cfg["plc"]["watchdog"], trials=a.trials)
+            exact = plc_watchdog_exact(cfg.plc.watchdog, trials=a.trials)
             real = plc_watchdog_real(tmp, a.trials)
         if timing:
             report_timing(timing)
@@ -988,7 +988,7 @@ def main() -> int:
             report_bare(bare, tick)
             report_warmth(warmth)
         if rx:
-            report_reaction(rx, exact, real, cfg["safety"]["encoder_stale_ticks"])
+            report_reaction(rx, exact, real, cfg.safety.encoder_stale_ticks)
         print(f"\nload average at the end: {os.getloadavg()[0]:.2f}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -94,11 +94,11 @@ def main() -> int:
         if code != 0:
             return code
         best[ctl] = _sets(out / f"tune-{ctl}" / "best.toml")
-    c = config.load()["controller"]
+    c = config.load().controller
     variants = (_variant("SMC (tuned)", best["smc"]) + _variant("PID (tuned)", best["pid"])
                 + _variant("PID (paper)", {"controller.type": "pid",
-                                           "controller.kp": c["paper_kp"],
-                                           "controller.ki": c["paper_ki"]}))
+                                           "controller.kp": c.paper_kp,
+                                           "controller.ki": c.paper_ki}))
     vspec = out / "validate.toml"
     vspec.write_text(VALIDATE.format(runs=a.runs, body=body, variants=variants))
     vout = out / "validation"

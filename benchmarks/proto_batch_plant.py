@@ -152,7 +152,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=5.0)
     a = ap.parse_args()
     cfg = config.load()
-    p = RobotParams.from_config(cfg["robot"])
+    p = RobotParams.from_config(cfg.robot)
     ter = terrain_mod.load("lawn")
     n = int(a.seconds / DT)
     py_runs = max(2, a.runs // 50)

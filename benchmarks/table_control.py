@@ -36,13 +36,13 @@ CONTROLLERS = ("SMC", "PID tuned", "PID paper")
 
 
 def controller_sets(name: str, cfg: dict[str, Any]) -> list[str]:
-    ct = cfg["controller"]
+    ct = cfg.controller
     if name == "SMC":
         return ["controller.type=smc"]
     if name == "PID tuned":
         return ["controller.type=pid"]
-    return ["controller.type=pid", f"controller.kp={ct['paper_kp']}",
-            f"controller.ki={ct['paper_ki']}"]
+    return ["controller.type=pid", f"controller.kp={ct.paper_kp}",
+            f"controller.ki={ct.paper_ki}"]
 
 
 def one(sets: list[str]) -> dict[str, float]:
@@ -85,8 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     for (key, _), r in zip(jobs, results, strict=True):
         cells.setdefault(key, []).append(r)
     ct = base["controller"]
-    print(f"SMC / PID tuned (kp {ct['kp']:g}, ki {ct['ki']:g}) / PID paper (kp "
-          f"{ct['paper_kp']:g}, ki {ct['paper_ki']:g}); RTK cells: mean [min-max] over "
+    print(f"SMC / PID tuned (kp {ct.kp:g}, ki {ct.ki:g}) / PID paper (kp "
+          f"{ct.paper_kp:g}, ki {ct.paper_ki:g}); RTK cells: mean [min-max] over "
           f"seeds 1-{a.seeds}; ideal: one run\n")
     print("| path | terrain | sensing | controller | xt_ss RMS (cm) | xt_ss max (cm) | "
           "torque_hp_rms (N m) | sat_frac (%) | diverged |")

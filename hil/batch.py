@@ -38,6 +38,7 @@ import numpy as np
 from numba import njit
 
 from tmrctl.firmware import metrics
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.control import kinematic as upper_mod
 from tmrctl.firmware.control import robot as robot_mod
 from tmrctl.firmware.control.kinematic import IntegralSlidingModeKinematics
@@ -1160,12 +1161,12 @@ def closed_loop(table: np.ndarray, n: int, dt: float, nsub: int, ideal: bool,
 
 # --- Python side: what the engine runs, its state from the firmware's objects ---
 
-def unsupported(cfg: dict[str, dict[str, Any]]) -> str | None:
+def unsupported(cfg: Config) -> str | None:
     """Why the batch engine cannot run this config (the caller uses the object path), or
     None. The engine implements the terrain plant, ideal and RTK sensing (gyro or not,
     dual-antenna heading or not, any latency) and both controllers, on any trajectory."""
-    if cfg["sim"]["plant"] != "terrain":
-        return f"the {cfg['sim']['plant']} plant (a slip expression)"
+    if cfg.sim.plant != "terrain":
+        return f"the {cfg.sim.plant} plant (a slip expression)"
     return None
 
 
@@ -1198,8 +1199,7 @@ _TABLES: OrderedDict[tuple[Any, ...], np.ndarray] = OrderedDict()
 def reference_table(sc: sim.Scenario, n: int, dt: float) -> np.ndarray:
     """The trajectory sampled at every inner tick, (n, 7); shared by runs of one shape."""
     cfg = sc.cfg
-    key = (cfg["sim"]["trajectory"], tuple(sorted(cfg["trajectory"].items())),
-           cfg["sim"]["soft_start"], n, dt)
+    key = (cfg.sim.trajectory, cfg.trajectory, cfg.sim.soft_start, n, dt)
     tab = _TABLES.get(key)
     if tab is None:
         sample = sc.trajectory.sample
@@ -1352,7 +1352,7 @@ def _stack_arrays(sc: sim.Scenario) -> dict[str, np.ndarray]:
             "o": _observer_array(ctrl.observer)}
 
 
-def run(cfg: dict[str, dict[str, Any]]) -> sim.SimResult:
+def run(cfg: Config) -> sim.SimResult:
     """Run one config on the engine: the same SimResult as ``sim.run(sim.build(cfg))``
     (signals and the facts metrics need). Raises ScenarioError as ``sim.build`` does and
     Unsupported for a config the engine does not run (see :func:`unsupported`)."""
@@ -1363,9 +1363,9 @@ def run(cfg: dict[str, dict[str, Any]]) -> sim.SimResult:
     why = _check_objects(sc)
     if why is not None:
         raise Unsupported(why)
-    inner_rate = cfg["controller"]["inner_rate"]
+    inner_rate = cfg.controller.inner_rate
     dt = 1.0 / inner_rate
-    nsub = max(1, math.ceil(cfg["sim"]["plant_rate"] / inner_rate - 1e-9))
+    nsub = max(1, math.ceil(cfg.sim.plant_rate / inner_rate - 1e-9))
     n = int(round(sc.duration * inner_rate))
     table = reference_table(sc, n, dt)
     ps, q = _plant_arrays(sc.plant)
@@ -1402,20 +1402,20 @@ def run(cfg: dict[str, dict[str, Any]]) -> sim.SimResult:
     return sim.SimResult(sig, cfg, cnt < n, cnt * dt, wall, info)
 
 
-def evaluate(cfg: dict[str, dict[str, Any]]) -> dict[str, Any]:
+def evaluate(cfg: Config) -> dict[str, Any]:
     """Every metric of `tmrctl sim` for one config, from the engine: the same dict as
     ``tmrctl.host.simcmd.run_one(cfg, ...)[1]``."""
     res = run(cfg)
     info = res.info
-    robot_tmax, r = info["torque_max"], cfg["robot"]["r"]
-    m = metrics.compute(res.signals, robot_tmax, r, cfg["observer"]["hold_speed"])
+    robot_tmax, r = info["torque_max"], cfg.robot.r
+    m = metrics.compute(res.signals, robot_tmax, r, cfg.observer.hold_speed)
     why = m.get("diverged_by")
     if res.diverged and why is None:
         why = f"left the path by more than {sim.DIVERGE_M:g} m (or a non-finite state)"
     m.update(diverged=why is not None, diverged_by=why,
              actuator_abuse=metrics.actuator_abuse(m, robot_tmax), sim_s=res.sim_s,
-             wall_s=res.wall_s, controller=cfg["controller"]["type"],
-             plant=cfg["sim"]["plant"], terrain=info["terrain"],
-             sensing=cfg["sim"]["sensing"], trajectory=info["trajectory"],
-             inner_rate=info["inner_rate"], seed=cfg["sim"]["seed"])
+             wall_s=res.wall_s, controller=cfg.controller.type,
+             plant=cfg.sim.plant, terrain=info["terrain"],
+             sensing=cfg.sim.sensing, trajectory=info["trajectory"],
+             inner_rate=info["inner_rate"], seed=cfg.sim.seed)
     return m

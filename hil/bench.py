@@ -47,6 +47,7 @@ import can
 from tmrctl.firmware import config as config_mod
 from tmrctl.firmware.cli import args as cliargs
 from tmrctl.firmware.cli.args import output_dir_problem, output_file_problem, seconds
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.devices.encoder.frames import open_bus
 from tmrctl.firmware.devices.gnss.geodesy import LocalTangentPlane
 from tmrctl.firmware.devices.gnss.quality import Quality
@@ -137,7 +138,7 @@ def free_udp_port() -> int:
 class Bench:
     """The simulated robot behind its emulated devices."""
 
-    def __init__(self, cfg: dict[str, dict[str, Any]], faults: list[Fault] | None = None,
+    def __init__(self, cfg: Config, faults: list[Fault] | None = None,
                  lockstep: bool = False, workdir: str | None = None) -> None:
         self.cfg = cfg
         self.faults = faults or []
@@ -149,32 +150,31 @@ class Bench:
         except sim.ScenarioError as e:
             raise BenchError(str(e)) from None
         self.plant = self.scenario.plant
-        if cfg["sim"]["lifted"]:  # on stands: the torque test of tmrctl commission
+        if cfg.sim.lifted:  # on stands: the torque test of tmrctl commission
             pl = self.plant
             self.plant = LiftedPlant(pl.p, pl.terrain, pl.x, pl.y, pl.phi)
-        s = dict(cfg["sensors"])
-        self.sensors = SimSensors(s, cfg["robot"]["counts_per_rev"], cfg["sim"]["seed"])
-        g = cfg["gnss"]
-        self.ltp = LocalTangentPlane(g["origin_lat"], g["origin_lon"], g["origin_h"])
-        self.inner_dt = 1.0 / cfg["controller"]["inner_rate"]
-        self.nsub = max(1, math.ceil(cfg["sim"]["plant_rate"] * self.inner_dt - 1e-9))
+        self.sensors = SimSensors(cfg.sensors, cfg.robot.counts_per_rev, cfg.sim.seed)
+        g = cfg.gnss
+        self.ltp = LocalTangentPlane(g.origin_lat, g.origin_lon, g.origin_h)
+        self.inner_dt = 1.0 / cfg.controller.inner_rate
+        self.nsub = max(1, math.ceil(cfg.sim.plant_rate * self.inner_dt - 1e-9))
         # the card on its own clock (hil/cardclock.py), or one cycle latched with each tick
-        rate = cfg["sim"]["encoder_rate"]
+        rate = cfg.sim.encoder_rate
         self.card = CardClock(rate) if rate > 0 else None
-        self.plc_kind = cfg["plc"]["interface"]
+        self.plc_kind = cfg.plc.interface
         self.peer: Any = None
         self.bus: can.BusABC | None = None
         self.emu: EncoderCardEmulator | None = None
         self.pty: PtyGnss | None = None
-        sm = cfg["sim"]
+        sm = cfg.sim
         self.f9p = F9pEmulator(
-            corrections="port" if sm["gnss_corrections"] == "ntrip" else "radio",
-            float_after_s=sm["rtk_float_after"], dgps_after_s=sm["rtk_dgps_after"],
-            single_after_s=sm["rtk_single_after"], converge_s=sm["rtk_converge"],
-            factory_default=sm["gnss_receiver"] == "factory", seed=sm["seed"] + 7)
+            corrections="port" if sm.gnss_corrections == "ntrip" else "radio",
+            float_after_s=sm.rtk_float_after, dgps_after_s=sm.rtk_dgps_after,
+            single_after_s=sm.rtk_single_after, converge_s=sm.rtk_converge,
+            factory_default=sm.gnss_receiver == "factory", seed=sm.seed + 7)
         self._pty_thread: threading.Thread | None = None
         self.caster: BenchCaster | None = None
-        if sm["gnss_corrections"] != "ntrip":
+        if sm.gnss_corrections != "ntrip":
             bad = [f.name for f in self.faults if f.name in NTRIP_FAULTS]
             if bad:
                 raise BenchError(f"--fault {bad[0]} needs the bench's NTRIP caster: "
@@ -187,10 +187,10 @@ class Bench:
         self.running = False
         self.plc_dead = False
         self.truth: TruthWriter | None = None  # stream_truth(): rows go to disk as they come
-        self.timing = BenchTiming(self.inner_dt, cfg["sim"]["bench_max_late"],
-                                  cfg["sim"]["bench_late_share"])
+        self.timing = BenchTiming(self.inner_dt, cfg.sim.bench_max_late,
+                                  cfg.sim.bench_late_share)
         self._measure = False  # real time: the bench times its own emissions
-        svc_prio = cfg["service"]["rt_priority"]
+        svc_prio = cfg.service.rt_priority
         self.rt_priority = max(1, svc_prio - 10)  # plant and emulators: below the service
         self.rt_report = ""
         self.t0_monotonic = math.nan
@@ -202,32 +202,32 @@ class Bench:
     # ----------------------------------------------------------------- devices
     def start(self) -> dict[str, Any]:
         """Open every device; returns the endpoints (also written to endpoints.json)."""
-        prog = PlcProgram(watchdog_s=self.cfg["plc"]["watchdog"],
-                          torque_limit_nm=self.cfg["robot"]["torque_max"])
+        prog = PlcProgram(watchdog_s=self.cfg.plc.watchdog,
+                          torque_limit_nm=self.cfg.robot.torque_max)
         prog.dc_bus_v = 48.0
         if self.plc_kind == "s7":
             from tmrctl.hil.peers.plc.s7 import S7Peer
 
-            self.peer = S7Peer(prog, port=self.cfg["bench"]["plc_port"], drive=self._drive)
+            self.peer = S7Peer(prog, port=self.cfg.bench.plc_port, drive=self._drive)
             # real time: answer promptly, below the service's control thread. Lockstep:
             # above it, so that pipelined jobs (plc.one_exchange) are both answered
             # before the service runs again: one hand-over each way instead of two
-            svc_prio = self.cfg["service"]["rt_priority"]
+            svc_prio = self.cfg.service.rt_priority
             self.peer.rt_priority = (min(99, svc_prio + 5) if self.lockstep
                                      else max(1, svc_prio - 5))
             self.peer.start()
         else:
             from tmrctl.hil.peers.plc.modbus import ModbusPeer
 
-            self.peer = ModbusPeer(prog, port=self.cfg["bench"]["plc_port"],
+            self.peer = ModbusPeer(prog, port=self.cfg.bench.plc_port,
                                    drive=self._drive).start()
         if self.lockstep:
             self.peer.frozen = True
-        self.can_port = self.cfg["bench"]["can_port"] or free_udp_port()
+        self.can_port = self.cfg.bench.can_port or free_udp_port()
         # confined to loopback: the group joined on lo, TTL 0 (can_frames.open_bus)
         self.bus = open_bus("udp_multicast", CAN_GROUP, {"port": self.can_port})
         wrap = any(f.name == "counter-wrap" for f in self.faults)
-        rev = self.cfg["sim"]["encoder_reversed"]  # a miswired encoder, for tmrctl commission
+        rev = self.cfg.sim.encoder_reversed  # a miswired encoder, for tmrctl commission
         self.emu = EncoderCardEmulator(self.bus, counts_offset=(2**31 - 2000) if wrap else 0,
                                        sign_l=-1 if rev == "left" else 1,
                                        sign_r=-1 if rev == "right" else 1)
@@ -236,12 +236,12 @@ class Bench:
         self._pty_thread = threading.Thread(target=self._serve_pty, name="bench-f9p-rx",
                                             daemon=True)
         self._pty_thread.start()
-        if self.cfg["sim"]["gnss_corrections"] == "ntrip":
-            g = self.cfg["gnss"]
-            base = BaseStation(g["origin_lat"], g["origin_lon"], g["origin_h"],
-                               seed=self.cfg["sim"]["seed"])
-            self.caster = BenchCaster(base, rate=self.cfg["sim"]["ntrip_rate"],
-                                      position=(g["origin_lat"], g["origin_lon"]))
+        if self.cfg.sim.gnss_corrections == "ntrip":
+            g = self.cfg.gnss
+            base = BaseStation(g.origin_lat, g.origin_lon, g.origin_h,
+                               seed=self.cfg.sim.seed)
+            self.caster = BenchCaster(base, rate=self.cfg.sim.ntrip_rate,
+                                      position=(g.origin_lat, g.origin_lon))
         ep = self.endpoints()
         (self.workdir / "endpoints.json").write_text(json.dumps(ep, indent=2) + "\n")
         write_service_toml(self.workdir / "service.toml", self.cfg, ep)
@@ -250,21 +250,21 @@ class Bench:
     def _link_pty(self, port: str) -> str:
         """Group and mode of the pty as configured (the service runs as its own user),
         and a fixed symlink to it (the pty's name changes when the bench restarts)."""
-        b = self.cfg["bench"]
+        b = self.cfg.bench
         try:
-            mode = int(b["pty_mode"], 8)
+            mode = int(b.pty_mode, 8)
         except ValueError:
-            raise BenchError(f"bench.pty_mode: got {b['pty_mode']!r}; allowed: an octal "
+            raise BenchError(f"bench.pty_mode: got {b.pty_mode!r}; allowed: an octal "
                              "mode such as \"0660\"") from None
         try:
-            if b["pty_group"]:
+            if b.pty_group:
                 import grp
 
-                os.chown(port, -1, grp.getgrnam(b["pty_group"]).gr_gid)
+                os.chown(port, -1, grp.getgrnam(b.pty_group).gr_gid)
             os.chmod(port, mode & 0o777)
         except (KeyError, OSError) as e:
             raise BenchError(f"bench.pty_group/pty_mode on {port}: {e}") from None
-        link = Path(b["gnss_link"] or self.workdir / "gnss")
+        link = Path(b.gnss_link or self.workdir / "gnss")
         tmp = link.with_name(link.name + ".new")
         try:
             if tmp.is_symlink() or tmp.exists():
@@ -400,7 +400,7 @@ class Bench:
             e += 1.0
         lat, lon, h = self.ltp.to_geodetic(e, n, 0.0)
         speed = math.hypot(fix.v_east, fix.v_north)
-        noise = max(self.cfg["sensors"]["gnss_noise"], sol.sigma)
+        noise = max(self.cfg.sensors.gnss_noise, sol.sigma)
         sf = nmea_emitter.SimFix(
             t_utc=self._utc0 + fix.t_meas, lat_deg=lat, lon_deg=lon, height=h,
             quality=sol.quality, std_east=noise, std_north=noise, std_up=2 * noise,
@@ -600,22 +600,22 @@ def _rt_priority(text: str) -> int:
     return value
 
 
-def service_config(cfg: dict[str, dict[str, Any]], ep: dict[str, Any]
-                   ) -> dict[str, dict[str, Any]]:
+def service_config(cfg: Config, ep: dict[str, Any]) -> Config:
     """The service's config for this bench: ``cfg`` with the device keys pointed at the
     bench's endpoints (the rest, e.g. robot, controller and service keys, as given)."""
-    out = {sec: dict(keys) for sec, keys in cfg.items()}
-    out["plc"].update(interface=ep["plc"]["interface"], host=ep["plc"]["host"],
-                      port=ep["plc"]["port"])
-    out["encoder"].update(interface="udp_multicast", channel=ep["encoder"]["channel"],
-                          port=ep["encoder"]["port"])
-    out["gnss"]["port"] = ep["gnss"]["port"]
+    changes = {"plc.interface": ep["plc"]["interface"], "plc.host": ep["plc"]["host"],
+               "plc.port": ep["plc"]["port"], "encoder.interface": "udp_multicast",
+               "encoder.channel": ep["encoder"]["channel"], "encoder.port": ep["encoder"]["port"],
+               "gnss.port": ep["gnss"]["port"]}
     if ep.get("lockstep"):
-        out["service"]["lockstep_socket"] = str(Path(ep["lockstep"]).with_name("svc.sock"))
-    return out
+        changes["service.lockstep_socket"] = str(Path(ep["lockstep"]).with_name("svc.sock"))
+    try:
+        return config_mod.replace(cfg, changes, "bench endpoints")
+    except config_mod.ConfigError as e:
+        raise BenchError(f"service config: {e.problems[0]}") from None
 
 
-def write_service_toml(path: Path, cfg: dict[str, dict[str, Any]], ep: dict[str, Any]) -> None:
+def write_service_toml(path: Path, cfg: Config, ep: dict[str, Any]) -> None:
     """service.toml beside endpoints.json: ``tmrctl run --config`` takes it as it is."""
     body = config_mod.to_toml(service_config(cfg, ep),
                               header="service config for the HIL bench in this directory "
@@ -657,7 +657,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.rt_priority is not None:
             bench.rt_priority = a.rt_priority
         duration = a.duration if a.duration is not None else bench.scenario.duration + 5.0
-        if cfg["sim"]["plant"] == "prescribed":  # the bench may run past the scenario's end
+        if cfg.sim.plant == "prescribed":  # the bench may run past the scenario's end
             sim.check_slip(cfg, duration)
         if a.truth:
             bench.stream_truth(Path(a.truth))

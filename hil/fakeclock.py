@@ -14,6 +14,7 @@ import time
 from typing import Any
 
 from tmrctl.firmware import config as config_mod
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.devices.base import create
 from tmrctl.firmware.devices.plc.blocks import PlcCommand
 from tmrctl.firmware.runtime.service import Service
@@ -23,16 +24,16 @@ from tmrctl.hil.plant import LiftedPlant, Plant, TerrainPlant
 from tmrctl.hil.sim import plant_params
 
 
-def robot_plant(cfg: dict[str, dict[str, Any]], lifted: bool = False, phi0: float = 0.0
+def robot_plant(cfg: Config, lifted: bool = False, phi0: float = 0.0
                 ) -> Plant:
     """The simulator's own plant for a fake-clock or benchmark loop: the terrain plant on
     ``sim.terrain`` (brakes modelled) or, ``lifted``, the robot on stands."""
     pp = plant_params(cfg)
-    ter = terrain_mod.load(cfg["sim"]["terrain"])
+    ter = terrain_mod.load(cfg.sim.terrain)
     if lifted:
         return LiftedPlant(pp, ter, phi=phi0)
-    plant = TerrainPlant(pp, ter, cfg["sim"]["sigma"], phi=phi0)
-    plant.brake_torque = cfg["sim"]["brake_torque"]
+    plant = TerrainPlant(pp, ter, cfg.sim.sigma, phi=phi0)
+    plant.brake_torque = cfg.sim.brake_torque
     return plant
 
 
@@ -58,11 +59,11 @@ class FakeClockService:
             **(sections or {})})
         channel = f"fakeclock-{os.getpid()}-{id(self)}"
         enc = create("encoder", "can_card", interface="virtual", channel=channel,
-                     counts_per_rev=cfg["robot"]["counts_per_rev"],
-                     stale_after_s=cfg["encoder"]["stale_after"],
-                     max_wheel_speed=cfg["robot"]["wheel_speed_max"])
+                     counts_per_rev=cfg.robot.counts_per_rev,
+                     stale_after_s=cfg.encoder.stale_after,
+                     max_wheel_speed=cfg.robot.wheel_speed_max)
         plc = create("plc", "s7", host="127.0.0.1", port=plc_port,
-                     timeout_s=cfg["plc"]["timeout"])
+                     timeout_s=cfg.plc.timeout)
         self.emu = EncoderCardEmulator(interface="virtual", channel=channel,
                                        sign_l=encoder_sign_l)
         self.svc = Service(cfg, devices={"plc": plc, "encoder": enc})

@@ -8,8 +8,9 @@ from __future__ import annotations
 import math
 import random
 from collections import deque
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
+from tmrctl.firmware.config_records import SensorsConfig
 from tmrctl.hil.plant import Plant
 
 
@@ -28,17 +29,17 @@ class GnssFixSim(NamedTuple):
 class SimSensors:
     """Sample the plant as the robot's sensors would."""
 
-    def __init__(self, s: dict[str, Any], counts_per_rev: int, seed: int) -> None:
+    def __init__(self, s: SensorsConfig, counts_per_rev: int, seed: int) -> None:
         self.rng = random.Random(seed)
         self.k_enc = counts_per_rev / (2.0 * math.pi)
-        self.gnss_period = 1.0 / s["gnss_rate"]
-        self.gnss_noise = s["gnss_noise"]
-        self.gnss_latency = s["gnss_latency"]
-        self.gnss_vel_noise = s["gnss_vel_noise"]
-        self.has_gyro = s["gyro"]
-        self.gyro_noise, self.gyro_bias = s["gyro_noise"], s["gyro_bias"]
-        self.has_heading = s["heading"]
-        self.heading_noise = s["heading_noise"]
+        self.gnss_period = 1.0 / s.gnss_rate
+        self.gnss_noise = s.gnss_noise
+        self.gnss_latency = s.gnss_latency
+        self.gnss_vel_noise = s.gnss_vel_noise
+        self.has_gyro = s.gyro
+        self.gyro_noise, self.gyro_bias = s.gyro_noise, s.gyro_bias
+        self.has_heading = s.heading
+        self.heading_noise = s.heading_noise
         self.next_fix = 0.0
         self.pending: deque[GnssFixSim] = deque()
 

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from tmrctl.firmware import metrics
+from tmrctl.firmware.config import Config, section_kwargs
 from tmrctl.firmware.control import reference
 from tmrctl.firmware.control.robot import RobotParams
 from tmrctl.firmware.control.step import ControlStack, StepInput
@@ -45,7 +46,7 @@ class SimResult:
     """What a run produced: signals by name, plus facts about the run."""
 
     signals: dict[str, np.ndarray]
-    cfg: dict[str, dict[str, Any]]
+    cfg: Config
     diverged: bool
     sim_s: float
     wall_s: float
@@ -56,7 +57,7 @@ class SimResult:
 class Scenario:
     """Everything one run needs, built and validated from a config."""
 
-    cfg: dict[str, dict[str, Any]]
+    cfg: Config
     robot: RobotParams
     trajectory: reference.Trajectory
     plant: Plant
@@ -66,28 +67,29 @@ class Scenario:
     start: dict[str, Any] = field(default_factory=dict)
 
 
-def check_slip(cfg: dict[str, dict[str, Any]], t_end: float
+def check_slip(cfg: Config, t_end: float
                ) -> tuple[SlipFunction, SlipFunction]:
     """The prescribed slips s_l(t), s_r(t), checked over every time the plant samples in
     [0, t_end] before anything runs; raises ScenarioError naming the key and the t."""
-    sim = cfg["sim"]
-    rate = cfg["controller"]["inner_rate"]
-    dtp = 1.0 / (rate * max(1, math.ceil(sim["plant_rate"] / rate - 1e-9)))
+    sim = cfg.sim
+    rate = cfg.controller.inner_rate
+    dtp = 1.0 / (rate * max(1, math.ceil(sim.plant_rate / rate - 1e-9)))
     out = []
     for key in ("slip_left", "slip_right"):
         try:
-            out.append(slip_function(sim[key], t_end, dtp))
+            out.append(slip_function(getattr(sim, key), t_end, dtp))
         except ValueError as e:
             raise ScenarioError(f"sim.{key}: {e}") from None
     return out[0], out[1]
 
 
-def plant_params(cfg: dict[str, dict[str, Any]]) -> RobotParams:
-    """The simulated robot: robot.* (the controller's model) with plant.* overriding it,
-    so that a model mismatch can be set (``--set plant.J=0.1``)."""
-    p = RobotParams.from_config(cfg["robot"])
+def plant_params(cfg: Config, robot: RobotParams | None = None) -> RobotParams:
+    """The simulated robot: robot.* (the controller's model, ``robot`` when built
+    already) with plant.* overriding it, so that a model mismatch can be set
+    (``--set plant.J=0.1``)."""
+    p = RobotParams.from_config(cfg.robot) if robot is None else robot
     over = {}
-    for k, v in cfg.get("plant", {}).items():
+    for k, v in section_kwargs(cfg.plant).items():
         if v == -1.0:
             continue
         if v < 0.0 or (k in ("m", "Iz", "J") and v == 0.0):
@@ -97,44 +99,44 @@ def plant_params(cfg: dict[str, dict[str, Any]]) -> RobotParams:
     return dataclasses.replace(p, **over)
 
 
-def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
+def build(cfg: Config) -> Scenario:
     """Build a scenario; raises ScenarioError naming what is wrong."""
-    sim = cfg["sim"]
-    p = RobotParams.from_config(cfg["robot"])
-    pp = plant_params(cfg)
-    tr = cfg["trajectory"]
+    sim = cfg.sim
+    p = RobotParams.from_config(cfg.robot)  # once: the plant and the stack share it
+    pp = plant_params(cfg, p)
+    tr = cfg.trajectory
     try:
-        traj = reference.make(sim["trajectory"], tr["speed"], tr["circle_radius"],
-                              tr["line_length"], tr["precision"])
+        traj = reference.make(sim.trajectory, tr.speed, tr.circle_radius,
+                              tr.line_length, tr.precision)
         if isinstance(traj, reference.SampledTrajectory):  # a file: refused if too fast
             reference.check_feasible(traj, p.r, p.b, p.wheel_speed_max)
     except reference.TrajectoryError as e:
         raise ScenarioError(str(e)) from None
-    traj = reference.soft_start(traj, tr["ramp_s"] if sim["soft_start"] else 0.0)
+    traj = reference.soft_start(traj, tr.ramp_s if sim.soft_start else 0.0)
     try:
-        duration = reference.run_length(traj, sim["duration"])
+        duration = reference.run_length(traj, sim.duration)
     except reference.TrajectoryError as e:
         raise ScenarioError(f"sim.duration: {e}") from None
     try:
-        ter = terrain_mod.load(sim["terrain"])
+        ter = terrain_mod.load(sim.terrain)
     except terrain_mod.TerrainError as e:
         raise ScenarioError(str(e)) from None
     x0, y0, phi0 = traj.sample(0.0)[:3]
-    dx, dy, dphi = sim["initial_offset"]
+    dx, dy, dphi = sim.initial_offset
     c, s = math.cos(phi0), math.sin(phi0)
     x0, y0, phi0 = x0 + c * dx - s * dy, y0 + s * dx + c * dy, phi0 + dphi
     kappa = None
-    if sim["plant"] == "prescribed":
+    if sim.plant == "prescribed":
         fl, fr = check_slip(cfg, duration)
         plant: Plant = PrescribedSlipPlant(pp, ter, fl, fr, x0, y0, phi0)
-        kappa = cfg["observer"]["kappa_prescribed"]
+        kappa = cfg.observer.kappa_prescribed
     else:
-        plant = TerrainPlant(pp, ter, sim["sigma"], x0, y0, phi0)
-        plant.brake_torque = sim["brake_torque"]
-    stack = ControlStack(cfg, x0, y0, phi0, traj, kappa)
+        plant = TerrainPlant(pp, ter, sim.sigma, x0, y0, phi0)
+        plant.brake_torque = sim.brake_torque
+    stack = ControlStack(cfg, x0, y0, phi0, traj, kappa, robot=p)
     sensors = None
-    if sim["sensing"] == "rtk":
-        sensors = SimSensors(cfg["sensors"], p.counts_per_rev, sim["seed"])
+    if sim.sensing == "rtk":
+        sensors = SimSensors(cfg.sensors, p.counts_per_rev, sim.seed)
     return Scenario(cfg, p, traj, plant, stack, sensors, duration,
                     {"x0": x0, "y0": y0, "phi0": phi0, "kappa": stack.ctrl.observer.kappa
                      if stack.ctrl.observer is not None else None})
@@ -145,9 +147,9 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
     """Run the scenario to its end (or divergence); returns every recorded signal, and,
     with record_inputs, every tick's ControlStack input (info["inputs"])."""
     cfg = sc.cfg
-    inner_rate = cfg["controller"]["inner_rate"]
+    inner_rate = cfg.controller.inner_rate
     dt = 1.0 / inner_rate
-    nsub = max(1, math.ceil(cfg["sim"]["plant_rate"] / inner_rate - 1e-9))
+    nsub = max(1, math.ceil(cfg.sim.plant_rate / inner_rate - 1e-9))
     dtp = dt / nsub
     plant, stack, sens = sc.plant, sc.stack, sc.sensors
     ctrl, est = stack.ctrl, stack.est

@@ -31,6 +31,7 @@ import numpy as np
 
 from tmrctl.firmware import config, metrics
 from tmrctl.firmware.cli import args as cliargs
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.control import reference
 from tmrctl.firmware.io.telemetry import FLAG_RUNNING, FLAG_SATURATED
 from tmrctl.firmware.runtime.realtime import die_with_parent
@@ -86,7 +87,7 @@ def _autostart_sets(trajectory: str) -> list[str]:
             f'service.trajectory_dir="{os.path.dirname(path)}"']
 
 
-def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: list[str],
+def run_demo(cfg: Config, out: Path, lockstep: bool, faults: list[str],
              sets: list[str], quiet: bool = False) -> dict[str, Any]:
     """Run bench + service; returns the metrics (raises BenchError on a failed start)."""
     out = out.resolve()
@@ -96,28 +97,28 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
         d.mkdir(parents=True, exist_ok=True)
     for old in logs.glob("*.mcap"):
         old.unlink()
-    tr = cfg["trajectory"]
+    tr = cfg.trajectory
     try:
         # the service's run: its soft start (trajectory.ramp_s) included
-        path = reference.soft_start(reference.make(cfg["sim"]["trajectory"], tr["speed"],
-                                                   tr["circle_radius"], tr["line_length"]),
-                                    tr["ramp_s"])
-        lap = reference.run_length(path, cfg["sim"]["duration"])
+        path = reference.soft_start(reference.make(cfg.sim.trajectory, tr.speed,
+                                                   tr.circle_radius, tr.line_length),
+                                    tr.ramp_s)
+        lap = reference.run_length(path, cfg.sim.duration)
     except reference.TrajectoryError as e:
         raise BenchError(str(e)) from None
     bench_s = lap + 3.0 if lockstep else lap + 60.0  # real time: stopped by us before
-    ntrip = cfg["sim"]["gnss_corrections"] == "ntrip" or any(
+    ntrip = cfg.sim.gnss_corrections == "ntrip" or any(
         f.split("@")[0] in NTRIP_FAULTS for f in faults)
     if ntrip:  # the service's autostart waits for RTK fixed (the receiver converging)
-        bench_s += cfg["sim"]["rtk_converge"] + 2.0
+        bench_s += cfg.sim.rtk_converge + 2.0
     truth = work / "truth.npz"
     summary = work / "service_summary.json"
     truth.unlink(missing_ok=True)
     truth.with_name(truth.name + ".part").unlink(missing_ok=True)
     summary.unlink(missing_ok=True)
-    (work / "cfg.json").write_text(json.dumps(cfg))
+    (work / "cfg.json").write_text(json.dumps(config.as_dict(cfg)))
     base_sets = [*sets]
-    if ntrip and cfg["sim"]["gnss_corrections"] != "ntrip":
+    if ntrip and cfg.sim.gnss_corrections != "ntrip":
         base_sets.append('sim.gnss_corrections="ntrip"')  # the caster the fault acts on
     bench_cmd = _tmrctl("hil", "--workdir", str(work), "--truth", str(truth), "--duration",
                         str(bench_s), *sum((["--set", s] for s in base_sets), []),
@@ -147,7 +148,7 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
         if not line:
             raise _failed("the bench did not start", bench.wait(), bench_err)
         ep = json.loads(line)["endpoints"]
-        auto = cfg["service"]["autostart"] or cfg["sim"]["trajectory"]  # "arm": arm only
+        auto = cfg.service.autostart or cfg.sim.trajectory  # "arm": arm only
         svc_sets = [*base_sets, *service_overrides(ep),
                     f'service.control_socket="{work / "ctl.sock"}"',
                     f'service.telemetry_socket="{work / "tel.sock"}"',
@@ -193,7 +194,7 @@ def run_demo(cfg: dict[str, dict[str, Any]], out: Path, lockstep: bool, faults: 
     if lockstep:
         wall, ticks = end.get("loop_wall_s", math.nan), end.get("ticks", 0)
         # simulated seconds per wall second of the lockstep loop (start-up excluded)
-        m["lockstep_speed"] = ticks / cfg["controller"]["inner_rate"] / wall if wall > 0 else 0.0
+        m["lockstep_speed"] = ticks / cfg.controller.inner_rate / wall if wall > 0 else 0.0
     return m
 
 
@@ -292,7 +293,7 @@ def _load_truth(path: Path, bench_end: dict[str, Any]) -> tuple[Any, str]:
     return {**cols, "t0_monotonic": float(bench_end.get("t0_monotonic", math.nan))}, ""
 
 
-def evaluate(cfg: dict[str, dict[str, Any]], out: Path, truth_path: Path,
+def evaluate(cfg: Config, out: Path, truth_path: Path,
              summary_path: Path, bench_end: dict[str, Any] | None = None,
              stderr_path: Path | None = None) -> dict[str, Any]:
     """Metrics of a bench run: the service's log against the bench's true plant state.
@@ -335,8 +336,8 @@ def evaluate(cfg: dict[str, dict[str, Any]], out: Path, truth_path: Path,
     sig["sat"] = ((sig["flags"].astype(int) & FLAG_SATURATED) > 0).astype(float)
     sig["speed_limited"] = ((sig["flags"].astype(int) & 8) > 0).astype(float)
     sig["t"] = t_svc - (t_svc[0] if len(t_svc) else 0.0)
-    m: dict[str, Any] = metrics.compute(sig, cfg["robot"]["torque_max"], cfg["robot"]["r"],
-                                        cfg["observer"]["hold_speed"])
+    m: dict[str, Any] = metrics.compute(sig, cfg.robot.torque_max, cfg.robot.r,
+                                        cfg.observer.hold_speed)
     timing = summ["timing"]
     stops = summ["stops"]
     m.update(
@@ -456,12 +457,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"tmrctl demo: error: {line}", file=sys.stderr)
         return 2
     if a.config:
-        sets = [f"{sec}.{k}={json.dumps(v)}" for sec, body in cfg.items()
+        sets = [f"{sec}.{k}={json.dumps(v)}" for sec, body in config.as_dict(cfg).items()
                 for k, v in body.items() if sec not in ("service",)]
     out = Path(a.out) if a.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     mode = "lockstep" if a.lockstep else "real time"
-    print(f"tmrctl demo: bench + service, {cfg['sim']['trajectory']} on "
-          f"{cfg['sim']['terrain']}, {cfg['controller']['type'].upper()}, {mode}"
+    print(f"tmrctl demo: bench + service, {cfg.sim.trajectory} on "
+          f"{cfg.sim.terrain}, {cfg.controller.type.upper()}, {mode}"
           + (f", faults {', '.join(a.fault)}" if a.fault else ""), flush=True)
     t0 = time.perf_counter()
     warm = threading.Thread(target=_prewarm, name="demo-prewarm", daemon=True)
@@ -484,7 +485,7 @@ def main(argv: list[str] | None = None) -> int:
     sig = m.pop("_signals")
     m["wall_s"] = wall
     if m["valid"]:
-        print(format_table({cfg["controller"]["type"].upper(): m}))
+        print(format_table({cfg.controller.type.upper(): m}))
     else:  # not the controller's result: no table that could be quoted as one
         print(f"RUN INVALID: {m['invalid_reason']}")
         for line in m["findings"]:
@@ -521,7 +522,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.json:
             Path(a.json).write_text(json.dumps(m, indent=2, default=str) + "\n")
         if not a.no_figures and len(sig["t"]):
-            figures.all_figures({"HIL " + cfg["controller"]["type"].upper(): sig}, out,
+            figures.all_figures({"HIL " + cfg.controller.type.upper(): sig}, out,
                                 jobs=len(os.sched_getaffinity(0)))
     except OSError as e:
         print(f"tmrctl demo: error: cannot write the results: {e}", file=sys.stderr)

@@ -7,10 +7,10 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 from tmrctl.firmware import config
 from tmrctl.firmware.cli.args import output_file_problem
+from tmrctl.firmware.config import Config
 from tmrctl.hil import sim
 from tmrctl.host.analysis.evaluate import run_one
 
@@ -63,24 +63,21 @@ def _overrides(a: argparse.Namespace) -> list[str]:
     return sets + list(a.set)
 
 
-def _variants(cfg: dict[str, dict[str, Any]], compare: bool
-              ) -> dict[str, dict[str, dict[str, Any]]]:
+def _variants(cfg: Config, compare: bool) -> dict[str, Config]:
     """The runs: the configured controller, or with --compare the SMC, the PID with the
     configured (tuned) gains and the PID with the paper's gains (Table 2), named."""
-    def with_(kind: str, **gains: float) -> dict[str, dict[str, Any]]:
-        c = json.loads(json.dumps(cfg))
-        c["controller"]["type"] = kind
-        c["controller"].update(gains)
-        return c
+    def with_(kind: str, **gains: float) -> Config:
+        return config.replace(cfg, {"controller.type": kind,
+                                    **{f"controller.{k}": v for k, v in gains.items()}})
 
     if not compare:
-        return {cfg["controller"]["type"].upper(): cfg}
-    ct = cfg["controller"]
+        return {cfg.controller.type.upper(): cfg}
+    ct = cfg.controller
     return {
         "SMC": with_("smc"),
-        f"PID (tuned: kp {ct['kp']:g}, ki {ct['ki']:g})": with_("pid"),
-        f"PID (paper's gains: kp {ct['paper_kp']:g}, ki {ct['paper_ki']:g})":
-            with_("pid", kp=ct["paper_kp"], ki=ct["paper_ki"]),
+        f"PID (tuned: kp {ct.kp:g}, ki {ct.ki:g})": with_("pid"),
+        f"PID (paper's gains: kp {ct.paper_kp:g}, ki {ct.paper_ki:g})":
+            with_("pid", kp=ct.paper_kp, ki=ct.paper_ki),
     }
 
 
@@ -88,7 +85,7 @@ def _slug(name: str) -> str:
     return "".join(ch if ch.isalnum() else "_" for ch in name.split(":")[0]).strip("_").lower()
 
 
-def _campaign_config(a: argparse.Namespace) -> dict[str, dict[str, Any]]:
+def _campaign_config(a: argparse.Namespace) -> Config:
     from tmrctl.host.campaign import runner as campaign
 
     if a.run is None:

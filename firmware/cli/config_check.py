@@ -9,17 +9,18 @@ from importlib import resources
 
 from tmrctl.firmware import config
 from tmrctl.firmware.cli import args as cliargs
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.runtime.lockstep import stale_socket_problem
 
 
-def _autostart_problem(cfg: dict) -> str | None:
+def _autostart_problem(cfg: Config) -> str | None:
     """A ``service.autostart`` file that `run` would refuse to load, as `run` loads it."""
     from tmrctl.firmware.runtime.trajectory_loader import BUILTIN, LoadError, TrajectoryLoader
 
-    name = cfg["service"]["autostart"]
+    name = cfg.service.autostart
     if not name or name in (*BUILTIN, "arm"):
         return None
-    loader = TrajectoryLoader(cfg["service"]["trajectory_dir"], cfg["trajectory"]["speed"])
+    loader = TrajectoryLoader(cfg.service.trajectory_dir, cfg.trajectory.speed)
     try:
         loader.load_now(name)
     except LoadError as e:
@@ -63,10 +64,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = config.load(a.file, overrides=a.set)
         # what `tmrctl run` refuses before it starts, on this machine
-        svc = cfg["service"]
+        svc = cfg.service
         problems = [p for p in (
-            stale_socket_problem(svc["lockstep_socket"], "service.lockstep_socket"),
-            svc["control_socket"] and stale_socket_problem(svc["control_socket"],
+            stale_socket_problem(svc.lockstep_socket, "service.lockstep_socket"),
+            svc.control_socket and stale_socket_problem(svc.control_socket,
                                                            "service.control_socket"),
             _autostart_problem(cfg)) if p]
         if problems:

@@ -11,8 +11,8 @@ outer period as time constant, so the lower loops see no 50 Hz staircase.
 from __future__ import annotations
 
 import math
-from typing import Any
 
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.control.kinematic import (
     IntegralSlidingModeKinematics,
     KinematicController,
@@ -84,37 +84,38 @@ class ChainedController:
         return self.T_l, self.T_r
 
 
-def build_controller(cfg: dict[str, dict[str, Any]], trajectory: Trajectory,
-                     kappa: float | None = None) -> ChainedController:
-    """Build the chained controller named by controller.type from a validated config."""
-    p = RobotParams.from_config(cfg["robot"])
-    c, o = cfg["controller"], cfg["observer"]
+def build_controller(cfg: Config, trajectory: Trajectory, kappa: float | None = None,
+                     robot: RobotParams | None = None) -> ChainedController:
+    """Build the chained controller named by controller.type from a validated config;
+    ``robot``: the RobotParams of cfg.robot when the caller holds them already."""
+    p = RobotParams.from_config(cfg.robot) if robot is None else robot
+    c, o = cfg.controller, cfg.observer
     upper: KinematicController
     lower: tuple[SpeedLoop, SpeedLoop]
     observer: SlipObserver | None = None
     # crab-angle feed-forward (eqs 2, 8) on the nominal lateral friction; the reference's
     # sprocket acceleration is bounded to what half the torque range can produce
-    crab = {"L": p.L if c["crab_feedforward"] else 0.0, "mu_t": c["mu_t"],
+    crab = {"L": p.L if c.crab_feedforward else 0.0, "mu_t": c.mu_t,
             "wheel_accel_max": 0.5 * p.torque_max / p.J}
-    if c["type"] == "smc":
+    if c.type == "smc":
         upper = IntegralSlidingModeKinematics(
-            p.r, p.b, p.wheel_speed_max, lambda1=c["lambda1"], k_y=c["k_y"],
-            alpha1=c["alpha1"], alpha2=c["alpha2"], k_a0=c["k_a0"], k_b0=c["k_b0"],
-            k_a_max=c["k_a_max"], k_b_max=c["k_b_max"], dead_zone=c["dead_zone"],
-            leakage=c["leakage"], slip_compensation=c["slip_compensation"],
-            k_yaw_rate=c["k_yaw_rate"], **crab)
+            p.r, p.b, p.wheel_speed_max, lambda1=c.lambda1, k_y=c.k_y,
+            alpha1=c.alpha1, alpha2=c.alpha2, k_a0=c.k_a0, k_b0=c.k_b0,
+            k_a_max=c.k_a_max, k_b_max=c.k_b_max, dead_zone=c.dead_zone,
+            leakage=c.leakage, slip_compensation=c.slip_compensation,
+            k_yaw_rate=c.k_yaw_rate, **crab)
         lower = tuple(SuperTwistingSpeedLoop(  # type: ignore[assignment]
-            p.J, p.mu_w, p.torque_max, p.torque_lag, mu1=c["mu1"], mu2=c["mu2"],
-            mu3=c["mu3"], mu4=c["mu4"], delta_s=c["delta_s"],
-            delta_i=c["delta_i"]) for _ in range(2))
-        observer = SlipObserver(o["kappa"] if kappa is None else kappa, p.r, p.b,
-                                o["hold_speed"], o["s_min"], o["s_max"],
-                                o["freeze_on_saturation"])
+            p.J, p.mu_w, p.torque_max, p.torque_lag, mu1=c.mu1, mu2=c.mu2,
+            mu3=c.mu3, mu4=c.mu4, delta_s=c.delta_s,
+            delta_i=c.delta_i) for _ in range(2))
+        observer = SlipObserver(o.kappa if kappa is None else kappa, p.r, p.b,
+                                o.hold_speed, o.s_min, o.s_max,
+                                o.freeze_on_saturation)
     else:
-        upper = PidKinematics(p.r, p.b, p.wheel_speed_max, kp=c["kp"], ki=c["ki"],
-                              k_y=c["k_y"], **crab)
+        upper = PidKinematics(p.r, p.b, p.wheel_speed_max, kp=c.kp, ki=c.ki,
+                              k_y=c.k_y, **crab)
         lower = tuple(PiSpeedLoop(  # type: ignore[assignment]
-            p.J, p.mu_w, p.torque_max, p.torque_lag, kp=c["inner_kp"], ki=c["inner_ki"])
+            p.J, p.mu_w, p.torque_max, p.torque_lag, kp=c.inner_kp, ki=c.inner_ki)
             for _ in range(2))
-    outer_every = max(1, int(math.floor(c["inner_rate"] / c["outer_rate"] + 0.5)))
+    outer_every = max(1, int(math.floor(c.inner_rate / c.outer_rate + 0.5)))
     return ChainedController(upper, lower[0], lower[1], observer, trajectory, outer_every)

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Any
+
+from tmrctl.firmware.config_records import RobotConfig
 
 G = 9.81  # m/s^2
 
@@ -31,9 +32,9 @@ class RobotParams:
     counts_per_rev: int = 8192
 
     @classmethod
-    def from_config(cls, section: dict[str, Any]) -> RobotParams:
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in section.items() if k in names})
+    def from_config(cls, section: RobotConfig) -> RobotParams:
+        """The parameters of the validated [robot] section (its record)."""
+        return cls(**{f.name: getattr(section, f.name) for f in fields(cls)})
 
 
 def track_speeds(r: float, w_l: float, w_r: float, s_l: float, s_r: float) -> tuple[float, float]:

@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.control.chained import ChainedController, build_controller
 from tmrctl.firmware.control.estimator import PoseEstimator, WheelSpeedTracker
 from tmrctl.firmware.control.reference import Trajectory
@@ -131,21 +132,22 @@ class ControlStack:
                  "w_r", "v_meas", "w_meas", "T_l", "T_r", "v_enc", "out", "stopper",
                  "torque_max", "_filled", "_r")
 
-    def __init__(self, cfg: dict[str, dict[str, Any]], x0: float, y0: float, phi0: float,
+    def __init__(self, cfg: Config, x0: float, y0: float, phi0: float,
                  trajectory: Trajectory | None = None, kappa: float | None = None,
-                 pose_known: bool = True) -> None:
+                 pose_known: bool = True, robot: RobotParams | None = None) -> None:
         self.cfg = cfg
-        self.p = p = RobotParams.from_config(cfg["robot"])
-        e = cfg["estimator"]
-        self.est = PoseEstimator(p.r, p.b, p.L, cfg["sensors"]["gyro"], 0.5,
-                                 **{k: e[k] for k in PoseEstimator.NOISE_KEYS},
-                                 latency=e["gnss_latency"],
-                                 min_course_speed=e["min_course_speed"],
-                                 history_s=e["gnss_latency"] + 2.0 / cfg["sensors"]["gnss_rate"],
-                                 rate=cfg["controller"]["inner_rate"])
+        # robot: the caller's RobotParams of cfg.robot, built once per run
+        self.p = p = RobotParams.from_config(cfg.robot) if robot is None else robot
+        e = cfg.estimator
+        self.est = PoseEstimator(p.r, p.b, p.L, cfg.sensors.gyro, 0.5,
+                                 **{k: getattr(e, k) for k in PoseEstimator.NOISE_KEYS},
+                                 latency=e.gnss_latency,
+                                 min_course_speed=e.min_course_speed,
+                                 history_s=e.gnss_latency + 2.0 / cfg.sensors.gnss_rate,
+                                 rate=cfg.controller.inner_rate)
         self.est.reset(x0, y0, phi0, heading_known=pose_known)
-        self.trk_l = WheelSpeedTracker(e["speed_bandwidth"])
-        self.trk_r = WheelSpeedTracker(e["speed_bandwidth"])
+        self.trk_l = WheelSpeedTracker(e.speed_bandwidth)
+        self.trk_r = WheelSpeedTracker(e.speed_bandwidth)
         self.x, self.y, self.phi = x0, y0, phi0
         self.w_l = self.w_r = self.v_meas = self.w_meas = 0.0
         self.v_enc = math.nan  # encoder speed at the GNSS velocity's time (observer)
@@ -153,7 +155,7 @@ class ControlStack:
         self.torque_max = p.torque_max  # the clamp: the PLC's torque range
         self._r = p.r
         # the controlled stop (Mode.RAMP_DOWN): the speed loops ramp to zero
-        self.stopper = SpeedRampStop(p.r, cfg["safety"]["controlled_stop_decel"],
+        self.stopper = SpeedRampStop(p.r, cfg.safety.controlled_stop_decel,
                                      1.0 + p.m * p.r * p.r / (2.0 * p.J))
         self.out = StepOutput()
         self._filled: ChainedController | None = None  # the controller out's fields are of
@@ -166,7 +168,7 @@ class ControlStack:
     def start(self, trajectory: Trajectory, t0: float, kappa: float | None = None
               ) -> ChainedController:
         """Attach a fresh chained controller following ``trajectory`` from time t0."""
-        self.ctrl = build_controller(self.cfg, trajectory, kappa)
+        self.ctrl = build_controller(self.cfg, trajectory, kappa, self.p)
         self.t0 = t0
         return self.ctrl
 

@@ -12,10 +12,11 @@ interfaces: ``create("plc", "s7", **params)``.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import importlib
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Any
 
 
@@ -102,11 +103,12 @@ def create(kind: str, name: str, **params: Any) -> Any:
     return _lookup(kind, name)(**params)
 
 
-def create_from_config(kind: str, name: str, section: Mapping[str, Any], **shared: Any
-                       ) -> Any:
+def create_from_config(kind: str, name: str, section: Any, **shared: Any) -> Any:
     """The implementation ``name`` for ``kind`` built from its config section, as
     python-can's ``Bus(channel, interface, **kwargs)``: the section's keys go to the
     backend's ``from_config`` untouched as keyword arguments (with ``shared``, what the
     backend needs from elsewhere: the robot's encoder resolution, the loop's clock), so
-    the loop never learns a backend's options."""
-    return _lookup(kind, name).from_config(**section, **shared)  # type: ignore[attr-defined]
+    the loop never learns a backend's options. ``section`` is the section's config record
+    (``cfg.plc``)."""
+    params = {f.name: getattr(section, f.name) for f in dataclasses.fields(section)}
+    return _lookup(kind, name).from_config(**params, **shared)  # type: ignore[attr-defined]

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.control.step import StepInput, StepOutput
 from tmrctl.firmware.devices.base import Health
 from tmrctl.firmware.io.telemetry import (
@@ -37,12 +38,12 @@ def shout(reason: str) -> str:
 class Broadcaster:
     """Telemetry records, events and status lines of the loop."""
 
-    def __init__(self, cfg: dict[str, dict[str, Any]], io: Any, notifier: Any) -> None:
+    def __init__(self, cfg: Config, io: Any, notifier: Any) -> None:
         self.telemetry = TelemetryPublisher(None)  # replaced once the recorder listens
         self.io = io
         self.notifier = notifier
-        self.log_raw = cfg["service"]["log_raw"]
-        self._raw_idle_every = cfg["record"]["idle_raw_decimation"]
+        self.log_raw = cfg.service.log_raw
+        self._raw_idle_every = cfg.record.idle_raw_decimation
         self._raw_k = 0
         self._nmea_buf = bytearray()
         self.events: list[Any] = []  # every supervisor event of the run (the summary's)

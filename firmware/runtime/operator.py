@@ -19,6 +19,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.control import approach as approach_mod
 from tmrctl.firmware.control import reference
 from tmrctl.firmware.control.step import StepInput, StepOutput
@@ -40,7 +41,7 @@ log = logging.getLogger("tmrctl.run")
 class Operator:
     """Requests, trajectory starts and autostart (see the module docstring)."""
 
-    def __init__(self, cfg: dict[str, dict[str, Any]], sup: Supervisor, stack: Any, io: Any,
+    def __init__(self, cfg: Config, sup: Supervisor, stack: Any, io: Any,
                  bc: Any, monitor: Any, field: Any, not_recording: Callable[[], str],
                  status: Callable[[], dict[str, Any]]) -> None:
         self.cfg = cfg
@@ -48,7 +49,7 @@ class Operator:
         self.monitor, self.field = monitor, field
         self.not_recording = not_recording  # why arm/start are refused for want of a log
         self.status = status
-        svc = cfg["service"]
+        svc = cfg.service
         self.commission = Commissioning(CommissionLimits.from_config(cfg))
         self.t = 0.0  # loop time and clock time of the current (or last) tick
         self.now = 0.0
@@ -57,13 +58,13 @@ class Operator:
         self.t_start = 0.0
         self._pending_start: reference.Trajectory | None = None
         # trajectory files: loaded off the loop thread (firmware/runtime/trajectory_loader.py)
-        self.loader = TrajectoryLoader(svc["trajectory_dir"], cfg["trajectory"]["speed"])
+        self.loader = TrajectoryLoader(svc.trajectory_dir, cfg.trajectory.speed)
         self._preloaded: dict[str, reference.Trajectory] = {}  # autostart, before the loop
         self.load_outcome: dict[str, Any] | None = None  # how the last file start ended
         self._cancel_load = 0  # loads up to this seq were cancelled by stop/disarm
         self._approach_job: tuple[threading.Thread, dict[str, Any], str] | None = None
         self._after_approach = ""  # the trajectory to start once the approach is driven
-        self.autostart = svc["autostart"]
+        self.autostart = svc.autostart
         self._autostart_next = 0.0
 
     # ------------------------------------------------------------------ per tick
@@ -220,7 +221,7 @@ class Operator:
         blocker = self.not_recording()
         if blocker:
             return False, blocker
-        tr = self.cfg["trajectory"]
+        tr = self.cfg.trajectory
         if name in self._preloaded:
             return self._start_with(self._preloaded[name], name, approach)
         if name not in BUILTIN:
@@ -232,8 +233,8 @@ class Operator:
             self.loader.submit(name)
             return True, f"loading {name}; the start follows (see status trajectory_load)"
         try:
-            traj = reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"],
-                                  tr["precision"])
+            traj = reference.make(name, tr.speed, tr.circle_radius, tr.line_length,
+                                  tr.precision)
             if isinstance(traj, reference.SampledTrajectory):
                 p = self.stack.p
                 reference.check_feasible(traj, p.r, p.b, p.wheel_speed_max)
@@ -266,21 +267,21 @@ class Operator:
     def _start_with(self, traj: reference.Trajectory, name: str,
                     approach: bool = False) -> tuple[bool, str]:
         # from standstill, without a step
-        traj = reference.soft_start(traj, self.cfg["trajectory"]["ramp_s"])
+        traj = reference.soft_start(traj, self.cfg.trajectory.ramp_s)
         try:
-            run_length = reference.run_length(traj, self.cfg["sim"]["duration"])
+            run_length = reference.run_length(traj, self.cfg.sim.duration)
         except reference.TrajectoryError as e:
             return False, str(e)
         x0, y0, h0 = traj.sample(0.0)[:3]
         d = math.hypot(self.stack.x - x0, self.stack.y - y0)
-        limit = self.cfg["safety"]["start_distance"]
+        limit = self.cfg.safety.start_distance
         if approach:
             return self._plan_approach(name, x0, y0, h0, d)
         if d > limit:
             return False, (f"robot is {d:.2f} m from the start of {traj.name} "
                            f"(allowed {limit:.2f} m): drive there with `tmrctl ctl start "
                            f"--trajectory {name} --approach`, or place the robot at the start")
-        hlim = self.cfg["safety"]["start_heading"]
+        hlim = self.cfg.safety.start_heading
         dh = abs(math.remainder(self.stack.phi - h0, math.tau))
         if self.stack.est.heading_known and dh > hlim:
             return False, (f"robot heading {self.stack.phi:.2f} rad differs from the start "
@@ -315,9 +316,9 @@ class Operator:
             return False, ("cannot plan an approach: the heading is not known yet (no "
                            "dual-antenna heading, and the robot has not driven): place the "
                            "robot at the start facing along the path instead")
-        tr = self.cfg["trajectory"]
+        tr = self.cfg.trajectory
         args = (self.stack.x, self.stack.y, self.stack.phi, x0, y0, phi0,
-                tr["approach_speed"], tr["approach_accel"], tr["approach_max_curvature"],
+                tr.approach_speed, tr.approach_accel, tr.approach_max_curvature,
                 f"approach:{name}")
         job: dict[str, Any] = {}
 
@@ -331,7 +332,7 @@ class Operator:
         th.start()
         self._approach_job = (th, job, name)
         return True, (f"planning an approach to the start of {name} ({d:.2f} m away, at "
-                      f"{tr['approach_speed']:g} m/s); then {name}")
+                      f"{tr.approach_speed:g} m/s); then {name}")
 
     def _approach_step(self) -> None:
         """Between ticks: take a finished plan and drive it; after it, start the run."""
@@ -376,7 +377,7 @@ class Operator:
             self.autostart = ""
         elif state is State.ARMED and not self.io.plc.status.watchdog_tripped:
             ok, msg = self.start_trajectory(self.autostart,
-                                            self.cfg["service"]["autostart_approach"])
+                                            self.cfg.service.autostart_approach)
             if ok:
                 self.autostart = ""
             else:

@@ -19,6 +19,7 @@ import math
 import time
 from typing import Any
 
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.control.step import StepInput, StepOutput
 from tmrctl.firmware.devices.gnss.quality import Quality, quality_from_name
 from tmrctl.firmware.safety.supervisor import SupervisorInputs
@@ -29,7 +30,7 @@ NAN = math.nan
 class RobotIO:
     """The devices behind two calls per tick; see the module docstring."""
 
-    def __init__(self, cfg: dict[str, dict[str, Any]], devices: dict[str, Any],
+    def __init__(self, cfg: Config, devices: dict[str, Any],
                  period: float, lockstep: bool, field: Any) -> None:
         self.plc = devices["plc"]
         self.enc = devices["encoder"]
@@ -41,8 +42,8 @@ class RobotIO:
         self.inp = StepInput()
         self.sin = SupervisorInputs()
         self.sin.inner_period_s = period
-        self.link_grace = cfg["plc"]["link_grace"]
-        self.min_quality = quality_from_name(cfg["gnss"]["min_quality"])
+        self.link_grace = cfg.plc.link_grace
+        self.min_quality = quality_from_name(cfg.gnss.min_quality)
         self.fix_t = -math.inf  # arrival of the newest usable fix, loop time
         self._fix_t_before = -math.inf  # ... before this tick's (a refused fix rolls back)
         self._plc_fail_t = -math.inf  # first failed exchange since the last good one
@@ -56,7 +57,7 @@ class RobotIO:
         # raw taps: this tick's CAN frames and NMEA bytes (service.log_raw)
         self.can_raw: list[tuple[int, bytes]] = []
         self.nmea_raw: collections.deque[bytes] = collections.deque(maxlen=256)
-        if cfg["service"]["log_raw"]:
+        if cfg.service.log_raw:
             self.enc.raw_tap = self.can_raw
             if self.gnss is not None:
                 self.gnss.raw_tap = self.nmea_raw

@@ -20,6 +20,7 @@ PLC reconnector) are started before SCHED_FIFO is set, so they do not inherit it
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -34,6 +35,7 @@ from typing import Any
 from tmrctl.firmware import config as config_mod
 from tmrctl.firmware.cli import args as cliargs
 from tmrctl.firmware.cli.args import seconds
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.control.step import ControlStack
 from tmrctl.firmware.devices.base import DeviceError, create_from_config
 from tmrctl.firmware.devices.gnss.field import GnssField, check_ntrip_config, configure_at_start
@@ -58,50 +60,50 @@ from tmrctl.firmware.safety.supervisor import (
 
 log = logging.getLogger("tmrctl.run")
 
-def build_devices(cfg: dict[str, dict[str, Any]], clock: Any = time.monotonic,
+def build_devices(cfg: Config, clock: Any = time.monotonic,
                   lockstep: bool = False) -> dict[str, Any]:
     """The hardware components named by the config (DeviceError on a bad one): each
     backend gets its config section as keyword arguments (``create_from_config``).
 
     In lockstep the wall-clock I/O timeout of the PLC exchange means nothing (simulated
     time stands still while the machine is busy), so it is raised to 0.5 s there."""
-    p, robot = dict(cfg["plc"]), cfg["robot"]
+    p, robot = cfg.plc, cfg.robot
     if lockstep:
-        p["timeout"] = max(p["timeout"], 0.5)
-    devices = {"plc": create_from_config("plc", p["interface"], p),
-               "encoder": create_from_config("encoder", "can_card", cfg["encoder"],
-                                             counts_per_rev=robot["counts_per_rev"],
-                                             max_wheel_speed=robot["wheel_speed_max"])}
-    if cfg["gnss"]["enabled"]:
-        devices["gnss"] = create_from_config("gnss", "nmea_serial", cfg["gnss"], clock=clock)
+        p = dataclasses.replace(p, timeout=max(p.timeout, 0.5))
+    devices = {"plc": create_from_config("plc", p.interface, p),
+               "encoder": create_from_config("encoder", "can_card", cfg.encoder,
+                                             counts_per_rev=robot.counts_per_rev,
+                                             max_wheel_speed=robot.wheel_speed_max)}
+    if cfg.gnss.enabled:
+        devices["gnss"] = create_from_config("gnss", "nmea_serial", cfg.gnss, clock=clock)
     return devices
 
 
-def safety_limits(cfg: dict[str, dict[str, Any]]) -> SafetyLimits:
-    s = cfg["safety"]
-    return SafetyLimits(encoder_stale_ticks=s["encoder_stale_ticks"],
-                        gnss_degraded_timeout_s=max(1e-3, s["gnss_degraded_timeout"]),
-                        tracking_error_limit_m=s["tracking_error_limit"],
-                        torque_saturation_limit_s=s["torque_saturation_limit"],
-                        controlled_stop_decel=s["controlled_stop_decel"],
-                        standstill_speed_mps=s["standstill_speed"],
-                        standstill_hold_s=s["standstill_hold"],
-                        stop_timeout_s=s["stop_timeout"],
-                        brake_confirm_s=s["brake_confirm"],
-                        loop_stall_limit_s=s["loop_stall_limit"],
-                        max_correction_age_s=s["max_correction_age"])
+def safety_limits(cfg: Config) -> SafetyLimits:
+    s = cfg.safety
+    return SafetyLimits(encoder_stale_ticks=s.encoder_stale_ticks,
+                        gnss_degraded_timeout_s=max(1e-3, s.gnss_degraded_timeout),
+                        tracking_error_limit_m=s.tracking_error_limit,
+                        torque_saturation_limit_s=s.torque_saturation_limit,
+                        controlled_stop_decel=s.controlled_stop_decel,
+                        standstill_speed_mps=s.standstill_speed,
+                        standstill_hold_s=s.standstill_hold,
+                        stop_timeout_s=s.stop_timeout,
+                        brake_confirm_s=s.brake_confirm,
+                        loop_stall_limit_s=s.loop_stall_limit,
+                        max_correction_age_s=s.max_correction_age)
 
 
 class Service:
     """The loop service: devices, supervisor, control stack, telemetry, operator socket."""
 
-    def __init__(self, cfg: dict[str, dict[str, Any]], clock: LoopClock | None = None,
+    def __init__(self, cfg: Config, clock: LoopClock | None = None,
                  devices: dict[str, Any] | None = None) -> None:
         self.cfg = cfg
-        c = cfg["controller"]
-        self.period = 1.0 / c["inner_rate"]
-        svc = cfg["service"]
-        self.lockstep = clock is None and bool(svc["lockstep_socket"])
+        c = cfg.controller
+        self.period = 1.0 / c.inner_rate
+        svc = cfg.service
+        self.lockstep = clock is None and bool(svc.lockstep_socket)
         if clock is None and not self.lockstep:
             clock = FixedRateClock(self.period)
         self.clock: Any = clock  # lockstep: bound in run(), once the devices listen
@@ -122,16 +124,16 @@ class Service:
         self.stack = ControlStack(cfg, 0.0, 0.0, 0.0, pose_known=False)
         self.stats = TimingStats(self.period)
         udp = None
-        if svc["telemetry_udp"]:
-            host, _, port = svc["telemetry_udp"].rpartition(":")
+        if svc.telemetry_udp:
+            host, _, port = svc.telemetry_udp.rpartition(":")
             udp = (host, int(port))
-        self._telemetry_args = (svc["telemetry_socket"] or None, udp)
+        self._telemetry_args = (svc.telemetry_socket or None, udp)
         self.notifier = SdNotifier()
         self.broadcaster = Broadcaster(cfg, self.io, self.notifier)
         self.ctl: ControlSocketServer | None = None
         self.recorder: subprocess.Popen[bytes] | None = None
-        self.recmon = RecorderMonitor("service.record is false" if not svc["record"]
-                                      else "no telemetry socket" if not svc["telemetry_socket"]
+        self.recmon = RecorderMonitor("service.record is false" if not svc.record
+                                      else "no telemetry socket" if not svc.telemetry_socket
                                       else "recorder not started yet")
         self.operator = Operator(cfg, self.sup, self.stack, self.io, self.broadcaster,
                                  self.monitor, self.field, self._not_recording, self.status)
@@ -139,7 +141,7 @@ class Service:
         self.t = 0.0
         self.stop_requested = False
         self.exit_code = 0
-        self._status_every = max(1, int(svc["status_period"] / self.period))
+        self._status_every = max(1, int(svc.status_period / self.period))
         self._last_costs = (0.0, 0.0, 0.0, 0.0)
         self._prev_now = math.nan  # clock time of the previous tick
         # a tick more than 3 periods after the previous one is reported as a loop stall
@@ -191,10 +193,10 @@ class Service:
         arming waits until it is healthy."""
         if self._own_devices and self.gnss is not None:
             check_ntrip_config(self.cfg)
-            port = self.cfg["gnss"]["port"]
+            port = self.cfg.gnss.port
             if os.path.exists(port):
                 configure_at_start(self.cfg)  # before the reader opens the port
-            elif self.cfg["gnss"]["configure"]:  # degraded start: the port comes later
+            elif self.cfg.gnss.configure:  # degraded start: the port comes later
                 log.warning("gnss: %s is not there at start: the receiver is not configured "
                             "over UBX (it runs with its saved configuration when it appears)",
                             port)
@@ -214,37 +216,37 @@ class Service:
             self.field.start()
 
     def start_recorder(self) -> None:
-        svc = self.cfg["service"]
-        if not svc["record"] or not svc["telemetry_socket"]:
-            if svc["telemetry_udp"]:  # no local recorder: it records elsewhere
-                self.recmon.elsewhere(f"udp {svc['telemetry_udp']}")
+        svc = self.cfg.service
+        if not svc.record or not svc.telemetry_socket:
+            if svc.telemetry_udp:  # no local recorder: it records elsewhere
+                self.recmon.elsewhere(f"udp {svc.telemetry_udp}")
             return
-        rec = self.cfg["record"]
+        rec = self.cfg.record
         status_r, status_w = os.pipe()
-        os.makedirs(svc["log_dir"], exist_ok=True)
+        os.makedirs(svc.log_dir, exist_ok=True)
         meta = tempfile.NamedTemporaryFile("w", suffix=".json", delete=False)
         json.dump({f"config.{k}": {kk: json.dumps("***" if k == "gnss.ntrip" and kk == "user"
                                                   and vv else vv) for kk, vv in v.items()}
-                   for k, v in self.cfg.items()}, meta)
+                   for k, v in config_mod.as_dict(self.cfg).items()}, meta)
         meta.close()
         env = {k: v for k, v in os.environ.items()
                if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
         self.recorder = subprocess.Popen(
             [sys.executable, "-m", "tmrctl.host.recorder.record",
-             "--socket", svc["telemetry_socket"],
-             "--out", svc["log_dir"], "--rotate-mb", str(svc["rotate_mb"]),
-             "--metadata", meta.name, "--min-free-mb", str(rec["min_free_mb"]),
-             "--keep-mb", str(rec["keep_mb"]), "--status-fd", str(status_w),
+             "--socket", svc.telemetry_socket,
+             "--out", svc.log_dir, "--rotate-mb", str(svc.rotate_mb),
+             "--metadata", meta.name, "--min-free-mb", str(rec.min_free_mb),
+             "--keep-mb", str(rec.keep_mb), "--status-fd", str(status_w),
              # telemetry_udp: the recorder forwards the stream (and the config) as well
-             *(["--forward", svc["telemetry_udp"]] if svc["telemetry_udp"] else [])],
+             *(["--forward", svc.telemetry_udp] if svc.telemetry_udp else [])],
             env=env, stdin=subprocess.DEVNULL, pass_fds=(status_w,),
             preexec_fn=die_with_parent(signal.SIGTERM))
         os.close(status_w)  # the recorder holds the only write end: EOF when it dies
         self.recmon.attach(self.recorder, status_r)
-        log.info("recorder started (pid %d) -> %s; %s", self.recorder.pid, svc["log_dir"],
-                 pin_to_cpu(svc["recorder_cpu"], self.recorder.pid, self._cpus))
+        log.info("recorder started (pid %d) -> %s; %s", self.recorder.pid, svc.log_dir,
+                 pin_to_cpu(svc.recorder_cpu, self.recorder.pid, self._cpus))
         deadline = time.monotonic() + 5.0  # let it bind before the loop publishes
-        while not os.path.exists(svc["telemetry_socket"]) and time.monotonic() < deadline:
+        while not os.path.exists(svc.telemetry_socket) and time.monotonic() < deadline:
             if self.recorder.poll() is not None:
                 break
             time.sleep(0.02)
@@ -252,7 +254,7 @@ class Service:
         # the recorder reads its metadata before it binds: no temp file is left behind
         # (a recorder still not bound has it removed at shutdown)
         self._meta_file = meta.name
-        if os.path.exists(svc["telemetry_socket"]) or self.recorder.poll() is not None:
+        if os.path.exists(svc.telemetry_socket) or self.recorder.poll() is not None:
             self._remove_meta()
 
     def _remove_meta(self) -> None:
@@ -264,7 +266,7 @@ class Service:
                 pass
 
     def start_control_socket(self) -> None:
-        path = self.cfg["service"]["control_socket"]
+        path = self.cfg.service.control_socket
         if path:
             os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
             self.ctl = ControlSocketServer(path, handler=self.handle_request)
@@ -277,7 +279,7 @@ class Service:
     def _not_recording(self) -> str:
         """Why arm / start are refused for want of a log ("" if they are not)."""
         self._check_recorder()
-        if self.recmon.recording or not self.cfg["service"]["require_recording"]:
+        if self.recmon.recording or not self.cfg.service.require_recording:
             return ""
         return (f"nothing records ({self.recmon.reason}); service.require_recording "
                 "refuses a run that cannot be reviewed")
@@ -384,7 +386,7 @@ class Service:
         """Run until SIGTERM/SIGINT (or max_ticks); returns the exit code."""
         # before any thread starts, so that they all inherit it
         self._cpus = os.sched_getaffinity(0)  # before pinning: the recorder's choice
-        self.cpu_report = pin_to_cpu(self.cfg["service"]["cpu"])
+        self.cpu_report = pin_to_cpu(self.cfg.service.cpu)
         log.info("service: %s", self.cpu_report)
         op = self.operator
         if op.autostart and op.autostart not in (*BUILTIN, "arm"):
@@ -395,7 +397,7 @@ class Service:
         self.start_devices()
         self.start_recorder()
         if self.clock is None:  # bind only now: the bench starts stepping when we exist
-            self.clock = SocketLockstepClock(self.cfg["service"]["lockstep_socket"],
+            self.clock = SocketLockstepClock(self.cfg.service.lockstep_socket,
                                              self.period)
         self.io.clock = self.clock
         path, udp = self._telemetry_args
@@ -411,10 +413,10 @@ class Service:
                                                 block_s=1.0 if self.lockstep else 0.0)
         self.start_control_socket()
         prev = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-        svc = self.cfg["service"]
+        svc = self.cfg.service
         try:
-            if svc["realtime"]:
-                rep = setup_realtime(priority=svc["rt_priority"])
+            if svc.realtime:
+                rep = setup_realtime(priority=svc.rt_priority)
                 self.rt_report = rep.describe()
             else:
                 self.rt_report = "real-time set-up disabled in config"
@@ -491,7 +493,7 @@ class Service:
         self._drain_events()
         self._publish_timing()
         self.telemetry.flush()
-        path = self.cfg["service"]["summary_file"]
+        path = self.cfg.service.summary_file
         if path:
             tmp = f"{path}.part"  # renamed when complete: never a half-written summary
             try:
@@ -537,19 +539,19 @@ def main(argv: list[str] | None = None) -> int:
         for line in e.problems:
             print(f"tmrctl run: config error: {line}", file=sys.stderr)
         return 2
-    bad = stale_socket_problem(cfg["service"]["lockstep_socket"], "service.lockstep_socket")
+    bad = stale_socket_problem(cfg.service.lockstep_socket, "service.lockstep_socket")
     if bad:  # before any device starts
         print(f"tmrctl run: config error: {bad}", file=sys.stderr)
         return 2
-    logging.basicConfig(level=cfg["service"]["log_level"].upper(), stream=sys.stderr,
+    logging.basicConfig(level=cfg.service.log_level.upper(), stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
-    if cfg["service"]["log_level"] != "debug":  # one line per link change is ours to log
+    if cfg.service.log_level != "debug":  # one line per link change is ours to log
         logging.getLogger("snap7").setLevel(logging.ERROR)
     try:
         svc = Service(cfg)
         max_ticks = None
         if a.duration is not None:
-            max_ticks = int(a.duration * cfg["controller"]["inner_rate"])
+            max_ticks = int(a.duration * cfg.controller.inner_rate)
         return svc.run(max_ticks)
     except DeviceError as e:
         print(f"tmrctl run: device error: {e}", file=sys.stderr)

@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.control.speed_loops import PiSpeedLoop
 
 TASKS = ("jog", "encoders", "torque")
@@ -49,12 +50,12 @@ class CommissionLimits:
     inner_ki: float = 20.0
 
     @classmethod
-    def from_config(cls, cfg: dict[str, dict[str, Any]]) -> CommissionLimits:
-        c, r, ctl = cfg["commission"], cfg["robot"], cfg["controller"]
-        return cls(c["jog_speed"], c["deadman_s"], c["test_torque"], c["test_s"],
-                   c["standstill_speed"], c["standstill_hold_s"], c["timeout_s"], r["r"],
-                   r["b"], r["J"], r["mu_w"], r["torque_max"], r["counts_per_rev"],
-                   ctl["inner_kp"], ctl["inner_ki"])
+    def from_config(cls, cfg: Config) -> CommissionLimits:
+        c, r, ctl = cfg.commission, cfg.robot, cfg.controller
+        return cls(c.jog_speed, c.deadman_s, c.test_torque, c.test_s,
+                   c.standstill_speed, c.standstill_hold_s, c.timeout_s, r.r,
+                   r.b, r.J, r.mu_w, r.torque_max, r.counts_per_rev,
+                   ctl.inner_kp, ctl.inner_ki)
 
 
 class Task(abc.ABC):

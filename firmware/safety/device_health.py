@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.devices.base import Health
 
 log = logging.getLogger("tmrctl.run")
@@ -89,18 +90,18 @@ class DeviceMonitor:
         return ", ".join(f"{n} {self.health(n).name}" for n in self.devices)
 
 
-def plc_mismatch(status: Any, cfg: dict[str, dict[str, Any]]) -> list[str]:
+def plc_mismatch(status: Any, cfg: Config) -> list[str]:
     """The PLC's own settings (its STATUS block) that differ from this config: the
     watchdog time against ``plc.watchdog`` and the torque clamp against
     ``robot.torque_max``. Both are set in TIA by hand; a PLC that cuts the drives
     later, or clamps lower, than the PC expects must not be armed."""
     why = []
-    want_ms = round(cfg["plc"]["watchdog"] * 1e3)
+    want_ms = round(cfg.plc.watchdog * 1e3)
     got_ms = int(status.watchdog_ms)
     if got_ms != want_ms:
         got = f"{got_ms} ms" if got_ms else "not reported (PLC program without STATUS.watchdog_ms)"
         why.append(f"PLC watchdog time {got} differs from plc.watchdog = {want_ms} ms")
-    want_t = float(cfg["robot"]["torque_max"])
+    want_t = float(cfg.robot.torque_max)
     got_t = float(status.torque_limit)
     if not abs(got_t - want_t) <= 1e-4 * max(1.0, want_t):
         got = (f"{got_t:g} N m" if got_t

@@ -29,6 +29,7 @@ import numpy as np
 
 from tmrctl.firmware import config as fw_config
 from tmrctl.firmware import metrics as fw_metrics
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.control import reference
 from tmrctl.firmware.control.step import RUN, ZERO_TORQUE, ControlStack, StepInput
 from tmrctl.host.log import scan as logscan
@@ -85,9 +86,9 @@ class RerunResult:
         return rec, new
 
 
-def _trajectory(cfg: dict[str, dict[str, Any]], log_dir: Path) -> reference.Trajectory:
-    name = cfg["sim"]["trajectory"]
-    tr = cfg["trajectory"]
+def _trajectory(cfg: Config, log_dir: Path) -> reference.Trajectory:
+    name = cfg.sim.trajectory
+    tr = cfg.trajectory
     if name not in BUILTIN_TRAJECTORIES and not Path(name).exists():
         beside = log_dir / Path(name).name
         if beside.exists():
@@ -96,13 +97,13 @@ def _trajectory(cfg: dict[str, dict[str, Any]], log_dir: Path) -> reference.Traj
             raise RerunError(f"the log's trajectory file {name!r} is not found (nor "
                              f"{beside}); the re-run needs the same reference path")
     try:
-        traj = reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"])
+        traj = reference.make(name, tr.speed, tr.circle_radius, tr.line_length)
     except reference.TrajectoryError as e:
         raise RerunError(f"trajectory: {e}") from None
-    return reference.soft_start(traj, tr["ramp_s"] if cfg["sim"]["soft_start"] else 0.0)
+    return reference.soft_start(traj, tr.ramp_s if cfg.sim.soft_start else 0.0)
 
 
-def _config(run: LogRun, overrides: list[str]) -> dict[str, dict[str, Any]]:
+def _config(run: LogRun, overrides: list[str]) -> Config:
     """The log's recorded config with ``overrides`` applied. Raises RerunError."""
     if not run.config_base():
         raise RerunError(f"{run.path}: the log records no config (metadata config.<section>)")
@@ -122,7 +123,7 @@ def _window_ns(run: LogRun) -> tuple[int, int, int | None]:
 
 
 def build_stack(run: LogRun, overrides: Iterable[str] = ()
-                ) -> tuple[ControlStack, dict[str, dict[str, Any]]]:
+                ) -> tuple[ControlStack, Config]:
     """A fresh ControlStack set up as the recorded one was (its config with ``overrides``,
     initial pose, trajectory, observer bandwidth). Raises RerunError."""
     overrides = list(overrides)
@@ -136,7 +137,7 @@ def build_stack(run: LogRun, overrides: Iterable[str] = ()
     if any(o.strip().startswith("observer.kappa") for o in overrides) or \
             not isinstance(kappa, int | float):
         # derived as the simulator does: the prescribed-slip plant uses kappa_prescribed
-        kappa = cfg["observer"]["kappa_prescribed"] if cfg["sim"]["plant"] == "prescribed" \
+        kappa = cfg.observer.kappa_prescribed if cfg.sim.plant == "prescribed" \
             else None
     traj = _trajectory(cfg, run.path.parent)
     stack = ControlStack(cfg, float(rec["x0"]), float(rec["y0"]), float(rec["phi0"]),
@@ -266,9 +267,9 @@ def _rerun_service(run: LogRun, overrides: list[str]) -> RerunResult:
     ts, rl, rr, nl, nr = (array("d") for _ in range(5))
     first = None
     wall0 = time.perf_counter()
-    tr = cfg["trajectory"]
+    tr = cfg.trajectory
     # the service's soft start (logs from before it recorded no ramp: a step start)
-    ramp_s = tr["ramp_s"] if "ramp_s" in run.section("trajectory") else 0.0
+    ramp_s = tr.ramp_s if "ramp_s" in run.section("trajectory") else 0.0
     for _topic, _schema, t_ns, msg in logscan.scan(run.paths, (INPUT_TOPIC,), None, hi):
         if not isinstance(msg, dict) or "running" not in msg:
             raise RerunError(f"{run.path}: {INPUT_TOPIC} records lack the service's "
@@ -286,8 +287,8 @@ def _rerun_service(run: LogRun, overrides: list[str]) -> RerunResult:
                                  "--approach): its path was planned from the robot's pose "
                                  "and is not in the log, so it cannot be re-run")
             try:
-                traj = reference.make(name, tr["speed"], tr["circle_radius"],
-                                      tr["line_length"])
+                traj = reference.make(name, tr.speed, tr.circle_radius,
+                                      tr.line_length)
             except reference.TrajectoryError as e:
                 raise RerunError(f"trajectory: {e}") from None
             inp.start = reference.soft_start(traj, ramp_s)
@@ -360,44 +361,49 @@ def resim(run: LogRun, overrides: Iterable[str] = ()) -> tuple[dict[str, Any], A
         raise RerunError("config: " + "; ".join(e.problems)) from None
     if not run.section("sim"):
         notes.append("the log records no simulator conditions (config.sim): re-simulated "
-                     f"on the defaults (terrain {cfg['sim']['terrain']}, trajectory "
-                     f"{cfg['sim']['trajectory']})")
+                     f"on the defaults (terrain {cfg.sim.terrain}, trajectory "
+                     f"{cfg.sim.trajectory})")
     elif not run.has_true_pose:
         notes.append("robot log: the real ground is not known; re-simulated on terrain "
-                     f"{cfg['sim']['terrain']!r} from its config")
+                     f"{cfg.sim.terrain!r} from its config")
+    changes: dict[str, Any] = {}
     runs = run.runs()
     named = [r["trajectory"] for r in runs if r["trajectory"]
              and not r["trajectory"].startswith("approach:")]
     if named and not any(o.strip().startswith("sim.trajectory") for o in overrides):
         # a robot log: the trajectory is the one the operator started, not sim.trajectory
-        if named[0] != cfg["sim"]["trajectory"]:
+        if named[0] != cfg.sim.trajectory:
             notes.append(f"re-simulated {named[0]}, the trajectory the log's run drove "
-                         f"(its config's sim.trajectory is {cfg['sim']['trajectory']})")
-        cfg["sim"]["trajectory"] = named[0]
+                         f"(its config's sim.trajectory is {cfg.sim.trajectory})")
+        changes["sim.trajectory"] = named[0]
     if len(runs) > 1:
         notes.append(f"the log holds {len(runs)} runs: re-simulated the first")
     if (not run.is_simulation and "ramp_s" in run.section("trajectory")
             and not any(o.strip().startswith("sim.soft_start") for o in overrides)):
-        cfg["sim"]["soft_start"] = True  # the service always starts with the ramp
+        changes["sim.soft_start"] = True  # the service always starts with the ramp
     if (not run.is_simulation and not run.has_true_pose
             and not any(o.strip().startswith("sim.sensing") for o in overrides)):
         # a robot's metrics come from its estimate on real sensors: re-simulate those
-        cfg["sim"]["sensing"] = "rtk"
+        changes["sim.sensing"] = "rtk"
         notes.append("robot log: re-simulated with RTK GNSS + gyro sensing (sim.sensing "
                      "= rtk), as on the robot")
-    traj = cfg["sim"]["trajectory"]
+    traj = changes.get("sim.trajectory", cfg.sim.trajectory)
     if traj not in BUILTIN_TRAJECTORIES and not Path(traj).exists():
-        cfg["sim"]["trajectory"] = str(_find_beside(traj, run.path.parent))
+        changes["sim.trajectory"] = str(_find_beside(traj, run.path.parent))
     start, end = run.window
     if end is not None:
-        cfg["sim"]["duration"] = min(cfg["sim"]["duration"] or math.inf, max(end, 0.01))
+        changes["sim.duration"] = min(cfg.sim.duration or math.inf, max(end, 0.01))
+    try:
+        cfg = fw_config.replace(cfg, changes, "the recorded run")
+    except fw_config.ConfigError as e:
+        raise RerunError("config: " + "; ".join(e.problems)) from None
     try:
         sc = sim.build(cfg)
     except sim.ScenarioError as e:
         raise RerunError(f"scenario: {e}") from None
     res = sim.run(sc)
     sig = window_signals(res.signals, start, end)
-    m = fw_metrics.compute(sig, sc.robot.torque_max, sc.robot.r, cfg["observer"]["hold_speed"])
+    m = fw_metrics.compute(sig, sc.robot.torque_max, sc.robot.r, cfg.observer.hold_speed)
     m.update(diverged=res.diverged, wall_s=res.wall_s, sim_s=res.sim_s)
     return m, res, notes
 

@@ -21,6 +21,7 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from tmrctl.firmware.config import Config
 from tmrctl.host.campaign.spec import CampaignSpec, SpecError, Variant, parse
 
 RESULTS = "runs.parquet"
@@ -42,7 +43,7 @@ def _spec(text: str) -> CampaignSpec:
     return parse(text, extra_tables=("tune",))
 
 
-def evaluate(cfg: dict[str, dict[str, Any]], label: str) -> tuple[dict[str, Any], str]:
+def evaluate(cfg: Config, label: str) -> tuple[dict[str, Any], str]:
     """Every metric of `tmrctl sim` for one config, and the engine that computed them:
     "batch" (tmrctl.hil.batch, held equal to the object path by tests), or "object: WHY"
     where the batch engine does not implement what the config uses."""
@@ -350,7 +351,7 @@ def _failures(out: Path) -> int:
 
 
 def run_config(out: str | Path, run: int, variant: str | None = None
-               ) -> tuple[dict[str, dict[str, Any]], str]:
+               ) -> tuple[Config, str]:
     """The config of run ``run`` of the campaign in ``out`` (for `tmrctl sim
     --from-campaign`); ``variant`` defaults to the spec's first."""
     path = Path(out) / SPEC_COPY

@@ -8,7 +8,6 @@ wherever and whenever it runs, on a laptop or on any worker of a cluster.
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import itertools
 import math
@@ -108,19 +107,16 @@ class CampaignSpec:
                 values[d.key] = d.draw(rng)
         return seed, values
 
-    def config(self, run: int, variant: str) -> dict[str, dict[str, Any]]:
+    def config(self, run: int, variant: str) -> config.Config:
         """The full validated config of one run of one variant."""
         var = next((v for v in self.variants if v.name == variant), None)
         if var is None:
             raise SpecError(f"no variant {variant!r}; the spec has "
                             + ", ".join(v.name for v in self.variants))
         seed, values = self.draw(run)
-        nested = _nested(self.base)
-        for key, value in (*var.sets.items(), *values.items(), ("sim.seed", seed)):
-            section, name = key.split(".", 1)
-            nested.setdefault(section, {})[name] = value
         try:
-            return config.load(base=nested)
+            return config.replace(config.load(base=self.base),
+                                  {**var.sets, **values, "sim.seed": seed}, "campaign")
         except config.ConfigError as e:
             raise SpecError(f"run {run} ({variant}): {e.problems[0]}") from None
 
@@ -132,10 +128,6 @@ class CampaignSpec:
         _check_runs(runs)
         return CampaignSpec(self.base, self.vary, self.variants, runs, self.seed,
                             self.batch_size, self.text)
-
-
-def _nested(base: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
-    return {s: dict(copy.deepcopy(dict(k))) for s, k in base.items()}
 
 
 def _check_runs(runs: Any) -> int:

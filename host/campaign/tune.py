@@ -176,8 +176,8 @@ def _start_sets(spec: CampaignSpec, ctl: str, ranges: Mapping[str, Any]) -> dict
     base = config.load(base=spec.base)
     out: dict[str, Any] = {"controller.type": ctl}
     for key in ranges:
-        section, name = key.split(".", 1)
-        out[key] = base[section][name]
+        section, name = key.rsplit(".", 1)
+        out[key] = getattr(config.section(base, section), name)
     return out
 
 

@@ -118,20 +118,21 @@ class LogRun:
         """The config sections recorded in the log (unvalidated)."""
         return {s: self.section(s) for s in fw_config.SCHEMA if self.section(s)}
 
-    def config(self, overrides: Iterable[str] = ()) -> dict[str, dict[str, Any]]:
-        """The recorded config, validated, with ``--set`` overrides; raises ConfigError."""
+    def config(self, overrides: Iterable[str] = ()) -> fw_config.Config:
+        """The recorded config, validated (as ``config.from_dict``), with ``--set``
+        overrides; raises ConfigError."""
         return fw_config.load(base=self.config_base(), overrides=list(overrides))
 
     def metric_params(self) -> tuple[float, float, float]:
         """(torque_max, r, hold_speed) for metrics: from the recorded config, else the
         defaults (noted)."""
-        d = fw_config.defaults()
+        d = fw_config.Config()
         robot, obs = self.section("robot"), self.section("observer")
         run = self.metadata.get("run", {})
         vals = []
-        for key, src, default in (("torque_max", robot, d["robot"]["torque_max"]),
-                                  ("r", robot, d["robot"]["r"]),
-                                  ("hold_speed", obs, d["observer"]["hold_speed"])):
+        for key, src, default in (("torque_max", robot, d.robot.torque_max),
+                                  ("r", robot, d.robot.r),
+                                  ("hold_speed", obs, d.observer.hold_speed)):
             v = src.get(key, run.get(key) if key == "torque_max" else None)
             if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
                 self._note(f"{key} not recorded in the log: metrics use the default {default}")

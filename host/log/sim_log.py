@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from tmrctl.firmware import config
+from tmrctl.firmware.config import Config
 from tmrctl.host.log import schemas
 from tmrctl.host.log.mcap_log import McapLog
 
@@ -19,11 +21,11 @@ def _num(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
-def write(path: Path, sig: dict[str, np.ndarray], cfg: dict[str, Any], info: dict[str, Any],
+def write(path: Path, sig: dict[str, np.ndarray], cfg: Config, info: dict[str, Any],
           metrics: dict[str, Any]) -> Path:
     """Write one run; returns the path written."""
     meta = {f"config.{sec}": {k: json.dumps(v) for k, v in body.items()}
-            for sec, body in cfg.items()}
+            for sec, body in config.as_dict(cfg).items()}
     inputs = info.get("inputs")
     meta["run"] = {k: json.dumps(v) for k, v in info.items() if k != "inputs"}
     meta["metrics"] = {k: json.dumps(v) for k, v in metrics.items()}

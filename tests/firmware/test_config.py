@@ -6,16 +6,16 @@ from tmrctl.firmware import config
 
 def test_defaults_validate():
     cfg = config.load()
-    assert cfg["robot"]["m"] == 16.3
-    assert cfg["controller"]["inner_rate"] == 500.0
-    assert cfg["sim"]["duration"] == 0.0  # the path's own length (one lap)
+    assert cfg.robot.m == 16.3
+    assert cfg.controller.inner_rate == 500.0
+    assert cfg.sim.duration == 0.0  # the path's own length (one lap)
 
 
 def test_set_override_and_types():
     cfg = config.load(overrides=["robot.m=19.6", "sim.terrain=dry_sand", "sensors.gyro=false"])
-    assert cfg["robot"]["m"] == 19.6
-    assert cfg["sim"]["terrain"] == "dry_sand"
-    assert cfg["sensors"]["gyro"] is False
+    assert cfg.robot.m == 19.6
+    assert cfg.sim.terrain == "dry_sand"
+    assert cfg.sensors.gyro is False
 
 
 @pytest.mark.parametrize("bad, needle", [
@@ -48,8 +48,8 @@ def test_robot_file_bare_or_sectioned(tmp_path):
     bare.write_text("m = 20.0\nJ = 0.08\n")
     sect = tmp_path / "r2.toml"
     sect.write_text("[robot]\nm = 21.0\n")
-    assert config.load(robot_file=bare)["robot"]["J"] == 0.08
-    assert config.load(robot_file=sect)["robot"]["m"] == 21.0
+    assert config.load(robot_file=bare).robot.J == 0.08
+    assert config.load(robot_file=sect).robot.m == 21.0
     with pytest.raises(config.ConfigError, match="no such file"):
         config.load(robot_file=tmp_path / "missing.toml")
 
@@ -66,4 +66,4 @@ def test_a_start_distance_beyond_the_tracking_limit_is_refused():
     with pytest.raises(config.ConfigError, match="safety.start_distance.*tracking_error_limit"):
         config.load(overrides=["safety.start_distance=2.0"])
     cfg = config.load(overrides=["safety.start_distance=2.0", "safety.tracking_error_limit=3"])
-    assert cfg["safety"]["start_distance"] == 2.0
+    assert cfg.safety.start_distance == 2.0

@@ -51,10 +51,10 @@ def test_the_example_uses_the_units_paths_and_marks_every_site_value():
     cfg = config.load(EXAMPLE)
     assert "--config /etc/tmrctl/tmrctl.toml" in UNIT
     assert re.search(r"^RuntimeDirectory=tmrctl$", UNIT, re.M)
-    assert cfg["service"]["control_socket"].startswith("/run/tmrctl/")
-    assert cfg["service"]["telemetry_socket"].startswith("/run/tmrctl/")
+    assert cfg.service.control_socket.startswith("/run/tmrctl/")
+    assert cfg.service.telemetry_socket.startswith("/run/tmrctl/")
     assert re.search(r"^LogsDirectory=tmrctl$", UNIT, re.M)
-    assert cfg["service"]["log_dir"] == "/var/log/tmrctl"
+    assert cfg.service.log_dir == "/var/log/tmrctl"
     text = EXAMPLE.read_text()
     for key in ("host", "channel", "port = \"/dev/serial/by-id/", "origin_lat",
                 "torque_max", "watchdog"):

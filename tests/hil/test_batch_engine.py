@@ -119,7 +119,7 @@ def test_engine_equals_the_object_path(name, over):
     assert not bad, bad
     if name == "diverging-pid":
         assert m_obj["diverged"] and len(ref.signals["t"]) < round(DURATION * 500)
-    if cfg["sim"]["sensing"] == "rtk":
+    if cfg.sim.sensing == "rtk":
         assert res.info["gnss_fixes"] == ref.info["gnss_fixes"] > 0
         assert res.info["gyro_bias_est"] == pytest.approx(ref.info["gyro_bias_est"], rel=REL)
 

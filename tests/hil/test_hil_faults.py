@@ -31,14 +31,14 @@ from tmrctl.host.log.scan import TruncatedLogWarning
 T_FAULT = 4.0  # bench seconds; the service autostarts the lap at about 0.25 s
 DURATION = 8.0  # lap length; the lockstep bench runs 3 s longer (the aftermath is seen)
 CFG = config.load()
-PERIOD = 1.0 / CFG["controller"]["inner_rate"]
-STALE_TICKS = CFG["safety"]["encoder_stale_ticks"]
-GNSS_TIMEOUT = CFG["safety"]["gnss_degraded_timeout"]
+PERIOD = 1.0 / CFG.controller.inner_rate
+STALE_TICKS = CFG.safety.encoder_stale_ticks
+GNSS_TIMEOUT = CFG.safety.gnss_degraded_timeout
 GNSS_MAX_AGE = SafetyLimits().gnss_max_age_s
-GNSS_LATENCY = CFG["sensors"]["gnss_latency"]
-STOP_DECEL = CFG["safety"]["controlled_stop_decel"]
-WATCHDOG = CFG["plc"]["watchdog"]
-LINK_GRACE = CFG["plc"]["link_grace"]
+GNSS_LATENCY = CFG.sensors.gnss_latency
+STOP_DECEL = CFG.safety.controlled_stop_decel
+WATCHDOG = CFG.plc.watchdog
+LINK_GRACE = CFG.plc.link_grace
 CODE_STATE = {v: k for k, v in STATE_CODE.items()}
 ZERO_TORQUE_STATES = {State.STARTING, State.DISARMED, State.ARMED, State.SAFE_STOP,
                       State.FAULT}
@@ -339,7 +339,7 @@ def test_plc_answering_slowly_real_time_faults_and_the_watchdog_cuts_torque(benc
     after link_grace the link counts as lost -> FAULT; the PLC's own watchdog zeroes the
     drives since no command with a new life counter gets through. FAULT stays latched."""
     run = bench(f"plc-slow@{T_FAULT}:1", lockstep=False)
-    assert CFG["plc"]["timeout"] < 0.03  # else slow answers are merely slow
+    assert CFG.plc.timeout < 0.03  # else slow answers are merely slow
     stops = [e for e in run.events if e["to"] in ("SAFE_STOP", "CONTROLLED_STOP", "FAULT")]
     first = next(e for e in stops if e["to"] == "FAULT")
     assert "PLC link lost" in first["reason"]
@@ -412,7 +412,7 @@ def test_encoder_frames_lost_or_duplicated_give_no_false_motion(bench, fault, co
 def test_counter_wrap_gives_no_jump_in_the_estimate(bench):
     run = bench("counter-wrap@0:100")
     # the card starts 2000 counts below the signed 32-bit wrap: both tracks cross it
-    k = CFG["robot"]["counts_per_rev"] / (2 * math.pi)
+    k = CFG.robot.counts_per_rev / (2 * math.pi)
     for side in ("theta_l", "theta_r"):
         assert run.truth[side].max() * k > 2000 + 100
     normal_end(run)

@@ -8,6 +8,7 @@ must be refused with exit 2 while the file it would create stays absent.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -99,7 +100,8 @@ def evil_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     target = d / "pwned"
     cfg = config.load(overrides=["sim.plant=prescribed", "sim.duration=1"])
     res = sim.run(sim.build(cfg))
-    cfg["sim"]["slip_left"] = payloads(target)[0]
+    # past validation, as a hostile log would hold it
+    cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, slip_left=payloads(target)[0]))
     log = simlog.write(d / "run.mcap", res.signals, cfg, res.info, {})
     return log, target
 

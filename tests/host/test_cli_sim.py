@@ -50,8 +50,8 @@ def test_compare_runs_both_side_by_side(tmp_path):
     header = p.stdout.splitlines()[0]
     assert "SMC" in header and "PID (tuned" in header and "PID (paper's gains" in header
     m = json.loads((tmp_path / "metrics.json").read_text())
-    cfg = config.load()["controller"]
-    tuned = f"PID (tuned: kp {cfg['kp']:g}, ki {cfg['ki']:g})"
+    cfg = config.load().controller
+    tuned = f"PID (tuned: kp {cfg.kp:g}, ki {cfg.ki:g})"
     assert set(m) == {"SMC", tuned, "PID (paper's gains: kp 15, ki 1)"}
     assert m[tuned]["controller"] == "pid" and m["SMC"]["controller"] == "smc"
 

@@ -28,6 +28,7 @@ from collections import deque
 from dataclasses import asdict
 from typing import Any
 
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.devices.base import DeviceError
 from tmrctl.firmware.devices.gnss.ntrip import NtripError, settings_from_config
 from tmrctl.firmware.devices.gnss.ubx_config import (
@@ -43,26 +44,26 @@ from tmrctl.firmware.runtime.realtime import die_with_parent
 log = logging.getLogger("tmrctl.gnss")
 
 
-def configure_at_start(cfg: dict[str, dict[str, Any]]) -> ConfigReport | None:
+def configure_at_start(cfg: Config) -> ConfigReport | None:
     """Configure the receiver if ``gnss.configure``; DeviceError naming the key if not."""
-    g = cfg["gnss"]
-    if not g["enabled"] or not g["configure"]:
+    g = cfg.gnss
+    if not g.enabled or not g.configure:
         return None
     try:
-        report = configure_receiver(g["port"], desired_items(cfg), g["baudrate"],
-                                    layer_mask(g["config_layers"]), g["config_timeout"])
+        report = configure_receiver(g.port, desired_items(cfg), g.baudrate,
+                                    layer_mask(g.config_layers), g.config_timeout)
     except ReceiverConfigError as e:
         raise DeviceError(f"gnss configuration: {e}") from None
     log.info("gnss: receiver configured (%d keys, %s): %.0f Hz, high-precision NMEA, "
-             "GGA/RMC/VTG/GST%s", len(report.results), g["config_layers"],
-             cfg["sensors"]["gnss_rate"],
-             " and UBX-NAV-RELPOSNED (heading)" if cfg["sensors"]["heading"] else "")
+             "GGA/RMC/VTG/GST%s", len(report.results), g.config_layers,
+             cfg.sensors.gnss_rate,
+             " and UBX-NAV-RELPOSNED (heading)" if cfg.sensors.heading else "")
     return report
 
 
-def check_ntrip_config(cfg: dict[str, dict[str, Any]]) -> None:
+def check_ntrip_config(cfg: Config) -> None:
     """Refuse a bad [gnss.ntrip] at start (DeviceError, one line; exit 2)."""
-    if not cfg["gnss.ntrip"]["enabled"]:
+    if not cfg.gnss_ntrip.enabled:
         return
     try:
         settings_from_config(cfg)
@@ -70,19 +71,19 @@ def check_ntrip_config(cfg: dict[str, dict[str, Any]]) -> None:
         text = str(e)
         raise DeviceError(text if text.startswith("gnss.ntrip") else f"gnss.ntrip: {text}"
                           ) from None
-    if not cfg["gnss.ntrip"]["mountpoint"]:
+    if not cfg.gnss_ntrip.mountpoint:
         raise DeviceError("gnss.ntrip.mountpoint is empty")
 
 
 class GnssField:
     """Fix check and correction watch of one service (see the module)."""
 
-    def __init__(self, cfg: dict[str, dict[str, Any]]) -> None:
+    def __init__(self, cfg: Config) -> None:
         self.cfg = cfg
-        g = cfg["gnss"]
-        self.configured = bool(g["configure"])
-        self.check = FixCheck(cfg["sensors"]["gnss_rate"]) if g["enabled"] else None
-        self.ntrip = bool(cfg["gnss.ntrip"]["enabled"]) and g["enabled"]
+        g = cfg.gnss
+        self.configured = bool(g.configure)
+        self.check = FixCheck(cfg.sensors.gnss_rate) if g.enabled else None
+        self.ntrip = bool(cfg.gnss_ntrip.enabled) and g.enabled
         self.proc: subprocess.Popen[bytes] | None = None
         self.events: deque[tuple[str, str, int]] = deque(maxlen=64)  # kind, text, level
         self.state = "off" if not self.ntrip else "starting"
@@ -101,15 +102,15 @@ class GnssField:
         """Start the NTRIP companion (after the receiver is configured)."""
         if not self.ntrip:
             return
-        n, g = self.cfg["gnss.ntrip"], self.cfg["gnss"]
+        n, g = self.cfg.gnss_ntrip, self.cfg.gnss
         s = settings_from_config(self.cfg)
         public = {k: v for k, v in asdict(s).items() if k != "password"}
         env = {k: v for k, v in os.environ.items()
                if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "tmrctl.firmware.devices.gnss.ntrip", "--settings", "-",
-             "--password-file", n["password_file"], "--port", g["port"],
-             "--gga", f"{g['origin_lat']},{g['origin_lon']},{g['origin_h']}"],
+             "--password-file", n.password_file, "--port", g.port,
+             "--gga", f"{g.origin_lat},{g.origin_lon},{g.origin_h}"],
             stdout=subprocess.PIPE, stdin=subprocess.PIPE, env=env,
             preexec_fn=die_with_parent(signal.SIGTERM))
         # the settings (the user name among them) go by pipe, not on the command line
@@ -122,7 +123,7 @@ class GnssField:
         self._fd = self.proc.stdout.fileno()
         os.set_blocking(self._fd, False)
         log.info("gnss: NTRIP client started (pid %d) for %s:%d/%s", self.proc.pid,
-                 n["host"], n["port"], n["mountpoint"])
+                 n.host, n.port, n.mountpoint)
 
     def stop(self) -> None:
         p, self.proc = self.proc, None

@@ -43,6 +43,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.devices.gnss.rtcm3 import Rtcm3Framer, message_type, station_id
 
 MAX_HEADER = 16 * 1024
@@ -104,14 +105,14 @@ def read_password(path: str) -> str:
         raise NtripError(f"gnss.ntrip.password_file {path}: not UTF-8 text") from None
 
 
-def settings_from_config(cfg: dict[str, dict[str, Any]]) -> NtripSettings:
+def settings_from_config(cfg: Config) -> NtripSettings:
     """NtripSettings from a loaded config (reads and checks the password file)."""
-    n = cfg["gnss.ntrip"]
-    if not n["host"]:
+    n = cfg.gnss_ntrip
+    if not n.host:
         raise NtripError("gnss.ntrip.host is empty")
-    return NtripSettings(n["host"], n["port"], n["mountpoint"], n["version"], n["user"],
-                         read_password(n["password_file"]), n["tls"], n["gga_interval"],
-                         n["backoff_min"], n["backoff_max"], n["timeout"])
+    return NtripSettings(n.host, n.port, n.mountpoint, n.version, n.user,
+                         read_password(n.password_file), n.tls, n.gga_interval,
+                         n.backoff_min, n.backoff_max, n.timeout)
 
 
 def gga_sentence(lat: float, lon: float, h: float, t: float | None = None) -> bytes:

@@ -34,6 +34,7 @@ from typing import Any
 
 from pyubx2 import UBXMessage
 
+from tmrctl.firmware.config import Config
 from tmrctl.firmware.devices.base import DeviceError
 
 FACTORY_BAUD = 38400
@@ -47,16 +48,16 @@ class ReceiverConfigError(DeviceError):
     """The receiver refused or did not acknowledge a configuration key."""
 
 
-def desired_items(cfg: dict[str, dict[str, Any]]) -> list[tuple[str, int]]:
+def desired_items(cfg: Config) -> list[tuple[str, int]]:
     """(pyubx2 key name, value) in the order they are sent; the baud rate last."""
-    rate_ms = int(round(1000.0 / cfg["sensors"]["gnss_rate"]))
+    rate_ms = int(round(1000.0 / cfg.sensors.gnss_rate))
     items: list[tuple[str, int]] = [("CFG_RATE_MEAS", rate_ms), ("CFG_RATE_NAV", 1),
                                     ("CFG_NMEA_HIGHPREC", 1)]
     items += [(f"CFG_MSGOUT_NMEA_ID_{m}_UART1", 1) for m in NMEA_ON]
     items += [(f"CFG_MSGOUT_NMEA_ID_{m}_UART1", 0) for m in NMEA_OFF]
-    if cfg["sensors"]["heading"]:
+    if cfg.sensors.heading:
         items.append((RELPOSNED_KEY, 1))
-    items.append(("CFG_UART1_BAUDRATE", int(cfg["gnss"]["baudrate"])))
+    items.append(("CFG_UART1_BAUDRATE", int(cfg.gnss.baudrate)))
     return items
 
 

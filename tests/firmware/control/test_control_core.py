@@ -183,7 +183,7 @@ def test_4_khz_inner_rate_tracks_as_1_khz_with_50_ms_gnss_latency():
     # the pose history is sized from rate x latency: at 4 kHz 128 ticks were 32 ms < 50 ms
     cfg = config.load(overrides=["controller.inner_rate=4000"])
     est = sim.build(cfg).stack.est
-    assert est._hn / 4000.0 > cfg["estimator"]["gnss_latency"]
+    assert est._hn / 4000.0 > cfg.estimator.gnss_latency
     fast = run("sim.sensing=rtk", "controller.inner_rate=4000", "sim.plant_rate=4000")
     slow = run("sim.sensing=rtk", "controller.inner_rate=1000")
     assert not fast["diverged"]

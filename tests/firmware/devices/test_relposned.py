@@ -12,7 +12,7 @@ import pytest
 from pyubx2 import UBXMessage, UBXReader
 from pyubx2.ubxhelpers import itow2utc
 
-from tmrctl.firmware.config import defaults
+from tmrctl.firmware import config
 from tmrctl.firmware.devices.gnss.receiver import NmeaParser
 from tmrctl.firmware.devices.gnss.ubx_config import RELPOSNED_KEY, desired_items
 from tmrctl.hil.peers.gnss.f9p import F9pEmulator, relposned_frame, ubx
@@ -44,10 +44,10 @@ def _parse(*chunks: bytes) -> tuple[list, NmeaParser]:
 
 
 def test_relposned_key_is_configured_only_with_heading() -> None:
-    cfg = defaults()
+    cfg = config.load()
     keys = [k for k, _v in desired_items(cfg)]
-    assert cfg["sensors"]["heading"] is False and RELPOSNED_KEY not in keys
-    cfg["sensors"]["heading"] = True
+    assert cfg.sensors.heading is False and RELPOSNED_KEY not in keys
+    cfg = config.replace(cfg, {"sensors.heading": True})
     items = desired_items(cfg)
     assert (RELPOSNED_KEY, 1) in items
     assert items[-1][0] == "CFG_UART1_BAUDRATE"  # baud still last

@@ -69,7 +69,8 @@ def test_a_number_is_taken_exactly_when_the_schema_allows_it(tmp_path, item, val
             return
         assume(False)  # allowed alone, refused with the other defaults: not this property
     assert ok, f"{section}.{key} = {value!r} was taken"
-    assert cfg[section][key] == (int(value) if is_int else pytest.approx(float(value)))
+    got = getattr(config.section(cfg, section), key)
+    assert got == (int(value) if is_int else pytest.approx(float(value)))
 
 
 @FAST

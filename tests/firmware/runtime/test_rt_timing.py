@@ -506,7 +506,7 @@ def test_cpu_config_keys_validated():
     from tmrctl.firmware import config
 
     cfg = config.load(overrides=["service.cpu=0", "service.recorder_cpu=1"])
-    assert cfg["service"]["cpu"] == 0 and cfg["service"]["recorder_cpu"] == 1
+    assert cfg.service.cpu == 0 and cfg.service.recorder_cpu == 1
     with pytest.raises(config.ConfigError, match=r"service\.cpu.*\[-1, 1023\]"):
         config.load(overrides=["service.cpu=-2"])
 

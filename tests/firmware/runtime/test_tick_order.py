@@ -68,7 +68,7 @@ def test_the_steps_torque_clamp_nan_guard_and_unreachable_drives():
     from tmrctl.firmware.control.step import ControlStack, StepInput
 
     cfg = config_mod.load()
-    tm = cfg["robot"]["torque_max"]
+    tm = cfg.robot.torque_max
     stack = ControlStack(cfg, 0.0, 0.0, 0.0)
     inp = StepInput()
     inp.dt = 0.002

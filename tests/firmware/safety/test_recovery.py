@@ -257,7 +257,7 @@ def test_the_example_config_drives_the_bench_through_tmrctl_run(tmp_path):
         assert n == 1, pattern
     cfg = tmp_path / "site.toml"
     cfg.write_text(text)
-    assert config_mod.load(cfg)["plc"]["port"] == s.plc_port
+    assert config_mod.load(cfg).plc.port == s.plc_port
     try:
         s.bench_toml = cfg
         # the bench puts the robot at the start of the circle the operator then starts

@@ -56,13 +56,13 @@ def event(run: dict[str, Any], frm: str, to: str, starts: str = "") -> dict[str,
 # a half lap ends where a whole one does: at the figure-8's crossing, at its top speed
 # (the soft start puts the path ramp_s / 2 behind); the robot placed on the path's start
 # (no initial offset), as a soft start from standstill wants
-RAMP = config.load()["trajectory"]["ramp_s"]
+RAMP = config.load().trajectory.ramp_s
 HALF_LAP = (f"sim.duration={5 * math.pi + RAMP / 2}", "sim.initial_offset=[0.0, 0.0, 0.0]")
 
 
 def test_the_controlled_stop_at_the_end_of_the_figure8_stops_brakes_and_disables(lockstep):
     run = lockstep(*HALF_LAP)
-    decel = run["cfg"]["safety"]["controlled_stop_decel"]
+    decel = run["cfg"].safety.controlled_stop_decel
     tr = run["truth"]
     t, v = tr["t"], hull_speed(tr)
     t_c = event(run, "RUNNING", "CONTROLLED_STOP")["t"]  # lockstep: service = bench time
@@ -72,7 +72,7 @@ def test_the_controlled_stop_at_the_end_of_the_figure8_stops_brakes_and_disables
     assert v0 > 1.4  # at speed
     # standstill: from here to the end of the run the hull moves no faster than the
     # service's own standstill speed (its tracks' shear relaxes for a while after)
-    moving = np.nonzero(v > run["cfg"]["safety"]["standstill_speed"])[0]
+    moving = np.nonzero(v > run["cfg"].safety.standstill_speed)[0]
     i_s = int(moving[-1]) + 1
     t_still = float(t[i_s])
     assert t[-1] - t_still > 1.0
@@ -118,12 +118,12 @@ def test_armed_and_idle_on_a_10_percent_slope_drifts_at_most_1cm_in_10s(lockstep
 def test_the_soft_start_reaches_the_paths_speed_without_hitting_the_torque_limit(lockstep):
     run = lockstep(*HALF_LAP)
     cfg, m = run["cfg"], run["m"]
-    assert cfg["trajectory"]["ramp_s"] > 0.0  # the service's default
+    assert cfg.trajectory.ramp_s > 0.0  # the service's default
     t_go = event(run, "ARMED", "RUNNING")["t"]
     tk = run["ticks"]
     first = tk[(tk[:, 0] >= t_go) & (tk[:, 0] < t_go + 2.0)]
     assert len(first) >= 990
-    tmax = cfg["robot"]["torque_max"]
+    tmax = cfg.robot.torque_max
     peak = float(np.abs(first[:, 1:3]).max())
     sat = int(((first[:, 3].astype(int) & 1) > 0).sum())
     print(f"\nsoft start: first 2 s peak torque {peak:.2f} N m (limit {tmax}), {sat} saturated "
@@ -168,7 +168,7 @@ def test_sigterm_while_running_brings_the_robot_to_rest_before_exit(tmp_path):
     assert rig is not None, "three runs disturbed before the SIGTERM"
     assert rig.service_rc == 0, rig.service_stderr[-2000:]
     summ, tr = rig.summary(), rig.truth()
-    decel = config.load()["safety"]["controlled_stop_decel"]
+    decel = config.load().safety.controlled_stop_decel
     ev = summ["events"]
     (cs,) = [e for e in ev if e["to"] == "CONTROLLED_STOP" and e["from"] != e["to"]]
     assert cs["reason"] == "shutdown requested"
