@@ -692,36 +692,3 @@ def _validated(cfg: dict[str, dict[str, Any]], problems: list[str]) -> Config:
         raise ConfigError(problems)
     return _freeze(cfg)
 
-
-# TEMPORARY (issue 14 conversion): a read-only mapping view, cfg["robot"]["m"], while the
-# consumers move to attributes. Removed once none indexes by name.
-def _rec_getitem(self: Any, key: str) -> Any:
-    try:
-        return getattr(self, key)
-    except AttributeError:
-        raise KeyError(key) from None
-
-
-def _rec_keys(self: Any) -> list[str]:
-    return [f.name for f in fields(self)]
-
-
-def _cfg_getitem(self: Config, key: str) -> Any:
-    if key not in _ATTR:
-        raise KeyError(key)
-    return getattr(self, _ATTR[key])
-
-
-for _cls in SECTIONS.values():
-    _cls.__getitem__ = _rec_getitem
-    _cls.keys = _rec_keys
-    _cls.__iter__ = lambda self: iter(_rec_keys(self))
-    _cls.__contains__ = lambda self, k: k in _rec_keys(self)
-    _cls.items = lambda self: [(k, getattr(self, k)) for k in _rec_keys(self)]
-    _cls.get = lambda self, k, d=None: getattr(self, k, d)
-Config.__getitem__ = _cfg_getitem
-Config.keys = lambda self: list(SCHEMA)
-Config.__iter__ = lambda self: iter(SCHEMA)
-Config.__contains__ = lambda self, k: k in SCHEMA
-Config.items = lambda self: [(k, _cfg_getitem(self, k)) for k in SCHEMA]
-Config.get = lambda self, k, d=None: _cfg_getitem(self, k) if k in SCHEMA else d

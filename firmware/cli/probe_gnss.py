@@ -24,6 +24,7 @@ import sys
 import time
 from typing import Any, TextIO
 
+from tmrctl.firmware import config
 from tmrctl.firmware.config import GNSS_BAUD_RATES
 from tmrctl.firmware.devices.gnss.receiver import IMPLAUSIBLE_REASONS, GnssFix, NmeaParser
 
@@ -209,8 +210,14 @@ def main(argv: list[str]) -> int:
             layer_mask,
         )
 
-        items = desired_items({"sensors": {"gnss_rate": args.rate, "heading": args.heading},
-                               "gnss": {"baudrate": args.baud}})
+        try:
+            cfg = config.replace(config.Config(), {
+                "sensors.gnss_rate": args.rate, "sensors.heading": args.heading,
+                "gnss.baudrate": args.baud}, "tmrctl probe gnss")
+        except config.ConfigError as e:
+            print(f"tmrctl probe gnss: {e.problems[0]}", file=sys.stderr)
+            return EXIT_ERROR
+        items = desired_items(cfg)
         try:
             report = configure_receiver(args.port, items, args.baud,
                                         layer_mask(args.layers), args.ack_timeout)

@@ -41,7 +41,7 @@ def test_any_bytes_as_a_config_give_a_config_or_problem_lines(tmp_path, data):
         assert e.problems and all(line and "\n" not in line for line in e.problems)
         assert all(len(line) < 400 for line in e.problems)
         return
-    assert set(cfg) == set(config.SCHEMA)
+    assert set(config.as_dict(cfg)) == set(config.SCHEMA)
 
 
 def _toml_value(v: float | int) -> str:

@@ -216,10 +216,10 @@ def test_bench_service_toml_drives_the_bench_as_it_is(site):
     cfg = site.work / "service.toml"
     assert (site.work / "endpoints.json").exists()
     loaded = config_mod.load(cfg)
-    assert loaded["plc"]["port"] == site.plc_port
-    assert Path(loaded["gnss"]["port"]).resolve() == Path(
+    assert loaded.plc.port == site.plc_port
+    assert Path(loaded.gnss.port).resolve() == Path(
         json.loads((site.work / "endpoints.json").read_text())["gnss"]["pty"])
-    mode = os.stat(loaded["gnss"]["port"]).st_mode & 0o777
+    mode = os.stat(loaded.gnss.port).st_mode & 0o777
     assert mode == 0o660
     site.start_service(cfg)
     site.wait(lambda st: _all_healthy(st) and st["supervisor"]["state"] == "DISARMED", 20)
