@@ -66,7 +66,7 @@ def check_ntrip_config(cfg: Config) -> None:
     if not cfg.gnss_ntrip.enabled:
         return
     try:
-        settings_from_config(cfg)
+        settings_from_config(cfg.gnss_ntrip)
     except NtripError as e:
         text = str(e)
         raise DeviceError(text if text.startswith("gnss.ntrip") else f"gnss.ntrip: {text}"
@@ -103,7 +103,7 @@ class GnssField:
         if not self.ntrip:
             return
         n, g = self.cfg.gnss_ntrip, self.cfg.gnss
-        s = settings_from_config(self.cfg)
+        s = settings_from_config(self.cfg.gnss_ntrip)
         public = {k: v for k, v in asdict(s).items() if k != "password"}
         env = {k: v for k, v in os.environ.items()
                if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}

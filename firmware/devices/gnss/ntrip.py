@@ -43,7 +43,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from tmrctl.firmware.config import Config
+from tmrctl.firmware.config_records import GnssNtripConfig
 from tmrctl.firmware.devices.gnss.rtcm3 import Rtcm3Framer, message_type, station_id
 
 MAX_HEADER = 16 * 1024
@@ -105,9 +105,9 @@ def read_password(path: str) -> str:
         raise NtripError(f"gnss.ntrip.password_file {path}: not UTF-8 text") from None
 
 
-def settings_from_config(cfg: Config) -> NtripSettings:
-    """NtripSettings from a loaded config (reads and checks the password file)."""
-    n = cfg.gnss_ntrip
+def settings_from_config(n: GnssNtripConfig) -> NtripSettings:
+    """NtripSettings from the validated [gnss.ntrip] section (reads and checks the
+    password file)."""
     if not n.host:
         raise NtripError("gnss.ntrip.host is empty")
     return NtripSettings(n.host, n.port, n.mountpoint, n.version, n.user,
