@@ -59,6 +59,7 @@ class Operator:
         # trajectory files: loaded off the loop thread (firmware/runtime/trajectory_loader.py)
         self.loader = TrajectoryLoader(svc["trajectory_dir"], cfg["trajectory"]["speed"])
         self._preloaded: dict[str, reference.Trajectory] = {}  # autostart, before the loop
+        self._load_approach = (-1, False)  # the file load in flight: its seq, --approach
         self.load_outcome: dict[str, Any] | None = None  # how the last file start ended
         self._cancel_load = 0  # loads up to this seq were cancelled by stop/disarm
         self._approach_job: tuple[threading.Thread, dict[str, Any], str] | None = None
@@ -229,7 +230,7 @@ class Operator:
                 return False, f"trajectory {name}: {why}"
             if self.loader.busy:
                 return False, "a trajectory file is still loading; try again"
-            self.loader.submit(name)
+            self._load_approach = (self.loader.submit(name), approach)
             return True, f"loading {name}; the start follows (see status trajectory_load)"
         try:
             traj = reference.make(name, tr["speed"], tr["circle_radius"], tr["line_length"],
@@ -254,8 +255,9 @@ class Operator:
             ok, msg = False, f"{self.sup.start_check()[1]} (when {res.name} loaded)"
         elif self.not_recording():  # the recorder may have stopped during the load
             ok, msg = False, f"{self.not_recording()} (when {res.name} loaded)"
-        else:
-            ok, msg = self._start_with(res.trajectory, res.name)
+        else:  # as asked: with --approach, the approach is planned now, from here
+            seq, approach = self._load_approach
+            ok, msg = self._start_with(res.trajectory, res.name, approach and seq == res.seq)
         self.load_outcome = {"seq": res.seq, "ok": ok, "message": msg,
                              "load_s": round(res.seconds, 3)}
         if ok:

@@ -166,3 +166,26 @@ def test_start_refuses_a_path_whose_start_heading_is_elsewhere(rig):
     rig.wait_state("RUNNING")
     assert rig.request("stop")["ok"]
     assert rig.stop_service()[0] == 0
+
+
+def test_start_of_a_file_with_approach_plans_the_approach(rig):
+    """`start --trajectory FILE --approach` keeps its --approach through the file's load
+    (it was dropped, so a robot off the start was refused as if asked for a plain start;
+    the soak benchmark's driver found it)."""
+    rig.gnss_heading = 0.0  # dual-antenna heading: the robot faces east, so an approach
+    _armed(rig)             # can be planned before it has driven
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        if abs(rig.request("status")["status"]["pose"][2]) < 0.02:
+            break
+        time.sleep(0.1)
+    t = np.arange(0.0, 20.0, 0.1)  # east from 3 m ahead of the robot
+    np.savetxt(rig.tdir / "ahead.csv", np.c_[t, 3.0 + 0.3 * t, np.zeros_like(t)],
+               delimiter=",", header="t,x,y", comments="", fmt="%.3f")
+    r = rig.request("start", trajectory="ahead.csv")
+    assert not r["ok"] and "m from the start" in r["error"], r
+    r = rig.request("start", trajectory="ahead.csv", approach=True)
+    assert r["ok"], r
+    rig.wait_state("RUNNING")
+    assert rig.request("stop")["ok"]
+    assert rig.stop_service()[0] == 0
