@@ -17,8 +17,8 @@ order, no fast-math). Whatever the twin does not implement is refused by
 Runs of one shape (trajectory, soft start, duration, inner rate) share their reference
 table: the trajectory is sampled once per shape in Python (so every trajectory kind,
 CSV files included, is the firmware's own ``Trajectory.sample``), and each run is one
-call of the compiled loop. The metrics are ``tmrctl.firmware.metrics.compute`` on the
-recorded signals, as in `tmrctl sim`.
+call of the compiled loop. The metrics are ``sim.result_metrics`` on the recorded
+signals, as in `tmrctl sim`.
 
 The estimator is one group of functions (``tracker_update``, ``est_propagate``,
 ``est_correct_gnss``, ``est_fuse`` and ``estimate``: the firmware's error-state EKF), so
@@ -29,7 +29,11 @@ in the last bit, the twin computes as CPython does (``hypot``, ``sq``).
 from __future__ import annotations
 
 import math
+import os
 import random
+import subprocess
+import sys
+import tempfile
 import time
 from collections import OrderedDict
 from typing import Any
@@ -37,7 +41,6 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from tmrctl.firmware import metrics
 from tmrctl.firmware.control import kinematic as upper_mod
 from tmrctl.firmware.control import robot as robot_mod
 from tmrctl.firmware.control.kinematic import IntegralSlidingModeKinematics
@@ -46,7 +49,24 @@ from tmrctl.hil import plant as plant_mod
 from tmrctl.hil import sim
 from tmrctl.hil.plant import TerrainPlant
 
-JIT = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True}
+
+def _probe() -> None:
+    """Nothing: decorated once to learn whether numba can cache this module's code."""
+
+
+def _can_cache() -> bool:
+    """Whether numba can keep the compiled engine on disk: in ``__pycache__`` beside this
+    file, else (a read-only install) in the user's cache folder, or NUMBA_CACHE_DIR. With
+    none writable numba refuses ``cache=True`` outright (RuntimeError at decoration); the
+    engine then compiles in each process instead of failing to import."""
+    try:
+        njit(cache=True)(_probe)
+    except RuntimeError:
+        return False
+    return True
+
+
+JIT = {"cache": _can_cache(), "fastmath": False, "error_model": "numpy", "nogil": True}
 TWOPI = 2.0 * math.pi
 
 # --- state and parameter layouts (indices into float64 arrays) ---
@@ -1089,13 +1109,19 @@ def closed_loop(table: np.ndarray, n: int, dt: float, nsub: int, ideal: bool,
                 es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndarray,
                 st: np.ndarray, kc: np.ndarray,
                 u: np.ndarray, ll: np.ndarray, lr: np.ndarray, o: np.ndarray,
-                out: np.ndarray, diverge_m: float, runaway_m: float) -> int:
+                out: np.ndarray, inp: np.ndarray, diverge_m: float, runaway_m: float) -> int:
     """Run to the end or to divergence; every tick's signals (sim.SIGNALS) into the
-    columns of ``out``. Returns the number of ticks recorded."""
+    columns of ``out`` and, if ``inp`` has columns, every tick's sensed step input
+    (INPUT_ROWS) into ``inp``. Returns the number of ticks recorded, negated if the step's
+    NaN guard ended the run (as sim.run: that tick's torque zeroed, then the end)."""
     dtp = dt / nsub
     plant_constants(q, dtp)
     fx = np.empty(5)
     has_obs = kc[K_HASOBS] != 0.0
+    rec = inp.shape[1] > 0
+    # the last fix as the StepInput holds it (a tick without a fix keeps the fields)
+    fix_t = fix_e = fix_n = 0.0
+    fix_ve = fix_vn = fix_hd = math.nan
     for k in range(n):
         t = k * dt
         ref = table[k]
@@ -1112,10 +1138,29 @@ def closed_loop(table: np.ndarray, n: int, dt: float, nsub: int, ideal: bool,
             if has_gyro:
                 gyro = ps[P_W] + se[S_GBIAS] + rng_gauss(mt, rs, 0.0, se[S_GNOISE])
             fix = sensors_gnss(se, ring, mt, rs, t, ps, fx)
+            if rec:
+                if fix:
+                    fix_t, fix_e, fix_n = t, fx[0], fx[1]
+                    fix_ve, fix_vn, fix_hd = fx[2], fx[3], fx[4]
+                inp[0, k] = theta_l
+                inp[1, k] = theta_r
+                inp[2, k] = gyro if has_gyro else math.nan
+                inp[3, k] = 1.0 if fix else 0.0
+                inp[4, k] = fix_t
+                inp[5, k] = fix_e
+                inp[6, k] = fix_n
+                inp[7, k] = fix_ve
+                inp[8, k] = fix_vn
+                inp[9, k] = fix_hd
             estimate(st, trl, trr, es, ek, eP, eh, t, dt, theta_l, theta_r, has_gyro, gyro,
                      fix, t, fx)
         chained_update(kc, u, ll, lr, o, ref, t, dt, st)
         T_l, T_r = kc[K_TL], kc[K_TR]
+        # ControlStack.control's NaN guard (its clamp is the lower loops' own)
+        bad = not (T_l == T_l and T_r == T_r and st[C_X] == st[C_X]
+                   and st[C_PHI] == st[C_PHI])
+        if bad:
+            T_l = T_r = 0.0
         out[0, k] = t
         out[1, k] = ps[P_X]
         out[2, k] = ps[P_Y]
@@ -1150,6 +1195,8 @@ def closed_loop(table: np.ndarray, n: int, dt: float, nsub: int, ideal: bool,
         out[31, k] = 1.0 if u[U_LIMITED] != 0.0 else 0.0
         for _ in range(nsub):
             plant_step(ps, q, dtp, T_l, T_r)
+        if bad:
+            return -(k + 1)
         ex, ey = ps[P_X] - ref[0], ps[P_Y] - ref[1]
         pd = ref[2]
         lat = math.cos(pd) * ey - math.sin(pd) * ex
@@ -1352,21 +1399,148 @@ def _stack_arrays(sc: sim.Scenario) -> dict[str, np.ndarray]:
             "o": _observer_array(ctrl.observer)}
 
 
-def run(cfg: dict[str, dict[str, Any]]) -> sim.SimResult:
+INPUT_ROWS = ("theta_l", "theta_r", "gyro", "fix", "fix_t", "fix_e", "fix_n", "fix_ve",
+              "fix_vn", "fix_heading")
+"""The rows of closed_loop's ``inp``: the sensed StepInput fields with sensors (NaN for
+None); the other fields of StepInput.FIELDS follow from the run (see _input_columns)."""
+
+
+class NotCompiled(Unsupported):
+    """The engine's loop is neither compiled in this process nor in numba's cache, and the
+    caller asked not to compile it now (a first run compiles for tens of seconds)."""
+
+
+def _signature(args: tuple[Any, ...]) -> tuple[Any, ...]:
+    return tuple(closed_loop.typeof_pyval(a) for a in args)
+
+
+def _cached(sig: tuple[Any, ...]) -> bool:
+    """Whether numba's cache on disk holds closed_loop for these argument types (read from
+    the cache's index, without loading it). False if it cannot tell."""
+    try:  # numba's cache internals (0.59-0.68): any change reads as "not cached"
+        cache = closed_loop._cache
+        key = cache._index_key(sig, closed_loop.targetctx.codegen())
+        return key in cache._cache_file._load_index()
+    except Exception:  # noqa: BLE001 - then compile, or take the object path
+        return False
+
+
+def compiled() -> bool:
+    """Whether a run starts without compiling: the loop is loaded in this process or cached
+    on disk (every run has the same argument types)."""
+    sig = _signature(_example_args())
+    return sig in closed_loop.overloads or _cached(sig)
+
+
+def _example_args() -> tuple[Any, ...]:
+    f, f2, i = np.zeros(1), np.zeros((1, 1)), np.zeros(1, dtype=np.int64)
+    return (f2, 1, 1.0, 1, True, f, f, f, f2, i, f, f, f, f, f2, f2, f2, f, f, f, f, f, f,
+            f2, f2, 1.0, 1.0)
+
+
+def _lock_path() -> str:
+    return os.path.join(tempfile.gettempdir(), f"tmrctl-batch-compile-{os.getuid()}.lock")
+
+
+def compile_into_cache() -> bool:
+    """Compile the loop into numba's cache unless it is there or another process is at it
+    (a lock file); True if this call compiled it."""
+    import fcntl
+
+    fd = os.open(_lock_path(), os.O_WRONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            return False
+        if compiled():
+            return False
+        closed_loop.compile(_signature(_example_args()))
+        return True
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def compile_in_background() -> bool:
+    """Start :func:`compile_into_cache` in a detached process at the lowest priority, so
+    that the next run finds the engine compiled; False if numba cannot cache here (the
+    compiled code would die with that process) or the process cannot start."""
+    if not JIT["cache"]:
+        return False
+    code = ("import os; os.nice(19); from tmrctl.hil import batch; "
+            "batch.compile_into_cache()")
+    try:
+        subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         start_new_session=True, close_fds=True)
+    except OSError:
+        return False
+    return True
+
+
+def _nan_none(a: np.ndarray) -> list[Any]:
+    return [None if v != v else v for v in a.tolist()]
+
+
+def _input_columns(sig: dict[str, np.ndarray], inp: np.ndarray, dt: float, ideal: bool
+                   ) -> dict[str, list[Any]]:
+    """Every tick's StepInput as the object path records it (sim.input_columns): the
+    sensed fields from ``inp`` (with sensors) or the true state (ideal sensing), the rest
+    as sim.run leaves them (a StepInput reused every tick, its fields kept)."""
+    n = len(sig["t"])
+    zeros, nones = [0.0] * n, [None] * n
+    cols: dict[str, list[Any]] = {"t": sig["t"].tolist(), "dt": [dt] * n}
+    if ideal:
+        cols.update(theta_l=zeros, theta_r=zeros, gyro=nones, fix=[False] * n, fix_t=zeros,
+                    fix_e=zeros, fix_n=zeros, fix_ve=nones, fix_vn=nones, fix_heading=nones)
+    else:
+        for j, name in enumerate(INPUT_ROWS):
+            row = inp[j, :n]
+            if name in ("gyro", "fix_ve", "fix_vn", "fix_heading"):
+                cols[name] = _nan_none(row)
+            elif name == "fix":
+                cols[name] = (row != 0.0).tolist()
+            else:
+                cols[name] = row.tolist()
+    cols["ideal"] = [ideal] * n
+    for name in ("x", "y", "phi", "w_l", "w_r", "v_x", "w"):
+        cols[name] = sig[name].tolist() if ideal else zeros
+    cols["theta_dt"] = cols["fix_std"] = nones
+    return {f: cols[f] for f in sim.StepInput.FIELDS}
+
+
+def scenario_unsupported(sc: sim.Scenario) -> str | None:
+    """Why the engine cannot run this built scenario (see :func:`unsupported`), or None."""
+    return unsupported(sc.cfg) or _check_objects(sc)
+
+
+def run(cfg: dict[str, dict[str, Any]], record_inputs: bool = False) -> sim.SimResult:
     """Run one config on the engine: the same SimResult as ``sim.run(sim.build(cfg))``
     (signals and the facts metrics need). Raises ScenarioError as ``sim.build`` does and
     Unsupported for a config the engine does not run (see :func:`unsupported`)."""
     why = unsupported(cfg)
     if why is not None:
         raise Unsupported(why)
-    sc = sim.build(cfg)
-    why = _check_objects(sc)
+    return run_scenario(sim.build(cfg), record_inputs)
+
+
+def run_scenario(sc: sim.Scenario, record_inputs: bool = False, compile_now: bool = True
+                 ) -> sim.SimResult:
+    """Run a built scenario on the engine: the SimResult of ``sim.run(sc, record_inputs=
+    record_inputs)``, the recorded inputs included, without changing ``sc``. Raises
+    Unsupported for what the engine does not run, and NotCompiled if ``compile_now`` is
+    False and the loop would have to be compiled first. ``wall_s`` is the run's (its
+    tables, state and loop); loading the compiled loop into the process, once, is
+    ``info["load_s"]``."""
+    why = scenario_unsupported(sc)
     if why is not None:
         raise Unsupported(why)
+    cfg = sc.cfg
     inner_rate = cfg["controller"]["inner_rate"]
     dt = 1.0 / inner_rate
     nsub = max(1, math.ceil(cfg["sim"]["plant_rate"] / inner_rate - 1e-9))
     n = int(round(sc.duration * inner_rate))
+    wall0 = time.perf_counter()
     table = reference_table(sc, n, dt)
     ps, q = _plant_arrays(sc.plant)
     se, ring = _sensor_arrays(sc.sensors)
@@ -1381,41 +1555,46 @@ def run(cfg: dict[str, dict[str, Any]]) -> sim.SimResult:
         # twin reads is gone): refuse rather than run the old equations
         raise Unsupported(f"a changed firmware class (not ported to the engine: {e})"
                           ) from None
+    ideal = sc.sensors is None
     out = np.empty((len(sim.SIGNALS), n))
-    wall0, cpu0 = time.perf_counter(), time.process_time()
-    cnt = closed_loop(table, n, dt, nsub, sc.sensors is None, ps, q, se, ring, mt, rs,
-                      a["trl"], a["trr"], a["es"], a["ek"], a["eP"], a["eh"], a["st"],
-                      a["kc"], a["u"], a["ll"], a["lr"], a["o"], out, sim.DIVERGE_M,
-                      sim.RUNAWAY_M)
-    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    inp = np.empty((len(INPUT_ROWS), n if record_inputs and not ideal else 0))
+    args = (table, n, dt, nsub, ideal, ps, q, se, ring, mt, rs, a["trl"], a["trr"], a["es"],
+            a["ek"], a["eP"], a["eh"], a["st"], a["kc"], a["u"], a["ll"], a["lr"], a["o"],
+            out, inp, sim.DIVERGE_M, sim.RUNAWAY_M)
+    sig_t = _signature(args)
+    load_s = 0.0
+    if sig_t not in closed_loop.overloads:
+        if not compile_now and not _cached(sig_t):
+            raise NotCompiled("the batch engine is not compiled yet (numba's cache is cold)")
+        t0 = time.perf_counter()
+        closed_loop.compile(sig_t)  # from numba's cache, or compiled (and cached)
+        load_s = time.perf_counter() - t0
+    cpu0 = time.process_time()
+    cnt = closed_loop(*args)
+    wall, cpu = time.perf_counter() - wall0 - load_s, time.process_time() - cpu0
+    nan_stop = cnt < 0
+    cnt = abs(cnt)
     sig = {name: np.ascontiguousarray(out[j, :cnt]) for j, name in enumerate(sim.SIGNALS)}
+    why = sim.why_diverged(sig, cnt < n, float(sig["t"][-1]) if nan_stop else None)
     info: dict[str, Any] = {**sc.start, "terrain": sc.plant.terrain.name,
                             "trajectory": sc.trajectory.name, "inner_rate": inner_rate,
                             "plant_rate": inner_rate * nsub,
                             "outer_rate": inner_rate / sc.stack.ctrl.outer_every,
-                            "torque_max": sc.robot.torque_max, "broke_off": cnt < n,
-                            "engine": "batch", "loop_cpu_s": cpu}
-    if sc.sensors is not None:
+                            "torque_max": sc.robot.torque_max, "diverged_by": why,
+                            "engine": "batch", "broke_off": cnt < n, "loop_cpu_s": cpu,
+                            "load_s": load_s}
+    if not ideal:
         es = a["es"]
         info.update(gnss_fixes=int(es[E_FIXES]), gnss_rejected=int(es[E_REJ]),
                     gyro_bias_est=float(es[E_GBIAS]), speed_scale=float(es[E_SSCALE]))
-    return sim.SimResult(sig, cfg, cnt < n, cnt * dt, wall, info)
+    if record_inputs:
+        info["inputs"] = _input_columns(sig, inp, dt, ideal)
+    return sim.SimResult(sig, cfg, why is not None, cnt * dt, wall, info)
 
 
 def evaluate(cfg: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """Every metric of `tmrctl sim` for one config, from the engine: the same dict as
-    ``tmrctl.host.simcmd.run_one(cfg, ...)[1]``."""
-    res = run(cfg)
-    info = res.info
-    robot_tmax, r = info["torque_max"], cfg["robot"]["r"]
-    m = metrics.compute(res.signals, robot_tmax, r, cfg["observer"]["hold_speed"])
-    why = m.get("diverged_by")
-    if res.diverged and why is None:
-        why = f"left the path by more than {sim.DIVERGE_M:g} m (or a non-finite state)"
-    m.update(diverged=why is not None, diverged_by=why,
-             actuator_abuse=metrics.actuator_abuse(m, robot_tmax), sim_s=res.sim_s,
-             wall_s=res.wall_s, controller=cfg["controller"]["type"],
-             plant=cfg["sim"]["plant"], terrain=info["terrain"],
-             sensing=cfg["sim"]["sensing"], trajectory=info["trajectory"],
-             inner_rate=info["inner_rate"], seed=cfg["sim"]["seed"])
+    ``tmrctl.host.analysis.evaluate.run_one(cfg, ...)[1]`` (sim.result_metrics)."""
+    m = sim.result_metrics(run(cfg))
+    m["engine"] = "batch"
     return m

@@ -142,8 +142,9 @@ def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
 
 def run(sc: Scenario, progress: Callable[[float], None] | None = None,
         record_inputs: bool = False) -> SimResult:
-    """Run the scenario to its end (or divergence); returns every recorded signal, and,
-    with record_inputs, every tick's ControlStack input (info["inputs"])."""
+    """Run the scenario to its end (or divergence) on the object path (the firmware's
+    ControlStack itself); returns every recorded signal, and, with record_inputs, every
+    tick's ControlStack input (info["inputs"], columns: see :func:`input_columns`)."""
     cfg = sc.cfg
     inner_rate = cfg["controller"]["inner_rate"]
     dt = 1.0 / inner_rate
@@ -233,21 +234,55 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
     if progress is not None:
         progress(1.0)
     sig = {name: np.asarray(r, dtype=float) for name, r in zip(SIGNALS, rec, strict=True)}
-    why = metrics.path_tracking(sig["t"], sig["x"], sig["y"], sig["x_d"], sig["y_d"],
-                                sig["phi_d"])["diverged_by"]
-    if nan_at is not None:
-        why = f"a NaN in the control step at t={nan_at:.3f} s (estimate or torque)"
-    if diverged and why is None:
-        why = f"left the path by more than {DIVERGE_M:g} m (or a non-finite state)"
+    why = why_diverged(sig, diverged, nan_at)
     diverged = why is not None
     sim_s = len(sig["t"]) * dt
     info: dict[str, Any] = {**sc.start, "terrain": sc.plant.terrain.name, "trajectory": traj.name,
             "inner_rate": inner_rate, "plant_rate": inner_rate * nsub,
             "outer_rate": inner_rate / ctrl.outer_every,
-            "torque_max": sc.robot.torque_max, "diverged_by": why}
+            "torque_max": sc.robot.torque_max, "diverged_by": why, "engine": "object"}
     if sens is not None:
         info.update(gnss_fixes=est.fixes, gnss_rejected=est.rejected,
                     gyro_bias_est=est.gyro_bias, speed_scale=est.speed_scale)
     if inputs is not None:
-        info["inputs"] = inputs
+        info["inputs"] = input_columns(inputs)
     return SimResult(sig, cfg, diverged, sim_s, wall, info)
+
+
+def why_diverged(sig: dict[str, np.ndarray], left: bool, nan_at: float | None) -> str | None:
+    """Why a run counts as diverged (None: it did not): the step's NaN guard ended it at
+    ``nan_at``, the metrics' own judgement of the path, or the loop's stop (``left``)."""
+    why = metrics.path_tracking(sig["t"], sig["x"], sig["y"], sig["x_d"], sig["y_d"],
+                                sig["phi_d"])["diverged_by"]
+    if nan_at is not None:
+        why = f"a NaN in the control step at t={nan_at:.3f} s (estimate or torque)"
+    if left and why is None:
+        why = f"left the path by more than {DIVERGE_M:g} m (or a non-finite state)"
+    return why
+
+
+def result_metrics(res: SimResult) -> dict[str, Any]:
+    """Every metric of `tmrctl sim` for a run's result, whichever engine ran it (the one
+    evaluation of tmrctl.host.analysis.evaluate.run_one and the campaigns)."""
+    cfg, info = res.cfg, res.info
+    tmax = info["torque_max"]
+    m = metrics.compute(res.signals, tmax, cfg["robot"]["r"], cfg["observer"]["hold_speed"])
+    m.update(diverged=res.diverged, diverged_by=info["diverged_by"],
+             actuator_abuse=metrics.actuator_abuse(m, tmax), sim_s=res.sim_s,
+             wall_s=res.wall_s, controller=cfg["controller"]["type"],
+             plant=cfg["sim"]["plant"], terrain=info["terrain"],
+             sensing=cfg["sim"]["sensing"], trajectory=info["trajectory"],
+             inner_rate=info["inner_rate"], seed=cfg["sim"]["seed"])
+    return m
+
+
+def input_columns(rows: list[dict[str, Any]]) -> dict[str, list[Any]]:
+    """Recorded step inputs (``StepInput.as_dict`` per tick) as columns, one list per
+    field of ``StepInput.FIELDS``: the form both engines return and the log writer takes."""
+    return {f: [d[f] for d in rows] for f in StepInput.FIELDS}
+
+
+def input_rows(cols: dict[str, list[Any]]) -> list[dict[str, Any]]:
+    """The columns of :func:`input_columns` back as one ``StepInput.as_dict`` per tick."""
+    names = list(cols)
+    return [dict(zip(names, row, strict=True)) for row in zip(*cols.values(), strict=True)]

@@ -12,7 +12,7 @@ from typing import Any
 from tmrctl.firmware import config
 from tmrctl.firmware.cli.args import output_file_problem
 from tmrctl.hil import sim
-from tmrctl.host.analysis.evaluate import run_one
+from tmrctl.host.analysis.evaluate import ENGINES, run_one
 
 HELP = "run the hierarchical controller on the simulated robot (one figure-8 lap by default)"
 
@@ -49,6 +49,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variant", metavar="NAME",
                    help="the campaign variant to re-run (default the spec's first)")
     p.add_argument("--no-log", action="store_true", help="skip the MCAP log")
+    p.add_argument("--engine", choices=ENGINES, default="auto",
+                   help="auto (default): the compiled batch engine where it runs the "
+                   "scenario and is compiled, else the object path (and the engine is "
+                   "compiled in the background for the next run); batch: the engine, "
+                   "compiled first if need be; object: the firmware's ControlStack "
+                   "stepped in Python. Both give the same run")
 
 
 def _overrides(a: argparse.Namespace) -> list[str]:
@@ -104,8 +110,15 @@ def _campaign_config(a: argparse.Namespace) -> dict[str, dict[str, Any]]:
     return cfg
 
 
+def _engine_note(res: sim.SimResult, m: dict[str, Any]) -> str:
+    """Which engine ran, for the printed line."""
+    if m["engine"] == "batch":
+        load = res.info.get("load_s", 0.0)
+        return "batch engine" + (f"; its compiled code loaded in {load:.2f} s" if load else "")
+    return m["engine"].replace("object", "object path", 1)
+
+
 def main(a: argparse.Namespace) -> int:
-    from tmrctl.host.analysis import figures
     from tmrctl.host.analysis.table import format_table
     from tmrctl.host.log import sim_log as simlog
 
@@ -114,7 +127,13 @@ def main(a: argparse.Namespace) -> int:
                                                                        _overrides(a))
         cfgs = {}
         for name, c in _variants(cfg, a.compare).items():
-            sim.build(c)  # validate the whole scenario before running anything
+            sc = sim.build(c)  # validate the whole scenario before running anything
+            if a.engine == "batch":
+                from tmrctl.hil import batch
+
+                why = batch.scenario_unsupported(sc)
+                if why is not None:
+                    raise ValueError(f"--engine batch: the batch engine does not run {why}")
             cfgs[name] = c
     except (config.ConfigError, sim.ScenarioError, ValueError) as e:
         for line in str(e).splitlines():
@@ -132,7 +151,8 @@ def main(a: argparse.Namespace) -> int:
         return 2
     results, table = {}, {}
     for name, c in cfgs.items():
-        res, m = run_one(c, name, record_inputs=not a.no_log)
+        res, m = run_one(c, name, record_inputs=not a.no_log, engine=a.engine,
+                         compile_later=True)
         results[name], table[name] = res, m
     print(format_table(table))
     for name, m in table.items():
@@ -140,8 +160,9 @@ def main(a: argparse.Namespace) -> int:
             print(f"{name}: DIVERGED: {m['diverged_by']}", file=sys.stderr)
         if m["actuator_abuse"]:
             print(f"{name}: WARNING: {m['actuator_abuse']}", file=sys.stderr)
-        print(f"{name}: {m['sim_s']:.1f} s simulated in {m['wall_s']:.2f} s "
-              f"({m['sim_s'] / max(m['wall_s'], 1e-9):.0f} x real time)")
+        print(f"{name}: {m['sim_s']:.1f} s simulated in {m['wall_s']:.3f} s "
+              f"({m['sim_s'] / max(m['wall_s'], 1e-9):.0f} x real time; "
+              f"{_engine_note(results[name], m)})")
     single = len(table) == 1
     payload = next(iter(table.values())) if single else table
     (out / "metrics.json").write_text(json.dumps(payload, indent=2) + "\n")
@@ -152,6 +173,8 @@ def main(a: argparse.Namespace) -> int:
             path = out / ("run.mcap" if single else f"run_{_slug(name)}.mcap")
             simlog.write(path, res.signals, res.cfg, res.info, table[name])
     if not a.no_figures:
+        from tmrctl.host.analysis import figures
+
         figures.all_figures({n: r.signals for n, r in results.items()}, out)
     print(f"wrote {out}/: metrics.json" + ("" if a.no_log else ", MCAP log")
           + ("" if a.no_figures else ", figures"))

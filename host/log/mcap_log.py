@@ -50,6 +50,31 @@ from tmrctl.host.log.scan import (
 
 LOG_METADATA = "tmrctl.log"
 
+try:  # the message encoder of write_many's callers: 10x faster than json, same values
+    import orjson
+
+    def encode_json(msg: Any) -> bytes:
+        """``msg`` as compact JSON, a non-finite number as null (JSON has none)."""
+        return orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY)
+except ImportError:  # pragma: no cover - depends on the environment
+
+    def encode_json(msg: Any) -> bytes:
+        """``msg`` as compact JSON, a non-finite number as null (JSON has none)."""
+        try:
+            return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+        except ValueError:
+            return json.dumps(_nulled(msg), separators=(",", ":")).encode()
+
+
+def _nulled(v: Any) -> Any:
+    if isinstance(v, float):
+        return v if v - v == 0.0 else None
+    if isinstance(v, dict):
+        return {k: _nulled(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_nulled(x) for x in v]
+    return v
+
 
 def _compression(name: str) -> CompressionType:
     """The requested compression, or the next best whose module is installed."""
@@ -195,6 +220,13 @@ class McapLog:
         self.maybe_flush()
         if self.rotate_bytes is not None and self._file.tell() >= self.rotate_bytes:
             self._rotate()
+
+    def write_many(self, records: Iterable[tuple[str, str, float, bytes]]) -> None:
+        """Write pre-encoded JSON messages ``(topic, schema, t, data)`` in the order given:
+        the same records as write_json_bytes() one by one (flushes, rotation, errors),
+        for a whole run at once (the simulator's log)."""
+        for topic, schema, t, data in records:
+            self.write_json_bytes(topic, schema, t, data)
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         """Write one metadata record to the current segment (values become strings)."""

@@ -1,27 +1,53 @@
-"""Write a simulator run to MCAP: every tick as tmrctl.Tick, poses for Foxglove."""
+"""Write a simulator run to MCAP: every tick as tmrctl.Tick (and, when recorded, its
+tmrctl.StepInput), poses for Foxglove.
+
+The messages are built from whole columns (the run's arrays) and encoded with
+``mcap_log.encode_json``; a non-finite number is written as null, as JSON has none.
+"""
 
 from __future__ import annotations
 
 import json
-import math
+from itertools import repeat
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from tmrctl.host.log import schemas
-from tmrctl.host.log.mcap_log import McapLog
+from tmrctl.host.log.mcap_log import McapLog, encode_json
 
 POSE_EVERY_S = 0.02  # poses for the 3D panel at 50 Hz
+TICK_FIELDS = ("x_d", "y_d", "phi_d", "v_d", "w_d", "e_x", "e_y", "e_phi", "w_l", "w_r",
+               "w_l_ref", "w_r_ref", "T_l", "T_r", "s_l_hat", "s_r_hat", "s_l", "s_r")
+"""The signals a tmrctl.Tick carries under their own names."""
 
 
-def _num(v: float) -> float | None:
-    return float(v) if math.isfinite(v) else None
+def _tick_messages(sig: dict[str, np.ndarray]) -> list[bytes]:
+    """One encoded tmrctl.Tick per tick: the estimate as x, y, phi, the true pose as
+    *_true, the saturation and speed-limit flags."""
+    n = len(sig["t"])
+    sat = np.asarray(sig["sat"], dtype=float).astype(np.int64)
+    lim = sig.get("speed_limited")
+    flags = sat | (np.where(np.asarray(lim) > 0.5, 8, 0) if lim is not None else 0)
+    keys = ("t", "seq", "supervisor", "flags", "x", "y", "phi", *TICK_FIELDS, "x_true",
+            "y_true", "phi_true")
+    cols = [sig["t"].tolist(), range(n), repeat(0, n), flags.tolist(),
+            *(sig[k].tolist() for k in ("x_hat", "y_hat", "phi_hat", *TICK_FIELDS,
+                                        "x", "y", "phi"))]
+    return [encode_json(dict(zip(keys, row))) for row in zip(*cols)]  # noqa: B905
+
+
+def _input_messages(inputs: dict[str, list[Any]]) -> list[bytes]:
+    """One encoded tmrctl.StepInput per tick, from the columns of sim.input_columns."""
+    names = list(inputs)
+    return [encode_json(dict(zip(names, row))) for row in zip(*inputs.values())]  # noqa: B905
 
 
 def write(path: Path, sig: dict[str, np.ndarray], cfg: dict[str, Any], info: dict[str, Any],
           metrics: dict[str, Any]) -> Path:
-    """Write one run; returns the path written."""
+    """Write one run; returns the path written. ``info["inputs"]``, if there, holds every
+    tick's step input as columns (tmrctl.hil.sim.input_columns)."""
     meta = {f"config.{sec}": {k: json.dumps(v) for k, v in body.items()}
             for sec, body in cfg.items()}
     inputs = info.get("inputs")
@@ -29,36 +55,35 @@ def write(path: Path, sig: dict[str, np.ndarray], cfg: dict[str, Any], info: dic
     meta["metrics"] = {k: json.dumps(v) for k, v in metrics.items()}
     t = sig["t"]
     n = len(t)
+    if inputs is not None and any(len(c) != n for c in inputs.values()):
+        raise ValueError(f"inputs: {min(map(len, inputs.values()))} ticks for {n} signals")
     dt = float(t[1] - t[0]) if n > 1 else 1.0
     pose_every = max(1, int(round(POSE_EVERY_S / dt)))
-    cols = {k: sig[k].tolist() for k in sig}
-    cols.setdefault("speed_limited", [0.0] * n)
-    est = {"x": "x_hat", "y": "y_hat", "phi": "phi_hat"}
-    tick_fields = ("x_d", "y_d", "phi_d", "v_d", "w_d", "e_x", "e_y", "e_phi", "w_l", "w_r",
-                   "w_l_ref", "w_r_ref", "T_l", "T_r", "s_l_hat", "s_r_hat", "s_l", "s_r")
+    ticks = _tick_messages(sig)
+    steps = _input_messages(inputs) if inputs is not None else None
+    tl = t.tolist()
+    poses = {}  # tick index -> the four Foxglove messages of that tick
+    for i in range(0, n, pose_every):
+        ti = tl[i]
+        poses[i] = (
+            encode_json(schemas.pose_in_frame(ti, sig["x_hat"][i], sig["y_hat"][i],
+                                              sig["phi_hat"][i])),
+            encode_json(schemas.pose_in_frame(ti, sig["x"][i], sig["y"][i], sig["phi"][i])),
+            encode_json(schemas.pose_in_frame(ti, sig["x_d"][i], sig["y_d"][i],
+                                              sig["phi_d"][i])),
+            encode_json(schemas.frame_transform(ti, "world", "base_link", sig["x"][i],
+                                                sig["y"][i], sig["phi"][i])))
     with McapLog(path, metadata=meta) as log:
+        put = log.write_json_bytes
         for i in range(n):
-            ti = cols["t"][i]
-            msg: dict[str, Any] = {"t": ti, "seq": i, "supervisor": 0,
-                                   "flags": int(cols["sat"][i])
-                                   | (8 if cols["speed_limited"][i] > 0.5 else 0)}
-            for k, src in est.items():
-                msg[k] = _num(cols[src][i])
-            for k in tick_fields:
-                msg[k] = _num(cols[k][i])
-            msg["x_true"], msg["y_true"], msg["phi_true"] = (
-                cols["x"][i], cols["y"][i], cols["phi"][i])
-            log.write("/tick", "tmrctl.Tick", ti, msg)
-            if inputs is not None:
-                log.write("/input", "tmrctl.StepInput", ti, inputs[i])
-            if i % pose_every == 0:
-                log.write("/pose", "foxglove.PoseInFrame", ti, schemas.pose_in_frame(
-                    ti, cols["x_hat"][i], cols["y_hat"][i], cols["phi_hat"][i]))
-                log.write("/true_pose", "foxglove.PoseInFrame", ti, schemas.pose_in_frame(
-                    ti, cols["x"][i], cols["y"][i], cols["phi"][i]))
-                log.write("/reference_pose", "foxglove.PoseInFrame", ti,
-                          schemas.pose_in_frame(ti, cols["x_d"][i], cols["y_d"][i],
-                                                cols["phi_d"][i]))
-                log.write("/tf", "foxglove.FrameTransform", ti, schemas.frame_transform(
-                    ti, "world", "base_link", cols["x"][i], cols["y"][i], cols["phi"][i]))
+            ti = tl[i]
+            put("/tick", "tmrctl.Tick", ti, ticks[i])
+            if steps is not None:
+                put("/input", "tmrctl.StepInput", ti, steps[i])
+            p = poses.get(i)
+            if p is not None:
+                put("/pose", "foxglove.PoseInFrame", ti, p[0])
+                put("/true_pose", "foxglove.PoseInFrame", ti, p[1])
+                put("/reference_pose", "foxglove.PoseInFrame", ti, p[2])
+                put("/tf", "foxglove.FrameTransform", ti, p[3])
     return path
