@@ -50,7 +50,7 @@ from tmrctl.host.log.scan import (
 
 LOG_METADATA = "tmrctl.log"
 
-try:  # the message encoder of write_many's callers: 10x faster than json, same values
+try:  # 10x faster than json (2 us a tick message against 20), the same values
     import orjson
 
     def encode_json(msg: Any) -> bytes:
@@ -220,13 +220,6 @@ class McapLog:
         self.maybe_flush()
         if self.rotate_bytes is not None and self._file.tell() >= self.rotate_bytes:
             self._rotate()
-
-    def write_many(self, records: Iterable[tuple[str, str, float, bytes]]) -> None:
-        """Write pre-encoded JSON messages ``(topic, schema, t, data)`` in the order given:
-        the same records as write_json_bytes() one by one (flushes, rotation, errors),
-        for a whole run at once (the simulator's log)."""
-        for topic, schema, t, data in records:
-            self.write_json_bytes(topic, schema, t, data)
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         """Write one metadata record to the current segment (values become strings)."""

@@ -56,7 +56,31 @@ def test_compare_runs_both_side_by_side(tmp_path):
     assert m[tuned]["controller"] == "pid" and m["SMC"]["controller"] == "smc"
 
 
+def test_either_engine_gives_the_same_run_and_says_which_ran(tmp_path):
+    got = {}
+    for engine in ("batch", "object"):
+        out = tmp_path / engine
+        p = tmrctl("sim", "--duration", "3", "--sensing", "rtk", "--engine", engine,
+                   "--no-figures", "--out", str(out))
+        assert p.returncode == 0, p.stderr
+        note = "batch engine" if engine == "batch" else "object path"
+        assert f"x real time; {note}" in p.stdout, p.stdout
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["engine"] == engine
+        msgs = [(topic, t, msg) for topic, _, t, msg in iter_messages(out / "run.mcap")]
+        assert sum(1 for x in msgs if x[0] == "/input") == 1500
+        got[engine] = m, msgs
+    (m_b, msgs_b), (m_o, msgs_o) = got["batch"], got["object"]
+    assert {k: v for k, v in m_b.items() if k not in ("wall_s", "engine")} == \
+        {k: v for k, v in m_o.items() if k not in ("wall_s", "engine")}
+    assert msgs_b == msgs_o
+    p = tmrctl("sim", "--engine", "batch", "--plant", "prescribed", "--out", str(tmp_path))
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert "--engine batch: the batch engine does not run the prescribed plant" in p.stderr
+
+
 @pytest.mark.parametrize("args, needle", [
+    (["--engine", "warp"], "invalid choice: 'warp'"),
     (["--terrain", "moon"], "unknown terrain 'moon'"),
     (["--set", "robot.mass=3"], "unknown key robot.mass"),
     (["--set", "robot.m=nan"], "robot.m"),

@@ -32,9 +32,10 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def sim_log(path: Path, *sets: str, duration: float = 3.0):
-    """Run the simulator in-process and write its log as `tmrctl sim` does."""
+    """Run the simulator in-process and write its log as `tmrctl sim` does, on the batch
+    engine (the object path's log is the same: tests/hil/test_batch_engine.py)."""
     cfg = config.load(overrides=[f"sim.duration={duration}", *sets])
-    res, m = evaluate.run_one(cfg, "test", record_inputs=True)
+    res, m = evaluate.run_one(cfg, "test", record_inputs=True, engine="batch")
     simlog.write(path, res.signals, res.cfg, res.info, m)
     return path, res, m
 
