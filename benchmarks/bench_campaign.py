@@ -1,7 +1,8 @@
 """Campaign throughput (issue 15): the batch engine against the object path, the 1000-run
 campaign (figure-8, 500 Hz inner, 1 kHz plant, RTK, four terrains, mass +/- 20 %) on the
 embedded cluster against today's `tmrctl sim` run in two processes, worker scaling,
-memory per worker, `tmrctl tune` 100 x 16, and `tmrctl sim` at 1 kHz.
+memory per worker, `tmrctl tune` 100 x 16, and `tmrctl sim` at 1 kHz (the command's own
+figure and its end-to-end wall time, on the batch engine and on the object path).
 
     python benchmarks/bench_campaign.py engine          # per-core rates, engine vs object
     python benchmarks/bench_campaign.py campaign        # 1000 runs, embedded default
@@ -9,7 +10,8 @@ memory per worker, `tmrctl tune` 100 x 16, and `tmrctl sim` at 1 kHz.
     python benchmarks/bench_campaign.py scaling         # 1 worker against 2
     python benchmarks/bench_campaign.py memory          # worker RSS over the runs
     python benchmarks/bench_campaign.py tune            # 100 trials x 16 runs
-    python benchmarks/bench_campaign.py sim             # tmrctl sim, one lap at 1 kHz
+    python benchmarks/bench_campaign.py sim             # tmrctl sim, one lap at 1 kHz, both
+                                                        # engines, with and without figures
     python benchmarks/bench_campaign.py all
 
 Each section prints its figures and the ratio against its baseline, measured in the same
@@ -99,7 +101,7 @@ def sec_engine(a: argparse.Namespace) -> None:
     k_obj = max(2, a.engine_runs // 10)
     c0 = time.process_time()
     for cfg in cfgs[:k_obj]:
-        simcmd.run_one(cfg, "x", progress=False)
+        simcmd.run_one(cfg, "x", progress=False, engine="object")
     obj_cpu = (time.process_time() - c0) / k_obj
     n = len(cfgs)
     ticks = LAP_PLANT_TICKS * n
@@ -133,12 +135,14 @@ def sec_campaign(a: argparse.Namespace, tmp: Path) -> None:
 
 
 def baseline(tmp: Path, runs: int) -> float:
-    """`tmrctl sim` per run, two at a time (one process per core)."""
+    """`tmrctl sim` per run as it was before it ran on the batch engine (the object path),
+    two at a time (one process per core)."""
     def one(k: int) -> None:
         m = 13.04 + (19.56 - 13.04) * (k % 7) / 6
         subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "sim", "--sensing", "rtk",
                         "--terrain", TERRAINS[k % 4], "--set", f"robot.m={m}", "--seed",
-                        str(k + 1), "--no-figures", "--no-log", "--out", str(tmp / f"b{k}")],
+                        str(k + 1), "--no-figures", "--no-log", "--engine", "object",
+                        "--out", str(tmp / f"b{k}")],
                        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
     t0 = time.perf_counter()
@@ -214,33 +218,46 @@ def sec_tune(a: argparse.Namespace, tmp: Path) -> None:
           "run, start-up included")
 
 
-def sec_sim(a: argparse.Namespace, tmp: Path) -> None:
-    rates = []
-    for k in range(a.repeat):
-        p = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "sim", "--sensing",
-                            "rtk", "--set", "controller.inner_rate=1000", "--no-figures",
-                            "--out", str(tmp / f"sim{k}")], capture_output=True, text=True,
-                           check=True)
-        rates.append(float(re.search(r"\((\d+) x real time\)", p.stdout).group(1)))
-    # the same lap in-process on CPU time: what the loop costs a core, load aside
-    from tmrctl.firmware import config
-    from tmrctl.hil import batch, sim
+def sim_command(tmp: Path, tag: str, *extra: str) -> tuple[float, float, str]:
+    """`tmrctl sim`, one lap at 1 kHz inner, terrain plant, RTK, MCAP written, as a user runs
+    it: (the command's own x real time, its wall time from process start to exit, the
+    engine it names)."""
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "tmrctl.host.cli", "sim", "--sensing", "rtk",
+                        "--set", "controller.inner_rate=1000", *extra, "--out",
+                        str(tmp / f"sim-{tag}-{time.monotonic_ns()}")],
+                       capture_output=True, text=True, check=True)
+    wall = time.perf_counter() - t0
+    got = re.search(r"\((\d+) x real time; ([^;)]+)", p.stdout)
+    return float(got.group(1)), wall, got.group(2)
 
-    cfg = config.load(base={"sim": {"sensing": "rtk"}, "controller": {"inner_rate": 1000.0}})
-    obj, eng = [], []
-    for _ in range(a.repeat):
-        sc = sim.build(cfg)
-        c0 = time.process_time()
-        res = sim.run(sc, record_inputs=True)
-        obj.append(res.sim_s / (time.process_time() - c0))
-        r = batch.run(cfg)
-        eng.append(r.sim_s / r.info["loop_cpu_s"])
+
+def sec_sim(a: argparse.Namespace, tmp: Path) -> None:
+    from tmrctl.hil import batch
+
+    if not batch.compiled():  # a first run on a fresh install compiles: not timed here
+        sim_command(tmp, "warm", "--engine", "batch", "--no-figures", "--no-log")
     print(f"[sim] {load()}")
-    print(f"  tmrctl sim, one lap, 1 kHz inner, terrain plant, RTK, MCAP written: median "
-          f"{statistics.median(rates):.0f} x real time (wall) of {rates} (target >= 50)")
-    print(f"  its loop on CPU time (object path, inputs recorded): median "
-          f"{statistics.median(obj):.0f} x real time of {[round(x) for x in obj]}; "
-          f"the same lap on the batch engine: {statistics.median(eng):.0f} x")
+    rows = {}
+    for k in range(a.repeat):  # interleaved, so that the machine's load hits all alike
+        for name, extra in (("batch engine, no figures", ("--no-figures",)),
+                            ("batch engine, figures", ()),
+                            ("object path, no figures", ("--engine", "object",
+                                                          "--no-figures")),
+                            ("object path, figures", ("--engine", "object"))):
+            rows.setdefault(name, []).append(sim_command(tmp, str(k), *extra))
+    print(f"  tmrctl sim, one lap (31.4 s), 1 kHz inner, terrain plant, RTK, MCAP written; "
+          f"median of {a.repeat}:")
+    for name, rs in rows.items():
+        x = statistics.median(r[0] for r in rs)
+        wall = statistics.median(r[1] for r in rs)
+        print(f"    {name:26s} the command's figure {x:5.0f} x real time (target >= 50); "
+              f"end to end {wall:5.2f} s wall ({31.4 / wall:4.1f} x real time); "
+              f"engine: {rs[0][2]}")
+    base = statistics.median(r[1] for r in rows["object path, no figures"])
+    fast = statistics.median(r[1] for r in rows["batch engine, no figures"])
+    print(f"  end to end, no figures: batch engine {base / fast:.2f} x the object path")
+    print(f"  {load()}")
 
 
 def main() -> int:

@@ -185,13 +185,15 @@ def actuator_abuse(m: Mapping[str, Any], torque_max: float) -> str | None:
 
 
 def compute(sig: Mapping[str, np.ndarray], torque_max: float, r: float = 0.1,
-            hold_speed: float = 0.05) -> dict[str, Any]:
-    """All metrics of a run from its recorded signals (names as in tmrctl.hil.sim.SIGNALS)."""
+            hold_speed: float = 0.05, path: dict[str, Any] | None = None) -> dict[str, Any]:
+    """All metrics of a run from its recorded signals (names as in tmrctl.hil.sim.SIGNALS).
+    ``path``: path_tracking's result on these signals, where the caller has it already."""
     t = sig["t"]
     out: dict[str, Any] = {}
     out.update(tracking(t, sig["x"], sig["y"], sig["x_d"], sig["y_d"]))
     if "phi_d" in sig:
-        out.update(path_tracking(t, sig["x"], sig["y"], sig["x_d"], sig["y_d"], sig["phi_d"]))
+        out.update(path if path is not None else
+                   path_tracking(t, sig["x"], sig["y"], sig["x_d"], sig["y_d"], sig["phi_d"]))
     if "speed_limited" in sig:
         out["speed_limited_frac"] = _f(float(np.mean(sig["speed_limited"] > 0.5))) \
             if len(t) else None

@@ -1575,7 +1575,8 @@ def run_scenario(sc: sim.Scenario, record_inputs: bool = False, compile_now: boo
     nan_stop = cnt < 0
     cnt = abs(cnt)
     sig = {name: np.ascontiguousarray(out[j, :cnt]) for j, name in enumerate(sim.SIGNALS)}
-    why = sim.why_diverged(sig, cnt < n, float(sig["t"][-1]) if nan_stop else None)
+    path = sim.path_tracking(sig)
+    why = sim.why_diverged(path, cnt < n, float(sig["t"][-1]) if nan_stop else None)
     info: dict[str, Any] = {**sc.start, "terrain": sc.plant.terrain.name,
                             "trajectory": sc.trajectory.name, "inner_rate": inner_rate,
                             "plant_rate": inner_rate * nsub,
@@ -1589,7 +1590,7 @@ def run_scenario(sc: sim.Scenario, record_inputs: bool = False, compile_now: boo
                     gyro_bias_est=float(es[E_GBIAS]), speed_scale=float(es[E_SSCALE]))
     if record_inputs:
         info["inputs"] = _input_columns(sig, inp, dt, ideal)
-    return sim.SimResult(sig, cfg, why is not None, cnt * dt, wall, info)
+    return sim.SimResult(sig, cfg, why is not None, cnt * dt, wall, info, path)
 
 
 def evaluate(cfg: dict[str, dict[str, Any]]) -> dict[str, Any]:

@@ -50,6 +50,8 @@ class SimResult:
     sim_s: float
     wall_s: float
     info: dict[str, Any] = field(default_factory=dict)
+    path: dict[str, Any] | None = field(default=None, repr=False)
+    """metrics.path_tracking of the signals (computed for diverged_by; not twice)."""
 
 
 @dataclass
@@ -234,7 +236,8 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
     if progress is not None:
         progress(1.0)
     sig = {name: np.asarray(r, dtype=float) for name, r in zip(SIGNALS, rec, strict=True)}
-    why = why_diverged(sig, diverged, nan_at)
+    path = path_tracking(sig)
+    why = why_diverged(path, diverged, nan_at)
     diverged = why is not None
     sim_s = len(sig["t"]) * dt
     info: dict[str, Any] = {**sc.start, "terrain": sc.plant.terrain.name, "trajectory": traj.name,
@@ -246,14 +249,20 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
                     gyro_bias_est=est.gyro_bias, speed_scale=est.speed_scale)
     if inputs is not None:
         info["inputs"] = input_columns(inputs)
-    return SimResult(sig, cfg, diverged, sim_s, wall, info)
+    return SimResult(sig, cfg, diverged, sim_s, wall, info, path)
 
 
-def why_diverged(sig: dict[str, np.ndarray], left: bool, nan_at: float | None) -> str | None:
+def path_tracking(sig: dict[str, np.ndarray]) -> dict[str, Any]:
+    """metrics.path_tracking of a run's signals."""
+    return metrics.path_tracking(sig["t"], sig["x"], sig["y"], sig["x_d"], sig["y_d"],
+                                 sig["phi_d"])
+
+
+def why_diverged(path: dict[str, Any], left: bool, nan_at: float | None) -> str | None:
     """Why a run counts as diverged (None: it did not): the step's NaN guard ended it at
-    ``nan_at``, the metrics' own judgement of the path, or the loop's stop (``left``)."""
-    why = metrics.path_tracking(sig["t"], sig["x"], sig["y"], sig["x_d"], sig["y_d"],
-                                sig["phi_d"])["diverged_by"]
+    ``nan_at``, the metrics' judgement of the path (``path``: path_tracking's result), or
+    the loop's stop (``left``)."""
+    why = path["diverged_by"]
     if nan_at is not None:
         why = f"a NaN in the control step at t={nan_at:.3f} s (estimate or torque)"
     if left and why is None:
@@ -266,7 +275,8 @@ def result_metrics(res: SimResult) -> dict[str, Any]:
     evaluation of tmrctl.host.analysis.evaluate.run_one and the campaigns)."""
     cfg, info = res.cfg, res.info
     tmax = info["torque_max"]
-    m = metrics.compute(res.signals, tmax, cfg["robot"]["r"], cfg["observer"]["hold_speed"])
+    m = metrics.compute(res.signals, tmax, cfg["robot"]["r"], cfg["observer"]["hold_speed"],
+                        res.path)
     m.update(diverged=res.diverged, diverged_by=info["diverged_by"],
              actuator_abuse=metrics.actuator_abuse(m, tmax), sim_s=res.sim_s,
              wall_s=res.wall_s, controller=cfg["controller"]["type"],
