@@ -29,15 +29,18 @@ cannot, ``abandon()`` closes the file as it is (readable up to its last complete
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import re
+import struct
 import time
 import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from tmrctl.host.log import schemas
@@ -221,6 +224,37 @@ class McapLog:
         if self.rotate_bytes is not None and self._file.tell() >= self.rotate_bytes:
             self._rotate()
 
+    def write_many(self, records: Iterable[tuple[str, str, float, bytes]]) -> None:
+        """Write pre-encoded JSON messages ``(topic, schema, t, data)`` in the order given:
+        byte for byte the file write_json_bytes() writes for each of them (flushes,
+        rotation and errors alike; a test compares the files), in a third of the time
+        (the simulator's 69 k messages of a lap). mcap's Writer.add_message builds five
+        objects and calls seven methods per message; here each record is packed at once
+        into the writer's open chunk (see _ChunkAppender), or, with an mcap whose writer
+        is not laid out as expected, goes through add_message after all."""
+        app = _ChunkAppender.of(self._writer)
+        writer = self._writer
+        for topic, schema, t, data in records:
+            if self._closed:
+                raise ValueError(f"{self.path}: log is closed")
+            log_time = _ns(t)
+            channel = self._channel(topic, schema)
+            seq = self._sequence[channel] = self._sequence[channel] + 1
+            if app is None:
+                self._writer.add_message(channel, log_time, data, log_time, seq)
+            else:
+                app.add(channel, log_time, data, seq)
+            self.messages_written += 1
+            self._dirty = True
+            if self._file.error is not None:  # a chunk the OS refused (kept staged)
+                raise self._file.error
+            self.maybe_flush()
+            if self.rotate_bytes is not None and self._file.tell() >= self.rotate_bytes:
+                self._rotate()
+            if self._writer is not writer:  # a new segment: a new mcap writer
+                writer = self._writer
+                app = _ChunkAppender.of(writer)
+
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         """Write one metadata record to the current segment (values become strings)."""
         if self._closed:
@@ -337,6 +371,67 @@ class McapLog:
         self._channels[topic] = (channel, schema)
         self._sequence[channel] = 0
         return channel
+
+
+_MSG_RECORD = struct.Struct("<BQHIQQ")  # opcode 0x05, record length, channel, seq, times
+
+
+class _ChunkAppender:
+    """mcap 1.x ``Writer.add_message`` for a chunked writer (what McapLog opens), without
+    its per-message objects: the same statistics, chunk times, message index entry and
+    Message record (MCAP spec: opcode 0x05, length, channel id u16, sequence u32, log time
+    u64, publish time u64, data). It reaches into the writer's private ChunkBuilder and
+    Statistics; ``of`` returns None where they are not as expected (then add_message)."""
+
+    __slots__ = ("_cb", "_stats", "_finalize")
+
+    def __init__(self, writer: Writer) -> None:
+        self._cb = writer._Writer__chunk_builder  # noqa: SLF001
+        self._stats = writer._Writer__statistics  # noqa: SLF001
+        self._finalize = writer._Writer__maybe_finalize_chunk  # noqa: SLF001
+
+    @classmethod
+    def of(cls, writer: Writer) -> _ChunkAppender | None:
+        try:
+            app = cls(writer)
+            cb, st = app._cb, app._stats
+            ok = (cb is not None and isinstance(cb.message_indices, dict)
+                  and isinstance(cb.record_writer._buffer, io.BytesIO)  # noqa: SLF001
+                  and all(hasattr(cb, a) for a in ("num_messages", "message_start_time",
+                                                   "message_end_time"))
+                  and all(hasattr(st, a) for a in ("message_count", "message_start_time",
+                                                   "message_end_time",
+                                                   "channel_message_counts")))
+        except AttributeError:
+            return None
+        return app if ok else None
+
+    def add(self, channel: int, log_time: int, data: bytes, seq: int) -> None:
+        st = self._stats
+        if st.message_count == 0:
+            st.message_start_time = log_time
+        elif log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[channel] += 1
+        st.message_count += 1
+        cb = self._cb
+        if cb.num_messages == 0:
+            cb.message_start_time = log_time
+        elif log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        index = cb.message_indices.get(channel)
+        if index is None:
+            index = cb.message_indices[channel] = MessageIndex(channel_id=channel, records=[])
+        buf = cb.record_writer._buffer  # noqa: SLF001 - a new BytesIO after each chunk
+        index.records.append((log_time, buf.tell()))
+        cb.num_messages += 1
+        buf.write(_MSG_RECORD.pack(0x05, 22 + len(data), channel, seq, log_time, log_time))
+        buf.write(data)
+        self._finalize()
 
 
 class StagedFile:

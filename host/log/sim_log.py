@@ -8,6 +8,7 @@ The messages are built from whole columns (the run's arrays) and encoded with
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from itertools import repeat
 from pathlib import Path
 from typing import Any
@@ -73,17 +74,19 @@ def write(path: Path, sig: dict[str, np.ndarray], cfg: dict[str, Any], info: dic
                                               sig["phi_d"][i])),
             encode_json(schemas.frame_transform(ti, "world", "base_link", sig["x"][i],
                                                 sig["y"][i], sig["phi"][i])))
-    with McapLog(path, metadata=meta) as log:
-        put = log.write_json_bytes
+    def records() -> Iterator[tuple[str, str, float, bytes]]:
         for i in range(n):
             ti = tl[i]
-            put("/tick", "tmrctl.Tick", ti, ticks[i])
+            yield "/tick", "tmrctl.Tick", ti, ticks[i]
             if steps is not None:
-                put("/input", "tmrctl.StepInput", ti, steps[i])
+                yield "/input", "tmrctl.StepInput", ti, steps[i]
             p = poses.get(i)
             if p is not None:
-                put("/pose", "foxglove.PoseInFrame", ti, p[0])
-                put("/true_pose", "foxglove.PoseInFrame", ti, p[1])
-                put("/reference_pose", "foxglove.PoseInFrame", ti, p[2])
-                put("/tf", "foxglove.FrameTransform", ti, p[3])
+                yield "/pose", "foxglove.PoseInFrame", ti, p[0]
+                yield "/true_pose", "foxglove.PoseInFrame", ti, p[1]
+                yield "/reference_pose", "foxglove.PoseInFrame", ti, p[2]
+                yield "/tf", "foxglove.FrameTransform", ti, p[3]
+
+    with McapLog(path, metadata=meta) as log:
+        log.write_many(records())
     return path

@@ -285,3 +285,39 @@ def test_a_message_that_is_not_json_is_skipped_with_a_warning(tmp_path):
     assert [(m[0], m[1], m[3]) for m in got] == [("/e", "tmrctl.Event", {"n": 1}),
                                                  ("/e", "tmrctl.Event", {"n": 3})]
     assert [m[2] for m in got] == [0.0, 2e-6]
+
+
+@pytest.mark.parametrize("kw", [{}, {"chunk_size": 4096, "compression": "none"},
+                                {"chunk_size": 4096, "rotate_bytes": 20_000}],
+                         ids=["default", "small-chunks", "rotated"])
+def test_write_many_writes_the_same_bytes_as_one_by_one(tmp_path, kw):
+    """The bulk path packs message records itself (mcap's writer's per-message objects
+    cost more than the rest of a simulator log): its files must be byte for byte those of
+    write_json_bytes, whatever the chunking, compression and rotation, and read back."""
+    from tmrctl.host.log.mcap_log import encode_json
+
+    recs = []
+    for i in range(1500):
+        t = 5.0 + i * 0.001 - (0.0005 if i % 7 == 3 else 0.0)  # some out of time order
+        recs.append(("/tick", "tmrctl.Tick", t, encode_json({"t": t, "seq": i, "x": 0.1 * i})))
+        if i % 10 == 0:
+            recs.append(("/events", "tmrctl.Event", t, encode_json(event(i, t))))
+    out = {}
+    for way in ("one_by_one", "many"):
+        d = tmp_path / way
+        d.mkdir()
+        with McapLog(d / "run.mcap", metadata={"run": {"k": "1"}}, flush_interval_s=1e9,
+                     **kw) as log:
+            if way == "many":
+                log.write_many(iter(recs))
+            else:
+                for r in recs:
+                    log.write_json_bytes(*r)
+        out[way] = [p.read_bytes() for p in segment_paths(d / "run.mcap")]
+    assert len(out["many"]) == len(out["one_by_one"]) >= (3 if "rotate_bytes" in kw else 1)
+    assert out["many"] == out["one_by_one"]
+    with open(tmp_path / "many" / "run.mcap", "rb") as f:  # mcap's own seeking reader
+        got = [(c.topic, m.log_time) for _, c, m in make_reader(f).iter_messages(
+            log_time_order=False)]
+    first = recs[: len(got)]  # the first segment
+    assert got == [(r[0], round(r[2] * 1e9)) for r in first]
