@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     cfg = config.load(overrides=["sim.sensing=rtk"])
     sc = sim.build(cfg)
-    inputs = sim.run(sc, record_inputs=True).info["inputs"]
+    inputs = sim.input_rows(sim.run(sc, record_inputs=True).info["inputs"])
     old = old_estimator_module()
     rows = {"EKF (firmware/control/estimator.py)": [], f"fixed gains ({BASELINE_COMMIT})": []}
     for _ in range(a.repeat):  # interleaved, so that the machine's load hits both alike

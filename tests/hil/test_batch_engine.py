@@ -247,6 +247,11 @@ def test_run_one_takes_the_engine_when_it_is_compiled():
     assert len(batch.closed_loop.signatures) == 1  # _example_args has a run's types
     res, m = simcmd.run_one(cfg, "x", progress=False)
     assert m["engine"] == "batch" and res.info["load_s"] == 0.0
+    if batch.JIT["cache"]:  # and a fresh process finds it in numba's cache on disk
+        p = subprocess.run([sys.executable, "-c", "from tmrctl.hil import batch; "
+                            "print(batch.compiled())"], capture_output=True, text=True,
+                           timeout=120, check=True)
+        assert p.stdout.split() == ["True"]
     _, m_obj = simcmd.run_one(cfg, "x", progress=False, engine="object")
     assert all(_close(m[k], m_obj[k]) for k in m if k not in ("wall_s", "engine"))
 
