@@ -35,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import zlib
 from collections import OrderedDict
 from typing import Any
 
@@ -1417,7 +1418,7 @@ def _signature(args: tuple[Any, ...]) -> tuple[Any, ...]:
 def _cached(sig: tuple[Any, ...]) -> bool:
     """Whether numba's cache on disk holds closed_loop for these argument types (read from
     the cache's index, without loading it). False if it cannot tell."""
-    try:  # numba's cache internals (0.59-0.68): any change reads as "not cached"
+    try:  # numba's cache internals (as of 0.68): any change reads as "not cached"
         cache = closed_loop._cache
         key = cache._index_key(sig, closed_loop.targetctx.codegen())
         return key in cache._cache_file._load_index()
@@ -1439,7 +1440,9 @@ def _example_args() -> tuple[Any, ...]:
 
 
 def _lock_path() -> str:
-    return os.path.join(tempfile.gettempdir(), f"tmrctl-batch-compile-{os.getuid()}.lock")
+    """One lock per user and install (this file's path)."""
+    tag = zlib.crc32(os.path.abspath(__file__).encode())
+    return os.path.join(tempfile.gettempdir(), f"tmrctl-batch-compile-{os.getuid()}-{tag:08x}.lock")
 
 
 def compile_into_cache() -> bool:
