@@ -141,6 +141,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "odo_turn": K(0.02, 0.0, 1.0, "odometry speed noise along the track, per m/s^2 of "
                       "speed times turning rate, 1/sqrt(Hz)"),
         "side_rel": K(0.1, 0.0, 10.0, "relative uncertainty of eq 8's side slip"),
+        "odo_acc": K(0.1, 0.0, 10.0, "odometry speed error per m/s^2 of the encoders' "
+                     "acceleration (slip from the tractive force), s"),
         "yaw_rel": K(0.1, 0.0, 1.0, "no gyro: relative error of the encoder yaw"),
         "speed_bandwidth": K(150.0, 1.0, 5000.0, "wheel-speed tracking observer bandwidth, rad/s"),
         "gnss_latency": K(0.05, 0.0, 1.0, "GNSS fix latency assumed by the estimator, s"),

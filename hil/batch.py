@@ -69,7 +69,7 @@ TWOPI = 2.0 * math.pi
  E_PHI, E_VX, E_VY, E_W, E_SSCALE, E_YSCALE, E_GBIAS, E_STURN, E_GVX, E_GVENC, E_GOK, E_PX,
  E_PY, E_PP, E_CX, E_CY, E_CP, E_HI, E_NH, E_FIXES, E_REJ, E_REJROW, E_HKNOWN, E_LFT, E_LFE,
  E_LFN, E_TF, E_PSIG, E_VSIG, E_HSIG, E_ARW, E_BIASRW, E_SPEEDRW, E_TURNRW, E_ODOA, E_ODOC,
- E_YAWREL, E_ODOT, E_SIDE, E_G, E_TWO, E_N) = range(54)
+ E_YAWREL, E_ODOT, E_SIDE, E_G, E_TWO, E_ODOACC, E_VEF, E_ACCERR, E_N) = range(57)
 # the stack's outputs to the controller
 (C_X, C_Y, C_PHI, C_WL, C_WR, C_VMEAS, C_WMEAS, C_VENC, C_N) = range(9)
 # slip observer
@@ -546,13 +546,17 @@ def est_ftp(P: np.ndarray, gv: np.ndarray) -> np.ndarray:
 
 @njit(**JIT)
 def est_predict_cov(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, t: float,
-                    acc: np.ndarray) -> None:
+                    acc: np.ndarray, ve: float) -> None:
     tau = t - es[E_TF]
     a0 = ek[1].copy()
+    ve0 = es[E_VEF]
     es[E_TF] = t
     ek[1, :] = acc
+    es[E_VEF] = ve
+    es[E_ACCERR] = 0.0
     if not tau > 0.0:
         return
+    es[E_ACCERR] = es[E_ODOACC] * (ve - ve0) / tau
     gv = np.zeros((3, 4))
     est_transition(a0, acc, gv)
     P = est_ftp(eP, gv)
@@ -628,7 +632,7 @@ def est_fuse(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndarray, t_f
              acc: np.ndarray, has_pos: bool, pdx: float, pdy: float, has_dpsi: bool,
              dpsi: float, hst: np.ndarray, has_vel: bool, v_e: float, v_n: float, c: float,
              s: float, pp: float) -> None:
-    est_predict_cov(es, ek, eP, t_fix, acc)
+    est_predict_cov(es, ek, eP, t_fix, acc, hst[4])
     d = np.zeros(6)
     if es[E_HKNOWN] == 0.0:
         if has_dpsi:
@@ -656,7 +660,8 @@ def est_fuse(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndarray, t_f
         by = vym
         zx, zy = c * v_e + s * v_n, -s * v_e + c * v_n
         rv = sq(es[E_VSIG], es[E_TWO])
-        rx = rv + sq(es[E_ODOT] * ve * fw, es[E_TWO])
+        aq = es[E_ACCERR]
+        rx = rv + sq(es[E_ODOT] * ve * fw, es[E_TWO]) + aq * aq
         ry = rv + sq(es[E_SIDE] * vym, es[E_TWO])
         h[X_P], h[X_K], h[X_KW] = -by, ve, ve * fw
         est_update(eP, d, h, zx - bx, rx, 5.0)
@@ -731,6 +736,7 @@ def est_correct_gnss(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndar
         eP[X_X, X_X] = eP[X_Y, X_Y] = sq(es[E_PSIG], es[E_TWO])
         es[E_TF] = t_fix
         ek[1, :] = acc
+        es[E_VEF] = hst[4]
         if has_hd:
             est_fuse(es, ek, eP, eh, t_fix, acc, False, 0.0, 0.0, True,
                      wrap_angle(heading - pp), hst, False, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -794,6 +800,8 @@ def observer_update(o: np.ndarray, dt: float, w_l: float, w_r: float, v_x: float
     o[O_ZV] = k * (dv - dvb)
     o[O_ZW] = k * (dw - dwb)
     if saturated and o[O_FREEZE] != 0.0:
+        o[O_SL] -= a * o[O_SL]
+        o[O_SR] -= a * o[O_SR]
         return
     hb = 0.5 * b
     lo, hi, hold = o[O_SMIN], o[O_SMAX], o[O_HOLD]
@@ -1266,7 +1274,8 @@ def _estimator_arrays(est: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
               (E_PSIG, "pos_sigma"), (E_VSIG, "vel_sigma"), (E_HSIG, "heading_sigma"),
               (E_ARW, "gyro_arw"), (E_BIASRW, "bias_rw"), (E_SPEEDRW, "speed_rw"),
               (E_TURNRW, "turn_rw"), (E_ODOA, "odo_along"), (E_ODOC, "odo_across"),
-              (E_YAWREL, "yaw_rel"), (E_ODOT, "odo_turn"), (E_SIDE, "side_rel"))
+              (E_YAWREL, "yaw_rel"), (E_ODOT, "odo_turn"), (E_SIDE, "side_rel"),
+              (E_ODOACC, "odo_acc"), (E_VEF, "_ve_f"), (E_ACCERR, "_acc_err"))
     for i, name in fields:
         es[i] = float(getattr(est, name))
     es[E_LFT], es[E_LFE], es[E_LFN] = est._last_fix

@@ -110,12 +110,12 @@ class PoseEstimator:
                  "gnss_v_enc", "_hn", "_last_fix", "P", "_t_f", "_a_f", "_acc",
                  "pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
                  "speed_rw", "turn_rw", "odo_along", "odo_across", "yaw_rel", "odo_turn",
-                 "side_rel", "_fix_var")
+                 "side_rel", "_fix_var", "odo_acc", "_ve_f", "_acc_err")
 
     HIST = 128  # the shortest pose history, ticks
     NOISE_KEYS = ("pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
                   "speed_rw", "turn_rw", "odo_along", "odo_across", "yaw_rel",
-                  "odo_turn", "side_rel")
+                  "odo_turn", "side_rel", "odo_acc")
     """The filter's noise settings: constructor keywords and estimator.* config keys."""
 
     def __init__(self, r: float, b: float, L: float, has_gyro: bool = True,
@@ -124,7 +124,7 @@ class PoseEstimator:
                  speed_rw: float = 0.005, turn_rw: float = 0.003,
                  odo_along: float = 0.005,
                  odo_across: float = 0.002, yaw_rel: float = 0.1, odo_turn: float = 0.02,
-                 side_rel: float = 0.1, latency: float = 0.05,
+                 side_rel: float = 0.1, odo_acc: float = 0.1, latency: float = 0.05,
                  min_course_speed: float = 0.1, blend_time: float = 0.1,
                  history_s: float = 0.0, rate: float = 500.0) -> None:
         self.r, self.b, self.L, self.mu_t = r, b, L, mu_t
@@ -135,6 +135,9 @@ class PoseEstimator:
         self.turn_rw = turn_rw
         self.odo_along, self.odo_across, self.yaw_rel = odo_along, odo_across, yaw_rel
         self.odo_turn, self.side_rel = odo_turn, side_rel
+        self.odo_acc = odo_acc
+        self._ve_f = 0.0  # the encoder speed at the last fusion
+        self._acc_err = 0.0  # odo_acc x the encoder acceleration of the last interval, m/s
         self.latency, self.min_course_speed = latency, min_course_speed
         self.x = self.y = self.phi = 0.0
         self.v_x = self.v_y = self.w = 0.0
@@ -306,13 +309,20 @@ class PoseEstimator:
                       (_KW, a1[8] - a0[8])]),
                 (_P, [(_U, a1[2] - th0)])]
 
-    def _predict_cov(self, t: float, acc: tuple[float, ...]) -> None:
-        """Predict P from the last fusion time to t (integrals acc at t)."""
+    def _predict_cov(self, t: float, acc: tuple[float, ...], ve: float) -> None:
+        """Predict P from the last fusion time to t (integrals acc, encoder speed ve at t)."""
         tau = t - self._t_f
         a0 = self._a_f
-        self._t_f, self._a_f = t, acc
+        ve0 = self._ve_f
+        self._t_f, self._a_f, self._ve_f = t, acc, ve
+        self._acc_err = 0.0
         if not tau > 0.0:  # first fusion, or a fix not newer than the last: P as it is
             return
+        # the tracks' slip grows with the tractive force: while the encoders accelerate,
+        # the speed model k_v + k_w abs(w) is off by about odo_acc times the acceleration
+        # (the start from rest: 45 % slip). A velocity fused then weighs as that much less
+        # (it would teach k_v, k_w a transient); the position's process noise is left alone
+        self._acc_err = self.odo_acc * (ve - ve0) / tau
         P = _ftp(self.P, self._transition(a0, acc))
         dx, dy = acc[0] - a0[0], acc[1] - a0[1]
         dist = math.hypot(dx, dy)
@@ -412,7 +422,7 @@ class PoseEstimator:
             for i in range(_N):
                 P[_X][i] = P[i][_X] = P[_Y][i] = P[i][_Y] = 0.0
             P[_X][_X] = P[_Y][_Y] = self._fix_var
-            self._t_f, self._a_f = t_fix, acc
+            self._t_f, self._a_f, self._ve_f = t_fix, acc, hst[4]
             if heading is not None:  # a dual-antenna heading with the first fix
                 self._fuse(t_fix, acc, [], wrap_angle(heading - pp), hst)
             self.gnss_ok = True
@@ -434,7 +444,7 @@ class PoseEstimator:
               pp: float = 0.0) -> None:
         """Predict P to t_fix, fuse position, velocity and heading innovations there, and
         carry the correction to the present."""
-        self._predict_cov(t_fix, acc)
+        self._predict_cov(t_fix, acc, hst[4])
         d = [0.0] * _N
         if not self.heading_known:
             placed = self.P[_P][_P] < 1.0  # a placement (set_heading) is a prior
@@ -472,7 +482,8 @@ class PoseEstimator:
             # are independent: along, the slip's, across, eq 8's
             zx, zy = c * v_e + s * v_n, -s * v_e + c * v_n
             rv = self.vel_sigma ** 2
-            rx = rv + (self.odo_turn * ve * fw) ** 2
+            aq = self._acc_err
+            rx = rv + (self.odo_turn * ve * fw) ** 2 + aq * aq
             ry = rv + (self.side_rel * vym) ** 2
             self._update(d, [0.0, 0.0, -by, 0.0, ve, ve * fw], zx - bx, rx, 5.0)
             self._update(d, [0.0, 0.0, bx, 0.0, 0.0, 0.0], zy - by, ry, 5.0)

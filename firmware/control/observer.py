@@ -75,6 +75,11 @@ class SlipObserver:
         self.zeta_v = k * (dv - dvb)
         self.zeta_w = k * (dw - dwb)
         if saturated and self.freeze_on_saturation:
+            # not held but released towards 0 at the filter's rate: while the command is
+            # limited the slip is largely the compensation's own doing, and a held estimate
+            # kept the 1/(1 - s) scaling, and so the limit, for good (docs/model.md 6.5)
+            self.s_l -= a * self.s_l
+            self.s_r -= a * self.s_r
             return self.s_l, self.s_r
         hb = 0.5 * b
         lo, hi, hold = self.s_min, self.s_max, self.hold_speed

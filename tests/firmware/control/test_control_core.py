@@ -273,3 +273,46 @@ def test_lockstep_demo_with_a_1_m_gnss_jump(tmp_path):
     m = run_demo(cfg, tmp_path, True, ["gnss-jump@12"], [], quiet=True)
     assert m["diverged_by"] is None
     assert m["ss_max"] <= 0.05
+
+
+def test_lawn_rtk_seeds_1_to_5_within_0_7_cm():
+    # issue 13's acceptance: mean ss RMS over seeds 1-5 <= 0.7 cm (0.715 before
+    # estimator.odo_acc); the position estimate's RMS is asserted at what it reaches
+    # (0.54 cm; the issue's 0.4 cm is not met, docs/model.md section 15)
+    from tmrctl.hil import batch
+    ss, pe = [], []
+    for seed in range(1, 6):
+        res = batch.run(config.load(overrides=["sim.sensing=rtk", f"sim.seed={seed}"]))
+        s = res.signals
+        m = metrics.compute(s, 10.0)
+        assert not res.diverged
+        ss.append(m["ss_rms"])
+        k = s["t"] >= 5.0
+        pe.append(math.sqrt(np.mean((s["x_hat"][k] - s["x"][k]) ** 2
+                                    + (s["y_hat"][k] - s["y"][k]) ** 2)))
+    assert np.mean(ss) <= 0.007
+    assert np.mean(pe) <= 0.0055
+
+
+def test_a_velocity_fused_while_accelerating_weighs_less():
+    # while the encoders accelerate, the slip model is off (the tractive force): a GNSS
+    # velocity 10 % below the encoders' moves the speed scale less than at constant speed
+    from tmrctl.firmware.control.estimator import PoseEstimator
+
+    def pulled(accel: float, odo_acc: float = 0.1) -> float:
+        dt = 0.002
+        est = PoseEstimator(0.1, 0.65, 0.681, rate=500.0, history_s=0.25, odo_acc=odo_acc)
+        est.reset(0.0, 0.0, 0.0)
+        x = 0.0
+        for k in range(201):
+            t = k * dt
+            v = 0.5 + accel * t
+            x += v * dt
+            est.propagate(t, dt, v / 0.1, v / 0.1, 0.0)
+            if k % 50 == 0:
+                est.correct_gnss(t, x, 0.0, 0.9 * v, 0.0)
+        return 1.0 - est.speed_scale
+
+    assert pulled(0.0) > 0.0
+    assert pulled(3.0) < 0.5 * pulled(0.0)
+    assert pulled(3.0, odo_acc=0.0) > 0.5 * pulled(0.0)

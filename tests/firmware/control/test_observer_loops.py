@@ -50,8 +50,13 @@ def test_observer_holds_at_standstill_clips_and_freezes():
         obs.update(0, 0.002, 10.0, 10.0, 0.0, 0.0)
     assert obs.s_l == obs.s_max
     frozen = obs.s_l
-    obs.update(0, 0.002, 10.0, 10.0, 1.0, 0.0, saturated=True)
-    assert obs.s_l == frozen
+    # saturated or limited: the estimate never follows the measured slip up; it is
+    # released towards 0 at the filter's rate (the compensation must not hold the limit)
+    obs.update(0, 0.002, 10.0, 10.0, 0.0, 0.0, saturated=True)
+    assert 0.0 < obs.s_l < frozen
+    for _ in range(500):  # 1 s at kappa 50
+        obs.update(0, 0.002, 10.0, 10.0, 0.0, 0.0, saturated=True)
+    assert abs(obs.s_l) < 1e-6
 
 
 def spin(loop, T, dt, w_ref, load, J=0.05, mu_w=0.05):
