@@ -80,7 +80,7 @@ TWOPI = 2.0 * math.pi
  U_LAM, U_A1, U_A2, U_KA0, U_KB0, U_KAMAX, U_KBMAX, U_DEAD, U_LEAK, U_SLIPCOMP, U_LAGDECAY,
  U_KR, U_KP, U_KI, U_EX, U_EY, U_EPHI, U_SIGMA, U_VCMD, U_WCMD, U_WLREF, U_WRREF, U_DWLREF,
  U_DWRREF, U_INTEX, U_INTSIG, U_LIMITED, U_CRAB, U_DCRAB, U_VYD, U_LAGGING, U_K1, U_K2, U_K5,
- U_K6, U_S1, U_S3, U_CRABMAX, U_YAWDB, U_N) = range(51)
+ U_K6, U_S1, U_S3, U_CRABMAX, U_YAWDB, U_SPEEDTOL, U_SPEEDLAG, U_N) = range(53)
 # lower (wheel-speed) loop: parameters and state
 (L_J, L_MUW, L_TMAX, L_LAG, L_MU1, L_MU2, L_MU3, L_MU4, L_DELTAS, L_X2MAX, L_INVDI, L_KP,
  L_KI, L_TORQUE, L_SAT, L_E, L_X2, L_DT, L_INVD, L_INTEG, L_N) = range(21)
@@ -931,11 +931,13 @@ def upper_adapt(u: np.ndarray, s: float, ka: float, kb: float, dt: float
 
 @njit(**JIT)
 def upper_smc(u: np.ndarray, dt: float, x: float, y: float, phi: float, ref: np.ndarray,
-              s_l: float, s_r: float, w_meas: float) -> None:
+              s_l: float, s_r: float, w_meas: float, v_meas: float) -> None:
     """IntegralSlidingModeKinematics.update."""
     upper_errors(u, x, y, phi, ref)
     lagging = abs(u[U_WCMD] - w_meas) > u[U_YAWTOL] * (1.0 + abs(w_meas))
     u[U_LAGGING] = 1.0 if lagging else 0.0
+    speed_lagging = abs(u[U_VCMD] - v_meas) > u[U_SPEEDTOL] * (1.0 + abs(v_meas))
+    u[U_SPEEDLAG] = 1.0 if speed_lagging else 0.0
     upper_integrate(u, dt, lagging)
     lam = u[U_LAM]
     s1 = u[U_EX] + lam * u[U_INTEX]
@@ -945,7 +947,11 @@ def upper_smc(u: np.ndarray, dt: float, x: float, y: float, phi: float, ref: np.
         a = 1.0 - math.exp(-u[U_LAGDECAY] * dt)
         u[U_K5] -= a * (u[U_K5] - u[U_KA0])
         u[U_K6] -= a * (u[U_K6] - u[U_KB0])
-    if u[U_LIMITED] == 0.0:
+    if speed_lagging:
+        a = 1.0 - math.exp(-u[U_LAGDECAY] * dt)
+        u[U_K1] -= a * (u[U_K1] - u[U_KA0])
+        u[U_K2] -= a * (u[U_K2] - u[U_KB0])
+    elif u[U_LIMITED] == 0.0:
         u[U_K1], u[U_K2] = upper_adapt(u, s1, u[U_K1], u[U_K2], dt)
         if not lagging:
             u[U_K5], u[U_K6] = upper_adapt(u, s3, u[U_K5], u[U_K6], dt)
@@ -1058,7 +1064,7 @@ def chained_update(kc: np.ndarray, u: np.ndarray, ll: np.ndarray, lr: np.ndarray
     if kc[K_HASOBS] != 0.0:
         observer_update(o, dt, w_l, w_r, v_meas, w_meas,
                         ll[L_SAT] != 0.0 or lr[L_SAT] != 0.0 or u[U_LIMITED] != 0.0
-                        or u[U_LAGGING] != 0.0, v_enc)
+                        or u[U_LAGGING] != 0.0 or u[U_SPEEDLAG] != 0.0, v_enc)
         s_l, s_r = o[O_SL], o[O_SR]
     else:
         s_l = s_r = 0.0
@@ -1066,7 +1072,7 @@ def chained_update(kc: np.ndarray, u: np.ndarray, ll: np.ndarray, lr: np.ndarray
     tick = int(kc[K_TICK])
     if tick % outer == 0:
         if smc:
-            upper_smc(u, dt * outer, x, y, phi, ref, s_l, s_r, w_meas)
+            upper_smc(u, dt * outer, x, y, phi, ref, s_l, s_r, w_meas, v_meas)
         else:
             upper_pid(u, dt * outer, x, y, phi, ref, w_meas)
         kc[K_TOUTER] = t
@@ -1310,7 +1316,8 @@ def _upper_array(up: Any) -> np.ndarray:
               (U_WLREF, "w_l_ref"), (U_WRREF, "w_r_ref"), (U_DWLREF, "dw_l_ref"),
               (U_DWRREF, "dw_r_ref"), (U_INTEX, "int_ex"), (U_INTSIG, "int_sigma"),
               (U_LIMITED, "limited"), (U_CRAB, "crab"), (U_DCRAB, "dcrab"), (U_VYD, "v_yd"),
-              (U_LAGGING, "yaw_lagging"))
+              (U_LAGGING, "yaw_lagging"), (U_SPEEDTOL, "speed_tol"),
+              (U_SPEEDLAG, "speed_lagging"))
     smc = ((U_LAM, "lam"), (U_A1, "alpha1"), (U_A2, "alpha2"), (U_KA0, "k_a0"),
            (U_KB0, "k_b0"), (U_KAMAX, "k_a_max"), (U_KBMAX, "k_b_max"), (U_DEAD, "dead"),
            (U_LEAK, "leak"), (U_SLIPCOMP, "slip_comp"), (U_LAGDECAY, "lag_decay"),

@@ -62,7 +62,7 @@ class ChainedController:
         if obs is not None:
             s_l, s_r = obs.update(t, dt, w_l, w_r, v_meas, w_meas,
                                   ll.saturated or lr.saturated or up.limited
-                                  or up.yaw_lagging, v_enc)
+                                  or up.yaw_lagging or up.speed_lagging, v_enc)
         else:
             s_l = s_r = 0.0
         if self.tick % self.outer_every == 0:

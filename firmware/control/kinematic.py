@@ -14,6 +14,7 @@ from tmrctl.firmware.control.reference import RefState
 from tmrctl.firmware.control.robot import G, wrap_angle
 
 YAW_RATE_DEADBAND = 0.05  # rad/s: the yaw-rate loop ignores errors below this
+SPEED_TOL = 0.07  # m/s, relative above 1 m/s: the hull follows the speed command within this
 CRAB_MAX = 0.7  # |sin| of the crab angle the feed-forward may ask for (about 44 degrees)
 
 
@@ -23,7 +24,8 @@ class KinematicController:
     __slots__ = ("r", "b", "k_y", "w_max", "int_limit", "e_x", "e_y", "e_phi", "sigma",
                  "v_cmd", "w_cmd", "w_l_ref", "w_r_ref", "dw_l_ref", "dw_r_ref", "int_ex",
                  "int_sigma", "limited", "s_comp_min", "s_comp_max", "crab_c", "eps_max",
-                 "crab", "dcrab", "v_yd", "dw_max", "yaw_tol", "yaw_lagging")
+                 "crab", "dcrab", "v_yd", "dw_max", "yaw_tol", "yaw_lagging",
+                 "speed_tol", "speed_lagging")
 
     def __init__(self, r: float, b: float, k_y: float, wheel_speed_max: float,
                  L: float = 0.0, mu_t: float = 0.5, wheel_accel_max: float = math.inf
@@ -36,6 +38,7 @@ class KinematicController:
         self.eps_max = 0.5 * L * 0.999
         self.dw_max = wheel_accel_max
         self.yaw_tol = 0.5  # rad/s: the hull follows the yaw command within this
+        self.speed_tol = SPEED_TOL
         self.reset()
 
     def reset(self) -> None:
@@ -46,6 +49,7 @@ class KinematicController:
         self.limited = False
         self.crab = self.dcrab = self.v_yd = 0.0
         self.yaw_lagging = False
+        self.speed_lagging = False
 
     def _crab(self, ref: RefState) -> None:
         """Crab angle of the reference from eqs 2 and 8, and its rate (docs/model.md 6.1).
@@ -207,10 +211,16 @@ class IntegralSlidingModeKinematics(KinematicController):
         w_meas (rad/s, encoder-independent yaw rate) tells whether the hull followed the
         last yaw command; while it does not, the heading integral is held and the heading
         gains are pulled back to their floor. The yaw-rate error is also fed back into
-        the differential wheel speed (k_yaw_rate). v_meas is not used (yet)."""
+        the differential wheel speed (k_yaw_rate). v_meas (m/s, encoder-independent
+        forward speed) does the same for the speed channel: while the hull does not
+        follow the last forward command, k_1, k_2 are pulled back to their floor and the
+        observer is frozen (released towards 0; docs/model.md 6.5)."""
         self._errors(x, y, phi, ref)
         lagging = abs(self.w_cmd - w_meas) > self.yaw_tol * (1.0 + abs(w_meas))  # False for NaN
         self.yaw_lagging = lagging
+        # the same for the speed: the hull not following the forward command (elastic soil,
+        # whose shear lags the sprockets by sigma / v) freezes the observer (chained.py)
+        self.speed_lagging = abs(self.v_cmd - v_meas) > self.speed_tol * (1.0 + abs(v_meas))
         self._integrate(dt, lagging)
         lam = self.lam
         s1 = self.e_x + lam * self.int_ex
@@ -223,7 +233,11 @@ class IntegralSlidingModeKinematics(KinematicController):
             a = 1.0 - math.exp(-self.lag_decay * dt)
             self.k5 -= a * (self.k5 - self.k_a0)
             self.k6 -= a * (self.k6 - self.k_b0)
-        if not self.limited:  # no adaptation while the actuators cannot follow
+        if self.speed_lagging:
+            a = 1.0 - math.exp(-self.lag_decay * dt)
+            self.k1 -= a * (self.k1 - self.k_a0)
+            self.k2 -= a * (self.k2 - self.k_b0)
+        elif not self.limited:  # no adaptation while the actuators cannot follow
             self.k1, self.k2 = self._adapt(s1, self.k1, self.k2, dt)
             if not lagging:
                 self.k5, self.k6 = self._adapt(s3, self.k5, self.k6, dt)

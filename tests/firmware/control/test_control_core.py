@@ -133,15 +133,21 @@ def test_actuator_abuse_is_named():
     assert metrics.actuator_abuse({"sat_frac": 0.001, "torque_hp_rms": 0.01}, 10.0) is None
 
 
-def test_sluggish_yaw_no_limit_cycle():
-    cfg = config.load(overrides=["robot.Iz=10"])  # the hull and the controller's model
+@pytest.mark.parametrize("sets", [["robot.Iz=10"], ["robot.Iz=10", "sim.sensing=rtk"],
+                                  ["sim.sigma=0.5"]])
+def test_sluggish_yaw_no_limit_cycle(sets):
+    # Iz = 10 (the hull and the controller's model); sim.sigma = 0.5 (elastic soil)
+    cfg = config.load(overrides=sets)
     sc = sim.build(cfg)
     res = sim.run(sc)
     m = metrics.compute(res.signals, sc.robot.torque_max)
     assert not res.diverged
-    assert m["ss_rms"] <= 0.03  # before: 0.83 m, e_phi +/-0.2 rad
+    # before: Iz 0.83 m (e_phi +/-0.2 rad), Iz RTK 5.2 cm, sigma 0.5 58 cm (speed-limited
+    # half the time, the slip estimate held at the compensation's clip)
+    assert m["ss_rms"] <= 0.03
     up = sc.stack.ctrl.upper
     assert up.k5 < 0.5 * up.k_a_max and up.k6 < 0.5 * up.k_b_max  # gains not at their caps
+    assert up.k1 < 0.8 * up.k_a_max and up.k2 < 0.5 * up.k_b_max
     assert m["xt_ss_max"] <= 0.05  # no cycle of tens of cm around the path
     assert m["speed_limited_frac"] < 0.05  # the tracks are not slammed to their limit
 
