@@ -46,6 +46,18 @@ def old_estimator_module() -> Any:
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    base = mod.PoseEstimator
+
+    class PoseEstimator(base):  # type: ignore[misc, valid-type]
+        """The old estimator under today's call: a fix's own error (std, from 72f865f on)
+        did not exist then and is dropped."""
+
+        __slots__ = ()
+
+        def correct_gnss(self, *args: Any, std: float = 0.0, **kw: Any) -> bool:
+            return base.correct_gnss(self, *args, **kw)
+
+    mod.PoseEstimator = PoseEstimator
     return mod
 
 
