@@ -90,7 +90,7 @@ TWOPI = 2.0 * math.pi
  E_PHI, E_VX, E_VY, E_W, E_SSCALE, E_YSCALE, E_GBIAS, E_STURN, E_GVX, E_GVENC, E_GOK, E_PX,
  E_PY, E_PP, E_CX, E_CY, E_CP, E_HI, E_NH, E_FIXES, E_REJ, E_REJROW, E_HKNOWN, E_LFT, E_LFE,
  E_LFN, E_TF, E_PSIG, E_VSIG, E_HSIG, E_ARW, E_BIASRW, E_SPEEDRW, E_TURNRW, E_ODOA, E_ODOC,
- E_YAWREL, E_ODOT, E_SIDE, E_G, E_TWO, E_N) = range(54)
+ E_YAWREL, E_ODOT, E_SIDE, E_G, E_TWO, E_ODOACC, E_VEF, E_ACCERR, E_N) = range(57)
 # the stack's outputs to the controller
 (C_X, C_Y, C_PHI, C_WL, C_WR, C_VMEAS, C_WMEAS, C_VENC, C_N) = range(9)
 # slip observer
@@ -101,7 +101,7 @@ TWOPI = 2.0 * math.pi
  U_LAM, U_A1, U_A2, U_KA0, U_KB0, U_KAMAX, U_KBMAX, U_DEAD, U_LEAK, U_SLIPCOMP, U_LAGDECAY,
  U_KR, U_KP, U_KI, U_EX, U_EY, U_EPHI, U_SIGMA, U_VCMD, U_WCMD, U_WLREF, U_WRREF, U_DWLREF,
  U_DWRREF, U_INTEX, U_INTSIG, U_LIMITED, U_CRAB, U_DCRAB, U_VYD, U_LAGGING, U_K1, U_K2, U_K5,
- U_K6, U_S1, U_S3, U_CRABMAX, U_YAWDB, U_N) = range(51)
+ U_K6, U_S1, U_S3, U_CRABMAX, U_YAWDB, U_SPEEDTOL, U_SPEEDLAG, U_N) = range(53)
 # lower (wheel-speed) loop: parameters and state
 (L_J, L_MUW, L_TMAX, L_LAG, L_MU1, L_MU2, L_MU3, L_MU4, L_DELTAS, L_X2MAX, L_INVDI, L_KP,
  L_KI, L_TORQUE, L_SAT, L_E, L_X2, L_DT, L_INVD, L_INTEG, L_N) = range(21)
@@ -567,13 +567,17 @@ def est_ftp(P: np.ndarray, gv: np.ndarray) -> np.ndarray:
 
 @njit(**JIT)
 def est_predict_cov(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, t: float,
-                    acc: np.ndarray) -> None:
+                    acc: np.ndarray, ve: float) -> None:
     tau = t - es[E_TF]
     a0 = ek[1].copy()
+    ve0 = es[E_VEF]
     es[E_TF] = t
     ek[1, :] = acc
+    es[E_VEF] = ve
+    es[E_ACCERR] = 0.0
     if not tau > 0.0:
         return
+    es[E_ACCERR] = es[E_ODOACC] * (ve - ve0) / tau
     gv = np.zeros((3, 4))
     est_transition(a0, acc, gv)
     P = est_ftp(eP, gv)
@@ -649,7 +653,7 @@ def est_fuse(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndarray, t_f
              acc: np.ndarray, has_pos: bool, pdx: float, pdy: float, has_dpsi: bool,
              dpsi: float, hst: np.ndarray, has_vel: bool, v_e: float, v_n: float, c: float,
              s: float, pp: float) -> None:
-    est_predict_cov(es, ek, eP, t_fix, acc)
+    est_predict_cov(es, ek, eP, t_fix, acc, hst[4])
     d = np.zeros(6)
     if es[E_HKNOWN] == 0.0:
         if has_dpsi:
@@ -677,7 +681,8 @@ def est_fuse(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndarray, t_f
         by = vym
         zx, zy = c * v_e + s * v_n, -s * v_e + c * v_n
         rv = sq(es[E_VSIG], es[E_TWO])
-        rx = rv + sq(es[E_ODOT] * ve * fw, es[E_TWO])
+        aq = es[E_ACCERR]
+        rx = rv + sq(es[E_ODOT] * ve * fw, es[E_TWO]) + aq * aq
         ry = rv + sq(es[E_SIDE] * vym, es[E_TWO])
         h[X_P], h[X_K], h[X_KW] = -by, ve, ve * fw
         est_update(eP, d, h, zx - bx, rx, 5.0)
@@ -752,6 +757,7 @@ def est_correct_gnss(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndar
         eP[X_X, X_X] = eP[X_Y, X_Y] = sq(es[E_PSIG], es[E_TWO])
         es[E_TF] = t_fix
         ek[1, :] = acc
+        es[E_VEF] = hst[4]
         if has_hd:
             est_fuse(es, ek, eP, eh, t_fix, acc, False, 0.0, 0.0, True,
                      wrap_angle(heading - pp), hst, False, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -815,6 +821,8 @@ def observer_update(o: np.ndarray, dt: float, w_l: float, w_r: float, v_x: float
     o[O_ZV] = k * (dv - dvb)
     o[O_ZW] = k * (dw - dwb)
     if saturated and o[O_FREEZE] != 0.0:
+        o[O_SL] -= a * o[O_SL]
+        o[O_SR] -= a * o[O_SR]
         return
     hb = 0.5 * b
     lo, hi, hold = o[O_SMIN], o[O_SMAX], o[O_HOLD]
@@ -944,11 +952,13 @@ def upper_adapt(u: np.ndarray, s: float, ka: float, kb: float, dt: float
 
 @njit(**JIT)
 def upper_smc(u: np.ndarray, dt: float, x: float, y: float, phi: float, ref: np.ndarray,
-              s_l: float, s_r: float, w_meas: float) -> None:
+              s_l: float, s_r: float, w_meas: float, v_meas: float) -> None:
     """IntegralSlidingModeKinematics.update."""
     upper_errors(u, x, y, phi, ref)
     lagging = abs(u[U_WCMD] - w_meas) > u[U_YAWTOL] * (1.0 + abs(w_meas))
     u[U_LAGGING] = 1.0 if lagging else 0.0
+    speed_lagging = abs(u[U_VCMD] - v_meas) > u[U_SPEEDTOL] * (1.0 + abs(v_meas))
+    u[U_SPEEDLAG] = 1.0 if speed_lagging else 0.0
     upper_integrate(u, dt, lagging)
     lam = u[U_LAM]
     s1 = u[U_EX] + lam * u[U_INTEX]
@@ -958,7 +968,11 @@ def upper_smc(u: np.ndarray, dt: float, x: float, y: float, phi: float, ref: np.
         a = 1.0 - math.exp(-u[U_LAGDECAY] * dt)
         u[U_K5] -= a * (u[U_K5] - u[U_KA0])
         u[U_K6] -= a * (u[U_K6] - u[U_KB0])
-    if u[U_LIMITED] == 0.0:
+    if speed_lagging:
+        a = 1.0 - math.exp(-u[U_LAGDECAY] * dt)
+        u[U_K1] -= a * (u[U_K1] - u[U_KA0])
+        u[U_K2] -= a * (u[U_K2] - u[U_KB0])
+    elif u[U_LIMITED] == 0.0:
         u[U_K1], u[U_K2] = upper_adapt(u, s1, u[U_K1], u[U_K2], dt)
         if not lagging:
             u[U_K5], u[U_K6] = upper_adapt(u, s3, u[U_K5], u[U_K6], dt)
@@ -1071,7 +1085,7 @@ def chained_update(kc: np.ndarray, u: np.ndarray, ll: np.ndarray, lr: np.ndarray
     if kc[K_HASOBS] != 0.0:
         observer_update(o, dt, w_l, w_r, v_meas, w_meas,
                         ll[L_SAT] != 0.0 or lr[L_SAT] != 0.0 or u[U_LIMITED] != 0.0
-                        or u[U_LAGGING] != 0.0, v_enc)
+                        or u[U_LAGGING] != 0.0 or u[U_SPEEDLAG] != 0.0, v_enc)
         s_l, s_r = o[O_SL], o[O_SR]
     else:
         s_l = s_r = 0.0
@@ -1079,7 +1093,7 @@ def chained_update(kc: np.ndarray, u: np.ndarray, ll: np.ndarray, lr: np.ndarray
     tick = int(kc[K_TICK])
     if tick % outer == 0:
         if smc:
-            upper_smc(u, dt * outer, x, y, phi, ref, s_l, s_r, w_meas)
+            upper_smc(u, dt * outer, x, y, phi, ref, s_l, s_r, w_meas, v_meas)
         else:
             upper_pid(u, dt * outer, x, y, phi, ref, w_meas)
         kc[K_TOUTER] = t
@@ -1314,7 +1328,8 @@ def _estimator_arrays(est: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
               (E_PSIG, "pos_sigma"), (E_VSIG, "vel_sigma"), (E_HSIG, "heading_sigma"),
               (E_ARW, "gyro_arw"), (E_BIASRW, "bias_rw"), (E_SPEEDRW, "speed_rw"),
               (E_TURNRW, "turn_rw"), (E_ODOA, "odo_along"), (E_ODOC, "odo_across"),
-              (E_YAWREL, "yaw_rel"), (E_ODOT, "odo_turn"), (E_SIDE, "side_rel"))
+              (E_YAWREL, "yaw_rel"), (E_ODOT, "odo_turn"), (E_SIDE, "side_rel"),
+              (E_ODOACC, "odo_acc"), (E_VEF, "_ve_f"), (E_ACCERR, "_acc_err"))
     for i, name in fields:
         es[i] = float(getattr(est, name))
     es[E_LFT], es[E_LFE], es[E_LFN] = est._last_fix
@@ -1349,7 +1364,8 @@ def _upper_array(up: Any) -> np.ndarray:
               (U_WLREF, "w_l_ref"), (U_WRREF, "w_r_ref"), (U_DWLREF, "dw_l_ref"),
               (U_DWRREF, "dw_r_ref"), (U_INTEX, "int_ex"), (U_INTSIG, "int_sigma"),
               (U_LIMITED, "limited"), (U_CRAB, "crab"), (U_DCRAB, "dcrab"), (U_VYD, "v_yd"),
-              (U_LAGGING, "yaw_lagging"))
+              (U_LAGGING, "yaw_lagging"), (U_SPEEDTOL, "speed_tol"),
+              (U_SPEEDLAG, "speed_lagging"))
     smc = ((U_LAM, "lam"), (U_A1, "alpha1"), (U_A2, "alpha2"), (U_KA0, "k_a0"),
            (U_KB0, "k_b0"), (U_KAMAX, "k_a_max"), (U_KBMAX, "k_b_max"), (U_DEAD, "dead"),
            (U_LEAK, "leak"), (U_SLIPCOMP, "slip_comp"), (U_LAGDECAY, "lag_decay"),
