@@ -133,15 +133,21 @@ def test_actuator_abuse_is_named():
     assert metrics.actuator_abuse({"sat_frac": 0.001, "torque_hp_rms": 0.01}, 10.0) is None
 
 
-def test_sluggish_yaw_no_limit_cycle():
-    cfg = config.load(overrides=["robot.Iz=10"])  # the hull and the controller's model
+@pytest.mark.parametrize("sets", [["robot.Iz=10"], ["robot.Iz=10", "sim.sensing=rtk"],
+                                  ["sim.sigma=0.5"]])
+def test_sluggish_yaw_no_limit_cycle(sets):
+    # Iz = 10 (the hull and the controller's model); sim.sigma = 0.5 (elastic soil)
+    cfg = config.load(overrides=sets)
     sc = sim.build(cfg)
     res = sim.run(sc)
     m = metrics.compute(res.signals, sc.robot.torque_max)
     assert not res.diverged
-    assert m["ss_rms"] <= 0.03  # before: 0.83 m, e_phi +/-0.2 rad
+    # before: Iz 0.83 m (e_phi +/-0.2 rad), Iz RTK 5.2 cm, sigma 0.5 58 cm (speed-limited
+    # half the time, the slip estimate held at the compensation's clip)
+    assert m["ss_rms"] <= 0.03
     up = sc.stack.ctrl.upper
     assert up.k5 < 0.5 * up.k_a_max and up.k6 < 0.5 * up.k_b_max  # gains not at their caps
+    assert up.k1 < 0.8 * up.k_a_max and up.k2 < 0.5 * up.k_b_max
     assert m["xt_ss_max"] <= 0.05  # no cycle of tens of cm around the path
     assert m["speed_limited_frac"] < 0.05  # the tracks are not slammed to their limit
 
@@ -273,3 +279,46 @@ def test_lockstep_demo_with_a_1_m_gnss_jump(tmp_path):
     m = run_demo(cfg, tmp_path, True, ["gnss-jump@12"], [], quiet=True)
     assert m["diverged_by"] is None
     assert m["ss_max"] <= 0.05
+
+
+def test_lawn_rtk_seeds_1_to_5_within_0_7_cm():
+    # issue 13's acceptance: mean ss RMS over seeds 1-5 <= 0.7 cm (0.715 before
+    # estimator.odo_acc); the position estimate's RMS is asserted at what it reaches
+    # (0.54 cm; the issue's 0.4 cm is not met, docs/model.md section 15)
+    from tmrctl.hil import batch
+    ss, pe = [], []
+    for seed in range(1, 6):
+        res = batch.run(config.load(overrides=["sim.sensing=rtk", f"sim.seed={seed}"]))
+        s = res.signals
+        m = metrics.compute(s, 10.0)
+        assert not res.diverged
+        ss.append(m["ss_rms"])
+        k = s["t"] >= 5.0
+        pe.append(math.sqrt(np.mean((s["x_hat"][k] - s["x"][k]) ** 2
+                                    + (s["y_hat"][k] - s["y"][k]) ** 2)))
+    assert np.mean(ss) <= 0.007
+    assert np.mean(pe) <= 0.0055
+
+
+def test_a_velocity_fused_while_accelerating_weighs_less():
+    # while the encoders accelerate, the slip model is off (the tractive force): a GNSS
+    # velocity 10 % below the encoders' moves the speed scale less than at constant speed
+    from tmrctl.firmware.control.estimator import PoseEstimator
+
+    def pulled(accel: float, odo_acc: float = 0.1) -> float:
+        dt = 0.002
+        est = PoseEstimator(0.1, 0.65, 0.681, rate=500.0, history_s=0.25, odo_acc=odo_acc)
+        est.reset(0.0, 0.0, 0.0)
+        x = 0.0
+        for k in range(201):
+            t = k * dt
+            v = 0.5 + accel * t
+            x += v * dt
+            est.propagate(t, dt, v / 0.1, v / 0.1, 0.0)
+            if k % 50 == 0:
+                est.correct_gnss(t, x, 0.0, 0.9 * v, 0.0)
+        return 1.0 - est.speed_scale
+
+    assert pulled(0.0) > 0.0
+    assert pulled(3.0) < 0.5 * pulled(0.0)
+    assert pulled(3.0, odo_acc=0.0) > 0.5 * pulled(0.0)
