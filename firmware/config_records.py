@@ -160,6 +160,10 @@ class EstimatorConfig:
     """
     side_rel: float = 0.1
     """relative uncertainty of eq 8's side slip; a number in [0, 10]"""
+    odo_acc: float = 0.1
+    """odometry speed error per m/s^2 of the encoders' acceleration (slip from the tractive
+    force), s; a number in [0, 10]
+    """
     yaw_rel: float = 0.1
     """no gyro: relative error of the encoder yaw; a number in [0, 1]"""
     speed_bandwidth: float = 150.0
