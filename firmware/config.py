@@ -689,6 +689,10 @@ def _validated(cfg: dict[str, dict[str, Any]], problems: list[str]) -> Config:
                         f"safety.tracking_error_limit ({sf['tracking_error_limit']}), or a "
                         "start that far from the path trips the tracking limit in its first "
                         "tick (farther away: start --approach)")
+    port = cfg["bench"]["can_port"]
+    if 0 < port < 1024:  # the service's encoder.port, which the bench hands it
+        problems.append(f"bench.can_port: got {port}; allowed: 0 (ephemeral) or a whole "
+                        "number in [1024, 65535]")
     problems += address_problems(cfg)
     if problems:
         raise ConfigError(problems)

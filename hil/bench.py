@@ -675,7 +675,12 @@ def main(argv: list[str] | None = None) -> int:
 
     prev = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        ep = bench.start()
+        try:
+            ep = bench.start()
+        except BenchError as e:
+            for line in str(e).splitlines():
+                print(f"tmrctl hil: error: {line}", file=sys.stderr)
+            return 2
         print(json.dumps({"endpoints": ep, "file": str(bench.workdir / "endpoints.json")}),
               flush=True)
         if a.lockstep:
