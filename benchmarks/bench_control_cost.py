@@ -46,24 +46,36 @@ def old_estimator_module() -> Any:
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    base = mod.PoseEstimator
+
+    class PoseEstimator(base):  # type: ignore[misc, valid-type]
+        """The old estimator under today's call: a fix's own error (std, from 72f865f on)
+        did not exist then and is dropped."""
+
+        __slots__ = ()
+
+        def correct_gnss(self, *args: Any, std: float = 0.0, **kw: Any) -> bool:
+            return base.correct_gnss(self, *args, **kw)
+
+    mod.PoseEstimator = PoseEstimator
     return mod
 
 
-def make_stack(cfg: dict[str, Any], sc: sim.Scenario, old: Any | None) -> ControlStack:
+def make_stack(cfg: config.Config, sc: sim.Scenario, old: Any | None) -> ControlStack:
     st = sc.start
     stack = ControlStack(cfg, st["x0"], st["y0"], st["phi0"], sc.trajectory)
     if old is not None:  # the old estimator with its defaults of that commit
-        p, e = stack.p, cfg["estimator"]
-        est = old.PoseEstimator(p.r, p.b, p.L, cfg["sensors"]["gyro"], 0.5, 0.25, 0.05, 0.15,
-                                0.02, e["gnss_latency"], e["min_course_speed"],
-                                history_s=e["gnss_latency"] + 2.0 / cfg["sensors"]["gnss_rate"],
-                                rate=cfg["controller"]["inner_rate"])
+        p, e = stack.p, cfg.estimator
+        est = old.PoseEstimator(p.r, p.b, p.L, cfg.sensors.gyro, 0.5, 0.25, 0.05, 0.15,
+                                0.02, e.gnss_latency, e.min_course_speed,
+                                history_s=e.gnss_latency + 2.0 / cfg.sensors.gnss_rate,
+                                rate=cfg.controller.inner_rate)
         est.reset(st["x0"], st["y0"], st["phi0"])
         stack.est = est
     return stack
 
 
-def cost(cfg: dict[str, Any], sc: sim.Scenario, inputs: list[dict[str, Any]],
+def cost(cfg: config.Config, sc: sim.Scenario, inputs: list[dict[str, Any]],
          old: Any | None) -> tuple[float, float, float]:
     """(mean, median, mean over fix ticks) cost per tick, microseconds."""
     stack = make_stack(cfg, sc, old)
@@ -86,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     cfg = config.load(overrides=["sim.sensing=rtk"])
     sc = sim.build(cfg)
-    inputs = sim.run(sc, record_inputs=True).info["inputs"]
+    inputs = sim.input_rows(sim.run(sc, record_inputs=True).info["inputs"])
     old = old_estimator_module()
     rows = {"EKF (firmware/control/estimator.py)": [], f"fixed gains ({BASELINE_COMMIT})": []}
     for _ in range(a.repeat):  # interleaved, so that the machine's load hits both alike

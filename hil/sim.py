@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from tmrctl.firmware import metrics
+from tmrctl.firmware.config import Config, section_kwargs
 from tmrctl.firmware.control import reference
 from tmrctl.firmware.control.robot import RobotParams
 from tmrctl.firmware.control.step import ControlStack, StepInput
@@ -45,18 +46,20 @@ class SimResult:
     """What a run produced: signals by name, plus facts about the run."""
 
     signals: dict[str, np.ndarray]
-    cfg: dict[str, dict[str, Any]]
+    cfg: Config
     diverged: bool
     sim_s: float
     wall_s: float
     info: dict[str, Any] = field(default_factory=dict)
+    path: dict[str, Any] | None = field(default=None, repr=False)
+    """metrics.path_tracking of the signals (computed for diverged_by; not twice)."""
 
 
 @dataclass
 class Scenario:
     """Everything one run needs, built and validated from a config."""
 
-    cfg: dict[str, dict[str, Any]]
+    cfg: Config
     robot: RobotParams
     trajectory: reference.Trajectory
     plant: Plant
@@ -66,28 +69,29 @@ class Scenario:
     start: dict[str, Any] = field(default_factory=dict)
 
 
-def check_slip(cfg: dict[str, dict[str, Any]], t_end: float
+def check_slip(cfg: Config, t_end: float
                ) -> tuple[SlipFunction, SlipFunction]:
     """The prescribed slips s_l(t), s_r(t), checked over every time the plant samples in
     [0, t_end] before anything runs; raises ScenarioError naming the key and the t."""
-    sim = cfg["sim"]
-    rate = cfg["controller"]["inner_rate"]
-    dtp = 1.0 / (rate * max(1, math.ceil(sim["plant_rate"] / rate - 1e-9)))
+    sim = cfg.sim
+    rate = cfg.controller.inner_rate
+    dtp = 1.0 / (rate * max(1, math.ceil(sim.plant_rate / rate - 1e-9)))
     out = []
     for key in ("slip_left", "slip_right"):
         try:
-            out.append(slip_function(sim[key], t_end, dtp))
+            out.append(slip_function(getattr(sim, key), t_end, dtp))
         except ValueError as e:
             raise ScenarioError(f"sim.{key}: {e}") from None
     return out[0], out[1]
 
 
-def plant_params(cfg: dict[str, dict[str, Any]]) -> RobotParams:
-    """The simulated robot: robot.* (the controller's model) with plant.* overriding it,
-    so that a model mismatch can be set (``--set plant.J=0.1``)."""
-    p = RobotParams.from_config(cfg["robot"])
+def plant_params(cfg: Config, robot: RobotParams | None = None) -> RobotParams:
+    """The simulated robot: robot.* (the controller's model, ``robot`` when built
+    already) with plant.* overriding it, so that a model mismatch can be set
+    (``--set plant.J=0.1``)."""
+    p = RobotParams.from_config(cfg.robot) if robot is None else robot
     over = {}
-    for k, v in cfg.get("plant", {}).items():
+    for k, v in section_kwargs(cfg.plant).items():
         if v == -1.0:
             continue
         if v < 0.0 or (k in ("m", "Iz", "J") and v == 0.0):
@@ -97,44 +101,44 @@ def plant_params(cfg: dict[str, dict[str, Any]]) -> RobotParams:
     return dataclasses.replace(p, **over)
 
 
-def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
+def build(cfg: Config) -> Scenario:
     """Build a scenario; raises ScenarioError naming what is wrong."""
-    sim = cfg["sim"]
-    p = RobotParams.from_config(cfg["robot"])
-    pp = plant_params(cfg)
-    tr = cfg["trajectory"]
+    sim = cfg.sim
+    p = RobotParams.from_config(cfg.robot)  # once: the plant and the stack share it
+    pp = plant_params(cfg, p)
+    tr = cfg.trajectory
     try:
-        traj = reference.make(sim["trajectory"], tr["speed"], tr["circle_radius"],
-                              tr["line_length"], tr["precision"])
+        traj = reference.make(sim.trajectory, tr.speed, tr.circle_radius,
+                              tr.line_length, tr.precision)
         if isinstance(traj, reference.SampledTrajectory):  # a file: refused if too fast
             reference.check_feasible(traj, p.r, p.b, p.wheel_speed_max)
     except reference.TrajectoryError as e:
         raise ScenarioError(str(e)) from None
-    traj = reference.soft_start(traj, tr["ramp_s"] if sim["soft_start"] else 0.0)
+    traj = reference.soft_start(traj, tr.ramp_s if sim.soft_start else 0.0)
     try:
-        duration = reference.run_length(traj, sim["duration"])
+        duration = reference.run_length(traj, sim.duration)
     except reference.TrajectoryError as e:
         raise ScenarioError(f"sim.duration: {e}") from None
     try:
-        ter = terrain_mod.load(sim["terrain"])
+        ter = terrain_mod.load(sim.terrain)
     except terrain_mod.TerrainError as e:
         raise ScenarioError(str(e)) from None
     x0, y0, phi0 = traj.sample(0.0)[:3]
-    dx, dy, dphi = sim["initial_offset"]
+    dx, dy, dphi = sim.initial_offset
     c, s = math.cos(phi0), math.sin(phi0)
     x0, y0, phi0 = x0 + c * dx - s * dy, y0 + s * dx + c * dy, phi0 + dphi
     kappa = None
-    if sim["plant"] == "prescribed":
+    if sim.plant == "prescribed":
         fl, fr = check_slip(cfg, duration)
         plant: Plant = PrescribedSlipPlant(pp, ter, fl, fr, x0, y0, phi0)
-        kappa = cfg["observer"]["kappa_prescribed"]
+        kappa = cfg.observer.kappa_prescribed
     else:
-        plant = TerrainPlant(pp, ter, sim["sigma"], x0, y0, phi0)
-        plant.brake_torque = sim["brake_torque"]
-    stack = ControlStack(cfg, x0, y0, phi0, traj, kappa)
+        plant = TerrainPlant(pp, ter, sim.sigma, x0, y0, phi0)
+        plant.brake_torque = sim.brake_torque
+    stack = ControlStack(cfg, x0, y0, phi0, traj, kappa, robot=p)
     sensors = None
-    if sim["sensing"] == "rtk":
-        sensors = SimSensors(cfg["sensors"], p.counts_per_rev, sim["seed"])
+    if sim.sensing == "rtk":
+        sensors = SimSensors(cfg.sensors, p.counts_per_rev, sim.seed)
     return Scenario(cfg, p, traj, plant, stack, sensors, duration,
                     {"x0": x0, "y0": y0, "phi0": phi0, "kappa": stack.ctrl.observer.kappa
                      if stack.ctrl.observer is not None else None})
@@ -142,12 +146,13 @@ def build(cfg: dict[str, dict[str, Any]]) -> Scenario:
 
 def run(sc: Scenario, progress: Callable[[float], None] | None = None,
         record_inputs: bool = False) -> SimResult:
-    """Run the scenario to its end (or divergence); returns every recorded signal, and,
-    with record_inputs, every tick's ControlStack input (info["inputs"])."""
+    """Run the scenario to its end (or divergence) on the object path (the firmware's
+    ControlStack itself); returns every recorded signal, and, with record_inputs, every
+    tick's ControlStack input (info["inputs"], columns: see :func:`input_columns`)."""
     cfg = sc.cfg
-    inner_rate = cfg["controller"]["inner_rate"]
+    inner_rate = cfg.controller.inner_rate
     dt = 1.0 / inner_rate
-    nsub = max(1, math.ceil(cfg["sim"]["plant_rate"] / inner_rate - 1e-9))
+    nsub = max(1, math.ceil(cfg.sim.plant_rate / inner_rate - 1e-9))
     dtp = dt / nsub
     plant, stack, sens = sc.plant, sc.stack, sc.sensors
     ctrl, est = stack.ctrl, stack.est
@@ -233,21 +238,63 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
     if progress is not None:
         progress(1.0)
     sig = {name: np.asarray(r, dtype=float) for name, r in zip(SIGNALS, rec, strict=True)}
-    why = metrics.path_tracking(sig["t"], sig["x"], sig["y"], sig["x_d"], sig["y_d"],
-                                sig["phi_d"])["diverged_by"]
-    if nan_at is not None:
-        why = f"a NaN in the control step at t={nan_at:.3f} s (estimate or torque)"
-    if diverged and why is None:
-        why = f"left the path by more than {DIVERGE_M:g} m (or a non-finite state)"
+    path = path_tracking(sig)
+    why = why_diverged(path, diverged, nan_at)
     diverged = why is not None
     sim_s = len(sig["t"]) * dt
     info: dict[str, Any] = {**sc.start, "terrain": sc.plant.terrain.name, "trajectory": traj.name,
             "inner_rate": inner_rate, "plant_rate": inner_rate * nsub,
             "outer_rate": inner_rate / ctrl.outer_every,
-            "torque_max": sc.robot.torque_max, "diverged_by": why}
+            "torque_max": sc.robot.torque_max, "diverged_by": why, "engine": "object"}
     if sens is not None:
         info.update(gnss_fixes=est.fixes, gnss_rejected=est.rejected,
                     gyro_bias_est=est.gyro_bias, speed_scale=est.speed_scale)
     if inputs is not None:
-        info["inputs"] = inputs
-    return SimResult(sig, cfg, diverged, sim_s, wall, info)
+        info["inputs"] = input_columns(inputs)
+    return SimResult(sig, cfg, diverged, sim_s, wall, info, path)
+
+
+def path_tracking(sig: dict[str, np.ndarray]) -> dict[str, Any]:
+    """metrics.path_tracking of a run's signals."""
+    return metrics.path_tracking(sig["t"], sig["x"], sig["y"], sig["x_d"], sig["y_d"],
+                                 sig["phi_d"])
+
+
+def why_diverged(path: dict[str, Any], left: bool, nan_at: float | None) -> str | None:
+    """Why a run counts as diverged (None: it did not): the step's NaN guard ended it at
+    ``nan_at``, the metrics' judgement of the path (``path``: path_tracking's result), or
+    the loop's stop (``left``)."""
+    why = path["diverged_by"]
+    if nan_at is not None:
+        why = f"a NaN in the control step at t={nan_at:.3f} s (estimate or torque)"
+    if left and why is None:
+        why = f"left the path by more than {DIVERGE_M:g} m (or a non-finite state)"
+    return why
+
+
+def result_metrics(res: SimResult) -> dict[str, Any]:
+    """Every metric of `tmrctl sim` for a run's result, whichever engine ran it (the one
+    evaluation of tmrctl.host.analysis.evaluate.run_one and the campaigns)."""
+    cfg, info = res.cfg, res.info
+    tmax = info["torque_max"]
+    m = metrics.compute(res.signals, tmax, cfg.robot.r, cfg.observer.hold_speed,
+                        res.path)
+    m.update(diverged=res.diverged, diverged_by=info["diverged_by"],
+             actuator_abuse=metrics.actuator_abuse(m, tmax), sim_s=res.sim_s,
+             wall_s=res.wall_s, controller=cfg.controller.type,
+             plant=cfg.sim.plant, terrain=info["terrain"],
+             sensing=cfg.sim.sensing, trajectory=info["trajectory"],
+             inner_rate=info["inner_rate"], seed=cfg.sim.seed)
+    return m
+
+
+def input_columns(rows: list[dict[str, Any]]) -> dict[str, list[Any]]:
+    """Recorded step inputs (``StepInput.as_dict`` per tick) as columns, one list per
+    field of ``StepInput.FIELDS``: the form both engines return and the log writer takes."""
+    return {f: [d[f] for d in rows] for f in StepInput.FIELDS}
+
+
+def input_rows(cols: dict[str, list[Any]]) -> list[dict[str, Any]]:
+    """The columns of :func:`input_columns` back as one ``StepInput.as_dict`` per tick."""
+    names = list(cols)
+    return [dict(zip(names, row, strict=True)) for row in zip(*cols.values(), strict=True)]

@@ -41,7 +41,7 @@ def test_any_bytes_as_a_config_give_a_config_or_problem_lines(tmp_path, data):
         assert e.problems and all(line and "\n" not in line for line in e.problems)
         assert all(len(line) < 400 for line in e.problems)
         return
-    assert set(cfg) == set(config.SCHEMA)
+    assert set(config.as_dict(cfg)) == set(config.SCHEMA)
 
 
 def _toml_value(v: float | int) -> str:
@@ -69,7 +69,8 @@ def test_a_number_is_taken_exactly_when_the_schema_allows_it(tmp_path, item, val
             return
         assume(False)  # allowed alone, refused with the other defaults: not this property
     assert ok, f"{section}.{key} = {value!r} was taken"
-    assert cfg[section][key] == (int(value) if is_int else pytest.approx(float(value)))
+    got = getattr(config.section(cfg, section), key)
+    assert got == (int(value) if is_int else pytest.approx(float(value)))
 
 
 @FAST
