@@ -52,9 +52,8 @@ def path_errors(x: np.ndarray, y: np.ndarray, x_d: np.ndarray, y_d: np.ndarray,
 
     The nearest sample is the one a k-d tree over the samples finds; a compiled grid
     search (``tmrctl.firmware.nearest``) finds it for almost every point and leaves the
-    rest (ties, points far from the path) to the k-d tree itself."""
-    from tmrctl.firmware import nearest
-
+    rest (ties, points far from the path) to the k-d tree itself (all of them while the
+    search is not compiled)."""
     n = len(x)
     if n == 0:
         return np.zeros(0), np.zeros(0)
@@ -68,8 +67,19 @@ def path_errors(x: np.ndarray, y: np.ndarray, x_d: np.ndarray, y_d: np.ndarray,
     else:
         px, py, guess = x_d[ok], y_d[ok], np.cumsum(ok) - 1
     i = nearest_sample(px, py, x, y, guess)
-    # the segments on either side of the nearest sample
-    best = nearest.segment_distance(px, py, i, x, y)
+    pts = np.stack([px, py], 1)
+    best = np.full(n, np.inf)
+    p = np.stack([x, y], 1)
+    for j0 in (i - 1, i):  # the segments on either side of the nearest sample
+        j0 = np.clip(j0, 0, len(pts) - 2)
+        a, b = pts[j0], pts[j0 + 1]
+        ab = b - a
+        L2 = np.einsum("ij,ij->i", ab, ab)
+        u = np.where(L2 > 0, np.einsum("ij,ij->i", p - a, ab) / np.where(L2 > 0, L2, 1), 0)
+        u = np.clip(u, 0.0, 1.0)
+        d = np.hypot(*(p - a - u[:, None] * ab).T)
+        best = np.minimum(best, d)
+    best[~np.isfinite(x) | ~np.isfinite(y)] = np.inf
     return best, along
 
 
@@ -81,7 +91,10 @@ def nearest_sample(px: np.ndarray, py: np.ndarray, x: np.ndarray, y: np.ndarray,
     speeds the search up."""
     from tmrctl.firmware import nearest
 
-    i, flag = nearest.nearest_vertex(px, py, x, y, guess)
+    if nearest.ready():
+        i, flag = nearest.nearest_vertex(px, py, x, y, guess)
+    else:  # not compiled yet (a cold cache): the k-d tree, the same answer
+        i, flag = np.zeros(len(x), dtype=np.int64), np.isfinite(x) & np.isfinite(y)
     if flag.any():
         from scipy.spatial import cKDTree
 

@@ -32,7 +32,16 @@ GRID_PER_VERTEX = 16  # cells in the grid at most, per vertex (the cell grows to
 HINT = 1  # the previous answer's neighbours on either side that bound R
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+def _jit(fn):  # noqa: ANN001, ANN202 - a decorator
+    """Compiled, and cached on disk where numba can (a read-only install with no cache
+    folder: compiled in the process only)."""
+    try:
+        return njit(cache=True, nogil=True, error_model="numpy")(fn)
+    except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+        return njit(cache=False, nogil=True, error_model="numpy")(fn)
+
+
+@_jit
 def _grid(px: np.ndarray, py: np.ndarray, spacings: float, max_grid: int
           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float, float,
                      int, int]:
@@ -79,7 +88,7 @@ def _grid(px: np.ndarray, py: np.ndarray, spacings: float, max_grid: int
     return sx, sy, sidx, start, x0, y0, inv_h, nx, ny
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
+@_jit
 def _query(sx: np.ndarray, sy: np.ndarray, sidx: np.ndarray, start: np.ndarray,
            px: np.ndarray, py: np.ndarray, x0: float, y0: float, inv_h: float, nx: int,
            ny: int, qx: np.ndarray, qy: np.ndarray, guess: np.ndarray, out: np.ndarray,
@@ -177,40 +186,36 @@ def nearest_vertex(px: np.ndarray, py: np.ndarray, qx: np.ndarray, qy: np.ndarra
     return out, flag
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _segment_distance(px: np.ndarray, py: np.ndarray, near: np.ndarray, qx: np.ndarray,
-                      qy: np.ndarray, out: np.ndarray) -> None:
-    last = len(px) - 2
-    for k in range(len(qx)):
-        x, y = qx[k], qy[k]
-        if not (math.isfinite(x) and math.isfinite(y)):
-            out[k] = math.inf
-            continue
-        best = math.inf
-        for j0 in (near[k] - 1, near[k]):
-            j0 = min(max(j0, 0), last)
-            ax, ay = px[j0], py[j0]
-            abx, aby = px[j0 + 1] - ax, py[j0 + 1] - ay
-            L2 = abx * abx + aby * aby
-            u = 0.0
-            if L2 > 0:
-                u = ((x - ax) * abx + (y - ay) * aby) / L2
-                u = min(max(u, 0.0), 1.0)
-            d = math.hypot((x - ax) - u * abx, (y - ay) - u * aby)
-            if d < best:
-                best = d
-        out[k] = best
+
+def _example_args() -> tuple[tuple[object, ...], tuple[object, ...]]:
+    f, i, b = np.zeros(2), np.zeros(2, dtype=np.int64), np.zeros(2, dtype=np.bool_)
+    return ((f, f, CELL_SPACINGS, 4096),
+            (f, f, i, i, f, f, 0.0, 0.0, 1.0, 1, 1, f, f, i, i, b))
 
 
-def segment_distance(px: np.ndarray, py: np.ndarray, near: np.ndarray, qx: np.ndarray,
-                     qy: np.ndarray) -> np.ndarray:
-    """For each query point, the distance to the nearer of the two segments of the
-    polyline (px, py) that meet at its vertex ``near`` (a projection clipped to the
-    segment); inf for a non-finite point."""
-    out = np.empty(len(qx))
-    _segment_distance(np.ascontiguousarray(px, dtype=float),
-                      np.ascontiguousarray(py, dtype=float),
-                      np.ascontiguousarray(near, dtype=np.int64),
-                      np.ascontiguousarray(qx, dtype=float),
-                      np.ascontiguousarray(qy, dtype=float), out)
-    return out
+def _ready(fn: object, args: tuple[object, ...]) -> bool:
+    sig = tuple(fn.typeof_pyval(a) for a in args)  # type: ignore[attr-defined]
+    if sig in fn.overloads:  # type: ignore[attr-defined]
+        return True
+    try:  # numba's cache internals (as of 0.68): any change reads as "not cached"
+        cache = fn._cache  # type: ignore[attr-defined]
+        key = cache._index_key(sig, fn.targetctx.codegen())  # type: ignore[attr-defined]
+        return key in cache._cache_file._load_index()
+    except Exception:  # noqa: BLE001 - then the caller takes the k-d tree
+        return False
+
+
+def ready() -> bool:
+    """Whether the search runs without compiling first: compiled in this process or in
+    numba's cache on disk (a first compilation takes seconds, which a single run should
+    not wait for: the caller takes the k-d tree, with the same answer)."""
+    g, q = _example_args()
+    return _ready(_grid, g) and _ready(_query, q)
+
+
+def compile_now() -> None:
+    """Compile (or load) the search, into numba's cache where it can (campaign workers,
+    whose runs are many, call this)."""
+    g, q = _example_args()
+    _grid.compile(tuple(_grid.typeof_pyval(a) for a in g))
+    _query.compile(tuple(_query.typeof_pyval(a) for a in q))

@@ -82,6 +82,9 @@ def run_batch(spec_text: str, items: Sequence[tuple[int, str]],
               ) -> list[dict[str, Any]]:
     """A worker's task: the rows of a batch of (run, variant) pairs. ``variants`` and
     ``seed`` replace the spec's (tuning's trials and held-out validation draws)."""
+    from tmrctl.firmware import nearest
+
+    nearest.compile_now()  # the metrics' search: a campaign's runs are many
     spec = _spec(spec_text)
     if variants is not None:
         spec = dataclasses.replace(spec, variants=tuple(variants))

@@ -5,10 +5,18 @@ search along the path would keep to the wrong branch), at ties and far from the 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 
 from tmrctl.firmware import metrics, nearest
 from tmrctl.firmware.control.reference import Figure8
+
+
+@pytest.fixture(autouse=True)
+def _compiled_search():
+    """The grid search itself under test (a cold cache would leave it to the k-d tree)."""
+    nearest.compile_now()
+    assert nearest.ready()
 
 
 def kd_tree_cross_track(x, y, x_d, y_d):
@@ -23,6 +31,20 @@ def kd_tree_cross_track(x, y, x_d, y_d):
         j0 = np.clip(j0, 0, len(pts) - 2)
         a, b = pts[j0], pts[j0 + 1]
         ab = b - a
+        L2 = np.einsum("ij,ij->i", ab, ab)
+        u = np.where(L2 > 0, np.einsum("ij,ij->i", p - a, ab) / np.where(L2 > 0, L2, 1), 0)
+        u = np.clip(u, 0.0, 1.0)
+        best = np.minimum(best, np.hypot(*(p - a - u[:, None] * ab).T))
+    return best
+
+
+def segment_distance(x_d, y_d, i, x, y):
+    """The distance to the two segments at sample ``i``, as path_errors takes it."""
+    pts, p = np.stack([x_d, y_d], 1), np.stack([x, y], 1)
+    best = np.full(len(x), np.inf)
+    for j0 in (i - 1, i):
+        j0 = np.clip(j0, 0, len(pts) - 2)
+        a, ab = pts[j0], pts[j0 + 1] - pts[j0]
         L2 = np.einsum("ij,ij->i", ab, ab)
         u = np.where(L2 > 0, np.einsum("ij,ij->i", p - a, ab) / np.where(L2 > 0, L2, 1), 0)
         u = np.clip(u, 0.0, 1.0)
@@ -60,7 +82,7 @@ def test_at_the_figure8_crossing_the_other_branch_is_nearest():
     assert xt.min() < 0.002  # on the other branch, as the definition says
     # a search along the path stays on its branch: 5 cm, wrong at the crossing
     i = local_search(x[sel], y[sel], xd, yd, start=mid - 400)
-    seg_local = nearest.segment_distance(xd, yd, i, x[sel], y[sel])
+    seg_local = segment_distance(xd, yd, i, x[sel], y[sel])
     assert seg_local.min() > 0.045
     assert np.abs(seg_local - want).max() > 0.04
 
@@ -98,7 +120,7 @@ def test_ties_and_far_points_are_left_to_the_k_d_tree():
     assert flag[0] and flag[1]
     i = metrics.nearest_sample(xr, yr, x, y)
     assert np.array_equal(i, cKDTree(np.stack([xr, yr], 1)).query(np.stack([x, y], 1))[1])
-    xt = nearest.segment_distance(xr, yr, i, x, y)
+    xt = segment_distance(xr, yr, i, x, y)
     assert np.array_equal(xt, kd_tree_cross_track(x, y, xr, yr))
 
 
