@@ -334,7 +334,15 @@ def test_require_recording_false_lets_a_run_start_without_a_log(tmp_path):
         rig.start_service()
         st = rig.wait_state("DISARMED")
         assert st["recorder"] == {"recording": False, "reason": "service.record is false"}
-        assert rig.request("arm")["ok"]
+        # on a loaded machine the in-test emulators may still be catching up (a device not
+        # yet healthy refuses arm for a moment); a recording requirement would refuse it
+        # every time
+        for _ in range(40):
+            r = rig.request("arm")
+            if r["ok"]:
+                break
+            time.sleep(0.1)
+        assert r["ok"], r
     finally:
         rig.close()
 
