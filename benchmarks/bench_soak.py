@@ -100,6 +100,7 @@ class Driver:
         self.refusals: list[str] = []
         self.resets: list[str] = []
         self._next = 0.0
+        self._approach = False  # the first lap: the bench placed the robot at the start
 
     def step(self, st: dict[str, Any]) -> None:
         now = time.monotonic()
@@ -118,21 +119,29 @@ class Driver:
                 self.refusals.append(f"arm: {r.get('error')}")
         elif state == "ARMED" and st["trajectory"] is None:
             # the lap ends slowly at its own start (soak_lap), so the next one starts where
-            # the last stopped; a robot left off the start drives back to it first, as an
-            # operator would (start --approach)
-            r = request(self.ctl, "start", trajectory=self.trajectory)
+            # the last stopped; a robot stopped elsewhere (a safety stop mid-lap) drives
+            # back to the start first, as an operator would (start --approach)
+            r = self._start(approach=self._approach)
             if not r.get("ok") and "still loading" in str(r.get("error")):
-                self._next = now + 0.5  # the loader thread reads the file; ask again
+                self._next = now + 0.5
                 return
-            if not r.get("ok"):
-                first = r.get("error")
-                r = request(self.ctl, "start", trajectory=self.trajectory, approach=True)
-                if not r.get("ok"):
-                    self.refusals.append(f"start: {first}; start --approach: "
-                                         f"{r.get('error')}")
             self._next = now + 1.0
             if r.get("ok"):
                 self.laps += 1
+                self._approach = False
+            else:
+                self.refusals.append(f"start{' --approach' if self._approach else ''}: "
+                                     f"{r.get('error')}")
+                self._approach = not self._approach  # the other way next time
+
+    def _start(self, approach: bool) -> dict[str, Any]:
+        """``start``, and for a file its outcome once loaded (the reply says only that
+        the load began)."""
+        r = request(self.ctl, "start", trajectory=self.trajectory, approach=approach)
+        try:
+            return ctl_client.wait_for_start(str(self.ctl), r, wait_s=30.0)
+        except (ctl_client.ControlConnectionError, ctl_client.ControlProtocolError) as e:
+            return {"ok": False, "error": str(e)}
 
 
 def soak_lap(folder: Path, ramp_s: float = 3.0, slow: float = 0.1) -> Path:
