@@ -216,13 +216,7 @@ class McapLog:
         channel = self._channel(topic, schema)
         seq = self._sequence[channel] = self._sequence[channel] + 1
         self._writer.add_message(channel, log_time, data, publish_time, seq)
-        self.messages_written += 1
-        self._dirty = True
-        if self._file.error is not None:  # a chunk the OS refused (kept staged)
-            raise self._file.error
-        self.maybe_flush()
-        if self.rotate_bytes is not None and self._file.tell() >= self.rotate_bytes:
-            self._rotate()
+        self._written()
 
     def write_many(self, records: Iterable[tuple[str, str, float, bytes]]) -> None:
         """Write pre-encoded JSON messages ``(topic, schema, t, data)`` in the order given:
@@ -244,16 +238,21 @@ class McapLog:
                 self._writer.add_message(channel, log_time, data, log_time, seq)
             else:
                 app.add(channel, log_time, data, seq)
-            self.messages_written += 1
-            self._dirty = True
-            if self._file.error is not None:  # a chunk the OS refused (kept staged)
-                raise self._file.error
-            self.maybe_flush()
-            if self.rotate_bytes is not None and self._file.tell() >= self.rotate_bytes:
-                self._rotate()
+            self._written()
             if self._writer is not writer:  # a new segment: a new mcap writer
                 writer = self._writer
                 app = _ChunkAppender.of(writer)
+
+    def _written(self) -> None:
+        """After each message: count it, raise a chunk the OS refused (kept staged),
+        flush when due, rotate when the segment is full."""
+        self.messages_written += 1
+        self._dirty = True
+        if self._file.error is not None:
+            raise self._file.error
+        self.maybe_flush()
+        if self.rotate_bytes is not None and self._file.tell() >= self.rotate_bytes:
+            self._rotate()
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         """Write one metadata record to the current segment (values become strings)."""
