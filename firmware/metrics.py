@@ -11,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from tmrctl.firmware import signals
+
 SS_START = 5.0  # s: "steady state" starts here
 SLIP_DEFINED_SPEED = 0.2  # m/s: obs_* only where both sprockets drive at least this
 DIVERGE_XT = 0.5  # m: cross-track error beyond this after SS_START: diverged
@@ -211,14 +213,17 @@ def actuator_abuse(m: Mapping[str, Any], torque_max: float) -> str | None:
 
 def compute(sig: Mapping[str, np.ndarray], torque_max: float, r: float = 0.1,
             hold_speed: float = 0.05, path: dict[str, Any] | None = None) -> dict[str, Any]:
-    """All metrics of a run from its recorded signals (names as in tmrctl.hil.sim.SIGNALS).
-    ``path``: path_tracking's result on these signals, where the caller has it already."""
+    """All metrics of a run from its recorded signals (names of tmrctl.firmware.signals,
+    as tmrctl.hil.sim.SIGNALS). Tracking is judged on :func:`signals.actual_path`: the true
+    pose where the signals have it, else the estimate. ``path``: path_tracking's result on
+    that path, where the caller has it already."""
     t = sig["t"]
     out: dict[str, Any] = {}
-    out.update(tracking(t, sig["x"], sig["y"], sig["x_d"], sig["y_d"]))
+    x, y = signals.actual_path(sig)
+    out.update(tracking(t, x, y, sig["x_d"], sig["y_d"]))
     if "phi_d" in sig:
         out.update(path if path is not None else
-                   path_tracking(t, sig["x"], sig["y"], sig["x_d"], sig["y_d"], sig["phi_d"]))
+                   path_tracking(t, x, y, sig["x_d"], sig["y_d"], sig["phi_d"]))
     if "speed_limited" in sig:
         out["speed_limited_frac"] = _f(float(np.mean(sig["speed_limited"] > 0.5))) \
             if len(t) else None

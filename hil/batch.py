@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from tmrctl.firmware import signals
 from tmrctl.firmware.config import Config
 from tmrctl.firmware.control import kinematic as upper_mod
 from tmrctl.firmware.control import robot as robot_mod
@@ -1522,8 +1523,10 @@ def _input_columns(sig: dict[str, np.ndarray], inp: np.ndarray, dt: float, ideal
             else:
                 cols[name] = row.tolist()
     cols["ideal"] = [ideal] * n
-    for name in ("x", "y", "phi", "w_l", "w_r", "v_x", "w"):
-        cols[name] = sig[name].tolist() if ideal else zeros
+    # ideal sensing: the step's input pose is the plant's true one (sim.run: inp.x = plant.x)
+    for name, src in zip(("x", "y", "phi", "w_l", "w_r", "v_x", "w"),
+                         (*signals.TRUTH, "w_l", "w_r", "v_x", "w"), strict=True):
+        cols[name] = sig[src].tolist() if ideal else zeros
     cols["theta_dt"] = cols["fix_std"] = nones
     return {f: cols[f] for f in sim.StepInput.FIELDS}
 

@@ -155,6 +155,6 @@ class BenchAndService:
 
 def hull_speed(truth: dict[str, np.ndarray]) -> np.ndarray:
     """True hull speed (m/s) per truth sample, from the positions."""
-    t, x, y = truth["t"], truth["x"], truth["y"]
+    t, x, y = truth["t"], truth["x_true"], truth["y_true"]
     v = np.hypot(np.diff(x), np.diff(y)) / np.maximum(np.diff(t), 1e-9)
     return np.concatenate([v, v[-1:]])

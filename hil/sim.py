@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from tmrctl.firmware import metrics
+from tmrctl.firmware import metrics, signals
 from tmrctl.firmware.config import Config, section_kwargs
 from tmrctl.firmware.control import reference
 from tmrctl.firmware.control.robot import RobotParams
@@ -27,11 +27,13 @@ from tmrctl.hil.plant import Plant, PrescribedSlipPlant, TerrainPlant
 from tmrctl.hil.sensors import SimSensors
 from tmrctl.hil.slipexpr import SlipFunction, slip_function
 
-SIGNALS = ("t", "x", "y", "phi", "x_hat", "y_hat", "phi_hat", "x_d", "y_d", "phi_d",
+SIGNALS = ("t", "x_true", "y_true", "phi_true", "x", "y", "phi", "x_d", "y_d", "phi_d",
            "v_d", "w_d", "e_x", "e_y", "e_phi", "w_l", "w_r", "w_l_hat", "w_r_hat",
            "w_l_ref", "w_r_ref", "T_l", "T_r", "s_l", "s_r", "s_l_hat", "s_r_hat", "v_x",
            "v_y", "w", "sat", "speed_limited")
-"""Signals recorded every inner tick (SI units, rad)."""
+"""Signals recorded every inner tick (SI units, rad). The pose by the names of
+tmrctl.firmware.signals: ``x, y, phi`` the controller's estimate, ``*_true`` the plant's
+true pose (the batch engine fills the same columns by position)."""
 
 DIVERGE_M = 5.0  # m off the reference laterally: stop the run
 RUNAWAY_M = 50.0  # m from the reference point at all (lagging far behind is allowed)
@@ -159,7 +161,7 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
     traj = sc.trajectory
     n = int(round(sc.duration * inner_rate))
     rec: list[list[float]] = [[] for _ in SIGNALS]
-    (a_t, a_x, a_y, a_phi, a_xh, a_yh, a_ph, a_xd, a_yd, a_pd, a_vd, a_wd, a_ex, a_ey,
+    (a_t, a_xt, a_yt, a_pt, a_x, a_y, a_phi, a_xd, a_yd, a_pd, a_vd, a_wd, a_ex, a_ey,
      a_ep, a_wl, a_wr, a_wlh, a_wrh, a_wlr, a_wrr, a_Tl, a_Tr, a_sl, a_sr, a_slh, a_srh,
      a_vx, a_vy, a_w, a_sat, a_lim) = (r.append for r in rec)
     inp = StepInput()
@@ -191,12 +193,12 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
         T_l, T_r = out.T_l, out.T_r
         xd, yd, pd, vd, wd = traj.sample(t)[:5]
         a_t(t)
-        a_x(plant.x)
-        a_y(plant.y)
-        a_phi(plant.phi)
-        a_xh(out.est_x)
-        a_yh(out.est_y)
-        a_ph(out.est_phi)
+        a_xt(plant.x)
+        a_yt(plant.y)
+        a_pt(plant.phi)
+        a_x(out.est_x)
+        a_y(out.est_y)
+        a_phi(out.est_phi)
         a_xd(xd)
         a_yd(yd)
         a_pd(pd)
@@ -255,9 +257,10 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
 
 
 def path_tracking(sig: dict[str, np.ndarray]) -> dict[str, Any]:
-    """metrics.path_tracking of a run's signals."""
-    return metrics.path_tracking(sig["t"], sig["x"], sig["y"], sig["x_d"], sig["y_d"],
-                                 sig["phi_d"])
+    """metrics.path_tracking of a run's signals, on the path metrics.compute judges
+    (signals.actual_path: a simulation's true pose)."""
+    x, y = signals.actual_path(sig)
+    return metrics.path_tracking(sig["t"], x, y, sig["x_d"], sig["y_d"], sig["phi_d"])
 
 
 def why_diverged(path: dict[str, Any], left: bool, nan_at: float | None) -> str | None:

@@ -307,9 +307,9 @@ def evaluate(cfg: Config, out: Path, truth_path: Path,
     mcaps = sorted((out / "logs").glob("*.mcap"))
     rows: dict[str, list[float]] = {k: [] for k in (
         "t", "x_d", "y_d", "phi_d", "T_l", "T_r", "s_l_hat", "s_r_hat", "w_l_ref", "w_r_ref",
-        "flags", "x_hat", "y_hat")}
+        "flags", "x", "y")}
     events, recorder = [], {}
-    cols = [(rows[k].append, {"x_hat": "x", "y_hat": "y"}.get(k, k)) for k in rows]
+    cols = [(rows[k].append, k) for k in rows]
     nan = float("nan")
     for topic, _schema, _t, msg in iter_messages(mcaps, topics=["/tick", "/events",
                                                                    "/recorder"]):
@@ -331,7 +331,7 @@ def evaluate(cfg: Config, out: Path, truth_path: Path,
         t_truth = tr["t"]
     else:
         t_truth = tr["t"] + float(tr["t0_monotonic"]) - float(summ["t0_clock"])
-    for name in ("x", "y", "s_l", "s_r", "w_l", "w_r"):
+    for name in ("x_true", "y_true", "s_l", "s_r", "w_l", "w_r"):
         sig[name] = np.interp(t_svc, t_truth, tr[name]) if len(t_svc) else np.array([])
     sig["sat"] = ((sig["flags"].astype(int) & FLAG_SATURATED) > 0).astype(float)
     sig["speed_limited"] = ((sig["flags"].astype(int) & 8) > 0).astype(float)
@@ -377,7 +377,8 @@ def outage_tracking(sig: dict[str, np.ndarray], t_svc: np.ndarray,
             continue
         t1 = next((e["t"] for e in events[k + 1:] if e["from"] == "DEGRADED"), math.inf)
         sel = (t_svc >= ev["t"]) & (t_svc <= t1)
-        err = np.hypot(sig["x"][sel] - sig["x_d"][sel], sig["y"][sel] - sig["y_d"][sel])
+        err = np.hypot(sig["x_true"][sel] - sig["x_d"][sel],
+                       sig["y_true"][sel] - sig["y_d"][sel])
         out.append({"t0": ev["t"], "t1": t1 if math.isfinite(t1) else None,
                     "e_max": float(err.max()) if err.size else None,
                     "e_rms": float(np.sqrt(np.mean(err ** 2))) if err.size else None})

@@ -12,6 +12,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from tmrctl.firmware import signals  # noqa: E402
+
 Signals = Mapping[str, np.ndarray]
 
 
@@ -23,12 +25,13 @@ def _save(fig: plt.Figure, path: Path) -> Path:
 
 
 def trajectory(runs: Mapping[str, Signals], path: Path) -> Path:
-    """Fig 4: the path driven against the reference."""
+    """Fig 4: the path driven (signals.actual_path: the truth where known, else the
+    estimate) against the reference."""
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     first = next(iter(runs.values()))
     ax.plot(first["x_d"], first["y_d"], "k--", lw=1.2, label="reference")
     for name, s in runs.items():
-        ax.plot(s["x"], s["y"], lw=1.2, label=name)
+        ax.plot(*signals.actual_path(s), lw=1.2, label=name)
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")
     ax.set_aspect("equal", adjustable="datalim")
@@ -39,16 +42,17 @@ def trajectory(runs: Mapping[str, Signals], path: Path) -> Path:
 
 
 def tracking(runs: Mapping[str, Signals], path: Path) -> Path:
-    """Figs 5-6: x and y against the reference over time, and the position error."""
+    """Figs 5-6: x and y (signals.actual_path) against the reference over time, and the
+    position error."""
     fig, axs = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
     first = next(iter(runs.values()))
     axs[0].plot(first["t"], first["x_d"], "k--", lw=1, label="x reference")
     axs[1].plot(first["t"], first["y_d"], "k--", lw=1, label="y reference")
     for name, s in runs.items():
-        axs[0].plot(s["t"], s["x"], lw=1, label=f"x {name}")
-        axs[1].plot(s["t"], s["y"], lw=1, label=f"y {name}")
-        axs[2].plot(s["t"], 100 * np.hypot(s["x"] - s["x_d"], s["y"] - s["y_d"]), lw=1,
-                    label=name)
+        x, y = signals.actual_path(s)
+        axs[0].plot(s["t"], x, lw=1, label=f"x {name}")
+        axs[1].plot(s["t"], y, lw=1, label=f"y {name}")
+        axs[2].plot(s["t"], 100 * np.hypot(x - s["x_d"], y - s["y_d"]), lw=1, label=name)
     axs[0].set_ylabel("x (m)")
     axs[1].set_ylabel("y (m)")
     axs[2].set_ylabel("position error (cm)")

@@ -12,7 +12,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from tmrctl.host.analysis import figures
+from tmrctl.firmware import signals  # noqa: E402
+from tmrctl.host.analysis import figures  # noqa: E402
 
 MAX_POINTS = 20_000  # per line: a 10-minute 500 Hz log is decimated 15x for plotting
 
@@ -34,8 +35,7 @@ def run_figures(label: str, sig: Mapping[str, np.ndarray], out: Path, true_pose:
     s = decimate(sig)
     runs = {label: s}
     if true_pose:
-        traj_runs = {f"{label} true": s, f"{label} estimate": {**s, "x": s["x_hat"],
-                                                               "y": s["y_hat"]}}
+        traj_runs = {f"{label} true": s, f"{label} estimate": signals.without_truth(s)}
     else:
         traj_runs = {f"{label} estimate": s}
     return [figures.trajectory(traj_runs, out / "trajectory.png"),

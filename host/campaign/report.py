@@ -185,7 +185,7 @@ def _run_figure(out: Path, run: int, variant: str) -> str | None:
     s = res.signals
     fig, ax = plt.subplots(figsize=(4, 3.2))
     ax.plot(s["x_d"], s["y_d"], "k--", lw=0.8, label="reference")
-    ax.plot(s["x"], s["y"], lw=1.0, label="robot")
+    ax.plot(s["x_true"], s["y_true"], lw=1.0, label="robot")  # a simulation: the truth
     ax.set_aspect("equal", "datalim")
     ax.set_title(f"run {run} ({variant})", fontsize=9)
     ax.legend(fontsize=7)

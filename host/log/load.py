@@ -10,11 +10,13 @@ last complete chunk (``LogRun.truncated`` says so).
 Times: ``--from``/``--to`` windows and the metrics' time axis are seconds from the first
 message of the log. For simulator logs that is the simulated time itself (it starts at 0).
 
-Signals: the log's tick fields are mapped to the names of ``tmrctl.hil.sim.SIGNALS`` so
-that ``tmrctl.firmware.metrics.compute`` (the one metrics implementation) and
-``tmrctl.host.analysis.figures`` work on them unchanged. ``x``/``y`` are the TRUE pose when the
-log has one (simulator: ``x_true``/``y_true``), otherwise the controller's estimate
-(``LogRun.pose_source`` says which).
+Signals: the log's tick fields keep their names, the ones of ``tmrctl.hil.sim.SIGNALS``
+(the vocabulary of ``tmrctl.firmware.signals``: ``x``/``y``/``phi`` the controller's
+estimate, ``x_true``/``y_true``/``phi_true`` the truth, NaN in a robot's log), so that
+``tmrctl.firmware.metrics.compute`` (the one metrics implementation) and
+``tmrctl.host.analysis.figures`` work on them unchanged. Tracking is judged on
+``signals.actual_path``: the TRUE pose when the log has one (simulator), otherwise the
+controller's estimate (``LogRun.pose_source`` says which).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import numpy as np
 
 from tmrctl.firmware import config as fw_config
 from tmrctl.firmware import metrics as fw_metrics
+from tmrctl.firmware import signals
 from tmrctl.firmware.io.telemetry import FLAG_SATURATED, FLAG_SPEED_LIMITED
 from tmrctl.host.log import scan as logscan
 from tmrctl.host.log import schemas
@@ -44,10 +47,10 @@ TICK_TOPIC = "/tick"
 TICK_SCHEMA = "tmrctl.Tick"
 TICK_COLUMNS: tuple[str, ...] = (
     "t", "x", "y", "phi", "x_d", "y_d", "phi_d", "w_l", "w_r", "w_l_ref", "w_r_ref",
-    "T_l", "T_r", "s_l_hat", "s_r_hat", "s_l", "s_r", "x_true", "y_true", "flags",
-    "supervisor",
+    "T_l", "T_r", "s_l_hat", "s_r_hat", "s_l", "s_r", "x_true", "y_true", "phi_true",
+    "flags", "supervisor",
 )  # fmt: skip
-"""The tick fields kept in memory (8 bytes each per tick: 168 B/tick, 50 MB for 10 min
+"""The tick fields kept in memory (8 bytes each per tick: 176 B/tick, 53 MB for 10 min
 at 500 Hz; phi_d for the cross-track metrics). Everything else stays on disk (export it
 with --csv)."""
 
@@ -92,13 +95,13 @@ class LogRun:
     @property
     def has_true_pose(self) -> bool:
         """True if every tick of the window carries the true pose (simulator logs)."""
-        xt, yt = self.ticks["x_true"], self.ticks["y_true"]
-        return len(xt) > 0 and bool(np.isfinite(xt).all() and np.isfinite(yt).all())
+        return signals.has_truth(self.ticks)
 
     @property
     def pose_source(self) -> str:
-        """"true" (simulator's true pose) or "estimate" (the controller's estimate)."""
-        return "true" if self.has_true_pose else "estimate"
+        """"true" (simulator's true pose) or "estimate" (the controller's estimate): the
+        pose the tracking metrics are judged on (signals.actual_path)."""
+        return signals.path_source(self.ticks)
 
     @property
     def is_simulation(self) -> bool:
@@ -145,13 +148,10 @@ class LogRun:
     def signals(self) -> dict[str, np.ndarray]:
         """The window's signals by the names of tmrctl.hil.sim.SIGNALS (see module doc)."""
         c = self.ticks
-        true = self.has_true_pose
         flags = np.nan_to_num(c["flags"], nan=0.0).astype(np.int64)
         return {
             "t": c["t"] - self.t0,
-            "x": c["x_true"] if true else c["x"],
-            "y": c["y_true"] if true else c["y"],
-            "x_hat": c["x"], "y_hat": c["y"], "phi_hat": c["phi"],
+            **{k: c[k] for k in (*signals.ESTIMATE, *signals.TRUTH)},
             "x_d": c["x_d"], "y_d": c["y_d"], "phi_d": c["phi_d"],
             "w_l": c["w_l"], "w_r": c["w_r"], "w_l_ref": c["w_l_ref"], "w_r_ref": c["w_r_ref"],
             "T_l": c["T_l"], "T_r": c["T_r"],

@@ -15,29 +15,29 @@ from typing import Any
 
 import numpy as np
 
-from tmrctl.firmware import config
+from tmrctl.firmware import config, signals
 from tmrctl.firmware.config import Config
 from tmrctl.host.log import schemas
 from tmrctl.host.log.mcap_log import McapLog, encode_json
 
 POSE_EVERY_S = 0.02  # poses for the 3D panel at 50 Hz
-TICK_FIELDS = ("x_d", "y_d", "phi_d", "v_d", "w_d", "e_x", "e_y", "e_phi", "w_l", "w_r",
-               "w_l_ref", "w_r_ref", "T_l", "T_r", "s_l_hat", "s_r_hat", "s_l", "s_r")
-"""The signals a tmrctl.Tick carries under their own names."""
+TICK_FIELDS = (*signals.ESTIMATE, "x_d", "y_d", "phi_d", "v_d", "w_d", "e_x", "e_y",
+               "e_phi", "w_l", "w_r", "w_l_ref", "w_r_ref", "T_l", "T_r", "s_l_hat",
+               "s_r_hat", "s_l", "s_r", *signals.TRUTH)
+"""The signals a tmrctl.Tick carries, under the simulator's own names (the one vocabulary
+of tmrctl.firmware.signals: x, y, phi the estimate, *_true the truth)."""
 
 
 def _tick_messages(sig: dict[str, np.ndarray]) -> list[bytes]:
-    """One encoded tmrctl.Tick per tick: the estimate as x, y, phi, the true pose as
-    *_true, the saturation and speed-limit flags."""
+    """One encoded tmrctl.Tick per tick: the signals of TICK_FIELDS, the saturation and
+    speed-limit flags."""
     n = len(sig["t"])
     sat = np.asarray(sig["sat"], dtype=float).astype(np.int64)
     lim = sig.get("speed_limited")
     flags = sat | (np.where(np.asarray(lim) > 0.5, 8, 0) if lim is not None else 0)
-    keys = ("t", "seq", "supervisor", "flags", "x", "y", "phi", *TICK_FIELDS, "x_true",
-            "y_true", "phi_true")
+    keys = ("t", "seq", "supervisor", "flags", *TICK_FIELDS)
     cols = [sig["t"].tolist(), range(n), repeat(0, n), flags.tolist(),
-            *(sig[k].tolist() for k in ("x_hat", "y_hat", "phi_hat", *TICK_FIELDS,
-                                        "x", "y", "phi"))]
+            *(sig[k].tolist() for k in TICK_FIELDS)]
     return [encode_json(dict(zip(keys, row))) for row in zip(*cols)]  # noqa: B905
 
 
@@ -69,13 +69,13 @@ def write(path: Path, sig: dict[str, np.ndarray], cfg: Config, info: dict[str, A
     for i in range(0, n, pose_every):
         ti = tl[i]
         poses[i] = (
-            encode_json(schemas.pose_in_frame(ti, sig["x_hat"][i], sig["y_hat"][i],
-                                              sig["phi_hat"][i])),
             encode_json(schemas.pose_in_frame(ti, sig["x"][i], sig["y"][i], sig["phi"][i])),
+            encode_json(schemas.pose_in_frame(ti, sig["x_true"][i], sig["y_true"][i],
+                                              sig["phi_true"][i])),
             encode_json(schemas.pose_in_frame(ti, sig["x_d"][i], sig["y_d"][i],
                                               sig["phi_d"][i])),
-            encode_json(schemas.frame_transform(ti, "world", "base_link", sig["x"][i],
-                                                sig["y"][i], sig["phi"][i])))
+            encode_json(schemas.frame_transform(ti, "world", "base_link", sig["x_true"][i],
+                                                sig["y_true"][i], sig["phi_true"][i])))
     def records() -> Iterator[tuple[str, str, float, bytes]]:
         for i in range(n):
             ti = tl[i]

@@ -55,7 +55,7 @@ class Run:
     lockstep: bool
     m: dict[str, Any]
     summ: dict[str, Any]
-    ticks: np.ndarray  # columns t, T_l, T_r, supervisor code, flags, x_hat, y_hat
+    ticks: np.ndarray  # columns t, T_l, T_r, supervisor code, flags, x, y (the estimate)
     truth: dict[str, np.ndarray]
     sig: dict[str, np.ndarray]
     offset: float  # bench time = service time + offset
@@ -95,18 +95,18 @@ class Run:
         s, tb = self.sig, self.running_bench_t()
         w = (tb >= t0) & (tb <= t1)
         assert w.sum() > 0.5 * (t1 - t0) / PERIOD, "the robot was not driving then"
-        return float(np.hypot(s["x"] - s["x_d"], s["y"] - s["y_d"])[w].max())
+        return float(np.hypot(s["x_true"] - s["x_d"], s["y_true"] - s["y_d"])[w].max())
 
     def estimate_error(self, t0: float, t1: float) -> float:
         """Max distance (m) of the service's position estimate from the truth."""
         s, tb = self.sig, self.running_bench_t()
         w = (tb >= t0) & (tb <= t1)
-        return float(np.hypot(s["x_hat"] - s["x"], s["y_hat"] - s["y"])[w].max())
+        return float(np.hypot(s["x"] - s["x_true"], s["y"] - s["y_true"])[w].max())
 
     def max_estimate_step(self) -> float:
         """Largest tick-to-tick step (m) of the position estimate while driving."""
         s = self.sig
-        return float(np.hypot(np.diff(s["x_hat"]), np.diff(s["y_hat"])).max())
+        return float(np.hypot(np.diff(s["x"]), np.diff(s["y"])).max())
 
 
 _RUNS: dict[tuple[Any, ...], Run] = {}
@@ -215,7 +215,8 @@ def cs_speed(run: Run, cs: dict[str, Any]) -> float:
     """True hull speed (m/s) at a controlled stop's start."""
     tr = run.truth
     i = int(np.searchsorted(tr["t"], run.bench_t(cs["t"])))
-    return math.hypot(tr["x"][i + 1] - tr["x"][i], tr["y"][i + 1] - tr["y"][i]) / (
+    return math.hypot(tr["x_true"][i + 1] - tr["x_true"][i],
+                      tr["y_true"][i + 1] - tr["y_true"][i]) / (
         tr["t"][i + 1] - tr["t"][i])
 
 

@@ -111,7 +111,7 @@ def test_csv_export_of_chosen_topics(logs, capsys, tmp_path):
         rows = list(csv.DictReader(f))
     assert len(rows) == 500
     assert float(rows[10]["log_time_s"]) == pytest.approx(0.02)
-    assert float(rows[10]["x_true"]) == res.signals["x"][10]  # exact: repr round trip
+    assert float(rows[10]["x_true"]) == res.signals["x_true"][10]  # exact: repr round trip
     assert float(rows[10]["T_l"]) == res.signals["T_l"][10]
     with open(tmp_path / "o" / "pose.csv") as f:
         head = next(csv.reader(f))

@@ -62,14 +62,14 @@ def test_start_approach_from_3m_away_and_90_degrees_off_reaches_the_start(tmp_pa
     tt = truth["t"]
     x0, y0, phi0 = Figure8().sample(0.0)[:3]
     k = int(np.searchsorted(tt, starts["figure8"]))
-    assert math.hypot(truth["x"][k] - x0, truth["y"][k] - y0) < 0.15  # at the start
-    assert abs(math.remainder(truth["phi"][k] - phi0, math.tau)) < 0.2
+    assert math.hypot(truth["x_true"][k] - x0, truth["y_true"][k] - y0) < 0.15  # at the start
+    assert abs(math.remainder(truth["phi_true"][k] - phi0, math.tau)) < 0.2
     # and it drives the figure-8: true position against the reference, from 3 s in
     t = np.array([r[0] for r in ticks])
     xd = np.array([np.nan if r[1] is None else r[1] for r in ticks])
     yd = np.array([np.nan if r[2] is None else r[2] for r in ticks])
     sel = (t > starts["figure8"] + 3.0) & np.isfinite(xd)
     assert sel.sum() > 1500  # several seconds of the figure-8
-    err = np.hypot(np.interp(t[sel], tt, truth["x"]) - xd[sel],
-                   np.interp(t[sel], tt, truth["y"]) - yd[sel])
+    err = np.hypot(np.interp(t[sel], tt, truth["x_true"]) - xd[sel],
+                   np.interp(t[sel], tt, truth["y_true"]) - yd[sel])
     assert err.max() < 0.3

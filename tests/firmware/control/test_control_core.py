@@ -294,8 +294,8 @@ def test_lawn_rtk_seeds_1_to_5_within_0_7_cm():
         assert not res.diverged
         ss.append(m["ss_rms"])
         k = s["t"] >= 5.0
-        pe.append(math.sqrt(np.mean((s["x_hat"][k] - s["x"][k]) ** 2
-                                    + (s["y_hat"][k] - s["y"][k]) ** 2)))
+        pe.append(math.sqrt(np.mean((s["x"][k] - s["x_true"][k]) ** 2
+                                    + (s["y"][k] - s["y_true"][k]) ** 2)))
     assert np.mean(ss) <= 0.007
     assert np.mean(pe) <= 0.0055
 

@@ -42,7 +42,7 @@ def lockstep(tmp_path_factory):
 
 def hull_speed(tr: dict[str, np.ndarray]) -> np.ndarray:
     """True hull speed (m/s) per truth sample, from the positions."""
-    t, x, y = tr["t"], tr["x"], tr["y"]
+    t, x, y = tr["t"], tr["x_true"], tr["y_true"]
     v = np.hypot(np.diff(x), np.diff(y)) / np.diff(t)
     return np.concatenate([v, v[-1:]])
 
@@ -76,7 +76,8 @@ def test_the_controlled_stop_at_the_end_of_the_figure8_stops_brakes_and_disables
     i_s = int(moving[-1]) + 1
     t_still = float(t[i_s])
     assert t[-1] - t_still > 1.0
-    travel = float(np.hypot(np.diff(tr["x"][i_c:i_s + 1]), np.diff(tr["y"][i_c:i_s + 1])).sum())
+    travel = float(np.hypot(np.diff(tr["x_true"][i_c:i_s + 1]),
+                            np.diff(tr["y_true"][i_c:i_s + 1])).sum())
     print(f"\nstop from {v0:.3f} m/s: {travel:.3f} m in {t_still - t_c:.3f} s "
           f"(v^2/2a {v0 * v0 / (2 * decel):.3f} m, v/a {v0 / decel:.3f} s)")
     assert travel <= v0 * v0 / (2 * decel) + 0.05
@@ -97,7 +98,8 @@ def test_the_controlled_stop_at_the_end_of_the_figure8_stops_brakes_and_disables
     w = t >= t_off + 0.05
     assert np.abs(tr["T_l"][w]).max() < 1e-3 and np.abs(tr["T_r"][w]).max() < 1e-3
     # and it stays put, brakes holding
-    assert math.hypot(tr["x"][-1] - tr["x"][i_s], tr["y"][-1] - tr["y"][i_s]) < 0.005
+    assert math.hypot(tr["x_true"][-1] - tr["x_true"][i_s],
+                      tr["y_true"][-1] - tr["y_true"][i_s]) < 0.005
 
 
 def test_armed_and_idle_on_a_10_percent_slope_drifts_at_most_1cm_in_10s(lockstep):
@@ -110,7 +112,7 @@ def test_armed_and_idle_on_a_10_percent_slope_drifts_at_most_1cm_in_10s(lockstep
     t = tr["t"]
     i0, i1 = int(np.searchsorted(t, t_a)), int(np.searchsorted(t, t_a + 10.0))
     assert t[-1] >= t_a + 10.0
-    drift = math.hypot(tr["x"][i1] - tr["x"][i0], tr["y"][i1] - tr["y"][i0])
+    drift = math.hypot(tr["x_true"][i1] - tr["x_true"][i0], tr["y_true"][i1] - tr["y_true"][i0])
     print(f"\nARMED on 10 %: drift {1000 * drift:.2f} mm in 10 s")
     assert drift <= 0.01
 
