@@ -231,7 +231,8 @@ def compute(sig: Mapping[str, np.ndarray], torque_max: float, r: float = 0.1,
         # slip is judged only where it is defined: both tracks driven at a speed where
         # 1 - v/(r w) does not blow up (near a reversing track it is meaningless)
         vmin = max(hold_speed, SLIP_DEFINED_SPEED)
-        valid = (np.abs(r * sig["w_l"]) > vmin) & (np.abs(r * sig["w_r"]) > vmin)
+        w_l, w_r = signals.actual_sprocket_speeds(sig)
+        valid = (np.abs(r * w_l) > vmin) & (np.abs(r * w_r) > vmin)
         out.update(observer(t, [sig["s_l"], sig["s_r"]], [sig["s_l_hat"], sig["s_r_hat"]],
                             valid))
     else:

@@ -26,6 +26,16 @@ ESTIMATE: tuple[str, str, str] = ("x", "y", "phi")
 """The controller's pose estimate: m, m, rad, world frame."""
 TRUTH: tuple[str, str, str] = ("x_true", "y_true", "phi_true")
 """The true pose (simulator, bench): m, m, rad, world frame; NaN on a robot."""
+SPROCKET: tuple[str, str] = ("w_l", "w_r")
+"""The sprocket speeds the controller measures (the encoders' speed trackers), rad/s."""
+SPROCKET_TRUE: tuple[str, str] = ("w_l_true", "w_r_true")
+"""The true sprocket speeds (simulator, bench), rad/s. The simulator's true body
+velocities are ``v_x_true, v_y_true, w_true`` (m/s, m/s, rad/s, body frame REP-103)."""
+SLIP_ESTIMATE: tuple[str, str] = ("s_l_hat", "s_r_hat")
+"""The slip observer's estimate of the longitudinal slip ratios (eq 3)."""
+SLIP_TRUE: tuple[str, str] = ("s_l", "s_r")
+"""The true slip ratios (simulator, bench; NaN on a robot). The slip is the one signal
+with the hat on its estimate: a robot has no measurement of it, only the observer's."""
 
 
 def has_truth(sig: Mapping[str, Any]) -> bool:
@@ -50,8 +60,18 @@ def actual_path(sig: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     return sig["x"], sig["y"]
 
 
+def actual_sprocket_speeds(sig: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """The sprocket speeds, (w_l, w_r) arrays: the true ones where the signals carry them
+    (a simulator's), else the measured ones (a robot's log)."""
+    wl, wr = sig.get("w_l_true"), sig.get("w_r_true")
+    if wl is not None and wr is not None and len(wl) and np.isfinite(wl).all() \
+            and np.isfinite(wr).all():
+        return wl, wr
+    return sig["w_l"], sig["w_r"]
+
+
 def without_truth(sig: Mapping[str, Any]) -> dict[str, Any]:
-    """The signals without the true pose: what a robot would have recorded (so that
-    :func:`actual_path` of it is the estimate, e.g. to draw the estimate beside the
-    truth)."""
-    return {k: v for k, v in sig.items() if k not in TRUTH}
+    """The signals without the true pose and sprocket speeds: what a robot would have
+    recorded (so that :func:`actual_path` of it is the estimate, e.g. to draw the
+    estimate beside the truth)."""
+    return {k: v for k, v in sig.items() if k not in TRUTH and k not in SPROCKET_TRUE}

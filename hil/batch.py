@@ -1525,7 +1525,8 @@ def _input_columns(sig: dict[str, np.ndarray], inp: np.ndarray, dt: float, ideal
     cols["ideal"] = [ideal] * n
     # ideal sensing: the step's input pose is the plant's true one (sim.run: inp.x = plant.x)
     for name, src in zip(("x", "y", "phi", "w_l", "w_r", "v_x", "w"),
-                         (*signals.TRUTH, "w_l", "w_r", "v_x", "w"), strict=True):
+                         (*signals.TRUTH, *signals.SPROCKET_TRUE, "v_x_true", "w_true"),
+                         strict=True):
         cols[name] = sig[src].tolist() if ideal else zeros
     cols["theta_dt"] = cols["fix_std"] = nones
     return {f: cols[f] for f in sim.StepInput.FIELDS}

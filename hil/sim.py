@@ -28,9 +28,9 @@ from tmrctl.hil.sensors import SimSensors
 from tmrctl.hil.slipexpr import SlipFunction, slip_function
 
 SIGNALS = ("t", "x_true", "y_true", "phi_true", "x", "y", "phi", "x_d", "y_d", "phi_d",
-           "v_d", "w_d", "e_x", "e_y", "e_phi", "w_l", "w_r", "w_l_hat", "w_r_hat",
-           "w_l_ref", "w_r_ref", "T_l", "T_r", "s_l", "s_r", "s_l_hat", "s_r_hat", "v_x",
-           "v_y", "w", "sat", "speed_limited")
+           "v_d", "w_d", "e_x", "e_y", "e_phi", "w_l_true", "w_r_true", "w_l",
+           "w_r", "w_l_ref", "w_r_ref", "T_l", "T_r", "s_l", "s_r", "s_l_hat", "s_r_hat",
+           "v_x_true", "v_y_true", "w_true", "sat", "speed_limited")
 """Signals recorded every inner tick (SI units, rad). The pose by the names of
 tmrctl.firmware.signals: ``x, y, phi`` the controller's estimate, ``*_true`` the plant's
 true pose (the batch engine fills the same columns by position)."""
@@ -162,7 +162,7 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
     n = int(round(sc.duration * inner_rate))
     rec: list[list[float]] = [[] for _ in SIGNALS]
     (a_t, a_xt, a_yt, a_pt, a_x, a_y, a_phi, a_xd, a_yd, a_pd, a_vd, a_wd, a_ex, a_ey,
-     a_ep, a_wl, a_wr, a_wlh, a_wrh, a_wlr, a_wrr, a_Tl, a_Tr, a_sl, a_sr, a_slh, a_srh,
+     a_ep, a_wlt, a_wrt, a_wl, a_wr, a_wlr, a_wrr, a_Tl, a_Tr, a_sl, a_sr, a_slh, a_srh,
      a_vx, a_vy, a_w, a_sat, a_lim) = (r.append for r in rec)
     inp = StepInput()
     inp.dt = dt
@@ -207,10 +207,10 @@ def run(sc: Scenario, progress: Callable[[float], None] | None = None,
         a_ex(out.e_x)
         a_ey(out.e_y)
         a_ep(out.e_phi)
-        a_wl(plant.w_l)
-        a_wr(plant.w_r)
-        a_wlh(out.w_l)
-        a_wrh(out.w_r)
+        a_wlt(plant.w_l)
+        a_wrt(plant.w_r)
+        a_wl(out.w_l)
+        a_wr(out.w_r)
         a_wlr(out.w_l_ref)
         a_wrr(out.w_r_ref)
         a_Tl(T_l)

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-FIELDS = ("t", "x_true", "y_true", "phi_true", "w_l", "w_r", "s_l", "s_r", "T_l", "T_r",
-          "theta_l", "theta_r")
+FIELDS = ("t", "x_true", "y_true", "phi_true", "w_l_true", "w_r_true", "s_l", "s_r", "T_l",
+          "T_r", "theta_l", "theta_r")
 """The pose by the names of tmrctl.firmware.signals (``*_true``: the plant's true pose)."""
 _FLUSH_VALUES = 8192  # 64 KiB of float64
 

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from tmrctl.firmware import config, metrics
+from tmrctl.firmware import config, metrics, signals
 from tmrctl.firmware.cli import args as cliargs
 from tmrctl.firmware.config import Config
 from tmrctl.firmware.control import reference
@@ -331,7 +331,7 @@ def evaluate(cfg: Config, out: Path, truth_path: Path,
         t_truth = tr["t"]
     else:
         t_truth = tr["t"] + float(tr["t0_monotonic"]) - float(summ["t0_clock"])
-    for name in ("x_true", "y_true", "s_l", "s_r", "w_l", "w_r"):
+    for name in ("x_true", "y_true", "s_l", "s_r", *signals.SPROCKET_TRUE):
         sig[name] = np.interp(t_svc, t_truth, tr[name]) if len(t_svc) else np.array([])
     sig["sat"] = ((sig["flags"].astype(int) & FLAG_SATURATED) > 0).astype(float)
     sig["speed_limited"] = ((sig["flags"].astype(int) & 8) > 0).astype(float)

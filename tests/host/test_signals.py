@@ -14,6 +14,7 @@ from tmrctl.host.log import load as logload
 from tmrctl.host.log import sim_log as simlog
 
 POSE = (*signals.ESTIMATE, *signals.TRUTH)
+MEASURED = (*signals.ESTIMATE, *signals.SPROCKET)  # what a robot's own log holds
 
 
 def test_every_record_names_the_pose_by_the_vocabulary():
@@ -22,8 +23,12 @@ def test_every_record_names_the_pose_by_the_vocabulary():
     assert set(signals.TRUTH) <= set(tm.TICK_OPTIONAL)  # NaN on a robot
     assert set(signals.TRUTH) <= set(truthlog.FIELDS)
     assert not set(signals.ESTIMATE) & set(truthlog.FIELDS)  # the bench knows only truth
+    assert set(signals.SPROCKET + signals.SPROCKET_TRUE) <= set(sim.SIGNALS)
+    assert set(signals.SPROCKET) <= set(tm.TICK_FIELDS)
+    assert set(signals.SPROCKET_TRUE) <= set(truthlog.FIELDS)
+    assert not set(signals.SPROCKET) & set(truthlog.FIELDS)
     for names in (sim.SIGNALS, tm.TICK_FIELDS, truthlog.FIELDS, logload.TICK_COLUMNS):
-        assert not {f"{k}_hat" for k in signals.ESTIMATE} & set(names), names
+        assert not {f"{k}_hat" for k in MEASURED} & set(names), names
 
 
 def test_a_loaded_sim_log_has_the_sims_estimate_as_x_and_its_truth_as_x_true(tmp_path):
@@ -32,8 +37,10 @@ def test_a_loaded_sim_log_has_the_sims_estimate_as_x_and_its_truth_as_x_true(tmp
     sig = res.signals
     path = simlog.write(tmp_path / "run.mcap", sig, res.cfg, res.info, m)
     got = logload.load(path).signals()
-    for k in POSE:
+    for k in (*POSE, *signals.SPROCKET):
         np.testing.assert_array_equal(got[k], sig[k], err_msg=k)  # exact: repr round trip
+    # the sim's w_l is the speed tracker's, as a robot's log holds, not the plant's
+    assert not np.array_equal(sig["w_l"], sig["w_l_true"])
     # the sim's x is the controller's estimate, not the plant's pose (RTK sensing)
     assert not np.array_equal(sig["x"], sig["x_true"])
     assert float(np.max(np.hypot(sig["x"] - sig["x_true"], sig["y"] - sig["y_true"]))) < 0.5
