@@ -141,19 +141,29 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "heading_sigma": K(0.005, 1e-4, 1.0, "dual-antenna heading noise assumed, rad"),
         "gyro_arw": K(3e-4, 1e-6, 1.0, "gyro angle random walk, rad/sqrt(s)"),
         "bias_rw": K(1e-4, 0.0, 1.0, "gyro bias random walk, rad/s/sqrt(s)"),
-        "speed_rw": K(0.005, 0.0, 1.0, "speed scale (longitudinal slip) random walk, 1/sqrt(s)"),
-        "turn_rw": K(0.003, 0.0, 1.0, "random walk of the slip's growth with the turning "
+        "speed_rw": K(0.0005, 0.0, 1.0, "speed scale (longitudinal slip) random walk, 1/sqrt(s)"),
+        "turn_rw": K(0.0005, 0.0, 1.0, "random walk of the slip's growth with the turning "
                      "rate, s/rad/sqrt(s)"),
-        "odo_along": K(0.005, 0.0, 1.0, "odometry speed noise along the track, per m/s of "
+        "odo_along": K(0.001, 0.0, 1.0, "odometry speed noise along the track, per m/s of "
                        "speed, 1/sqrt(Hz)"),
         "odo_across": K(0.002, 0.0, 1.0, "odometry speed noise across the track, per m/s of "
                         "speed, 1/sqrt(Hz)"),
-        "odo_turn": K(0.02, 0.0, 1.0, "odometry speed noise along the track, per m/s^2 of "
+        "odo_turn": K(0.005, 0.0, 1.0, "odometry speed noise along the track, per m/s^2 of "
                       "speed times turning rate, 1/sqrt(Hz)"),
         "side_rel": K(0.1, 0.0, 10.0, "relative uncertainty of eq 8's side slip"),
         "odo_acc": K(0.1, 0.0, 10.0, "odometry speed error per m/s^2 of the encoders' "
                      "acceleration (slip from the tractive force), s"),
         "yaw_rel": K(0.1, 0.0, 1.0, "no gyro: relative error of the encoder yaw"),
+        "force_sd": K(0.002, 0.0, 1.0, "initial uncertainty of the slip's growth with the "
+                      "tractive force, 1/N"),
+        "force_rw": K(1e-4, 0.0, 1.0, "random walk of the slip's growth with the tractive "
+                      "force, 1/N/sqrt(s)"),
+        "force_lp": K(10.0, 0.1, 1000.0, "low-pass of the sprocket acceleration in the "
+                      "tractive force, Hz"),
+        "force_lin": K(30.0, 0.0, 1e4, "tractive force per track beyond which the slip "
+                       "model does not hold, N"),
+        "slip_out": K(0.5, 0.0, 1.0, "slip uncertainty beyond force_lin (a share of the "
+                      "distance driven)"),
         "speed_bandwidth": K(150.0, 1.0, 5000.0, "wheel-speed tracking observer bandwidth, rad/s"),
         "gnss_latency": K(0.05, 0.0, 1.0, "GNSS fix latency assumed by the estimator, s"),
         "min_course_speed": K(0.1, 0.0, 10.0, "use GNSS course for heading above this, m/s"),

@@ -144,17 +144,17 @@ class EstimatorConfig:
     """gyro angle random walk, rad/sqrt(s); a number in [1e-06, 1]"""
     bias_rw: float = 0.0001
     """gyro bias random walk, rad/s/sqrt(s); a number in [0, 1]"""
-    speed_rw: float = 0.005
+    speed_rw: float = 0.0005
     """speed scale (longitudinal slip) random walk, 1/sqrt(s); a number in [0, 1]"""
-    turn_rw: float = 0.003
+    turn_rw: float = 0.0005
     """random walk of the slip's growth with the turning rate, s/rad/sqrt(s); a number in [0,
     1]
     """
-    odo_along: float = 0.005
+    odo_along: float = 0.001
     """odometry speed noise along the track, per m/s of speed, 1/sqrt(Hz); a number in [0, 1]"""
     odo_across: float = 0.002
     """odometry speed noise across the track, per m/s of speed, 1/sqrt(Hz); a number in [0, 1]"""
-    odo_turn: float = 0.02
+    odo_turn: float = 0.005
     """odometry speed noise along the track, per m/s^2 of speed times turning rate, 1/sqrt(Hz);
     a number in [0, 1]
     """
@@ -166,6 +166,22 @@ class EstimatorConfig:
     """
     yaw_rel: float = 0.1
     """no gyro: relative error of the encoder yaw; a number in [0, 1]"""
+    force_sd: float = 0.002
+    """initial uncertainty of the slip's growth with the tractive force, 1/N; a number in [0,
+    1]
+    """
+    force_rw: float = 0.0001
+    """random walk of the slip's growth with the tractive force, 1/N/sqrt(s); a number in [0,
+    1]
+    """
+    force_lp: float = 10.0
+    """low-pass of the sprocket acceleration in the tractive force, Hz; a number in [0.1, 1000]"""
+    force_lin: float = 30.0
+    """tractive force per track beyond which the slip model does not hold, N; a number in [0,
+    10000]
+    """
+    slip_out: float = 0.5
+    """slip uncertainty beyond force_lin (a share of the distance driven); a number in [0, 1]"""
     speed_bandwidth: float = 150.0
     """wheel-speed tracking observer bandwidth, rad/s; a number in [1, 5000]"""
     gnss_latency: float = 0.05

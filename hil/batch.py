@@ -91,7 +91,9 @@ TWOPI = 2.0 * math.pi
  E_PHI, E_VX, E_VY, E_W, E_SSCALE, E_YSCALE, E_GBIAS, E_STURN, E_GVX, E_GVENC, E_GOK, E_PX,
  E_PY, E_PP, E_CX, E_CY, E_CP, E_HI, E_NH, E_FIXES, E_REJ, E_REJROW, E_HKNOWN, E_LFT, E_LFE,
  E_LFN, E_TF, E_PSIG, E_VSIG, E_HSIG, E_ARW, E_BIASRW, E_SPEEDRW, E_TURNRW, E_ODOA, E_ODOC,
- E_YAWREL, E_ODOT, E_SIDE, E_G, E_TWO, E_ODOACC, E_VEF, E_ACCERR, E_N) = range(57)
+ E_YAWREL, E_ODOT, E_SIDE, E_G, E_TWO, E_ODOACC, E_VEF, E_ACCERR, E_SFORCE, E_FRW, E_FLP,
+ E_FLIN, E_SOUT, E_J, E_MUW, E_TLAG, E_TL, E_TR, E_WLP, E_WRP, E_AL, E_AR, E_DTC, E_GLAG,
+ E_GLP, E_N) = range(74)
 # the stack's outputs to the controller
 (C_X, C_Y, C_PHI, C_WL, C_WR, C_VMEAS, C_WMEAS, C_VENC, C_N) = range(9)
 # slip observer
@@ -110,8 +112,11 @@ TWOPI = 2.0 * math.pi
 (K_SMC, K_HASOBS, K_OUTER, K_TICK, K_TOUTER, K_WLREF, K_WRREF, K_TL, K_TR, K_STARTED,
  K_N) = range(11)
 
-# the EKF's error state (x, y, phi, u, k_v, k_w)
-(X_X, X_Y, X_P, X_U, X_K, X_KW) = range(6)
+# the EKF's error state (x, y, phi, u, k_v, k_w, k_f)
+(X_X, X_Y, X_P, X_U, X_K, X_KW, X_KF) = range(7)
+X_N = 7
+E_NACC = 14  # the odometry integrals
+E_HW = 26  # a history entry's values
 
 MT_N, MT_M = 624, 397
 RING = 64  # GNSS fixes in flight, at least (latency x rate + 2 is allocated)
@@ -436,10 +441,27 @@ def est_set_heading(es: np.ndarray, eh: np.ndarray, phi: float) -> None:
 
 @njit(**JIT)
 def est_propagate(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, dt: float,
-                  w_l: float, w_r: float, has_gyro: bool, gyro: float) -> None:
+                  w_l: float, w_r: float, has_gyro: bool, gyro: float, T_l: float,
+                  T_r: float) -> None:
     """PoseEstimator.propagate."""
     r = es[E_R]
     ve = 0.5 * r * (w_l + w_r)
+    if dt != es[E_DTC]:
+        es[E_DTC] = dt
+        es[E_GLAG] = 1.0 - math.exp(-dt / es[E_TLAG]) if es[E_TLAG] > 0.0 else 1.0
+        es[E_GLP] = 1.0 - math.exp(-2.0 * math.pi * es[E_FLP] * dt)
+    es[E_TL] += es[E_GLAG] * (T_l - es[E_TL])
+    es[E_TR] += es[E_GLAG] * (T_r - es[E_TR])
+    g, idt = es[E_GLP], 1.0 / dt
+    es[E_AL] += g * ((w_l - es[E_WLP]) * idt - es[E_AL])
+    es[E_AR] += g * ((w_r - es[E_WRP]) * idt - es[E_AR])
+    es[E_WLP], es[E_WRP] = w_l, w_r
+    J, mw = es[E_J], es[E_MUW]
+    fl = es[E_TL] - J * es[E_AL] - mw * w_l
+    fr = es[E_TR] - J * es[E_AR] - mw * w_r
+    fm = es[E_FLIN] * r
+    out = 1.0 if fl > fm or fl < -fm or fr > fm or fr < -fm else 0.0
+    pf = 0.0 if out != 0.0 else -0.5 * (abs(w_l) * fl + abs(w_r) * fr)
     if has_gyro and es[E_HASGYRO] != 0.0:
         w = gyro - es[E_GBIAS]
         dth = -dt
@@ -448,7 +470,7 @@ def est_propagate(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, dt: 
         w = we * es[E_YSCALE]
         dth = we * dt
     fw = abs(w)
-    v = ve * (es[E_SSCALE] + es[E_STURN] * fw)
+    v = ve * (es[E_SSCALE] + es[E_STURN] * fw) + es[E_SFORCE] * pf
     vym = -w * icr_offset(v, w, es[E_L], es[E_MUT], es[E_G])  # eqs 2 and 8
     vy = vym
     phi = es[E_PHI]
@@ -483,12 +505,17 @@ def est_propagate(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, dt: 
     vw = ve * w
     A[9] += vw * vw * dt
     A[10] += vym * vym * dt
+    A[11] += pf * c * dt
+    A[12] += pf * s * dt
+    if out != 0.0:
+        A[13] += abs(ve) * dt
     i = int(es[E_HI])
     e = eh[i]
     e[0], e[1], e[2], e[3], e[4] = t, es[E_X], es[E_Y], es[E_PHI], ve
     e[5], e[6], e[7], e[8], e[9] = vym, es[E_CX], es[E_CY], es[E_CP], fw
-    for k in range(11):
-        e[10 + k] = A[k]
+    e[10], e[11] = pf, out
+    for k in range(E_NACC):
+        e[12 + k] = A[k]
     hn = int(es[E_HN])
     es[E_HI] = (i + 1) % hn
     if es[E_NH] < hn:
@@ -498,13 +525,14 @@ def est_propagate(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, dt: 
 @njit(**JIT)
 def est_at(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, out: np.ndarray
            ) -> None:
-    """The history interpolated at t, into out (21 values)."""
+    """The history interpolated at t, into out (E_HW values)."""
     n, h, hi = int(es[E_NH]), int(es[E_HN]), int(es[E_HI])
     if n == 0:
         out[0], out[1], out[2], out[3], out[4] = t, es[E_X], es[E_Y], es[E_PHI], 0.0
         out[5], out[6], out[7], out[8], out[9] = 0.0, es[E_CX], es[E_CY], es[E_CP], 0.0
-        for k in range(11):
-            out[10 + k] = ek[0, k]
+        out[10], out[11] = 0.0, 0.0
+        for k in range(E_NACC):
+            out[12 + k] = ek[0, k]
         return
     newer = eh[(hi - 1) % h]
     if newer[0] <= t:
@@ -514,7 +542,7 @@ def est_at(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, out: np.nda
         e = eh[(hi - k) % h]
         if e[0] <= t:
             f = (t - e[0]) / (newer[0] - e[0])
-            for m in range(21):
+            for m in range(E_HW):
                 out[m] = e[m] + f * (newer[m] - e[m])
             out[3] = wrap_angle(e[3] + f * wrap_angle(newer[3] - e[3]))
             return
@@ -524,43 +552,45 @@ def est_at(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, out: np.nda
 
 @njit(**JIT)
 def est_transition(a0: np.ndarray, a1: np.ndarray, gv: np.ndarray) -> None:
-    """G's non-zero values: rows X, Y over columns (P, U, K, KW), row P over (U)."""
+    """G's non-zero values: rows X, Y over columns (P, U, K, KW, KF), row P over (U)."""
     dx, dy = a1[0] - a0[0], a1[1] - a0[1]
     th0 = a0[2]
     gv[0, 0] = -dy
     gv[0, 1] = -((a1[4] - a0[4]) - th0 * dy)
     gv[0, 2] = a1[5] - a0[5]
     gv[0, 3] = a1[7] - a0[7]
+    gv[0, 4] = a1[11] - a0[11]
     gv[1, 0] = dx
     gv[1, 1] = (a1[3] - a0[3]) - th0 * dx
     gv[1, 2] = a1[6] - a0[6]
     gv[1, 3] = a1[8] - a0[8]
+    gv[1, 4] = a1[12] - a0[12]
     gv[2, 0] = a1[2] - th0
 
 
 @njit(**JIT)
 def est_ftp(P: np.ndarray, gv: np.ndarray) -> np.ndarray:
     """_ftp: F P F' for F = I + G (the same sums in the same order)."""
-    cols = ((X_P, X_U, X_K, X_KW), (X_P, X_U, X_K, X_KW))
+    cols = (X_P, X_U, X_K, X_KW, X_KF)
     rows = (X_X, X_Y)
     FP = P.copy()
     for ri in range(2):
         i = rows[ri]
-        for ci in range(4):
-            k = cols[ri][ci]
+        for ci in range(5):
+            k = cols[ci]
             v = gv[ri, ci]
-            for j in range(6):
+            for j in range(X_N):
                 FP[i, j] += v * P[k, j]
     v = gv[2, 0]
-    for j in range(6):
+    for j in range(X_N):
         FP[X_P, j] += v * P[X_U, j]
     out = FP.copy()
-    for i in range(6):
+    for i in range(X_N):
         for ri in range(2):
             j = rows[ri]
             s = 0.0
-            for ci in range(4):
-                s += gv[ri, ci] * FP[i, cols[ri][ci]]
+            for ci in range(5):
+                s += gv[ri, ci] * FP[i, cols[ci]]
             out[i, j] += s
         out[i, X_P] += 0.0 + gv[2, 0] * FP[i, X_U]
     return out
@@ -579,7 +609,7 @@ def est_predict_cov(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, t: float,
     if not tau > 0.0:
         return
     es[E_ACCERR] = es[E_ODOACC] * (ve - ve0) / tau
-    gv = np.zeros((3, 4))
+    gv = np.zeros((3, 5))
     est_transition(a0, acc, gv)
     P = est_ftp(eP, gv)
     dx, dy = acc[0] - a0[0], acc[1] - a0[1]
@@ -587,6 +617,8 @@ def est_predict_cov(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, t: float,
     v = dist / tau
     qa = sq(es[E_ODOA] * v, es[E_TWO]) + 1e-6 + sq(es[E_ODOT], es[E_TWO]) * (acc[9] - a0[9]) / tau
     qc = sq(es[E_ODOC] * v, es[E_TWO]) + 1e-6 + sq(es[E_SIDE], es[E_TWO]) * (acc[10] - a0[10]) / tau
+    qo = sq(es[E_SOUT] * (acc[13] - a0[13]), es[E_TWO]) / tau
+    qa += qo
     if dist > 1e-9:
         c, s = dx / dist, dy / dist
     else:
@@ -604,6 +636,7 @@ def est_predict_cov(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, t: float,
     P[X_U, X_U] += sq(es[E_BIASRW], es[E_TWO]) * tau if gyro else 1e-6 * tau
     P[X_K, X_K] += sq(es[E_SPEEDRW], es[E_TWO]) * tau
     P[X_KW, X_KW] += sq(es[E_TURNRW], es[E_TWO]) * tau
+    P[X_KF, X_KF] += sq(es[E_FRW], es[E_TWO]) * tau
     eP[:, :] = P
 
 
@@ -611,29 +644,29 @@ def est_predict_cov(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, t: float,
 def est_update(eP: np.ndarray, d: np.ndarray, h: np.ndarray, nu: float, rr: float,
                gate: float) -> bool:
     P = eP
-    ph = np.zeros(6)
-    for i in range(6):
+    ph = np.zeros(X_N)
+    for i in range(X_N):
         s = 0.0
-        for j in range(6):
+        for j in range(X_N):
             if h[j] != 0.0:
                 s += P[i, j] * h[j]
         ph[i] = s
     S = 0.0
-    for j in range(6):
+    for j in range(X_N):
         if h[j] != 0.0:
             S += h[j] * ph[j]
     S = S + rr
     s = 0.0
-    for j in range(6):
+    for j in range(X_N):
         if h[j] != 0.0:
             s += h[j] * d[j]
     nu -= s
     if gate > 0.0 and nu * nu > gate * gate * S:
         return False
-    for i in range(6):
+    for i in range(X_N):
         ki = ph[i] / S
         d[i] += ki * nu
-        for j in range(6):
+        for j in range(X_N):
             P[i, j] -= ki * ph[j]
     return True
 
@@ -643,7 +676,7 @@ def est_take_heading(es: np.ndarray, eh: np.ndarray, eP: np.ndarray, dphi: float
                      sigma: float) -> None:
     es[E_HKNOWN] = 1.0
     est_set_heading(es, eh, wrap_angle(es[E_PHI] + dphi))
-    for i in range(6):
+    for i in range(X_N):
         eP[X_P, i] = 0.0
         eP[i, X_P] = 0.0
     eP[X_P, X_P] = sigma * sigma
@@ -655,7 +688,7 @@ def est_fuse(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndarray, t_f
              dpsi: float, hst: np.ndarray, has_vel: bool, v_e: float, v_n: float, c: float,
              s: float, pp: float) -> None:
     est_predict_cov(es, ek, eP, t_fix, acc, hst[4])
-    d = np.zeros(6)
+    d = np.zeros(X_N)
     if es[E_HKNOWN] == 0.0:
         if has_dpsi:
             est_take_heading(es, eh, eP, dpsi, es[E_HSIG])
@@ -668,7 +701,7 @@ def est_fuse(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndarray, t_f
                                  es[E_VSIG] / speed)
             has_vel = False
     rp = sq(es[E_PSIG], es[E_TWO])
-    h = np.zeros(6)
+    h = np.zeros(X_N)
     if has_pos:
         h[X_X] = 1.0
         est_update(eP, d, h, pdx, rp, 0.0)
@@ -677,30 +710,31 @@ def est_fuse(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndarray, t_f
         est_update(eP, d, h, pdy, rp, 0.0)
         h[X_Y] = 0.0
     if has_vel:
-        ve, vym, fw = hst[4], hst[5], hst[9]
-        bx = ve * (es[E_SSCALE] + es[E_STURN] * fw)
+        ve, vym, fw, pf = hst[4], hst[5], hst[9], hst[10]
+        bx = ve * (es[E_SSCALE] + es[E_STURN] * fw) + es[E_SFORCE] * pf
         by = vym
         zx, zy = c * v_e + s * v_n, -s * v_e + c * v_n
         rv = sq(es[E_VSIG], es[E_TWO])
         aq = es[E_ACCERR]
-        rx = rv + sq(es[E_ODOT] * ve * fw, es[E_TWO]) + aq * aq
+        rx = rv + sq(es[E_ODOT] * ve * fw, es[E_TWO]) + aq * aq + sq(
+            es[E_SOUT] * ve * hst[11], es[E_TWO])
         ry = rv + sq(es[E_SIDE] * vym, es[E_TWO])
-        h[X_P], h[X_K], h[X_KW] = -by, ve, ve * fw
+        h[X_P], h[X_K], h[X_KW], h[X_KF] = -by, ve, ve * fw, pf
         est_update(eP, d, h, zx - bx, rx, 5.0)
-        h[X_K] = h[X_KW] = 0.0
+        h[X_K] = h[X_KW] = h[X_KF] = 0.0
         h[X_P] = bx
         est_update(eP, d, h, zy - by, ry, 5.0)
         h[X_P] = 0.0
     if has_dpsi:
         h[X_P] = 1.0
         est_update(eP, d, h, dpsi, sq(es[E_HSIG], es[E_TWO]), 5.0)
-    gv = np.zeros((3, 4))
+    gv = np.zeros((3, 5))
     est_transition(acc, ek[0], gv)
     dn = d.copy()
     dn[X_X] += 0.0 + gv[0, 0] * d[X_P] + gv[0, 1] * d[X_U] + gv[0, 2] * d[X_K] \
-        + gv[0, 3] * d[X_KW]
+        + gv[0, 3] * d[X_KW] + gv[0, 4] * d[X_KF]
     dn[X_Y] += 0.0 + gv[1, 0] * d[X_P] + gv[1, 1] * d[X_U] + gv[1, 2] * d[X_K] \
-        + gv[1, 3] * d[X_KW]
+        + gv[1, 3] * d[X_KW] + gv[1, 4] * d[X_KF]
     dn[X_P] += 0.0 + gv[2, 0] * d[X_U]
     es[E_PX] += dn[X_X]
     es[E_PY] += dn[X_Y]
@@ -711,6 +745,7 @@ def est_fuse(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndarray, t_f
         es[E_YSCALE] = min(1.5, max(0.3, es[E_YSCALE] + dn[X_U]))
     es[E_SSCALE] = min(1.5, max(0.2, es[E_SSCALE] + dn[X_K]))
     es[E_STURN] = min(0.5, max(-0.5, es[E_STURN] + dn[X_KW]))
+    es[E_SFORCE] = min(0.05, max(-0.01, es[E_SFORCE] + dn[X_KF]))
 
 
 @njit(**JIT)
@@ -724,12 +759,12 @@ def est_correct_gnss(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndar
         es[E_REJ] += 1.0
         es[E_REJROW] = max(1.0, es[E_REJROW])
         return False
-    hst = np.empty(21)
+    hst = np.empty(E_HW)
     est_at(es, ek, eh, t_fix, hst)
     px = hst[1] + es[E_CX] - hst[6] + es[E_PX]
     py = hst[2] + es[E_CY] - hst[7] + es[E_PY]
     pp = wrap_angle(hst[3] + es[E_CP] - hst[8] + es[E_PP])
-    acc = hst[10:].copy()
+    acc = hst[12:].copy()
     if t_fix == es[E_LFT] and e == es[E_LFE] and n == es[E_LFN]:
         if has_hd:
             est_fuse(es, ek, eP, eh, t_fix, acc, False, 0.0, 0.0, True,
@@ -750,7 +785,7 @@ def est_correct_gnss(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndar
         es[E_X] += dx
         es[E_Y] += dy
         est_shift_history(es, eh, dx, dy, 0.0)
-        for i in range(6):
+        for i in range(X_N):
             eP[X_X, i] = 0.0
             eP[i, X_X] = 0.0
             eP[X_Y, i] = 0.0
@@ -780,11 +815,12 @@ def est_correct_gnss(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndar
 def estimate(st: np.ndarray, trl: np.ndarray, trr: np.ndarray, es: np.ndarray,
              ek: np.ndarray, eP: np.ndarray, eh: np.ndarray, t: float, dt: float,
              theta_l: float, theta_r: float, has_gyro: bool, gyro: float, fix: bool,
-             fix_t: float, fx: np.ndarray) -> None:
-    """ControlStack.estimate with sensors: pose, sprocket speeds and observer inputs."""
+             fix_t: float, fx: np.ndarray, T_l: float, T_r: float) -> None:
+    """ControlStack.estimate with sensors: pose, sprocket speeds and observer inputs
+    (T_l, T_r: the torques the drives got since the last tick)."""
     wl = tracker_update(trl, dt, theta_l)
     wr = tracker_update(trr, dt, theta_r)
-    est_propagate(es, ek, eh, t, dt, wl, wr, has_gyro, gyro)
+    est_propagate(es, ek, eh, t, dt, wl, wr, has_gyro, gyro, T_l, T_r)
     if fix:
         hd = fx[4]
         est_correct_gnss(es, ek, eP, eh, fix_t - es[E_LAT], fx[0], fx[1], True, fx[2], fx[3],
@@ -1138,6 +1174,7 @@ def closed_loop(table: np.ndarray, n: int, dt: float, nsub: int, ideal: bool,
     # the last fix as the StepInput holds it (a tick without a fix keeps the fields)
     fix_t = fix_e = fix_n = 0.0
     fix_ve = fix_vn = fix_hd = math.nan
+    T_l = T_r = 0.0  # the last tick's torques (StepOutput's)
     for k in range(n):
         t = k * dt
         ref = table[k]
@@ -1169,7 +1206,7 @@ def closed_loop(table: np.ndarray, n: int, dt: float, nsub: int, ideal: bool,
                 inp[8, k] = fix_vn
                 inp[9, k] = fix_hd
             estimate(st, trl, trr, es, ek, eP, eh, t, dt, theta_l, theta_r, has_gyro, gyro,
-                     fix, t, fx)
+                     fix, t, fx, T_l, T_r)
         chained_update(kc, u, ll, lr, o, ref, t, dt, st)
         T_l, T_r = kc[K_TL], kc[K_TR]
         # ControlStack.control's NaN guard (its clamp is the lower loops' own)
@@ -1329,15 +1366,20 @@ def _estimator_arrays(est: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
               (E_ARW, "gyro_arw"), (E_BIASRW, "bias_rw"), (E_SPEEDRW, "speed_rw"),
               (E_TURNRW, "turn_rw"), (E_ODOA, "odo_along"), (E_ODOC, "odo_across"),
               (E_YAWREL, "yaw_rel"), (E_ODOT, "odo_turn"), (E_SIDE, "side_rel"),
-              (E_ODOACC, "odo_acc"), (E_VEF, "_ve_f"), (E_ACCERR, "_acc_err"))
+              (E_ODOACC, "odo_acc"), (E_VEF, "_ve_f"), (E_ACCERR, "_acc_err"),
+              (E_SFORCE, "speed_force"), (E_FRW, "force_rw"), (E_FLP, "force_lp"),
+              (E_FLIN, "force_lin"), (E_SOUT, "slip_out"), (E_J, "J"), (E_MUW, "mu_w"),
+              (E_TLAG, "torque_lag"), (E_TL, "_T_l"), (E_TR, "_T_r"), (E_WLP, "_w_l"),
+              (E_WRP, "_w_r"), (E_AL, "_a_l"), (E_AR, "_a_r"), (E_DTC, "_dt_c"),
+              (E_GLAG, "_g_lag"), (E_GLP, "_g_lp"))
     for i, name in fields:
         es[i] = float(getattr(est, name))
     es[E_LFT], es[E_LFE], es[E_LFN] = est._last_fix
     es[E_G] = robot_mod.G  # the estimator's eq 2 is robot.icr_offset
     es[E_TWO] = 2.0
-    ek = np.array([est._acc, est._a_f], dtype=float).reshape(2, 11)
-    eP = np.array(est.P, dtype=float).reshape(6, 6)
-    eh = np.array(est._ring, dtype=float).reshape(est._hn, 21)
+    ek = np.array([est._acc, est._a_f], dtype=float).reshape(2, E_NACC)
+    eP = np.array(est.P, dtype=float).reshape(X_N, X_N)
+    eh = np.array(est._ring, dtype=float).reshape(est._hn, E_HW)
     return es, ek, eP, eh
 
 

@@ -63,8 +63,8 @@ class WheelSpeedTracker:
 
 
 # the error state of the filter, in this order
-_X, _Y, _P, _U, _K, _KW = range(6)
-_N = 6
+_X, _Y, _P, _U, _K, _KW, _KF = range(7)
+_N = 7
 
 
 def _ftp(P: list[list[float]], G: list[tuple[int, list[tuple[int, float]]]]
@@ -110,21 +110,28 @@ class PoseEstimator:
                  "gnss_v_enc", "_hn", "_last_fix", "P", "_t_f", "_a_f", "_acc",
                  "pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
                  "speed_rw", "turn_rw", "odo_along", "odo_across", "yaw_rel", "odo_turn",
-                 "side_rel", "_fix_var", "odo_acc", "_ve_f", "_acc_err")
+                 "side_rel", "_fix_var", "odo_acc", "_ve_f", "_acc_err", "force_rw",
+                 "force_sd", "speed_force", "J", "mu_w", "torque_lag", "force_lp",
+                 "_T_l", "_T_r", "_w_l", "_w_r", "_a_l", "_a_r", "_dt_c", "_g_lag", "_g_lp",
+                 "force_lin", "slip_out")
 
     HIST = 128  # the shortest pose history, ticks
     NOISE_KEYS = ("pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
                   "speed_rw", "turn_rw", "odo_along", "odo_across", "yaw_rel",
-                  "odo_turn", "side_rel", "odo_acc")
+                  "odo_turn", "side_rel", "odo_acc", "force_rw", "force_sd", "force_lp",
+                  "force_lin", "slip_out")
     """The filter's noise settings: constructor keywords and estimator.* config keys."""
 
     def __init__(self, r: float, b: float, L: float, has_gyro: bool = True,
                  mu_t: float = 0.5, *, pos_sigma: float = 0.01, vel_sigma: float = 0.02,
                  heading_sigma: float = 0.005, gyro_arw: float = 3e-4, bias_rw: float = 1e-4,
-                 speed_rw: float = 0.005, turn_rw: float = 0.003,
-                 odo_along: float = 0.005,
-                 odo_across: float = 0.002, yaw_rel: float = 0.1, odo_turn: float = 0.02,
-                 side_rel: float = 0.1, odo_acc: float = 0.1, latency: float = 0.05,
+                 speed_rw: float = 0.0005, turn_rw: float = 0.0005,
+                 odo_along: float = 0.001,
+                 odo_across: float = 0.002, yaw_rel: float = 0.1, odo_turn: float = 0.005,
+                 side_rel: float = 0.1, odo_acc: float = 0.1, force_rw: float = 1e-4,
+                 force_sd: float = 0.002, force_lp: float = 10.0, force_lin: float = 30.0,
+                 slip_out: float = 0.5, J: float = 0.05,
+                 mu_w: float = 0.05, torque_lag: float = 0.002, latency: float = 0.05,
                  min_course_speed: float = 0.1, blend_time: float = 0.1,
                  history_s: float = 0.0, rate: float = 500.0) -> None:
         self.r, self.b, self.L, self.mu_t = r, b, L, mu_t
@@ -136,6 +143,17 @@ class PoseEstimator:
         self.odo_along, self.odo_across, self.yaw_rel = odo_along, odo_across, yaw_rel
         self.odo_turn, self.side_rel = odo_turn, side_rel
         self.odo_acc = odo_acc
+        # the slip's growth with the tractive force (k_f, slip per newton): the force per
+        # track from eq 13 with the nominal drive, F = (T - J w' - mu_w w) / r
+        self.force_rw, self.force_sd, self.force_lp = force_rw, force_sd, force_lp
+        self.J, self.mu_w, self.torque_lag = J, mu_w, torque_lag
+        self.force_lin, self.slip_out = force_lin, slip_out
+        self.speed_force = 0.0  # k_f, 1/N
+        self._T_l = self._T_r = 0.0  # the drives' torque after their lag, N m
+        self._w_l = self._w_r = 0.0  # the sprocket speeds of the last tick
+        self._a_l = self._a_r = 0.0  # their low-passed acceleration, rad/s^2
+        self._dt_c = -1.0  # the dt the two gains below are for
+        self._g_lag = self._g_lp = 0.0
         self._ve_f = 0.0  # the encoder speed at the last fusion
         self._acc_err = 0.0  # odo_acc x the encoder acceleration of the last interval, m/s
         self.latency, self.min_course_speed = latency, min_course_speed
@@ -153,14 +171,16 @@ class PoseEstimator:
         self._cum_x = self._cum_y = self._cum_p = 0.0  # corrections applied so far
         # odometry integrals since the start, for the transition matrix (section 9):
         # D_x, D_y, Theta, int Theta dx, int Theta dy, E_x, E_y, W_x, W_y,
-        # int (v w)^2 dt, int v_y^2 dt (for the process noise)
-        self._acc = [0.0] * 11
+        # int (v w)^2 dt, int v_y^2 dt (for the process noise), F_x, F_y, the distance
+        # driven beyond the slip model's force range
+        self._acc = [0.0] * 14
         # the pose history must reach back past the largest latency a fix can have, at
         # the inner rate: at 4 kHz 128 ticks are 32 ms, less than the F9P's 50 ms
         n = max(self.HIST, int(math.ceil(rate * history_s)) + 1)
         self._hn = n
-        # each entry: (t, x, y, phi, v_enc, vy_model, cum_x, cum_y, cum_p, abs(w), *acc)
-        self._ring: list[tuple[float, ...]] = [(0.0,) * 21] * n
+        # each entry: (t, x, y, phi, v_enc, vy_model, cum_x, cum_y, cum_p, abs(w), p_f,
+        # out of the force range (1/0), *acc)
+        self._ring: list[tuple[float, ...]] = [(0.0,) * 26] * n
         self._hi = 0
         self._n = 0
         self.fixes = 0
@@ -189,6 +209,7 @@ class PoseEstimator:
         P[_K][_K] = 0.05 ** 2
         # a random walk of 0 freezes that coefficient at 0 (the model without it)
         P[_KW][_KW] = 0.05 ** 2 if self.turn_rw > 0.0 else 0.0
+        P[_KF][_KF] = self.force_sd ** 2
 
     def reset(self, x: float, y: float, phi: float, heading_known: bool = True) -> None:
         """Start from a known pose (the simulator knows it; the robot does not)."""
@@ -198,7 +219,7 @@ class PoseEstimator:
         self.P[_P][_P] = 0.02 ** 2 if heading_known else math.pi ** 2
 
     def propagate(self, t: float, dt: float, w_l: float, w_r: float,
-                  gyro: float | None = None) -> None:
+                  gyro: float | None = None, T_l: float = 0.0, T_r: float = 0.0) -> None:
         """Dead-reckon one inner step from sprocket speeds and the gyro (if any).
 
         The pose reached is the one of t, the time the speeds were measured (the step
@@ -206,9 +227,30 @@ class PoseEstimator:
         and the controller compares it with the reference of t. (Taken as the pose of
         t + dt it would lead the reference by v dt, and the robot lag by as much: 3 mm
         at 1.56 m/s and 500 Hz.)
+
+        ``T_l``, ``T_r`` are the torques commanded over the step (the last tick's command).
         """
         r = self.r
         ve = 0.5 * r * (w_l + w_r)  # eq 14: the zero-slip speed
+        if dt != self._dt_c:
+            self._dt_c = dt
+            self._g_lag = 1.0 - math.exp(-dt / self.torque_lag) if self.torque_lag > 0.0 \
+                else 1.0
+            self._g_lp = 1.0 - math.exp(-2.0 * math.pi * self.force_lp * dt)
+        # the tractive force per track (eq 13), the acceleration low-passed against the
+        # speed tracker's noise; p_f = -(r/2) sum abs(w_i) F_i: v_x's share per unit k_f
+        self._T_l += self._g_lag * (T_l - self._T_l)
+        self._T_r += self._g_lag * (T_r - self._T_r)
+        g, idt = self._g_lp, 1.0 / dt
+        self._a_l += g * ((w_l - self._w_l) * idt - self._a_l)
+        self._a_r += g * ((w_r - self._w_r) * idt - self._a_r)
+        self._w_l, self._w_r = w_l, w_r
+        J, mw = self.J, self.mu_w
+        fl = self._T_l - J * self._a_l - mw * w_l
+        fr = self._T_r - J * self._a_r - mw * w_r
+        fm = self.force_lin * r
+        out = 1.0 if fl > fm or fl < -fm or fr > fm or fr < -fm else 0.0
+        pf = 0.0 if out else -0.5 * (abs(w_l) * fl + abs(w_r) * fr)
         if gyro is not None and self.has_gyro:
             w = gyro - self.gyro_bias
             dth = -dt  # d phi / d u: the bias enters with -1
@@ -217,7 +259,7 @@ class PoseEstimator:
             w = we * self.yaw_scale
             dth = we * dt  # d phi / d u: the steering efficiency scales the encoder rate
         fw = abs(w)
-        v = ve * (self.speed_scale + self.speed_turn * fw)
+        v = ve * (self.speed_scale + self.speed_turn * fw) + self.speed_force * pf
         vym = -w * icr_offset(v, w, self.L, self.mu_t)  # eqs 2 and 8
         vy = vym
         c, s = math.cos(self.phi), math.sin(self.phi)
@@ -251,9 +293,13 @@ class PoseEstimator:
         vw = ve * w
         A[9] += vw * vw * dt
         A[10] += vym * vym * dt
+        A[11] += pf * c * dt
+        A[12] += pf * s * dt
+        if out:
+            A[13] += abs(ve) * dt
         i = self._hi
         self._ring[i] = (t, self.x, self.y, self.phi, ve, vym, self._cum_x, self._cum_y,
-                         self._cum_p, fw, *A)
+                         self._cum_p, fw, pf, out, *A)
         self._hi = (i + 1) % self._hn
         if self._n < self._hn:
             self._n += 1
@@ -283,7 +329,7 @@ class PoseEstimator:
         n, h, ring = self._n, self._hn, self._ring
         if n == 0:
             return (t, self.x, self.y, self.phi, 0.0, 0.0, self._cum_x, self._cum_y,
-                    self._cum_p, 0.0, *self._acc)
+                    self._cum_p, 0.0, 0.0, 0.0, *self._acc)
         newer = ring[(self._hi - 1) % h]
         if newer[0] <= t:
             return newer
@@ -304,9 +350,9 @@ class PoseEstimator:
         dx, dy = a1[0] - a0[0], a1[1] - a0[1]
         th0 = a0[2]
         return [(_X, [(_P, -dy), (_U, -((a1[4] - a0[4]) - th0 * dy)), (_K, a1[5] - a0[5]),
-                      (_KW, a1[7] - a0[7])]),
+                      (_KW, a1[7] - a0[7]), (_KF, a1[11] - a0[11])]),
                 (_Y, [(_P, dx), (_U, (a1[3] - a0[3]) - th0 * dx), (_K, a1[6] - a0[6]),
-                      (_KW, a1[8] - a0[8])]),
+                      (_KW, a1[8] - a0[8]), (_KF, a1[12] - a0[12])]),
                 (_P, [(_U, a1[2] - th0)])]
 
     def _predict_cov(self, t: float, acc: tuple[float, ...], ve: float) -> None:
@@ -335,6 +381,10 @@ class PoseEstimator:
             c, s = dx / dist, dy / dist
         else:
             c, s = 1.0, 0.0
+        # beyond the force range (the start's 45 % slip) the slip is unknown, up to
+        # slip_out of the distance so driven, along the track
+        qo = (self.slip_out * (acc[13] - a0[13])) ** 2 / tau
+        qa += qo
         P[_X][_X] += (qa * c * c + qc * s * s) * tau
         P[_Y][_Y] += (qa * s * s + qc * c * c) * tau
         P[_X][_Y] += (qa - qc) * c * s * tau
@@ -347,6 +397,7 @@ class PoseEstimator:
         P[_U][_U] += self.bias_rw ** 2 * tau if self.has_gyro else 1e-6 * tau
         P[_K][_K] += self.speed_rw ** 2 * tau
         P[_KW][_KW] += self.turn_rw ** 2 * tau
+        P[_KF][_KF] += self.force_rw ** 2 * tau
         self.P = P
 
     def _update(self, d: list[float], h: list[float], nu: float, rr: float,
@@ -396,7 +447,7 @@ class PoseEstimator:
         px = hst[1] + self._cum_x - hst[6] + self._pend_x
         py = hst[2] + self._cum_y - hst[7] + self._pend_y
         pp = wrap_angle(hst[3] + self._cum_p - hst[8] + self._pend_p)
-        acc = hst[10:]
+        acc = hst[12:]
         if (t_fix, e, n) == self._last_fix:
             # the same epoch again, now with its heading (a heading sentence or frame that
             # arrived after the epoch's GGA): its position is in already, take the heading
@@ -471,24 +522,25 @@ class PoseEstimator:
         for dx, dy in pos:
             if dx is None:
                 continue
-            self._update(d, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], dx, rp)
-            self._update(d, [0.0, 1.0, 0.0, 0.0, 0.0, 0.0], dy, rp)
+            self._update(d, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dx, rp)
+            self._update(d, [0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0], dy, rp)
         if vel is not None:
             v_e, v_n, c, s = vel
-            ve, vym, fw = hst[4], hst[5], hst[9]
-            bx = ve * (self.speed_scale + self.speed_turn * fw)
+            ve, vym, fw, pf = hst[4], hst[5], hst[9], hst[10]
+            bx = ve * (self.speed_scale + self.speed_turn * fw) + self.speed_force * pf
             by = vym
             # in the body frame of the heading believed at t_fix, where the model's errors
             # are independent: along, the slip's, across, eq 8's
             zx, zy = c * v_e + s * v_n, -s * v_e + c * v_n
             rv = self.vel_sigma ** 2
             aq = self._acc_err
-            rx = rv + (self.odo_turn * ve * fw) ** 2 + aq * aq
+            rx = rv + (self.odo_turn * ve * fw) ** 2 + aq * aq + (self.slip_out * ve *
+                                                                  hst[11]) ** 2
             ry = rv + (self.side_rel * vym) ** 2
-            self._update(d, [0.0, 0.0, -by, 0.0, ve, ve * fw], zx - bx, rx, 5.0)
-            self._update(d, [0.0, 0.0, bx, 0.0, 0.0, 0.0], zy - by, ry, 5.0)
+            self._update(d, [0.0, 0.0, -by, 0.0, ve, ve * fw, pf], zx - bx, rx, 5.0)
+            self._update(d, [0.0, 0.0, bx, 0.0, 0.0, 0.0, 0.0], zy - by, ry, 5.0)
         if dpsi is not None:
-            self._update(d, [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], dpsi, self.heading_sigma ** 2,
+            self._update(d, [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0], dpsi, self.heading_sigma ** 2,
                          5.0)
         # carry the correction from t_fix to now through the odometry since
         dn = d[:]
@@ -503,6 +555,7 @@ class PoseEstimator:
             self.yaw_scale = min(1.5, max(0.3, self.yaw_scale + dn[_U]))
         self.speed_scale = min(1.5, max(0.2, self.speed_scale + dn[_K]))
         self.speed_turn = min(0.5, max(-0.5, self.speed_turn + dn[_KW]))
+        self.speed_force = min(0.05, max(-0.01, self.speed_force + dn[_KF]))
 
     def _heading_cov(self, sigma: float) -> None:
         """The heading uncorrelated with the rest, of standard deviation sigma."""

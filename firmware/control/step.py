@@ -141,6 +141,7 @@ class ControlStack:
         e = cfg.estimator
         self.est = PoseEstimator(p.r, p.b, p.L, cfg.sensors.gyro, 0.5,
                                  **{k: getattr(e, k) for k in PoseEstimator.NOISE_KEYS},
+                                 J=p.J, mu_w=p.mu_w, torque_lag=p.torque_lag,
                                  latency=e.gnss_latency,
                                  min_course_speed=e.min_course_speed,
                                  history_s=e.gnss_latency + 2.0 / cfg.sensors.gnss_rate,
@@ -212,7 +213,8 @@ class ControlStack:
             wr = self.trk_r.update(dt, i.theta_r, i.theta_dt)
             est = self.est
             gy = i.gyro
-            est.propagate(i.t, dt, wl, wr, gy)
+            # the torque the drives got since the last tick (the slip model's force)
+            est.propagate(i.t, dt, wl, wr, gy, out.T_l, out.T_r)
             if i.fix:
                 est.correct_gnss(i.fix_t - est.latency, i.fix_e, i.fix_n, i.fix_ve, i.fix_vn,
                                  i.fix_heading, std=i.fix_std)
