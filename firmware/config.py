@@ -140,13 +140,13 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "vel_sigma": K(0.02, 1e-4, 10.0, "GNSS velocity noise assumed, 1 sigma, m/s"),
         "heading_sigma": K(0.005, 1e-4, 1.0, "dual-antenna heading noise assumed, rad"),
         "gyro_arw": K(3e-4, 1e-6, 1.0, "gyro angle random walk, rad/sqrt(s)"),
-        "bias_rw": K(1e-4, 0.0, 1.0, "gyro bias random walk, rad/s/sqrt(s)"),
-        "speed_rw": K(0.0005, 0.0, 1.0, "speed scale (longitudinal slip) random walk, 1/sqrt(s)"),
-        "turn_rw": K(0.0005, 0.0, 1.0, "random walk of the slip's growth with the turning "
+        "bias_rw": K(3e-5, 0.0, 1.0, "gyro bias random walk, rad/s/sqrt(s)"),
+        "speed_rw": K(0.0003, 0.0, 1.0, "speed scale (longitudinal slip) random walk, 1/sqrt(s)"),
+        "turn_rw": K(0.0003, 0.0, 1.0, "random walk of the slip's growth with the turning "
                      "rate, s/rad/sqrt(s)"),
-        "odo_along": K(0.001, 0.0, 1.0, "odometry speed noise along the track, per m/s of "
+        "odo_along": K(0.0005, 0.0, 1.0, "odometry speed noise along the track, per m/s of "
                        "speed, 1/sqrt(Hz)"),
-        "odo_across": K(0.002, 0.0, 1.0, "odometry speed noise across the track, per m/s of "
+        "odo_across": K(0.001, 0.0, 1.0, "odometry speed noise across the track, per m/s of "
                         "speed, 1/sqrt(Hz)"),
         "odo_turn": K(0.005, 0.0, 1.0, "odometry speed noise along the track, per m/s^2 of "
                       "speed times turning rate, 1/sqrt(Hz)"),
@@ -156,7 +156,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "yaw_rel": K(0.1, 0.0, 1.0, "no gyro: relative error of the encoder yaw"),
         "force_sd": K(0.002, 0.0, 1.0, "initial uncertainty of the slip's growth with the "
                       "tractive force, 1/N"),
-        "force_rw": K(1e-4, 0.0, 1.0, "random walk of the slip's growth with the tractive "
+        "force_rw": K(5e-5, 0.0, 1.0, "random walk of the slip's growth with the tractive "
                       "force, 1/N/sqrt(s)"),
         "force_lp": K(10.0, 0.1, 1000.0, "low-pass of the sprocket acceleration in the "
                       "tractive force, Hz"),

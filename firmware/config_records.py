@@ -142,17 +142,17 @@ class EstimatorConfig:
     """dual-antenna heading noise assumed, rad; a number in [0.0001, 1]"""
     gyro_arw: float = 0.0003
     """gyro angle random walk, rad/sqrt(s); a number in [1e-06, 1]"""
-    bias_rw: float = 0.0001
+    bias_rw: float = 3e-05
     """gyro bias random walk, rad/s/sqrt(s); a number in [0, 1]"""
-    speed_rw: float = 0.0005
+    speed_rw: float = 0.0003
     """speed scale (longitudinal slip) random walk, 1/sqrt(s); a number in [0, 1]"""
-    turn_rw: float = 0.0005
+    turn_rw: float = 0.0003
     """random walk of the slip's growth with the turning rate, s/rad/sqrt(s); a number in [0,
     1]
     """
-    odo_along: float = 0.001
+    odo_along: float = 0.0005
     """odometry speed noise along the track, per m/s of speed, 1/sqrt(Hz); a number in [0, 1]"""
-    odo_across: float = 0.002
+    odo_across: float = 0.001
     """odometry speed noise across the track, per m/s of speed, 1/sqrt(Hz); a number in [0, 1]"""
     odo_turn: float = 0.005
     """odometry speed noise along the track, per m/s^2 of speed times turning rate, 1/sqrt(Hz);
@@ -170,7 +170,7 @@ class EstimatorConfig:
     """initial uncertainty of the slip's growth with the tractive force, 1/N; a number in [0,
     1]
     """
-    force_rw: float = 0.0001
+    force_rw: float = 5e-05
     """random walk of the slip's growth with the tractive force, 1/N/sqrt(s); a number in [0,
     1]
     """

@@ -85,7 +85,7 @@ TWOPI = 2.0 * math.pi
 # the random generator: CPython's MT19937 words, its index, and the cached Gaussian
 (R_INDEX, R_HASNEXT, R_NEXT, R_N) = range(4)
 # wheel-speed tracker
-(T_THETA, T_W, T_DT, T_L1, T_L2, T_STARTED, T_BW, T_N) = range(8)
+(T_THETA, T_W, T_DT, T_L1, T_L2, T_STARTED, T_BW, T_RATE, T_N) = range(9)
 # pose estimator (the EKF): parameters and state
 (E_R, E_B, E_L, E_MUT, E_HASGYRO, E_LAT, E_MINCOURSE, E_BLEND, E_REINIT, E_HN, E_X, E_Y,
  E_PHI, E_VX, E_VY, E_W, E_SSCALE, E_YSCALE, E_GBIAS, E_STURN, E_GVX, E_GVENC, E_GOK, E_PX,
@@ -362,7 +362,9 @@ def tracker_update(tr: np.ndarray, dt: float, theta: float) -> float:
         tr[T_L1] = 1.4 * wb
         tr[T_L2] = wb * wb
     e = theta - tr[T_THETA]
-    tr[T_THETA] += dt * (tr[T_W] + tr[T_L1] * e)
+    rate = tr[T_W] + tr[T_L1] * e
+    tr[T_RATE] = rate
+    tr[T_THETA] += dt * rate
     tr[T_W] += dt * tr[T_L2] * e
     return tr[T_W]
 
@@ -820,7 +822,7 @@ def estimate(st: np.ndarray, trl: np.ndarray, trr: np.ndarray, es: np.ndarray,
     (T_l, T_r: the torques the drives got since the last tick)."""
     wl = tracker_update(trl, dt, theta_l)
     wr = tracker_update(trr, dt, theta_r)
-    est_propagate(es, ek, eh, t, dt, wl, wr, has_gyro, gyro, T_l, T_r)
+    est_propagate(es, ek, eh, t, dt, trl[T_RATE], trr[T_RATE], has_gyro, gyro, T_l, T_r)
     if fix:
         hd = fx[4]
         est_correct_gnss(es, ek, eP, eh, fix_t - es[E_LAT], fx[0], fx[1], True, fx[2], fx[3],
@@ -1345,8 +1347,8 @@ def _sensor_arrays(sens: Any) -> tuple[np.ndarray, np.ndarray]:
 
 def _tracker_array(trk: Any) -> np.ndarray:
     tr = np.zeros(T_N)
-    tr[[T_THETA, T_W, T_DT, T_L1, T_L2, T_STARTED, T_BW]] = (
-        trk.theta, trk.w, trk._dt, trk._l1, trk._l2, trk._started, trk.bandwidth)
+    tr[[T_THETA, T_W, T_DT, T_L1, T_L2, T_STARTED, T_BW, T_RATE]] = (
+        trk.theta, trk.w, trk._dt, trk._l1, trk._l2, trk._started, trk.bandwidth, trk.rate)
     return tr
 
 

@@ -29,13 +29,17 @@ class WheelSpeedTracker:
 
     ``theta`` is kept one sample step ahead (forward Euler); when the step changes, that
     prediction is moved to the new step's end, so unequal steps give no false error.
+
+    ``rate`` is the angle estimate's own rate over the last step, ``w + l1 e``: the speed
+    without the loop's lag behind an acceleration (``w`` lags by ``l1 / l2`` = 9 ms at
+    150 rad/s), noisier, and its integral follows the measured angle. The odometry uses it.
     """
 
-    __slots__ = ("bandwidth", "theta", "w", "_dt", "_l1", "_l2", "_started")
+    __slots__ = ("bandwidth", "theta", "w", "rate", "_dt", "_l1", "_l2", "_started")
 
     def __init__(self, bandwidth: float = 150.0) -> None:
         self.bandwidth = bandwidth
-        self.theta = self.w = 0.0
+        self.theta = self.w = self.rate = 0.0
         self._dt = -1.0
         self._l1 = self._l2 = 0.0
         self._started = False
@@ -57,7 +61,8 @@ class WheelSpeedTracker:
             wb = min(self.bandwidth, 0.3 / dt)  # discrete stability
             self._l1, self._l2 = 1.4 * wb, wb * wb
         e = theta - self.theta
-        self.theta += dt * (self.w + self._l1 * e)
+        self.rate = self.w + self._l1 * e
+        self.theta += dt * self.rate
         self.w += dt * self._l2 * e
         return self.w
 
@@ -124,11 +129,11 @@ class PoseEstimator:
 
     def __init__(self, r: float, b: float, L: float, has_gyro: bool = True,
                  mu_t: float = 0.5, *, pos_sigma: float = 0.01, vel_sigma: float = 0.02,
-                 heading_sigma: float = 0.005, gyro_arw: float = 3e-4, bias_rw: float = 1e-4,
-                 speed_rw: float = 0.0005, turn_rw: float = 0.0005,
-                 odo_along: float = 0.001,
-                 odo_across: float = 0.002, yaw_rel: float = 0.1, odo_turn: float = 0.005,
-                 side_rel: float = 0.1, odo_acc: float = 0.1, force_rw: float = 1e-4,
+                 heading_sigma: float = 0.005, gyro_arw: float = 3e-4, bias_rw: float = 3e-5,
+                 speed_rw: float = 0.0003, turn_rw: float = 0.0003,
+                 odo_along: float = 0.0005,
+                 odo_across: float = 0.001, yaw_rel: float = 0.1, odo_turn: float = 0.005,
+                 side_rel: float = 0.1, odo_acc: float = 0.1, force_rw: float = 5e-5,
                  force_sd: float = 0.002, force_lp: float = 10.0, force_lin: float = 30.0,
                  slip_out: float = 0.5, J: float = 0.05,
                  mu_w: float = 0.05, torque_lag: float = 0.002, latency: float = 0.05,

@@ -213,8 +213,9 @@ class ControlStack:
             wr = self.trk_r.update(dt, i.theta_r, i.theta_dt)
             est = self.est
             gy = i.gyro
-            # the torque the drives got since the last tick (the slip model's force)
-            est.propagate(i.t, dt, wl, wr, gy, out.T_l, out.T_r)
+            # odometry at the trackers' lag-free rates; the torque the drives got since the
+            # last tick (the slip model's force)
+            est.propagate(i.t, dt, self.trk_l.rate, self.trk_r.rate, gy, out.T_l, out.T_r)
             if i.fix:
                 est.correct_gnss(i.fix_t - est.latency, i.fix_e, i.fix_n, i.fix_ve, i.fix_vn,
                                  i.fix_heading, std=i.fix_std)
