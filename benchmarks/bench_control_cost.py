@@ -50,9 +50,14 @@ def old_estimator_module() -> Any:
 
     class PoseEstimator(base):  # type: ignore[misc, valid-type]
         """The old estimator under today's call: a fix's own error (std, from 72f865f on)
-        did not exist then and is dropped."""
+        and the drives' torques (the slip model's force, issue 13) did not exist then and
+        are dropped."""
 
         __slots__ = ()
+
+        def propagate(self, t: float, dt: float, w_l: float, w_r: float,
+                      gyro: float | None = None, T_l: float = 0.0, T_r: float = 0.0) -> None:
+            base.propagate(self, t, dt, w_l, w_r, gyro)
 
         def correct_gnss(self, *args: Any, std: float = 0.0, **kw: Any) -> bool:
             return base.correct_gnss(self, *args, **kw)

@@ -92,8 +92,8 @@ TWOPI = 2.0 * math.pi
  E_PY, E_PP, E_CX, E_CY, E_CP, E_HI, E_NH, E_FIXES, E_REJ, E_REJROW, E_HKNOWN, E_LFT, E_LFE,
  E_LFN, E_TF, E_PSIG, E_VSIG, E_HSIG, E_ARW, E_BIASRW, E_SPEEDRW, E_TURNRW, E_ODOA, E_ODOC,
  E_YAWREL, E_ODOT, E_SIDE, E_G, E_TWO, E_ODOACC, E_VEF, E_ACCERR, E_SFORCE, E_FRW, E_FLP,
- E_FLIN, E_SOUT, E_J, E_MUW, E_TLAG, E_TL, E_TR, E_WLP, E_WRP, E_AL, E_AR, E_DTC, E_GLAG,
- E_GLP, E_N) = range(74)
+ E_FLIN, E_SOUT, E_J, E_MUW, E_FL, E_FR, E_WLP, E_WRP, E_DTC, E_GLP, E_JDT, E_FM,
+ E_N) = range(72)
 # the stack's outputs to the controller
 (C_X, C_Y, C_PHI, C_WL, C_WR, C_VMEAS, C_WMEAS, C_VENC, C_N) = range(9)
 # slip observer
@@ -450,18 +450,15 @@ def est_propagate(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, dt: 
     ve = 0.5 * r * (w_l + w_r)
     if dt != es[E_DTC]:
         es[E_DTC] = dt
-        es[E_GLAG] = 1.0 - math.exp(-dt / es[E_TLAG]) if es[E_TLAG] > 0.0 else 1.0
         es[E_GLP] = 1.0 - math.exp(-2.0 * math.pi * es[E_FLP] * dt)
-    es[E_TL] += es[E_GLAG] * (T_l - es[E_TL])
-    es[E_TR] += es[E_GLAG] * (T_r - es[E_TR])
-    g, idt = es[E_GLP], 1.0 / dt
-    es[E_AL] += g * ((w_l - es[E_WLP]) * idt - es[E_AL])
-    es[E_AR] += g * ((w_r - es[E_WRP]) * idt - es[E_AR])
-    es[E_WLP], es[E_WRP] = w_l, w_r
-    J, mw = es[E_J], es[E_MUW]
-    fl = es[E_TL] - J * es[E_AL] - mw * w_l
-    fr = es[E_TR] - J * es[E_AR] - mw * w_r
-    fm = es[E_FLIN] * r
+        es[E_JDT] = es[E_J] / dt
+    g, jdt, mw = es[E_GLP], es[E_JDT], es[E_MUW]
+    fl = es[E_FL]
+    fl += g * (T_l - jdt * (w_l - es[E_WLP]) - mw * w_l - fl)
+    fr = es[E_FR]
+    fr += g * (T_r - jdt * (w_r - es[E_WRP]) - mw * w_r - fr)
+    es[E_FL], es[E_FR], es[E_WLP], es[E_WRP] = fl, fr, w_l, w_r
+    fm = es[E_FM]
     out = 1.0 if fl > fm or fl < -fm or fr > fm or fr < -fm else 0.0
     pf = 0.0 if out != 0.0 else -0.5 * (abs(w_l) * fl + abs(w_r) * fr)
     if has_gyro and es[E_HASGYRO] != 0.0:
@@ -1371,9 +1368,8 @@ def _estimator_arrays(est: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
               (E_ODOACC, "odo_acc"), (E_VEF, "_ve_f"), (E_ACCERR, "_acc_err"),
               (E_SFORCE, "speed_force"), (E_FRW, "force_rw"), (E_FLP, "force_lp"),
               (E_FLIN, "force_lin"), (E_SOUT, "slip_out"), (E_J, "J"), (E_MUW, "mu_w"),
-              (E_TLAG, "torque_lag"), (E_TL, "_T_l"), (E_TR, "_T_r"), (E_WLP, "_w_l"),
-              (E_WRP, "_w_r"), (E_AL, "_a_l"), (E_AR, "_a_r"), (E_DTC, "_dt_c"),
-              (E_GLAG, "_g_lag"), (E_GLP, "_g_lp"))
+              (E_FL, "_f_l"), (E_FR, "_f_r"), (E_WLP, "_w_l"), (E_WRP, "_w_r"),
+              (E_DTC, "_dt_c"), (E_GLP, "_g_lp"), (E_JDT, "_jdt"), (E_FM, "_fm"))
     for i, name in fields:
         es[i] = float(getattr(est, name))
     es[E_LFT], es[E_LFE], es[E_LFN] = est._last_fix

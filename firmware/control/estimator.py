@@ -116,9 +116,8 @@ class PoseEstimator:
                  "pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
                  "speed_rw", "turn_rw", "odo_along", "odo_across", "yaw_rel", "odo_turn",
                  "side_rel", "_fix_var", "odo_acc", "_ve_f", "_acc_err", "force_rw",
-                 "force_sd", "speed_force", "J", "mu_w", "torque_lag", "force_lp",
-                 "_T_l", "_T_r", "_w_l", "_w_r", "_a_l", "_a_r", "_dt_c", "_g_lag", "_g_lp",
-                 "force_lin", "slip_out")
+                 "force_sd", "speed_force", "J", "mu_w", "force_lp", "_f_l", "_f_r",
+                 "_w_l", "_w_r", "_dt_c", "_g_lp", "_jdt", "_fm", "force_lin", "slip_out")
 
     HIST = 128  # the shortest pose history, ticks
     NOISE_KEYS = ("pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
@@ -135,8 +134,8 @@ class PoseEstimator:
                  odo_across: float = 0.001, yaw_rel: float = 0.1, odo_turn: float = 0.005,
                  side_rel: float = 0.1, odo_acc: float = 0.1, force_rw: float = 5e-5,
                  force_sd: float = 0.002, force_lp: float = 10.0, force_lin: float = 30.0,
-                 slip_out: float = 0.5, J: float = 0.05,
-                 mu_w: float = 0.05, torque_lag: float = 0.002, latency: float = 0.05,
+                 slip_out: float = 0.5, J: float = 0.05, mu_w: float = 0.05,
+                 latency: float = 0.05,
                  min_course_speed: float = 0.1, blend_time: float = 0.1,
                  history_s: float = 0.0, rate: float = 500.0) -> None:
         self.r, self.b, self.L, self.mu_t = r, b, L, mu_t
@@ -151,14 +150,14 @@ class PoseEstimator:
         # the slip's growth with the tractive force (k_f, slip per newton): the force per
         # track from eq 13 with the nominal drive, F = (T - J w' - mu_w w) / r
         self.force_rw, self.force_sd, self.force_lp = force_rw, force_sd, force_lp
-        self.J, self.mu_w, self.torque_lag = J, mu_w, torque_lag
+        self.J, self.mu_w = J, mu_w
         self.force_lin, self.slip_out = force_lin, slip_out
+        self._fm = force_lin * r  # as a torque, N m
         self.speed_force = 0.0  # k_f, 1/N
-        self._T_l = self._T_r = 0.0  # the drives' torque after their lag, N m
+        self._f_l = self._f_r = 0.0  # r F per track, low-passed, N m
         self._w_l = self._w_r = 0.0  # the sprocket speeds of the last tick
-        self._a_l = self._a_r = 0.0  # their low-passed acceleration, rad/s^2
-        self._dt_c = -1.0  # the dt the two gains below are for
-        self._g_lag = self._g_lp = 0.0
+        self._dt_c = -1.0  # the dt the two values below are for
+        self._g_lp = self._jdt = 0.0
         self._ve_f = 0.0  # the encoder speed at the last fusion
         self._acc_err = 0.0  # odo_acc x the encoder acceleration of the last interval, m/s
         self.latency, self.min_course_speed = latency, min_course_speed
@@ -239,21 +238,18 @@ class PoseEstimator:
         ve = 0.5 * r * (w_l + w_r)  # eq 14: the zero-slip speed
         if dt != self._dt_c:
             self._dt_c = dt
-            self._g_lag = 1.0 - math.exp(-dt / self.torque_lag) if self.torque_lag > 0.0 \
-                else 1.0
             self._g_lp = 1.0 - math.exp(-2.0 * math.pi * self.force_lp * dt)
-        # the tractive force per track (eq 13), the acceleration low-passed against the
-        # speed tracker's noise; p_f = -(r/2) sum abs(w_i) F_i: v_x's share per unit k_f
-        self._T_l += self._g_lag * (T_l - self._T_l)
-        self._T_r += self._g_lag * (T_r - self._T_r)
-        g, idt = self._g_lp, 1.0 / dt
-        self._a_l += g * ((w_l - self._w_l) * idt - self._a_l)
-        self._a_r += g * ((w_r - self._w_r) * idt - self._a_r)
-        self._w_l, self._w_r = w_l, w_r
-        J, mw = self.J, self.mu_w
-        fl = self._T_l - J * self._a_l - mw * w_l
-        fr = self._T_r - J * self._a_r - mw * w_r
-        fm = self.force_lin * r
+            self._jdt = self.J / dt
+        # the tractive force per track times r (eq 13), low-passed against the speed
+        # tracker's noise (the drives' lag, 2 ms, is well inside the low-pass);
+        # p_f = -(r/2) sum abs(w_i) F_i: v_x's share per unit k_f
+        g, jdt, mw = self._g_lp, self._jdt, self.mu_w
+        fl = self._f_l
+        fl += g * (T_l - jdt * (w_l - self._w_l) - mw * w_l - fl)
+        fr = self._f_r
+        fr += g * (T_r - jdt * (w_r - self._w_r) - mw * w_r - fr)
+        self._f_l, self._f_r, self._w_l, self._w_r = fl, fr, w_l, w_r
+        fm = self._fm
         out = 1.0 if fl > fm or fl < -fm or fr > fm or fr < -fm else 0.0
         pf = 0.0 if out else -0.5 * (abs(w_l) * fl + abs(w_r) * fr)
         if gyro is not None and self.has_gyro:

@@ -141,7 +141,7 @@ class ControlStack:
         e = cfg.estimator
         self.est = PoseEstimator(p.r, p.b, p.L, cfg.sensors.gyro, 0.5,
                                  **{k: getattr(e, k) for k in PoseEstimator.NOISE_KEYS},
-                                 J=p.J, mu_w=p.mu_w, torque_lag=p.torque_lag,
+                                 J=p.J, mu_w=p.mu_w,
                                  latency=e.gnss_latency,
                                  min_course_speed=e.min_course_speed,
                                  history_s=e.gnss_latency + 2.0 / cfg.sensors.gnss_rate,
