@@ -323,3 +323,31 @@ def test_a_velocity_fused_while_accelerating_weighs_less():
     assert pulled(0.0) > 0.0
     assert pulled(3.0) < 0.5 * pulled(0.0)
     assert pulled(3.0, odo_acc=0.0) > 0.5 * pulled(0.0)
+
+
+def test_the_force_state_learns_the_slip_per_newton_within_force_lin_only():
+    # v = r w (1 - c F) driving straight at 1 m/s with the torque swinging; GNSS exact.
+    # Within force_lin k_f learns c; beyond it (the start's saturated slip) nothing
+    from tmrctl.firmware.control.estimator import PoseEstimator
+
+    def k_f(torque0: float, slip_per_n: float, force_lin: float = 30.0) -> float:
+        dt, r, w = 0.002, 0.1, 10.0
+        est = PoseEstimator(r, 0.65, 0.681, rate=500.0, history_s=0.25, force_lin=force_lin)
+        est.reset(0.0, 0.0, 0.0)
+        x = 0.0
+        for k in range(10001):
+            t = k * dt
+            T = torque0 + 1.5 * math.sin(2.0 * math.pi * 0.5 * t)
+            F = (T - est.mu_w * w) / r
+            v = r * w * (1.0 - slip_per_n * F)
+            x += v * dt
+            est.propagate(t, dt, w, w, 0.0, T, T)
+            if k % 50 == 0:
+                est.correct_gnss(t, x, 0.0, v, 0.0)
+        return est.speed_force
+
+    learnt = k_f(1.0, 0.002)  # F from -10 to 20 N
+    assert 0.0015 < learnt < 0.0025
+    # F from 30 to 60 N: beyond force_lin p_f is 0 (but for the low-pass's first ticks)
+    assert abs(k_f(5.0, 0.01)) < 2e-5
+    assert k_f(5.0, 0.01, force_lin=100.0) > 0.005
