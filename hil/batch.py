@@ -487,7 +487,8 @@ def est_propagate(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, dt: 
     es[E_CP] += ap
     es[E_X] += dx + ax
     es[E_Y] += dy + ay
-    es[E_PHI] = wrap_angle(phi + w * dt + ap)
+    ph = phi + w * dt + ap
+    es[E_PHI] = ph if -math.pi < ph <= math.pi else wrap_angle(ph)
     es[E_VX], es[E_VY], es[E_W] = v, vy, w
     A = ek[0]
     th = A[2]

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 
-from tmrctl.firmware.control.robot import icr_offset, wrap_angle
+from tmrctl.firmware.control.robot import G, wrap_angle
 
 
 class WheelSpeedTracker:
@@ -67,6 +67,8 @@ class WheelSpeedTracker:
         return self.w
 
 
+_PI = math.pi
+
 # the error state of the filter, in this order
 _X, _Y, _P, _U, _K, _KW, _KF = range(7)
 _N = 7
@@ -86,7 +88,10 @@ def _ftp(P: list[list[float]], G: list[tuple[int, list[tuple[int, float]]]]
     for i in range(_N):
         fi, oi = FP[i], out[i]
         for j, g in G:
-            oi[j] += sum(v * fi[k] for k, v in g)
+            acc = 0  # as sum() (no generator per entry: the fusion's cost)
+            for k, v in g:
+                acc += v * fi[k]
+            oi[j] += acc
     return out
 
 
@@ -117,7 +122,8 @@ class PoseEstimator:
                  "speed_rw", "turn_rw", "odo_along", "odo_across", "yaw_rel", "odo_turn",
                  "side_rel", "_fix_var", "odo_acc", "_ve_f", "_acc_err", "force_rw",
                  "force_sd", "speed_force", "J", "mu_w", "force_lp", "_f_l", "_f_r",
-                 "_w_l", "_w_r", "_dt_c", "_g_lp", "_jdt", "_fm", "force_lin", "slip_out")
+                 "_w_l", "_w_r", "_dt_c", "_g_lp", "_jdt", "_fm", "force_lin", "slip_out",
+                 "_eps_d", "_eps_lim", "_blend_a")
 
     HIST = 128  # the shortest pose history, ticks
     NOISE_KEYS = ("pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
@@ -139,6 +145,9 @@ class PoseEstimator:
                  min_course_speed: float = 0.1, blend_time: float = 0.1,
                  history_s: float = 0.0, rate: float = 500.0) -> None:
         self.r, self.b, self.L, self.mu_t = r, b, L, mu_t
+        # eq 2 (robot.icr_offset) per tick, inline: its denominator and limit
+        self._eps_d = 2.0 * mu_t * G
+        self._eps_lim = 0.5 * L * 0.999
         self.has_gyro = has_gyro
         self.pos_sigma, self.vel_sigma, self.heading_sigma = pos_sigma, vel_sigma, heading_sigma
         self._fix_var = pos_sigma * pos_sigma  # this fix's position variance, m^2
@@ -157,7 +166,7 @@ class PoseEstimator:
         self._f_l = self._f_r = 0.0  # r F per track, low-passed, N m
         self._w_l = self._w_r = 0.0  # the sprocket speeds of the last tick
         self._dt_c = -1.0  # the dt the two values below are for
-        self._g_lp = self._jdt = 0.0
+        self._g_lp = self._jdt = self._blend_a = 0.0
         self._ve_f = 0.0  # the encoder speed at the last fusion
         self._acc_err = 0.0  # odo_acc x the encoder acceleration of the last interval, m/s
         self.latency, self.min_course_speed = latency, min_course_speed
@@ -240,6 +249,7 @@ class PoseEstimator:
             self._dt_c = dt
             self._g_lp = 1.0 - math.exp(-2.0 * math.pi * self.force_lp * dt)
             self._jdt = self.J / dt
+            self._blend_a = dt / self.blend_time if dt < self.blend_time else 1.0
         # the tractive force per track times r (eq 13), low-passed against the speed
         # tracker's noise (the drives' lag, 2 ms, is well inside the low-pass);
         # p_f = -(r/2) sum abs(w_i) F_i: v_x's share per unit k_f
@@ -248,10 +258,15 @@ class PoseEstimator:
         fl += g * (T_l - jdt * (w_l - self._w_l) - mw * w_l - fl)
         fr = self._f_r
         fr += g * (T_r - jdt * (w_r - self._w_r) - mw * w_r - fr)
-        self._f_l, self._f_r, self._w_l, self._w_r = fl, fr, w_l, w_r
+        self._f_l = fl
+        self._f_r = fr
+        self._w_l = w_l
+        self._w_r = w_r
         fm = self._fm
-        out = 1.0 if fl > fm or fl < -fm or fr > fm or fr < -fm else 0.0
-        pf = 0.0 if out else -0.5 * (abs(w_l) * fl + abs(w_r) * fr)
+        if fl > fm or fl < -fm or fr > fm or fr < -fm:
+            out, pf = 1.0, 0.0
+        else:
+            out, pf = 0.0, -0.5 * (abs(w_l) * fl + abs(w_r) * fr)
         if gyro is not None and self.has_gyro:
             w = gyro - self.gyro_bias
             dth = -dt  # d phi / d u: the bias enters with -1
@@ -261,13 +276,18 @@ class PoseEstimator:
             dth = we * dt  # d phi / d u: the steering efficiency scales the encoder rate
         fw = abs(w)
         v = ve * (self.speed_scale + self.speed_turn * fw) + self.speed_force * pf
-        vym = -w * icr_offset(v, w, self.L, self.mu_t)  # eqs 2 and 8
+        if self.mu_t <= 0.0:  # eqs 2 and 8, as robot.icr_offset
+            vym = -w * 0.0
+        else:
+            eps = self.L * v * fw / self._eps_d
+            lim = self._eps_lim
+            vym = -w * (lim if eps > lim else (-lim if eps < -lim else eps))
         vy = vym
         c, s = math.cos(self.phi), math.sin(self.phi)
         dx = (v * c - vy * s) * dt
         dy = (v * s + vy * c) * dt
         # GNSS corrections are blended in over blend_time instead of applied as steps
-        a = dt / self.blend_time if dt < self.blend_time else 1.0
+        a = self._blend_a
         ax, ay, ap = a * self._pend_x, a * self._pend_y, a * self._pend_p
         self._pend_x -= ax
         self._pend_y -= ay
@@ -277,7 +297,8 @@ class PoseEstimator:
         self._cum_p += ap
         self.x += dx + ax
         self.y += dy + ay
-        self.phi = wrap_angle(self.phi + w * dt + ap)
+        ph = self.phi + w * dt + ap
+        self.phi = ph if -_PI < ph <= _PI else wrap_angle(ph)
         self.v_x, self.v_y, self.w = v, vy, w
         A = self._acc
         th = A[2]
@@ -407,9 +428,21 @@ class PoseEstimator:
         refused if gate > 0 and nu^2 > gate^2 S."""
         P = self.P
         hs = [(j, hj) for j, hj in enumerate(h) if hj != 0.0]
-        ph = [sum(Pi[j] * hj for j, hj in hs) for Pi in P]
-        S = sum(hj * ph[j] for j, hj in hs) + rr
-        nu -= sum(hj * d[j] for j, hj in hs)  # what the corrections so far already explain
+        # the sums as sum() forms them, without a generator each (the fusion's cost)
+        ph = []
+        for Pi in P:
+            acc = 0
+            for j, hj in hs:
+                acc += Pi[j] * hj
+            ph.append(acc)
+        S = 0
+        for j, hj in hs:
+            S += hj * ph[j]
+        S += rr
+        acc = 0
+        for j, hj in hs:
+            acc += hj * d[j]
+        nu -= acc  # what the corrections so far already explain
         if gate > 0.0 and nu * nu > gate * gate * S:
             return False
         for i in range(_N):
