@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 
-from tmrctl.firmware.control.robot import icr_offset, wrap_angle
+from tmrctl.firmware.control.robot import G, wrap_angle
 
 
 class WheelSpeedTracker:
@@ -29,13 +29,17 @@ class WheelSpeedTracker:
 
     ``theta`` is kept one sample step ahead (forward Euler); when the step changes, that
     prediction is moved to the new step's end, so unequal steps give no false error.
+
+    ``rate`` is the angle estimate's own rate over the last step, ``w + l1 e``: the speed
+    without the loop's lag behind an acceleration (``w`` lags by ``l1 / l2`` = 9 ms at
+    150 rad/s), noisier, and its integral follows the measured angle. The odometry uses it.
     """
 
-    __slots__ = ("bandwidth", "theta", "w", "_dt", "_l1", "_l2", "_started")
+    __slots__ = ("bandwidth", "theta", "w", "rate", "_dt", "_l1", "_l2", "_started")
 
     def __init__(self, bandwidth: float = 150.0) -> None:
         self.bandwidth = bandwidth
-        self.theta = self.w = 0.0
+        self.theta = self.w = self.rate = 0.0
         self._dt = -1.0
         self._l1 = self._l2 = 0.0
         self._started = False
@@ -57,14 +61,17 @@ class WheelSpeedTracker:
             wb = min(self.bandwidth, 0.3 / dt)  # discrete stability
             self._l1, self._l2 = 1.4 * wb, wb * wb
         e = theta - self.theta
-        self.theta += dt * (self.w + self._l1 * e)
+        self.rate = self.w + self._l1 * e
+        self.theta += dt * self.rate
         self.w += dt * self._l2 * e
         return self.w
 
 
+_PI = math.pi
+
 # the error state of the filter, in this order
-_X, _Y, _P, _U, _K, _KW = range(6)
-_N = 6
+_X, _Y, _P, _U, _K, _KW, _KF = range(7)
+_N = 7
 
 
 def _ftp(P: list[list[float]], G: list[tuple[int, list[tuple[int, float]]]]
@@ -81,7 +88,10 @@ def _ftp(P: list[list[float]], G: list[tuple[int, list[tuple[int, float]]]]
     for i in range(_N):
         fi, oi = FP[i], out[i]
         for j, g in G:
-            oi[j] += sum(v * fi[k] for k, v in g)
+            acc = 0  # as sum() (no generator per entry: the fusion's cost)
+            for k, v in g:
+                acc += v * fi[k]
+            oi[j] += acc
     return out
 
 
@@ -110,24 +120,34 @@ class PoseEstimator:
                  "gnss_v_enc", "_hn", "_last_fix", "P", "_t_f", "_a_f", "_acc",
                  "pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
                  "speed_rw", "turn_rw", "odo_along", "odo_across", "yaw_rel", "odo_turn",
-                 "side_rel", "_fix_var", "odo_acc", "_ve_f", "_acc_err")
+                 "side_rel", "_fix_var", "odo_acc", "_ve_f", "_acc_err", "force_rw",
+                 "force_sd", "speed_force", "J", "mu_w", "force_lp", "_f_l", "_f_r",
+                 "_w_l", "_w_r", "_dt_c", "_g_lp", "_jdt", "_fm", "force_lin", "slip_out",
+                 "_eps_d", "_eps_lim", "_blend_a")
 
     HIST = 128  # the shortest pose history, ticks
     NOISE_KEYS = ("pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
                   "speed_rw", "turn_rw", "odo_along", "odo_across", "yaw_rel",
-                  "odo_turn", "side_rel", "odo_acc")
+                  "odo_turn", "side_rel", "odo_acc", "force_rw", "force_sd", "force_lp",
+                  "force_lin", "slip_out")
     """The filter's noise settings: constructor keywords and estimator.* config keys."""
 
     def __init__(self, r: float, b: float, L: float, has_gyro: bool = True,
                  mu_t: float = 0.5, *, pos_sigma: float = 0.01, vel_sigma: float = 0.02,
-                 heading_sigma: float = 0.005, gyro_arw: float = 3e-4, bias_rw: float = 1e-4,
-                 speed_rw: float = 0.005, turn_rw: float = 0.003,
-                 odo_along: float = 0.005,
-                 odo_across: float = 0.002, yaw_rel: float = 0.1, odo_turn: float = 0.02,
-                 side_rel: float = 0.1, odo_acc: float = 0.1, latency: float = 0.05,
+                 heading_sigma: float = 0.005, gyro_arw: float = 3e-4, bias_rw: float = 3e-5,
+                 speed_rw: float = 0.0003, turn_rw: float = 0.0003,
+                 odo_along: float = 0.0005,
+                 odo_across: float = 0.001, yaw_rel: float = 0.1, odo_turn: float = 0.005,
+                 side_rel: float = 0.1, odo_acc: float = 0.1, force_rw: float = 5e-5,
+                 force_sd: float = 0.002, force_lp: float = 10.0, force_lin: float = 30.0,
+                 slip_out: float = 0.5, J: float = 0.05, mu_w: float = 0.05,
+                 latency: float = 0.05,
                  min_course_speed: float = 0.1, blend_time: float = 0.1,
                  history_s: float = 0.0, rate: float = 500.0) -> None:
         self.r, self.b, self.L, self.mu_t = r, b, L, mu_t
+        # eq 2 (robot.icr_offset) per tick, inline: its denominator and limit
+        self._eps_d = 2.0 * mu_t * G
+        self._eps_lim = 0.5 * L * 0.999
         self.has_gyro = has_gyro
         self.pos_sigma, self.vel_sigma, self.heading_sigma = pos_sigma, vel_sigma, heading_sigma
         self._fix_var = pos_sigma * pos_sigma  # this fix's position variance, m^2
@@ -136,6 +156,17 @@ class PoseEstimator:
         self.odo_along, self.odo_across, self.yaw_rel = odo_along, odo_across, yaw_rel
         self.odo_turn, self.side_rel = odo_turn, side_rel
         self.odo_acc = odo_acc
+        # the slip's growth with the tractive force (k_f, slip per newton): the force per
+        # track from eq 13 with the nominal drive, F = (T - J w' - mu_w w) / r
+        self.force_rw, self.force_sd, self.force_lp = force_rw, force_sd, force_lp
+        self.J, self.mu_w = J, mu_w
+        self.force_lin, self.slip_out = force_lin, slip_out
+        self._fm = force_lin * r  # as a torque, N m
+        self.speed_force = 0.0  # k_f, 1/N
+        self._f_l = self._f_r = 0.0  # r F per track, low-passed, N m
+        self._w_l = self._w_r = 0.0  # the sprocket speeds of the last tick
+        self._dt_c = -1.0  # the dt the two values below are for
+        self._g_lp = self._jdt = self._blend_a = 0.0
         self._ve_f = 0.0  # the encoder speed at the last fusion
         self._acc_err = 0.0  # odo_acc x the encoder acceleration of the last interval, m/s
         self.latency, self.min_course_speed = latency, min_course_speed
@@ -153,14 +184,16 @@ class PoseEstimator:
         self._cum_x = self._cum_y = self._cum_p = 0.0  # corrections applied so far
         # odometry integrals since the start, for the transition matrix (section 9):
         # D_x, D_y, Theta, int Theta dx, int Theta dy, E_x, E_y, W_x, W_y,
-        # int (v w)^2 dt, int v_y^2 dt (for the process noise)
-        self._acc = [0.0] * 11
+        # int (v w)^2 dt, int v_y^2 dt (for the process noise), F_x, F_y, the distance
+        # driven beyond the slip model's force range
+        self._acc = [0.0] * 14
         # the pose history must reach back past the largest latency a fix can have, at
         # the inner rate: at 4 kHz 128 ticks are 32 ms, less than the F9P's 50 ms
         n = max(self.HIST, int(math.ceil(rate * history_s)) + 1)
         self._hn = n
-        # each entry: (t, x, y, phi, v_enc, vy_model, cum_x, cum_y, cum_p, abs(w), *acc)
-        self._ring: list[tuple[float, ...]] = [(0.0,) * 21] * n
+        # each entry: (t, x, y, phi, v_enc, vy_model, cum_x, cum_y, cum_p, abs(w), p_f,
+        # out of the force range (1/0), *acc)
+        self._ring: list[tuple[float, ...]] = [(0.0,) * 26] * n
         self._hi = 0
         self._n = 0
         self.fixes = 0
@@ -189,6 +222,7 @@ class PoseEstimator:
         P[_K][_K] = 0.05 ** 2
         # a random walk of 0 freezes that coefficient at 0 (the model without it)
         P[_KW][_KW] = 0.05 ** 2 if self.turn_rw > 0.0 else 0.0
+        P[_KF][_KF] = self.force_sd ** 2
 
     def reset(self, x: float, y: float, phi: float, heading_known: bool = True) -> None:
         """Start from a known pose (the simulator knows it; the robot does not)."""
@@ -198,7 +232,7 @@ class PoseEstimator:
         self.P[_P][_P] = 0.02 ** 2 if heading_known else math.pi ** 2
 
     def propagate(self, t: float, dt: float, w_l: float, w_r: float,
-                  gyro: float | None = None) -> None:
+                  gyro: float | None = None, T_l: float = 0.0, T_r: float = 0.0) -> None:
         """Dead-reckon one inner step from sprocket speeds and the gyro (if any).
 
         The pose reached is the one of t, the time the speeds were measured (the step
@@ -206,9 +240,33 @@ class PoseEstimator:
         and the controller compares it with the reference of t. (Taken as the pose of
         t + dt it would lead the reference by v dt, and the robot lag by as much: 3 mm
         at 1.56 m/s and 500 Hz.)
+
+        ``T_l``, ``T_r`` are the torques commanded over the step (the last tick's command).
         """
         r = self.r
         ve = 0.5 * r * (w_l + w_r)  # eq 14: the zero-slip speed
+        if dt != self._dt_c:
+            self._dt_c = dt
+            self._g_lp = 1.0 - math.exp(-2.0 * math.pi * self.force_lp * dt)
+            self._jdt = self.J / dt
+            self._blend_a = dt / self.blend_time if dt < self.blend_time else 1.0
+        # the tractive force per track times r (eq 13), low-passed against the speed
+        # tracker's noise (the drives' lag, 2 ms, is well inside the low-pass);
+        # p_f = -(r/2) sum abs(w_i) F_i: v_x's share per unit k_f
+        g, jdt, mw = self._g_lp, self._jdt, self.mu_w
+        fl = self._f_l
+        fl += g * (T_l - jdt * (w_l - self._w_l) - mw * w_l - fl)
+        fr = self._f_r
+        fr += g * (T_r - jdt * (w_r - self._w_r) - mw * w_r - fr)
+        self._f_l = fl
+        self._f_r = fr
+        self._w_l = w_l
+        self._w_r = w_r
+        fm = self._fm
+        if fl > fm or fl < -fm or fr > fm or fr < -fm:
+            out, pf = 1.0, 0.0
+        else:
+            out, pf = 0.0, -0.5 * (abs(w_l) * fl + abs(w_r) * fr)
         if gyro is not None and self.has_gyro:
             w = gyro - self.gyro_bias
             dth = -dt  # d phi / d u: the bias enters with -1
@@ -217,14 +275,19 @@ class PoseEstimator:
             w = we * self.yaw_scale
             dth = we * dt  # d phi / d u: the steering efficiency scales the encoder rate
         fw = abs(w)
-        v = ve * (self.speed_scale + self.speed_turn * fw)
-        vym = -w * icr_offset(v, w, self.L, self.mu_t)  # eqs 2 and 8
+        v = ve * (self.speed_scale + self.speed_turn * fw) + self.speed_force * pf
+        if self.mu_t <= 0.0:  # eqs 2 and 8, as robot.icr_offset
+            vym = -w * 0.0
+        else:
+            eps = self.L * v * fw / self._eps_d
+            lim = self._eps_lim
+            vym = -w * (lim if eps > lim else (-lim if eps < -lim else eps))
         vy = vym
         c, s = math.cos(self.phi), math.sin(self.phi)
         dx = (v * c - vy * s) * dt
         dy = (v * s + vy * c) * dt
         # GNSS corrections are blended in over blend_time instead of applied as steps
-        a = dt / self.blend_time if dt < self.blend_time else 1.0
+        a = self._blend_a
         ax, ay, ap = a * self._pend_x, a * self._pend_y, a * self._pend_p
         self._pend_x -= ax
         self._pend_y -= ay
@@ -234,7 +297,8 @@ class PoseEstimator:
         self._cum_p += ap
         self.x += dx + ax
         self.y += dy + ay
-        self.phi = wrap_angle(self.phi + w * dt + ap)
+        ph = self.phi + w * dt + ap
+        self.phi = ph if -_PI < ph <= _PI else wrap_angle(ph)
         self.v_x, self.v_y, self.w = v, vy, w
         A = self._acc
         th = A[2]
@@ -251,9 +315,13 @@ class PoseEstimator:
         vw = ve * w
         A[9] += vw * vw * dt
         A[10] += vym * vym * dt
+        A[11] += pf * c * dt
+        A[12] += pf * s * dt
+        if out:
+            A[13] += abs(ve) * dt
         i = self._hi
         self._ring[i] = (t, self.x, self.y, self.phi, ve, vym, self._cum_x, self._cum_y,
-                         self._cum_p, fw, *A)
+                         self._cum_p, fw, pf, out, *A)
         self._hi = (i + 1) % self._hn
         if self._n < self._hn:
             self._n += 1
@@ -283,7 +351,7 @@ class PoseEstimator:
         n, h, ring = self._n, self._hn, self._ring
         if n == 0:
             return (t, self.x, self.y, self.phi, 0.0, 0.0, self._cum_x, self._cum_y,
-                    self._cum_p, 0.0, *self._acc)
+                    self._cum_p, 0.0, 0.0, 0.0, *self._acc)
         newer = ring[(self._hi - 1) % h]
         if newer[0] <= t:
             return newer
@@ -304,9 +372,9 @@ class PoseEstimator:
         dx, dy = a1[0] - a0[0], a1[1] - a0[1]
         th0 = a0[2]
         return [(_X, [(_P, -dy), (_U, -((a1[4] - a0[4]) - th0 * dy)), (_K, a1[5] - a0[5]),
-                      (_KW, a1[7] - a0[7])]),
+                      (_KW, a1[7] - a0[7]), (_KF, a1[11] - a0[11])]),
                 (_Y, [(_P, dx), (_U, (a1[3] - a0[3]) - th0 * dx), (_K, a1[6] - a0[6]),
-                      (_KW, a1[8] - a0[8])]),
+                      (_KW, a1[8] - a0[8]), (_KF, a1[12] - a0[12])]),
                 (_P, [(_U, a1[2] - th0)])]
 
     def _predict_cov(self, t: float, acc: tuple[float, ...], ve: float) -> None:
@@ -335,6 +403,10 @@ class PoseEstimator:
             c, s = dx / dist, dy / dist
         else:
             c, s = 1.0, 0.0
+        # beyond the force range (the start's 45 % slip) the slip is unknown, up to
+        # slip_out of the distance so driven, along the track
+        qo = (self.slip_out * (acc[13] - a0[13])) ** 2 / tau
+        qa += qo
         P[_X][_X] += (qa * c * c + qc * s * s) * tau
         P[_Y][_Y] += (qa * s * s + qc * c * c) * tau
         P[_X][_Y] += (qa - qc) * c * s * tau
@@ -347,6 +419,7 @@ class PoseEstimator:
         P[_U][_U] += self.bias_rw ** 2 * tau if self.has_gyro else 1e-6 * tau
         P[_K][_K] += self.speed_rw ** 2 * tau
         P[_KW][_KW] += self.turn_rw ** 2 * tau
+        P[_KF][_KF] += self.force_rw ** 2 * tau
         self.P = P
 
     def _update(self, d: list[float], h: list[float], nu: float, rr: float,
@@ -355,9 +428,21 @@ class PoseEstimator:
         refused if gate > 0 and nu^2 > gate^2 S."""
         P = self.P
         hs = [(j, hj) for j, hj in enumerate(h) if hj != 0.0]
-        ph = [sum(Pi[j] * hj for j, hj in hs) for Pi in P]
-        S = sum(hj * ph[j] for j, hj in hs) + rr
-        nu -= sum(hj * d[j] for j, hj in hs)  # what the corrections so far already explain
+        # the sums as sum() forms them, without a generator each (the fusion's cost)
+        ph = []
+        for Pi in P:
+            acc = 0
+            for j, hj in hs:
+                acc += Pi[j] * hj
+            ph.append(acc)
+        S = 0
+        for j, hj in hs:
+            S += hj * ph[j]
+        S += rr
+        acc = 0
+        for j, hj in hs:
+            acc += hj * d[j]
+        nu -= acc  # what the corrections so far already explain
         if gate > 0.0 and nu * nu > gate * gate * S:
             return False
         for i in range(_N):
@@ -396,7 +481,7 @@ class PoseEstimator:
         px = hst[1] + self._cum_x - hst[6] + self._pend_x
         py = hst[2] + self._cum_y - hst[7] + self._pend_y
         pp = wrap_angle(hst[3] + self._cum_p - hst[8] + self._pend_p)
-        acc = hst[10:]
+        acc = hst[12:]
         if (t_fix, e, n) == self._last_fix:
             # the same epoch again, now with its heading (a heading sentence or frame that
             # arrived after the epoch's GGA): its position is in already, take the heading
@@ -471,24 +556,25 @@ class PoseEstimator:
         for dx, dy in pos:
             if dx is None:
                 continue
-            self._update(d, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0], dx, rp)
-            self._update(d, [0.0, 1.0, 0.0, 0.0, 0.0, 0.0], dy, rp)
+            self._update(d, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dx, rp)
+            self._update(d, [0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0], dy, rp)
         if vel is not None:
             v_e, v_n, c, s = vel
-            ve, vym, fw = hst[4], hst[5], hst[9]
-            bx = ve * (self.speed_scale + self.speed_turn * fw)
+            ve, vym, fw, pf = hst[4], hst[5], hst[9], hst[10]
+            bx = ve * (self.speed_scale + self.speed_turn * fw) + self.speed_force * pf
             by = vym
             # in the body frame of the heading believed at t_fix, where the model's errors
             # are independent: along, the slip's, across, eq 8's
             zx, zy = c * v_e + s * v_n, -s * v_e + c * v_n
             rv = self.vel_sigma ** 2
             aq = self._acc_err
-            rx = rv + (self.odo_turn * ve * fw) ** 2 + aq * aq
+            rx = rv + (self.odo_turn * ve * fw) ** 2 + aq * aq + (self.slip_out * ve *
+                                                                  hst[11]) ** 2
             ry = rv + (self.side_rel * vym) ** 2
-            self._update(d, [0.0, 0.0, -by, 0.0, ve, ve * fw], zx - bx, rx, 5.0)
-            self._update(d, [0.0, 0.0, bx, 0.0, 0.0, 0.0], zy - by, ry, 5.0)
+            self._update(d, [0.0, 0.0, -by, 0.0, ve, ve * fw, pf], zx - bx, rx, 5.0)
+            self._update(d, [0.0, 0.0, bx, 0.0, 0.0, 0.0, 0.0], zy - by, ry, 5.0)
         if dpsi is not None:
-            self._update(d, [0.0, 0.0, 1.0, 0.0, 0.0, 0.0], dpsi, self.heading_sigma ** 2,
+            self._update(d, [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0], dpsi, self.heading_sigma ** 2,
                          5.0)
         # carry the correction from t_fix to now through the odometry since
         dn = d[:]
@@ -503,6 +589,7 @@ class PoseEstimator:
             self.yaw_scale = min(1.5, max(0.3, self.yaw_scale + dn[_U]))
         self.speed_scale = min(1.5, max(0.2, self.speed_scale + dn[_K]))
         self.speed_turn = min(0.5, max(-0.5, self.speed_turn + dn[_KW]))
+        self.speed_force = min(0.05, max(-0.01, self.speed_force + dn[_KF]))
 
     def _heading_cov(self, sigma: float) -> None:
         """The heading uncorrelated with the rest, of standard deviation sigma."""
