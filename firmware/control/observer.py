@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import math
 
+_exp = math.exp
+
 
 class SlipObserver:
     """Estimate the longitudinal slip of both tracks (eqs 14-29)."""
@@ -60,17 +62,24 @@ class SlipObserver:
         if not self._started:
             self.v_f, self.w_f, self.vb_f, self.wb_f = v_x, w, vb, wb
             self._started = True
+        k = self.kappa
         if dt != self._dt:
             self._dt = dt
-            self._alpha = 1.0 - math.exp(-self.kappa * dt)
-        a = self._alpha
-        dv, dw = v_x - self.v_f, w - self.w_f
-        dvb, dwb = vb - self.vb_f, wb - self.wb_f
-        self.v_f += a * dv
-        self.w_f += a * dw
-        self.vb_f += a * dvb
-        self.wb_f += a * dwb
-        k = self.kappa
+            self._alpha = a = 1.0 - _exp(-k * dt)
+        else:
+            a = self._alpha
+        v_f = self.v_f
+        w_f = self.w_f
+        vb_f = self.vb_f
+        wb_f = self.wb_f
+        dv = v_x - v_f
+        dw = w - w_f
+        dvb = vb - vb_f
+        dwb = wb - wb_f
+        self.v_f = v_f = v_f + a * dv
+        self.w_f = w_f = w_f + a * dw
+        self.vb_f = vb_f = vb_f + a * dvb
+        self.wb_f = wb_f = wb_f + a * dwb
         # eq 28: zeta = kappa (X - X_f) - U_f, with U_f = kappa (Xbar - Xbar_f)
         self.zeta_v = k * (dv - dvb)
         self.zeta_w = k * (dw - dwb)
@@ -83,12 +92,12 @@ class SlipObserver:
             return self.s_l, self.s_r
         hb = 0.5 * b
         lo, hi, hold = self.s_min, self.s_max, self.hold_speed
-        den = self.vb_f - hb * self.wb_f
+        den = vb_f - hb * wb_f
         if abs(den) > hold:
-            s = 1.0 - (self.v_f - hb * self.w_f) / den
+            s = 1.0 - (v_f - hb * w_f) / den
             self.s_l = lo if s < lo else (hi if s > hi else s)
-        den = self.vb_f + hb * self.wb_f
+        den = vb_f + hb * wb_f
         if abs(den) > hold:
-            s = 1.0 - (self.v_f + hb * self.w_f) / den
+            s = 1.0 - (v_f + hb * w_f) / den
             self.s_r = lo if s < lo else (hi if s > hi else s)
         return self.s_l, self.s_r

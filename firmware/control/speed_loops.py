@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import math
 
+_sqrt = math.sqrt
+
 
 class SpeedLoop:
     """Common state of a wheel-speed loop."""
@@ -64,15 +66,20 @@ class SuperTwistingSpeedLoop(SpeedLoop):
 
     def update(self, t: float, dt: float, w_ref: float, dw_ref: float, w: float) -> float:
         """One inner step; returns the torque command (N m), limited."""
-        if dt != self._dt:
+        if dt != self._dt:  # (the measured dt: a new one most ticks in real time)
             self._dt = dt
-            self._inv_delta = 1.0 / self.boundary_layer(dt)
+            # 1 / boundary_layer(dt), inline: max(delta_s, mu4 (dt + lag) / (0.5 J))
+            bl = self.mu4 * (dt + self.lag) / (0.5 * self.J)
+            ds = self.delta_s
+            self._inv_delta = inv_delta = 1.0 / (bl if bl > ds else ds)
+        else:
+            inv_delta = self._inv_delta
         e = w - w_ref
         self.e = e
-        z = e * self._inv_delta
+        z = e * inv_delta
         sat = 1.0 if z > 1.0 else (-1.0 if z < -1.0 else z)
         J = self.J
-        T = (J * (dw_ref - self.mu1 * math.sqrt(abs(e)) * sat + self.mu2 * self.x2)
+        T = (J * (dw_ref - self.mu1 * _sqrt(abs(e)) * sat + self.mu2 * self.x2)
              + self.mu_w * w - self.mu4 * sat)
         tm = self.t_max
         zi = e * self._inv_delta_i

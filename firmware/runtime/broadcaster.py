@@ -26,6 +26,8 @@ from tmrctl.firmware.io.telemetry import (
 )
 from tmrctl.firmware.safety.supervisor import State
 
+_DISARMED = State.DISARMED  # (a global: an Enum class attribute lookup is slow)
+
 log = logging.getLogger("tmrctl.run")
 
 
@@ -67,7 +69,7 @@ class Broadcaster:
             # the same story at a tenth of the log (/tick and /input, which the replay
             # tools re-run from, stay at the full rate)
             self._raw_k += 1
-            self.publish_raw(t, state is not State.DISARMED
+            self.publish_raw(t, state is not _DISARMED
                              or self._raw_k % self._raw_idle_every == 0)
 
     def publish_raw(self, t: float, blocks: bool = True) -> None:

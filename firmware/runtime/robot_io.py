@@ -22,6 +22,7 @@ from typing import Any
 from tmrctl.firmware.config import Config
 from tmrctl.firmware.control.step import StepInput, StepOutput
 from tmrctl.firmware.devices.gnss.quality import Quality, quality_from_name
+from tmrctl.firmware.devices.plc.blocks import ST_BRAKE, ST_DRIVE_READY, ST_ESTOP, ST_WATCHDOG
 from tmrctl.firmware.safety.supervisor import SupervisorInputs
 
 NAN = math.nan
@@ -80,11 +81,15 @@ class RobotIO:
         plc.read(now)
         if self.lockstep:
             self._barrier(now)
-        inp, sin = self.inp, self.sin
-        inp.t, inp.dt = t, dt
-        inp.theta_l, inp.theta_r = enc.theta_l, enc.theta_r
+        inp = self.inp
+        sin = self.sin
+        inp.t = t
+        inp.dt = dt
+        inp.theta_l = enc.theta_l
+        inp.theta_r = enc.theta_r
         inp.theta_dt = enc.take_sample()  # the card's clock, not the tick's (realtime.md)
-        inp.gyro = enc.yaw_rate if enc.gyro_fresh(now) else None
+        # enc.gyro_fresh(now), inline (as the ages below: attribute arithmetic each tick)
+        inp.gyro = enc.yaw_rate if now - enc.gyro_arrival <= enc.stale_after_s else None
         inp.fix = False
         self._fix_t_before = self.fix_t
         if gnss is not None:
@@ -95,7 +100,7 @@ class RobotIO:
         if field.ntrip:
             sin.correction_age_s = field.age(t)
         # encoder data age judged by arrival (see _encoder_age), inline: it runs every tick
-        age = enc.age(now)
+        age = now - enc.arrival  # enc.age(now)
         n = enc.samples
         if n == 0:
             sin.encoder_age_s = age  # nothing arrived yet (inf)
@@ -108,17 +113,18 @@ class RobotIO:
             seen = self._enc_empty_reads * self.period
             sin.encoder_age_s = seen if seen < age else age
         sin.encoder_distrusted = enc.distrusted(now)
-        st = plc.status
+        flags = plc.status.flags  # the STATUS bits (PlcStatus's properties, inline)
         # the link counts as lost when the exchanges failed for link_grace (a reconnect
         # after one slow reply is not a loss; time the loop was away, trying nothing, does
         # not count), or when the PLC's own watchdog cut the drives while we were driving
         # (outside the reset pulse that arming sends)
-        if plc.link_up:
+        link_up = plc.link_up
+        if link_up:
             self._plc_fail_t = math.inf
         elif self._plc_fail_t == math.inf:
             self._plc_fail_t = now
         resetting = now < self._reset_until
-        tripped = st.watchdog_tripped
+        tripped = (flags & ST_WATCHDOG) != 0
         if tripped and now < self._reset_grace_until and not resetting \
                 and now >= self._reset_until + 0.05:
             # the PLC takes a reset only on a rising edge and with a moving life counter: a
@@ -128,10 +134,10 @@ class RobotIO:
         self.resetting = resetting
         tripped = tripped and not resetting and now >= self._reset_grace_until and enabled
         sin.plc_link_up = now - self._plc_fail_t <= self.link_grace and not tripped
-        sin.plc_estop = st.estop_active
-        sin.plc_drive_ready = st.drive_ready
-        sin.brake_engaged = st.brake_engaged
-        inp.drives_reachable = plc.link_up
+        sin.plc_estop = (flags & ST_ESTOP) != 0
+        sin.plc_drive_ready = (flags & ST_DRIVE_READY) != 0
+        sin.brake_engaged = (flags & ST_BRAKE) != 0
+        inp.drives_reachable = link_up
         return inp, sin
 
     def _read_gnss(self, now: float, t: float, t0_clock: float, inp: StepInput,

@@ -59,6 +59,7 @@ from tmrctl.firmware.safety.supervisor import (
 )
 
 log = logging.getLogger("tmrctl.run")
+_perf_counter = time.perf_counter
 
 def build_devices(cfg: Config, clock: Any = time.monotonic,
                   lockstep: bool = False) -> dict[str, Any]:
@@ -312,9 +313,10 @@ class Service:
         if self.t0_clock is None:
             self.t0_clock = 0.0 if self.lockstep else now
         self.t = now - self.t0_clock
-        gap = now - self._prev_now if self._prev_now == self._prev_now else 0.0
+        prev = self._prev_now
+        gap = now - prev if prev == prev else 0.0
         self._prev_now = now
-        self.sin.loop_gap_s = gap
+        self.io.sin.loop_gap_s = gap  # (self.sin, without the property call)
         if gap > self._stall_report_s:
             self._loop_stall(gap)
         self.tick(now, dt)
@@ -339,10 +341,15 @@ class Service:
         tracking error and the torque saturation, outputs of the control it permits. A
         NaN the controllers produce from a finite estimate is zeroed by the step's guard
         and judged by the supervisor in the same tick as well."""
-        pc = time.perf_counter
+        pc = _perf_counter
         c0 = pc()
-        io, stack, sup, op, t = self.io, self.stack, self.sup, self.operator, self.t
-        wire0 = io.plc.wire_s
+        io = self.io
+        stack = self.stack
+        sup = self.sup
+        op = self.operator
+        t = self.t
+        plc = io.plc
+        wire0 = plc.wire_s
         inp, sin = io.read(now, t, dt, self.t0_clock, sup.output.enable)     # read
         op.before_step(t, now, inp)
         c1 = pc()
@@ -365,7 +372,7 @@ class Service:
         io.write(now, out, cmd.enable, release)                                # write
         c3 = pc()
         self.broadcaster.publish(t, inp, out, sup.state)                       # publish
-        self._last_costs = (c1 - c0, c2 - c1, c3 - c2, io.plc.wire_s - wire0)
+        self._last_costs = (c1 - c0, c2 - c1, c3 - c2, plc.wire_s - wire0)
 
     def _drain_events(self) -> None:
         self.broadcaster.drain_events(self.sup)
@@ -462,7 +469,7 @@ class Service:
                 self._publish_timing()
             # the watchdog is the loop's health, not the robot's state: pinged while the
             # loop runs on time, also latched in SAFE_STOP or FAULT and while shutting down
-            if self.sin.loop_gap_s <= self.limits.loop_stall_limit_s:
+            if self.io.sin.loop_gap_s <= self.limits.loop_stall_limit_s:
                 self.notifier.watchdog()
             if self.stop_requested and not shutting:
                 shutting = True

@@ -130,6 +130,11 @@ class State(enum.Enum):
     FAULT = "FAULT"
     COMMISSIONING = "COMMISSIONING"  # jog, encoder check, torque test (safety/commissioning.py)
 
+    # Enum's own __hash__ is a Python call (hash of the name); the identity hash is C and
+    # as good for members that are singletons (set iteration order of states is
+    # arbitrary either way: the name's hash is salted per process)
+    __hash__ = object.__hash__
+
 
 class Mode(enum.IntEnum):
     """What the loop does with the torque commands."""
@@ -161,6 +166,12 @@ _ENABLE = {
     State.FAULT: False,
     State.COMMISSIONING: True,
 }
+# the members the per-tick comparisons use, as module globals: ``State.X`` is an Enum class
+# attribute lookup (about 0.15 us each on CPython 3.11, several a tick)
+_STARTING, _RUNNING, _DEGRADED, _FAULT, _CONTROLLED_STOP = (
+    State.STARTING, State.RUNNING, State.DEGRADED, State.FAULT, State.CONTROLLED_STOP)
+_ZERO_TORQUE = Mode.ZERO_TORQUE
+
 _ACTIVE = frozenset({State.ARMED, State.RUNNING, State.DEGRADED, State.CONTROLLED_STOP,
                      State.COMMISSIONING})
 _TORQUE = frozenset({State.RUNNING, State.DEGRADED, State.CONTROLLED_STOP,
@@ -359,11 +370,11 @@ class Supervisor:
         else:
             self._still_since = _NAN
 
-        if state is State.STARTING:
+        if state is _STARTING:
             if enc_ok and inputs.plc_link_up:
                 self._transition(t, State.DISARMED, "first fresh encoder data and PLC status")
         elif not inputs.plc_link_up:
-            if state is not State.FAULT:
+            if state is not _FAULT:
                 self._transition(t, State.FAULT, "PLC link lost")
         elif state in _ACTIVE:
             te = inputs.tracking_error_m
@@ -397,12 +408,12 @@ class Supervisor:
                 )
             elif not inputs.plc_drive_ready:
                 self._transition(t, State.SAFE_STOP, "drive not ready (PLC status)")
-            elif state is State.RUNNING or state is State.DEGRADED:
+            elif state is _RUNNING or state is _DEGRADED:
                 self._check_running(t, inputs, state)
-            if self.state is State.CONTROLLED_STOP:
+            if self.state is _CONTROLLED_STOP:
                 self._stop_phases(t, inputs)
 
-        if self._stop_trigger_t == self._stop_trigger_t and self.output.mode is Mode.ZERO_TORQUE:
+        if self._stop_trigger_t == self._stop_trigger_t and self.output.mode is _ZERO_TORQUE:
             self._record_stop(t)
         return self.output
 
@@ -448,7 +459,7 @@ class Supervisor:
         )
         corr_age = inputs.correction_age_s
         corr_lost = not (corr_age <= lim.max_correction_age_s)
-        if state is State.RUNNING:
+        if state is _RUNNING:
             if gnss_ok and corr_lost:
                 # RTK expected but its corrections stopped: the fix will decay; warn now,
                 # the fix-quality rules stop the robot if and when the fix gets too bad

@@ -54,10 +54,8 @@ import can
 from tmrctl.firmware.devices.base import DeviceError, HardwareComponent, Health, register
 from tmrctl.firmware.devices.encoder.frames import (
     BAD_FRAME,
-    CAN_EFF_FLAG,
     CAN_EFF_MASK,
     CAN_ERR_FLAG,
-    CAN_RTR_FLAG,
     FrameReader,
     frame_reader,
     open_bus,
@@ -89,6 +87,9 @@ BAD_REASONS = ("malformed", "speed", "time_backwards")
 _DBC_NAMES = {"counts": "ENCODER_COUNTS", "status": "ENCODER_STATUS", "gyro": "GYRO"}
 _M32 = 0xFFFFFFFF
 _M24 = 0xFFFFFF
+_QUAD_ERRORS = LEFT_QUAD_ERROR | RIGHT_QUAD_ERROR
+_TAU = math.tau
+_OK, _DEGRADED, _LOST = Health.OK, Health.DEGRADED, Health.LOST
 
 
 def _crc8_table() -> tuple[int, ...]:
@@ -124,11 +125,6 @@ def dbc_ids(path: str | None = None) -> dict[str, int]:
         return {key: db.get_message_by_name(name).frame_id for key, name in _DBC_NAMES.items()}
     except Exception as exc:  # noqa: BLE001 - report any DBC problem the same way
         raise DeviceError(f"encoder card: cannot read frame ids from DBC {file}: {exc}") from exc
-
-
-def _signed32(d: int) -> int:
-    d &= _M32
-    return d - 0x100000000 if d & 0x80000000 else d
 
 
 @register("encoder", "can_card")
@@ -260,6 +256,9 @@ class EncoderCard(HardwareComponent):
         self._max_counts_per_us = (None if max_wheel_speed is None else
                                    max_wheel_speed * speed_margin * counts_per_rev
                                    / math.tau * 1e-6)
+        k = self._max_counts_per_us  # the budget's refill rate and cap (see _implausible)
+        self._count_rate = None if k is None else k * 1e6
+        self._budget_cap = None if k is None else k * 1e6 * BUDGET_S
         self.bad_burst = bad_burst
         self.bad_window_s = float(bad_window_s)
         self._reader: FrameReader | None = None
@@ -451,30 +450,31 @@ class EncoderCard(HardwareComponent):
         if reader is None:
             self.health = Health.LOST
             return
-        recv = reader.recv
+        recv, on_frame = reader.recv, self._on_frame
         try:
             for _ in range(self.max_frames_per_read):
                 frame = recv()
                 if frame is None:
                     break
-                self._on_frame(frame[0], frame[1], now)
+                can_id, data = frame
+                on_frame(can_id, data, now)
             else:
                 self.drain_limited += 1
         except Exception as exc:  # noqa: BLE001 - never raise into the loop
             self._on_bus_error(exc, now)
-            self.health = Health.LOST
+            self.health = _LOST
             return
         self._update_health(now)
 
     def _update_health(self, now: float) -> None:
         age = now - self.arrival
         if age > self.lost_after_s:
-            self.health = Health.LOST
+            self.health = _LOST
         elif (age > self.stale_after_s or self.status & ENCODER_FAULTS
               or now < self._distrust_until):
-            self.health = Health.DEGRADED
+            self.health = _DEGRADED
         else:
-            self.health = Health.OK
+            self.health = _OK
 
     def _on_bus_error(self, exc: Exception, now: float) -> None:
         self.bus_errors += 1
@@ -520,26 +520,24 @@ class EncoderCard(HardwareComponent):
         tap = self.raw_tap
         if tap is not None:  # raw traffic for the log (the loop drains it)
             tap.append((can_id & CAN_EFF_MASK, data))
-        if can_id == BAD_FRAME:
+        # our ids first: they are 11-bit, so a match has no flag bits and is no BAD_FRAME
+        # (the same outcome as checking those first, with one comparison a frame)
+        if can_id == self._id_counts:
+            kind = 0
+        elif can_id == self._id_status:
+            kind = 1
+        elif can_id == self._id_gyro:
+            kind = 2
+        elif can_id == BAD_FRAME:
             self._bad("malformed", now)
             return
-        if can_id & CAN_ERR_FLAG:
+        elif can_id & CAN_ERR_FLAG:
             self.error_frames += 1
             return
-        if can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG):
+        else:  # extended, remote, or an id not ours
             self.foreign_frames += 1
             return
-        fid = can_id
-        if fid == self._id_counts:
-            kind = 0
-        elif fid == self._id_status:
-            kind = 1
-        elif fid == self._id_gyro:
-            kind = 2
-        else:
-            self.foreign_frames += 1
-            return
-        if len(data) != 8:
+        if len(data) != 8:  # what makes the payload unpacks below safe
             self._bad("malformed", now)
             return
         self.frames += 1
@@ -561,26 +559,35 @@ class EncoderCard(HardwareComponent):
 
     def _on_status(self, data: bytes, now: float) -> None:
         ts, seq, status, crc, temp = STATUS_FRAME.unpack(data)
-        if self._have_status:
+        if not self._have_status:
+            self._have_status = True
+        else:
             gap = (seq - self.seq) & 0xFF
-            if gap == 0 and ts == self._last_status_ts:
-                self.duplicates += 1  # a repeated cycle: no new information
-                self._pending = None
-                return
-            self.lost += (gap - 1) & 0xFF
-        self._have_status = True
+            if gap != 1:  # (the usual next cycle: nothing lost, no duplicate)
+                if gap == 0 and ts == self._last_status_ts:
+                    self.duplicates += 1  # a repeated cycle: no new information
+                    self._pending = None
+                    return
+                self.lost += (gap - 1) & 0xFF
         self.seq = seq
         self._last_status_ts = ts
         self.status = status
         self.temperature_c = temp
-        if status & (LEFT_QUAD_ERROR | RIGHT_QUAD_ERROR):
+        if status & _QUAD_ERRORS:
             self.quad_errors += 1
-        pending, self._pending = self._pending, None
-        if pending is None or crc8_j1850(pending) != crc:
+        pending = self._pending
+        self._pending = None
+        if pending is None:
             self.unpaired += 1  # this cycle's COUNTS was lost: no motion from it
             return
+        # crc8_j1850 of the 8-byte COUNTS payload (_on_counts takes no other size), unrolled
+        t = _CRC8_TABLE
+        b0, b1, b2, b3, b4, b5, b6, b7 = pending
+        if t[t[t[t[t[t[t[t[0xFF ^ b0] ^ b1] ^ b2] ^ b3] ^ b4] ^ b5] ^ b6] ^ b7] ^ 0xFF != crc:
+            self.unpaired += 1  # a COUNTS not of this cycle: no motion from it
+            return
         raw_l, raw_r = COUNTS_FRAME.unpack(pending)
-        reset_now = bool(status & CARD_RESET)
+        reset_now = (status & CARD_RESET) != 0
         if not self._have_sample:
             self.count_l = self.sign_l * raw_l
             self.count_r = self.sign_r * raw_r
@@ -589,15 +596,18 @@ class EncoderCard(HardwareComponent):
             self._budget_t = now
             self._budget = math.inf  # capped at the first step
         else:
-            dts = _signed32(ts - self._raw_ts)
+            d = (ts - self._raw_ts) & _M32  # as a signed 32-bit step (three a frame)
+            dts = d - 0x100000000 if d & 0x80000000 else d
             if reset_now and not self._reset_flag:
                 # The card restarted: keep the counts continuous, bridge the clock with
                 # the host's arrival times.
                 self.card_resets += 1
                 self.card_time_us += max(1, round((now - self.arrival) * 1e6))
             else:
-                dl = _signed32(raw_l - self.raw_l)
-                dr = _signed32(raw_r - self.raw_r)
+                d = (raw_l - self.raw_l) & _M32
+                dl = d - 0x100000000 if d & 0x80000000 else d
+                d = (raw_r - self.raw_r) & _M32
+                dr = d - 0x100000000 if d & 0x80000000 else d
                 why = self._implausible(dts, dl, dr, now)
                 if why is None:
                     self.count_l += self.sign_l * dl
@@ -616,8 +626,8 @@ class EncoderCard(HardwareComponent):
         self.raw_r = raw_r
         self._raw_ts = ts
         cpr = self.counts_per_rev
-        self.theta_l = math.tau * self.count_l / cpr
-        self.theta_r = math.tau * self.count_r / cpr
+        self.theta_l = _TAU * self.count_l / cpr
+        self.theta_r = _TAU * self.count_r / cpr
         self.card_time = self.card_time_us * TIMESTAMP_SCALE
         self.arrival = now
         self.samples += 1
@@ -629,11 +639,17 @@ class EncoderCard(HardwareComponent):
         k = self._max_counts_per_us
         if k is None:
             return None
-        step = max(dl, -dl, dr, -dr)
+        a = dl if dl >= 0 else -dl
+        b = dr if dr >= 0 else -dr
+        step = a if a >= b else b  # max(|dl|, |dr|)
         if step > k * dts + 2.0:  # +2: quantisation of both ends of the step
             return "speed"
-        rate = k * 1e6  # counts per second of host time
-        budget = min(rate * BUDGET_S, self._budget + (now - self._budget_t) * rate)
+        # refilled at the limit's counts per second of host time, holding BUDGET_S of it:
+        # min(cap, refilled)
+        budget = self._budget + (now - self._budget_t) * self._count_rate
+        cap = self._budget_cap
+        if not budget < cap:
+            budget = cap
         self._budget_t = now
         if step > budget + 2.0:
             self._budget = budget

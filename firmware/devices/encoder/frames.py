@@ -51,6 +51,7 @@ BAD_FRAME = -1  # can_id of a datagram that is not a frame
 CAN_MTU = 16
 CANFD_MTU = 72
 _CAN_HEADER = struct.Struct("=IB")  # can_id, len (then 3 bytes, then data at offset 8)
+_DONTWAIT = socket.MSG_DONTWAIT
 
 Frame = tuple[int, bytes]
 
@@ -93,21 +94,16 @@ class BusFrameReader(FrameReader):
 class _SocketFrameReader(FrameReader):
     """Reads a duplicate of python-can's socket with MSG_DONTWAIT.
 
-    The duplicate has Python's default (blocking) mode, so ``recv_into`` never waits
-    first, whatever timeout python-can set on its own socket object; both share the
-    kernel socket, so no frame is seen twice."""
+    The duplicate has Python's default (blocking) mode, so ``recv_into`` with
+    MSG_DONTWAIT (BlockingIOError: no frame) never waits first, whatever timeout
+    python-can set on its own socket object; both share the kernel socket, so no frame
+    is seen twice."""
 
     def __init__(self, sock: socket.socket, size: int) -> None:
         self._sock = socket.socket(fileno=os.dup(sock.fileno()))
         self._buf = bytearray(size)
         self._view = memoryview(self._buf)
         self._size = size
-
-    def _read(self) -> int:
-        try:
-            return self._sock.recv_into(self._buf, self._size, socket.MSG_DONTWAIT)
-        except BlockingIOError:
-            return -1
 
     def close(self) -> None:
         self._view.release()
@@ -123,8 +119,9 @@ class SocketcanFrameReader(_SocketFrameReader):
         super().__init__(sock, CANFD_MTU)
 
     def recv(self) -> Frame | None:
-        n = self._read()
-        if n < 0:
+        try:  # _read, inline: it runs for every frame and once more per tick
+            n = self._sock.recv_into(self._buf, self._size, _DONTWAIT)
+        except BlockingIOError:
             return None
         if n != CAN_MTU and n != CANFD_MTU:
             return (BAD_FRAME, bytes(self._view[:n]))
@@ -147,29 +144,33 @@ class UdpMulticastFrameReader(_SocketFrameReader):
         self._fd = fd
 
     def recv(self) -> Frame | None:
+        sock, buf, size, view = self._sock, self._buf, self._size, self._view
         while True:
-            n = self._read()
-            if n < 0:
+            try:  # _read, inline: it runs for every frame and once more per tick
+                n = sock.recv_into(buf, size, _DONTWAIT)
+            except BlockingIOError:
                 return None
             try:
-                d = self._unpackb(self._view[:n])
+                d = self._unpackb(view[:n])
                 if not self._fd and d.get("is_fd"):
                     continue  # what python-can does on a bus without FD
                 aid, ext, data = d["arbitration_id"], d["is_extended_id"], d["data"]
                 if not 0 <= aid <= (CAN_EFF_MASK if ext else 0x7FF):
-                    return (BAD_FRAME, bytes(self._view[:n]))  # python-can's check refuses it
+                    return (BAD_FRAME, bytes(view[:n]))  # python-can's check refuses it
                 if type(data) is not bytes:
                     # bytes(N) of an int N would be N zero bytes: only a byte string or a
                     # list of byte values (what pack_message may carry) is a payload
                     if type(data) is not list or len(data) > 64:
-                        return (BAD_FRAME, bytes(self._view[:n]))
+                        return (BAD_FRAME, bytes(view[:n]))
                     data = bytes(data)  # ValueError/TypeError unless all are 0..255 ints
                 if len(data) > 64:
-                    return (BAD_FRAME, bytes(self._view[:n]))
-                return (socketcan_id(aid, ext, d["is_remote_frame"], d["is_error_frame"]),
-                        data)
+                    return (BAD_FRAME, bytes(view[:n]))
+                # socketcan_id, inline (the flags' truth, as there)
+                return ((aid | (CAN_EFF_FLAG if ext else 0)
+                         | (CAN_RTR_FLAG if d["is_remote_frame"] else 0)
+                         | (CAN_ERR_FLAG if d["is_error_frame"] else 0)), data)
             except Exception:  # noqa: BLE001 - any undecodable datagram is one bad frame
-                return (BAD_FRAME, bytes(self._view[:n]))
+                return (BAD_FRAME, bytes(view[:n]))
 
 
 # Linux socket options the socket module does not name (linux/in.h, linux/in6.h).

@@ -274,6 +274,8 @@ class UbxFrame(NamedTuple):
 
 
 # '$' followed by printable ASCII other than '$'.
+# Health members as globals: an Enum class attribute lookup is slow, and read() runs a tick
+_OK, _DEGRADED, _LOST = Health.OK, Health.DEGRADED, Health.LOST
 _LINE = re.compile(rb"\$[\x20-\x23\x25-\x7e]*")
 _SENTENCE = re.compile(rb"\$([^*]*)\*([0-9A-Fa-f]{2})")
 _ADDRESS = re.compile(r"[A-Z0-9]{2,16}")
@@ -1144,14 +1146,14 @@ class GnssReceiver(HardwareComponent):
             self.usable = fresh and fix.quality >= self.min_quality
             last_rx = self._last_rx
             if not self._link_up or last_rx is None or now - last_rx > self.lost_timeout:
-                self.health = Health.LOST
+                self.health = _LOST
             elif self.usable:
-                self.health = Health.OK
+                self.health = _OK
             else:
-                self.health = Health.DEGRADED
+                self.health = _DEGRADED
         except Exception:  # never raise into the loop
             self.usable = False
-            self.health = Health.LOST
+            self.health = _LOST
 
     def write(self, now: float) -> None:
         """Nothing to send from the loop: the receiver is configured at start

@@ -30,6 +30,9 @@ from typing import Any
 
 from tmrctl.firmware.devices.base import DeviceError, HardwareComponent, Health
 
+_perf_counter = time.perf_counter
+_OK, _DEGRADED = Health.OK, Health.DEGRADED
+
 # --------------------------------------------------------------------------- layout
 
 
@@ -234,10 +237,17 @@ def _f32(x: float) -> float:
 
 def pack_command_into(buf: bytearray, cmd: PlcCommand, offset: int = 0) -> None:
     """Encode ``cmd`` into ``buf`` (COMMAND_SIZE bytes at ``offset``)."""
-    COMMAND_STRUCT.pack_into(
-        buf, offset, cmd.flags, cmd.pc_life & 0xFFFF, _f32(float(cmd.torque_l)),
-        _f32(float(cmd.torque_r)), cmd.seq & 0xFFFFFFFF,
-    )
+    # cmd.flags and _f32 inline, in the same order (this runs every tick)
+    flags = ((CMD_ENABLE if cmd.enable else 0) | (CMD_BRAKE_RELEASE if cmd.brake_release else 0)
+             | (CMD_RESET_FAULTS if cmd.reset_faults else 0))
+    pc_life = cmd.pc_life & 0xFFFF
+    tl = float(cmd.torque_l)
+    if not -_FLT_MAX <= tl <= _FLT_MAX:
+        tl = _f32(tl)
+    tr = float(cmd.torque_r)
+    if not -_FLT_MAX <= tr <= _FLT_MAX:
+        tr = _f32(tr)
+    COMMAND_STRUCT.pack_into(buf, offset, flags, pc_life, tl, tr, cmd.seq & 0xFFFFFFFF)
 
 
 def pack_command(cmd: PlcCommand) -> bytes:
@@ -541,14 +551,14 @@ class PlcAdapterBase(HardwareComponent):
             self.command_errors += 1
             self.last_error = f"command not encodable: {exc!r}"
             return
-        t0 = time.perf_counter()
+        t0 = _perf_counter()
         try:
             self._status_next = self._send_command(client, self._cmd_buf)
         except Exception as exc:  # noqa: BLE001 - any failure drops the link
-            self.wire_s += time.perf_counter() - t0
+            self.wire_s += _perf_counter() - t0
             self._drop(exc)
             return
-        self.rtt_write_s = rtt = time.perf_counter() - t0
+        self.rtt_write_s = rtt = _perf_counter() - t0
         self.wire_s += rtt
         self.writes += 1
         self._link_worked = True
@@ -562,11 +572,11 @@ class PlcAdapterBase(HardwareComponent):
             return
         data = self._status_next
         self._status_next = None
-        t0 = time.perf_counter()
+        t0 = _perf_counter()
         try:
             if data is None:
                 data = self._fetch_status(client)
-                self.rtt_read_s = rtt = time.perf_counter() - t0
+                self.rtt_read_s = rtt = _perf_counter() - t0
                 self.wire_s += rtt
             else:  # no request now: the write's round trip carried it
                 self.rtt_read_s = 0.0
@@ -574,7 +584,7 @@ class PlcAdapterBase(HardwareComponent):
                 raise DeviceError(f"status block of {len(data)} bytes, want {STATUS_SIZE}")
         except Exception as exc:  # noqa: BLE001 - any failure drops the link
             if data is None:  # the request failed: its wait was on the wire
-                self.wire_s += time.perf_counter() - t0
+                self.wire_s += _perf_counter() - t0
             self._drop(exc)
             return
         self.status_raw = data
@@ -582,13 +592,13 @@ class PlcAdapterBase(HardwareComponent):
         self.reads += 1
         self._status_t = now
         self._link_worked = True
-        if st.plc_life != self._plc_life_seen:
-            self._plc_life_seen = st.plc_life
+        life = st.plc_life
+        if life != self._plc_life_seen:
+            self._plc_life_seen = life
             self._plc_life_t = now
-        self.plc_alive = now - self._plc_life_t <= self.plc_stale_s
-        self.seq_lag = (self.command.seq - st.seq_echo) & 0xFFFFFFFF
-        ok = self.plc_alive and self.seq_lag <= self.max_seq_lag
-        self.health = Health.OK if ok else Health.DEGRADED
+        self.plc_alive = alive = now - self._plc_life_t <= self.plc_stale_s
+        self.seq_lag = lag = (self.command.seq - st.seq_echo) & 0xFFFFFFFF
+        self.health = _OK if alive and lag <= self.max_seq_lag else _DEGRADED
 
     # ----------------------------------------------------------------- internals
     def _adopt(self) -> Any:
