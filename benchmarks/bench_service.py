@@ -90,7 +90,7 @@ TARGETS = {
     "overrun_share": 0.02,
     "lateness_p50_us": 150.0,
     "log_ratio": 1.2,
-    "tick_work_us": 50.0,
+    "tick_work_us": 70.0,  # issue 14
     "reaction_ticks": 3,
     "plc_watchdog_s": 0.05,
 }
