@@ -167,7 +167,7 @@ _ENABLE = {
     State.COMMISSIONING: True,
 }
 # the members the per-tick comparisons use, as module globals: ``State.X`` is an Enum class
-# attribute lookup (about 0.15 us each on CPython 3.11, several a tick)
+# attribute lookup, many times dearer than a global's (docs/service.md, issue 14)
 _STARTING, _RUNNING, _DEGRADED, _FAULT, _CONTROLLED_STOP = (
     State.STARTING, State.RUNNING, State.DEGRADED, State.FAULT, State.CONTROLLED_STOP)
 _ZERO_TORQUE = Mode.ZERO_TORQUE
