@@ -521,7 +521,7 @@ class EncoderCard(HardwareComponent):
         if tap is not None:  # raw traffic for the log (the loop drains it)
             tap.append((can_id & CAN_EFF_MASK, data))
         # our ids first: they are 11-bit, so a match has no flag bits and is no BAD_FRAME
-        # (the same outcome as checking those first, with one comparison a frame)
+        # (the same outcome as checking those first, in fewer comparisons a frame)
         if can_id == self._id_counts:
             kind = 0
         elif can_id == self._id_status:

@@ -119,7 +119,7 @@ class SocketcanFrameReader(_SocketFrameReader):
         super().__init__(sock, CANFD_MTU)
 
     def recv(self) -> Frame | None:
-        try:  # _read, inline: it runs for every frame and once more per tick
+        try:  # no helper call: this runs for every frame and once more a tick
             n = self._sock.recv_into(self._buf, self._size, _DONTWAIT)
         except BlockingIOError:
             return None
@@ -146,7 +146,7 @@ class UdpMulticastFrameReader(_SocketFrameReader):
     def recv(self) -> Frame | None:
         sock, buf, size, view = self._sock, self._buf, self._size, self._view
         while True:
-            try:  # _read, inline: it runs for every frame and once more per tick
+            try:  # no helper call: this runs for every frame and once more a tick
                 n = sock.recv_into(buf, size, _DONTWAIT)
             except BlockingIOError:
                 return None
