@@ -85,11 +85,13 @@ def test_any_block_unpacks_to_in_range_fields(status_raw, command_raw):
     for v in (s.plc_life, s.flags, s.fault_code):
         assert 0 <= v <= 0xFFFF
     assert 0 <= s.seq_echo <= 0xFFFFFFFF
-    for v in (s.torque_l, s.torque_r, s.speed_l, s.speed_r, s.dc_bus_v):
+    floats = (s.torque_l, s.torque_r, s.speed_l, s.speed_r, s.dc_bus_v, s.torque_limit)
+    for v in floats:
         assert isinstance(v, float)
     again = pack_status(s)  # re-packs to the same block (the spare word is zeroed)
-    if all(math.isfinite(v) for v in (s.torque_l, s.torque_r, s.speed_l, s.speed_r,
-                                       s.dc_bus_v)):
+    # a NaN re-packs as the quiet NaN (a signalling one's bits are not kept), so only
+    # blocks of finite floats compare byte for byte
+    if all(math.isfinite(v) for v in floats):
         assert again[:6] + again[8:] == status_raw[:6] + status_raw[8:]
     c = unpack_command_into(command_raw, PlcCommand())
     assert 0 <= c.pc_life <= 0xFFFF and 0 <= c.seq <= 0xFFFFFFFF
