@@ -2,9 +2,21 @@
 
 from __future__ import annotations
 
+import json
+import os
 import sys
 
 from tmrctl.firmware.cli import args as cliargs
+
+DELEGATED = {"record": "tmrctl.host.recorder.record", "replay": "tmrctl.host.analysis.replay",
+             "report": "tmrctl.host.analysis.report", "run": "tmrctl.firmware.runtime.service",
+             "config": "tmrctl.firmware.cli.config_check", "hil": "tmrctl.hil.bench",
+             "demo": "tmrctl.host.demo", "campaign": "tmrctl.host.campaign.command",
+             "tune": "tmrctl.host.campaign.tune"}
+# run as a program, these end without the interpreter's teardown: once a demo has
+# written its results, freeing matplotlib, scipy and numpy module by module only delays
+# the prompt (a few tenths of a second)
+EXIT_AT_ONCE = ("demo",)
 
 
 def _delegate(module: str, argv: list[str]) -> int:
@@ -14,8 +26,44 @@ def _delegate(module: str, argv: list[str]) -> int:
     return int(importlib.import_module(module).main(argv))
 
 
+def _exit_now(code: int) -> None:
+    """End the process with ``code`` once stdout and stderr are out."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more to say
+            pass
+    os._exit(code)
+
+
+def _preloaded(command: str) -> list[str] | None:
+    """``--preload COMMAND [LABEL]``: import the command's module now, then read its
+    arguments as one JSON line from stdin (None at EOF: the starter gave up). A caller
+    that knows the arguments only later (``tmrctl demo``: the service's endpoints come
+    from the bench) thereby has the imports done while it waits. LABEL is only shown by
+    ps (whose process this is)."""
+    import importlib
+
+    if command not in DELEGATED:
+        raise SystemExit(f"tmrctl: --preload: unknown command {command!r}")
+    importlib.import_module(DELEGATED[command])
+    line = sys.stdin.readline()
+    if not line:
+        return None
+    args = json.loads(line)
+    if not (isinstance(args, list) and all(isinstance(x, str) for x in args)):
+        raise SystemExit("tmrctl: --preload: expected a JSON list of strings on stdin")
+    return [command, *args]
+
+
 def main(argv: list[str] | None = None) -> int:
+    program = argv is None  # run as the program (not called from Python)
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--preload"] and len(argv) in (2, 3):  # internal: see _preloaded
+        preloaded = _preloaded(argv[1])
+        if preloaded is None:
+            return 0
+        argv = preloaded
     # tools with their own argument parsers
     if argv[:2] == ["probe", "gnss"]:
         return _delegate("tmrctl.firmware.cli.probe_gnss", argv[2:])
@@ -27,13 +75,11 @@ def main(argv: list[str] | None = None) -> int:
         return _delegate("tmrctl.firmware.cli.ctl", argv[1:])
     if argv[:1] == ["commission"]:
         return _delegate("tmrctl.firmware.cli.commission", argv[1:])
-    delegated = {"record": "tmrctl.host.recorder.record", "replay": "tmrctl.host.analysis.replay",
-                 "report": "tmrctl.host.analysis.report", "run": "tmrctl.firmware.runtime.service",
-                 "config": "tmrctl.firmware.cli.config_check", "hil": "tmrctl.hil.bench",
-                 "demo": "tmrctl.host.demo", "campaign": "tmrctl.host.campaign.command",
-                 "tune": "tmrctl.host.campaign.tune"}
-    if argv[:1] and argv[0] in delegated:
-        return _delegate(delegated[argv[0]], argv[1:])
+    if argv[:1] and argv[0] in DELEGATED:
+        code = _delegate(DELEGATED[argv[0]], argv[1:])
+        if program and argv[0] in EXIT_AT_ONCE:
+            _exit_now(code)
+        return code
 
     from tmrctl.host import simcmd
 

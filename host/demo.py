@@ -25,18 +25,15 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from tmrctl.firmware import config, metrics
+from tmrctl.firmware import config
 from tmrctl.firmware.cli import args as cliargs
 from tmrctl.firmware.config import Config
 from tmrctl.firmware.control import reference
-from tmrctl.firmware.io.telemetry import FLAG_RUNNING, FLAG_SATURATED
 from tmrctl.firmware.runtime.realtime import die_with_parent
 from tmrctl.hil import sim
-from tmrctl.hil.bench import (
+from tmrctl.hil.bench_api import (
     FAULTS,
     NTRIP_FAULTS,
     BenchError,
@@ -44,7 +41,13 @@ from tmrctl.hil.bench import (
     check_faults,
     service_overrides,
 )
-from tmrctl.host.log.mcap_log import iter_messages
+
+if TYPE_CHECKING:
+    import numpy as np
+
+# numpy, the log reader and the metrics are imported where they are used: the bench and
+# the service start as soon as the config is checked, and those imports follow while
+# they do (or during the lap, with the figures': _prewarm)
 
 FAULT_STATES = ("DEGRADED", "SAFE_STOP", "CONTROLLED_STOP", "FAULT")
 NORMAL_ENDS = ("shutdown", "trajectory done", "stop requested by operator")
@@ -141,8 +144,14 @@ def run_demo(cfg: Config, out: Path, lockstep: bool, faults: list[str],
     with open(bench_err, "w") as err_file:  # passed on if the bench fails
         bench = subprocess.Popen(bench_cmd, stdout=subprocess.PIPE, stderr=err_file, text=True,
                                  start_new_session=True, preexec_fn=die_with_parent())
-    svc: subprocess.Popen[str] | None = None
+    # the service's imports meanwhile: its arguments follow once the bench has said where
+    # its devices listen (--preload: the arguments come on stdin, then it runs as given)
+    svc: subprocess.Popen[str] | None = subprocess.Popen(
+        _tmrctl("--preload", "run", str(work)), stdin=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True, start_new_session=True, preexec_fn=die_with_parent())
     bench_out = ""
+    bench_ending = False  # lockstep: the bench has reported; it closes its devices
+    ok = False
     try:
         line = bench.stdout.readline() if bench.stdout else ""
         if not line:
@@ -161,11 +170,10 @@ def run_demo(cfg: Config, out: Path, lockstep: bool, faults: list[str],
             # service itself stalls 30-70 ms now and then on this VM: a loop stall cuts
             # the torque only just below the PLC's 50 ms watchdog, which would anyway
             svc_sets += ["safety.encoder_stale_ticks=10", "safety.loop_stall_limit=0.045"]
-        svc = subprocess.Popen(_tmrctl("run", "--config", os.devnull, *sum(
-            (["--set", s] for s in svc_sets), [])), stderr=subprocess.PIPE, text=True,
-            start_new_session=True, preexec_fn=die_with_parent())
+        _hand_over(svc, ["--config", os.devnull, *sum((["--set", s] for s in svc_sets), [])])
         if lockstep:
-            bench_out, _ = bench.communicate(timeout=bench_s * 20 + 120)
+            bench_out = _end_report(bench, bench_s * 20 + 120)
+            bench_ending = True
             _, err = svc.communicate(timeout=60)
         else:
             _wait_for_lap(work / "ctl.sock", lap, svc)
@@ -180,22 +188,79 @@ def run_demo(cfg: Config, out: Path, lockstep: bool, faults: list[str],
                   file=sys.stderr)
         if svc.returncode != 0:
             raise _failed("the service failed", svc.returncode, text=err or "")
+        ok = True
     finally:
         for p in (svc, bench):
-            if p is not None and p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGTERM)
-                    p.wait(10)
-                except (ProcessLookupError, subprocess.TimeoutExpired):
-                    os.killpg(p.pid, signal.SIGKILL)
-    end = _last_json(bench_out)
-    m = evaluate(cfg, out, truth, summary, end, work / "service_stderr.log")
+            if p is not None and p.poll() is None and not (p is bench and bench_ending and ok):
+                _kill(p)
+    try:
+        end = _last_json(bench_out)
+        m = evaluate(cfg, out, truth, summary, end, work / "service_stderr.log")
+    finally:
+        if bench_ending:  # it has closed its devices while the log was read
+            try:
+                bench.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                _kill(bench)
     m["bench_gnss"] = end.get("gnss", {})
     if lockstep:
         wall, ticks = end.get("loop_wall_s", math.nan), end.get("ticks", 0)
         # simulated seconds per wall second of the lockstep loop (start-up excluded)
         m["lockstep_speed"] = ticks / cfg.controller.inner_rate / wall if wall > 0 else 0.0
     return m
+
+
+def _kill(p: subprocess.Popen[str]) -> None:
+    """Stop a child's session: SIGTERM, then SIGKILL after 10 s."""
+    try:
+        os.killpg(p.pid, signal.SIGTERM)
+        p.wait(10)
+    except (ProcessLookupError, subprocess.TimeoutExpired):
+        try:
+            os.killpg(p.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+def _hand_over(svc: subprocess.Popen[str], args: list[str]) -> None:
+    """Give the preloaded service its arguments (BenchError if it is already gone)."""
+    assert svc.stdin is not None
+    try:
+        svc.stdin.write(json.dumps(args) + "\n")
+        svc.stdin.close()
+    except OSError:  # it died importing: say what it said
+        pass
+    svc.stdin = None  # closed: communicate() must not flush it
+    if svc.poll() is not None:
+        _, err = svc.communicate()
+        raise _failed("the service failed", svc.returncode, text=err or "")
+
+
+def _end_report(bench: subprocess.Popen[str], timeout: float) -> str:
+    """Lockstep: the bench's stdout up to its end report (the lap is over then; the
+    bench still closes its devices). subprocess.TimeoutExpired after ``timeout`` s."""
+    import threading
+
+    late = threading.Event()
+
+    def overdue() -> None:
+        late.set()
+        _kill(bench)
+
+    timer = threading.Timer(timeout, overdue)
+    timer.daemon = True
+    timer.start()
+    lines = []
+    try:
+        for line in bench.stdout or ():
+            lines.append(line)
+            if '"stopped"' in line and _last_json(line):
+                break
+    finally:
+        timer.cancel()
+    if late.is_set():
+        raise subprocess.TimeoutExpired(bench.args, timeout)
+    return "".join(lines)
 
 
 def _failed(what: str, code: int, err_path: Path | None = None, text: str = ""
@@ -279,6 +344,8 @@ def _findings(summ: dict[str, Any] | None, bench_end: dict[str, Any],
 def _load_truth(path: Path, bench_end: dict[str, Any]) -> tuple[Any, str]:
     """The bench's truth: its .npz, else the stream it left (the .npz could not be
     written: a full disk), with t0 from the bench's end line; (None, why) if neither."""
+    import numpy as np
+
     from tmrctl.hil.truthlog import load_part
 
     try:
@@ -298,6 +365,12 @@ def evaluate(cfg: Config, out: Path, truth_path: Path,
              stderr_path: Path | None = None) -> dict[str, Any]:
     """Metrics of a bench run: the service's log against the bench's true plant state.
     DemoFindings if the run left nothing to evaluate."""
+    import numpy as np
+
+    from tmrctl.firmware import metrics
+    from tmrctl.firmware.io.telemetry import FLAG_RUNNING, FLAG_SATURATED
+    from tmrctl.host.log.mcap_log import iter_messages
+
     bench_end = bench_end or {}
     summ, why_summ = _read_json(summary_path, "the service's summary")
     findings = _findings(summ, bench_end, stderr_path)
@@ -371,6 +444,8 @@ def outage_tracking(sig: dict[str, np.ndarray], t_svc: np.ndarray,
                     events: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Tracking error (true position against the reference) while corrections were
     lost: one entry per "corrections lost" DEGRADED spell (service time, s; error, m)."""
+    import numpy as np
+
     out = []
     for k, ev in enumerate(events):
         if not ev["reason"].startswith("corrections lost"):
