@@ -36,23 +36,32 @@ def _exit_now(code: int) -> None:
     os._exit(code)
 
 
-def _preloaded(command: str) -> list[str] | None:
+def _preloaded(command: str) -> list[str] | int:
     """``--preload COMMAND [LABEL]``: import the command's module now, then read its
-    arguments as one JSON line from stdin (None at EOF: the starter gave up). A caller
-    that knows the arguments only later (``tmrctl demo``: the service's endpoints come
-    from the bench) thereby has the imports done while it waits. LABEL is only shown by
-    ps (whose process this is)."""
+    arguments as one JSON line from stdin. A caller that knows the arguments only later
+    (``tmrctl demo``: the service's endpoints come from the bench) thereby has the
+    imports done while it waits. LABEL is only shown by ps (whose process this is).
+    Returns the full argv, or an exit code: 0 at EOF (the caller gave up), 2 on bad
+    input."""
     import importlib
 
     if command not in DELEGATED:
-        raise SystemExit(f"tmrctl: --preload: unknown command {command!r}")
-    importlib.import_module(DELEGATED[command])
+        print(f"tmrctl: error: --preload: unknown command {command!r}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(DELEGATED[command])
+    if hasattr(module, "preload"):  # what the command imports later, on first use
+        module.preload()
     line = sys.stdin.readline()
     if not line:
-        return None
-    args = json.loads(line)
+        return 0
+    try:
+        args = json.loads(line)
+    except ValueError:
+        args = None
     if not (isinstance(args, list) and all(isinstance(x, str) for x in args)):
-        raise SystemExit("tmrctl: --preload: expected a JSON list of strings on stdin")
+        print("tmrctl: error: --preload: expected the arguments as a JSON list of strings "
+              "on stdin", file=sys.stderr)
+        return 2
     return [command, *args]
 
 
@@ -61,8 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["--preload"] and len(argv) in (2, 3):  # internal: see _preloaded
         preloaded = _preloaded(argv[1])
-        if preloaded is None:
-            return 0
+        if isinstance(preloaded, int):
+            return preloaded
         argv = preloaded
     # tools with their own argument parsers
     if argv[:2] == ["probe", "gnss"]:

@@ -23,6 +23,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -47,7 +48,7 @@ if TYPE_CHECKING:
 
 # numpy, the log reader and the metrics are imported where they are used: the bench and
 # the service start as soon as the config is checked, and those imports follow while
-# they do (or during the lap, with the figures': _prewarm)
+# they do (or during the lap, with the figures': _Prewarm)
 
 FAULT_STATES = ("DEGRADED", "SAFE_STOP", "CONTROLLED_STOP", "FAULT")
 NORMAL_ENDS = ("shutdown", "trajectory done", "stop requested by operator")
@@ -193,6 +194,7 @@ def run_demo(cfg: Config, out: Path, lockstep: bool, faults: list[str],
         for p in (svc, bench):
             if p is not None and p.poll() is None and not (p is bench and bench_ending and ok):
                 _kill(p)
+    _Prewarm.hurry()  # the evaluation imports scipy: not behind an idle thread
     try:
         end = _last_json(bench_out)
         m = evaluate(cfg, out, truth, summary, end, work / "service_stderr.log")
@@ -239,8 +241,6 @@ def _hand_over(svc: subprocess.Popen[str], args: list[str]) -> None:
 def _end_report(bench: subprocess.Popen[str], timeout: float) -> str:
     """Lockstep: the bench's stdout up to its end report (the lap is over then; the
     bench still closes its devices). subprocess.TimeoutExpired after ``timeout`` s."""
-    import threading
-
     late = threading.Event()
 
     def overdue() -> None:
@@ -496,20 +496,51 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-figures", action="store_true")
 
 
-def _prewarm() -> None:
-    """Import what the evaluation and the figures need while the lap runs (the demo
-    itself only waits then): matplotlib and scipy take seconds to import."""
-    try:
-        import scipy.spatial  # noqa: F401 - metrics.path_errors
+class _Prewarm:
+    """Imports what the evaluation and the figures need (matplotlib and scipy take
+    seconds) in a thread while the lap runs and the demo only waits. The thread runs
+    SCHED_IDLE: it takes only CPU time that the bench, the service and the recorder
+    leave, and is raised to normal priority once the lap is over (hurry)."""
 
-        from tmrctl.host.analysis import figures  # noqa: F401 - matplotlib
-    except ImportError:  # reported where it is used
-        pass
+    thread: threading.Thread | None = None
+    tid = 0
+
+    @classmethod
+    def start(cls) -> None:
+        cls.thread = threading.Thread(target=cls._run, name="demo-prewarm", daemon=True)
+        cls.thread.start()
+
+    @classmethod
+    def _run(cls) -> None:
+        cls.tid = threading.get_native_id()
+        try:  # per thread (pid 0: the calling thread)
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except (AttributeError, OSError):
+            pass
+        try:
+            import scipy.spatial  # noqa: F401 - metrics.path_errors
+
+            from tmrctl.host.analysis import figures  # noqa: F401 - matplotlib
+        except ImportError:  # reported where it is used
+            pass
+
+    @classmethod
+    def hurry(cls) -> None:
+        """Normal priority from now on (what it imports is needed now)."""
+        if cls.thread is not None and cls.thread.is_alive() and cls.tid:
+            try:
+                os.sched_setscheduler(cls.tid, os.SCHED_OTHER, os.sched_param(0))
+            except (AttributeError, OSError):
+                pass
+
+    @classmethod
+    def join(cls) -> None:
+        cls.hurry()
+        if cls.thread is not None:
+            cls.thread.join()
 
 
 def main(argv: list[str] | None = None) -> int:
-    import threading
-
     from tmrctl.host.analysis.table import format_table
 
     ap = cliargs.ArgumentParser(prog="tmrctl demo", description=__doc__.splitlines()[0])
@@ -540,8 +571,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{cfg.sim.terrain}, {cfg.controller.type.upper()}, {mode}"
           + (f", faults {', '.join(a.fault)}" if a.fault else ""), flush=True)
     t0 = time.perf_counter()
-    warm = threading.Thread(target=_prewarm, name="demo-prewarm", daemon=True)
-    warm.start()
+    _Prewarm.start()
     try:
         m = run_demo(cfg, out, a.lockstep, a.fault, sets)
     except DemoFindings as e:
@@ -589,7 +619,7 @@ def main(argv: list[str] | None = None) -> int:
               + ", ".join(f"{x:.1f}" for x in m["safe_stop_latency_ms"]))
     print(f"lap: {m['sim_s']:.1f} s in {wall:.1f} s wall; log dropped {m['log_dropped']} "
           f"records")
-    warm.join()  # no import half done in another thread when the figures fork
+    _Prewarm.join()  # no import half done in another thread when the figures fork
     from tmrctl.host.analysis import figures
 
     try:

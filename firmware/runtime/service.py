@@ -215,7 +215,8 @@ class Service:
         if self._own_devices and self.gnss is not None:
             self.field.start()
 
-    def start_recorder(self) -> None:
+    def start_recorder(self, wait: bool = True) -> None:
+        """Start the MCAP recorder; ``wait``: until it has bound (else: await_recorder)."""
         svc = self.cfg.service
         if not svc.record or not svc.telemetry_socket:
             if svc.telemetry_udp:  # no local recorder: it records elsewhere
@@ -245,6 +246,15 @@ class Service:
         self.recmon.attach(self.recorder, status_r)
         log.info("recorder started (pid %d) -> %s; %s", self.recorder.pid, svc.log_dir,
                  pin_to_cpu(svc.recorder_cpu, self.recorder.pid, self._cpus))
+        self._meta_file = meta.name
+        if wait:
+            self.await_recorder()
+
+    def await_recorder(self) -> None:
+        """Wait (up to 5 s) for the recorder started to bind its socket."""
+        svc = self.cfg.service
+        if self.recorder is None:
+            return
         deadline = time.monotonic() + 5.0  # let it bind before the loop publishes
         while not os.path.exists(svc.telemetry_socket) and time.monotonic() < deadline:
             if self.recorder.poll() is not None:
@@ -253,9 +263,18 @@ class Service:
         self._check_recorder()
         # the recorder reads its metadata before it binds: no temp file is left behind
         # (a recorder still not bound has it removed at shutdown)
-        self._meta_file = meta.name
         if os.path.exists(svc.telemetry_socket) or self.recorder.poll() is not None:
             self._remove_meta()
+
+    def _stop_recorder(self) -> None:
+        """SIGTERM: it finishes its log and exits (killed after 10 s)."""
+        if self.recorder is not None:
+            self.recorder.send_signal(signal.SIGTERM)
+            try:
+                self.recorder.wait(10)
+            except subprocess.TimeoutExpired:
+                self.recorder.kill()
+        self._remove_meta()
 
     def _remove_meta(self) -> None:
         path, self._meta_file = getattr(self, "_meta_file", ""), ""
@@ -394,8 +413,13 @@ class Service:
                 op._preloaded[op.autostart] = op.loader.load_now(op.autostart)
             except LoadError as e:
                 raise DeviceError(f"service.autostart: {e}") from None
-        self.start_devices()
-        self.start_recorder()
+        self.start_recorder(wait=False)  # it starts up while the devices do
+        try:
+            self.start_devices()
+        except BaseException:
+            self._stop_recorder()
+            raise
+        self.await_recorder()
         if self.clock is None:  # bind only now: the bench starts stepping when we exist
             self.clock = SocketLockstepClock(self.cfg.service.lockstep_socket,
                                              self.period)
@@ -516,15 +540,30 @@ class Service:
             self.ctl.close()
         self.loader.close()
         self.telemetry.close()
-        if self.recorder is not None:
-            self.recorder.send_signal(signal.SIGTERM)
-            try:
-                self.recorder.wait(10)
-            except subprocess.TimeoutExpired:
-                self.recorder.kill()
-        self._remove_meta()
+        self._stop_recorder()
         if self.clock is not None:
             self.clock.close()
+
+
+def preload() -> None:
+    """``tmrctl --preload run``: import now what a start would import on first use (the
+    default PLC backend, the encoder card's, python-can's interfaces, the card's DBC)."""
+    import importlib
+
+    from tmrctl.firmware.devices.base import BUILTIN as DEVICES
+    from tmrctl.firmware.devices.encoder import can_card
+
+    for key in (("plc", "s7"), ("encoder", "can_card"), ("gnss", "nmea_serial")):
+        importlib.import_module(DEVICES[key])
+    for name in ("can.interfaces.socketcan", "can.interfaces.udp_multicast"):
+        try:
+            importlib.import_module(name)
+        except ImportError:  # loaded (and reported) by the bus when it is used
+            pass
+    try:
+        can_card.dbc_ids()
+    except DeviceError:  # said again, in its place, when the card is configured
+        pass
 
 
 def main(argv: list[str] | None = None) -> int:
