@@ -31,9 +31,7 @@ from typing import TYPE_CHECKING, Any
 from tmrctl.firmware import config
 from tmrctl.firmware.cli import args as cliargs
 from tmrctl.firmware.config import Config
-from tmrctl.firmware.control import reference
 from tmrctl.firmware.runtime.realtime import die_with_parent
-from tmrctl.hil import sim
 from tmrctl.hil.bench_api import (
     FAULTS,
     NTRIP_FAULTS,
@@ -46,9 +44,10 @@ from tmrctl.hil.bench_api import (
 if TYPE_CHECKING:
     import numpy as np
 
-# numpy, the log reader and the metrics are imported where they are used: the bench and
-# the service start as soon as the config is checked, and those imports follow while
-# they do (or during the lap, with the figures': _Prewarm)
+# numpy (the trajectory, the scenario), the log reader and the metrics are imported where
+# they are used: the bench and the service start importing as soon as the config is
+# read, and those imports follow while they do (or during the lap, with the figures':
+# _Prewarm)
 
 FAULT_STATES = ("DEGRADED", "SAFE_STOP", "CONTROLLED_STOP", "FAULT")
 NORMAL_ENDS = ("shutdown", "trajectory done", "stop requested by operator")
@@ -101,6 +100,8 @@ def run_demo(cfg: Config, out: Path, lockstep: bool, faults: list[str],
         d.mkdir(parents=True, exist_ok=True)
     for old in logs.glob("*.mcap"):
         old.unlink()
+    from tmrctl.firmware.control import reference
+
     tr = cfg.trajectory
     try:
         # the service's run: its soft start (trajectory.ramp_s) included
@@ -139,21 +140,16 @@ def run_demo(cfg: Config, out: Path, lockstep: bool, faults: list[str],
             lockstep_sets = [f"service.cpu={cpus[0]}", f"service.recorder_cpu={cpus[1]}"]
         # the bench's PLC takes the COMMAND write and the STATUS read in one go
         lockstep_sets.append("plc.one_exchange=true")
-    # own sessions (a Ctrl-C reaches the demo, which stops them in order), but they
-    # end with the demo if it is killed
     bench_err = work / "bench_stderr.log"
-    with open(bench_err, "w") as err_file:  # passed on if the bench fails
-        bench = subprocess.Popen(bench_cmd, stdout=subprocess.PIPE, stderr=err_file, text=True,
-                                 start_new_session=True, preexec_fn=die_with_parent())
-    # the service's imports meanwhile: its arguments follow once the bench has said where
-    # its devices listen (--preload: the arguments come on stdin, then it runs as given)
-    svc: subprocess.Popen[str] | None = subprocess.Popen(
-        _tmrctl("--preload", "run", str(work)), stdin=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True, start_new_session=True, preexec_fn=die_with_parent())
+    bench = _READY.pop(("hil", str(work)), None) or _preload("hil", work)
+    svc: subprocess.Popen[str] | None = _READY.pop(("run", str(work)), None) or _preload(
+        "run", work)
+    _drop_ready()  # started for another run
     bench_out = ""
     bench_ending = False  # lockstep: the bench has reported; it closes its devices
     ok = False
     try:
+        _hand_over(bench, bench_cmd[len(_tmrctl("hil")):], check=False)  # it says so below
         line = bench.stdout.readline() if bench.stdout else ""
         if not line:
             raise _failed("the bench did not start", bench.wait(), bench_err)
@@ -224,18 +220,48 @@ def _kill(p: subprocess.Popen[str]) -> None:
             pass
 
 
-def _hand_over(svc: subprocess.Popen[str], args: list[str]) -> None:
-    """Give the preloaded service its arguments (BenchError if it is already gone)."""
-    assert svc.stdin is not None
+_READY: dict[tuple[str, str], subprocess.Popen[str]] = {}  # main(): preloaded, by workdir
+
+
+def _preload(command: str, work: Path) -> subprocess.Popen[str]:
+    """``tmrctl COMMAND`` (hil: the bench, run: the service) importing, its arguments
+    to follow on stdin (_hand_over). The bench's stderr goes to bench_stderr.log. Own
+    sessions (a Ctrl-C reaches the demo, which stops them in order), but they end with
+    the demo if it is killed."""
+    cmd = _tmrctl("--preload", command, str(work))
+    if command == "hil":
+        with open(work / "bench_stderr.log", "w") as err_file:  # passed on if it fails
+            return subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                    stderr=err_file, text=True, start_new_session=True,
+                                    preexec_fn=die_with_parent())
+    return subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, preexec_fn=die_with_parent())
+
+
+def _drop_ready() -> None:
+    """Preloaded processes that will not be used end (EOF on their stdin)."""
+    while _READY:
+        _, p = _READY.popitem()
+        try:
+            if p.stdin is not None:
+                p.stdin.close()
+        except OSError:
+            pass
+
+
+def _hand_over(p: subprocess.Popen[str], args: list[str], check: bool = True) -> None:
+    """Give a preloaded process its arguments; ``check``: BenchError if it is already
+    gone (the service: with what it said)."""
+    assert p.stdin is not None
     try:
-        svc.stdin.write(json.dumps(args) + "\n")
-        svc.stdin.close()
-    except OSError:  # it died importing: say what it said
+        p.stdin.write(json.dumps(args) + "\n")
+        p.stdin.close()
+    except OSError:  # it died importing
         pass
-    svc.stdin = None  # closed: communicate() must not flush it
-    if svc.poll() is not None:
-        _, err = svc.communicate()
-        raise _failed("the service failed", svc.returncode, text=err or "")
+    p.stdin = None  # closed: communicate() must not flush it
+    if check and p.poll() is not None:
+        _, err = p.communicate()
+        raise _failed("the service failed", p.returncode, text=err or "")
 
 
 def _end_report(bench: subprocess.Popen[str], timeout: float) -> str:
@@ -540,6 +566,24 @@ class _Prewarm:
             cls.thread.join()
 
 
+def _start_early(out: Path) -> list[Path]:
+    """Start the bench's and the service's imports before the scenario is checked (the
+    check imports numpy, as do they); returns what it created (the workdir, its
+    bench_stderr.log), removed again if the run is refused. Nothing if ``out`` cannot
+    be made: run_demo then says why."""
+    work = out.resolve() / "hil"
+    made = [d for d in (out.resolve(), work) if not d.exists()]
+    try:
+        work.mkdir(parents=True, exist_ok=True)
+        if not (work / "bench_stderr.log").exists():
+            made.append(work / "bench_stderr.log")
+        for command in ("hil", "run"):
+            _READY[(command, str(work))] = _preload(command, work)
+    except OSError:
+        _drop_ready()
+    return made
+
+
 def main(argv: list[str] | None = None) -> int:
     from tmrctl.host.analysis.table import format_table
 
@@ -557,20 +601,34 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = config.load(a.config, overrides=sets)
         check_faults([Fault.parse(f) for f in a.fault], a.lockstep)
+    except (config.ConfigError, BenchError) as e:
+        for line in str(e).splitlines():
+            print(f"tmrctl demo: error: {line}", file=sys.stderr)
+        return 2
+    out = Path(a.out) if a.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    t0 = time.perf_counter()
+    made = _start_early(out)
+    from tmrctl.hil import sim
+
+    try:
         sim.build(cfg)  # trajectory, terrain, slip: refused here, not by the bench
     except (config.ConfigError, BenchError, sim.ScenarioError) as e:
+        _drop_ready()
+        for path in reversed(made):  # nothing left behind by a refused run
+            try:
+                path.unlink() if path.is_file() else path.rmdir()
+            except OSError:
+                pass
         for line in str(e).splitlines():
             print(f"tmrctl demo: error: {line}", file=sys.stderr)
         return 2
     if a.config:
         sets = [f"{sec}.{k}={json.dumps(v)}" for sec, body in config.as_dict(cfg).items()
                 for k, v in body.items() if sec not in ("service",)]
-    out = Path(a.out) if a.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     mode = "lockstep" if a.lockstep else "real time"
     print(f"tmrctl demo: bench + service, {cfg.sim.trajectory} on "
           f"{cfg.sim.terrain}, {cfg.controller.type.upper()}, {mode}"
           + (f", faults {', '.join(a.fault)}" if a.fault else ""), flush=True)
-    t0 = time.perf_counter()
     _Prewarm.start()
     try:
         m = run_demo(cfg, out, a.lockstep, a.fault, sets)

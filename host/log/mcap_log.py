@@ -49,6 +49,7 @@ from tmrctl.host.log.scan import (
     TruncatedLogWarning,
     check_mcap,
     scan,
+    scan_indexed,
 )
 
 LOG_METADATA = "tmrctl.log"
@@ -547,7 +548,10 @@ def iter_messages(
             continue
         st = ScanStats()
         said = 0  # scan skips (and counts) a message that is not JSON: say so as it goes
-        for topic, schema, t_ns, msg in scan(p, wanted, start_ns, end_ns, st):
+        # a few topics of the whole file: through its message indexes (same messages)
+        found = (scan_indexed(p, wanted, st) if wanted is not None and start_ns is None
+                 and end_ns is None else scan(p, wanted, start_ns, end_ns, st))
+        for topic, schema, t_ns, msg in found:
             said = _say_bad_json(p, st.bad_json, said)
             yield topic, schema, t_ns / 1e9, msg
         _say_bad_json(p, st.bad_json, said)

@@ -43,6 +43,8 @@ except ImportError:  # pragma: no cover - depends on the environment
 
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
 _OP_METADATA, _OP_DATA_END, _OP_STATISTICS = 0x0C, 0x0F, 0x0B
+_OP_MESSAGE_INDEX = 0x07
+_IDX = struct.Struct("<QQ")  # message index entry: log time, offset in the chunk
 _REC = struct.Struct("<BQ")  # opcode, record length
 _MSG = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _CHUNK = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression length
@@ -300,6 +302,162 @@ def _scan_file(path: Path, wanted: set[str] | None, start_ns: int | None,
                    "chunk, the rest is lost")
             st.truncated.append(msg)
             warnings.warn(msg, TruncatedLogWarning, stacklevel=2)
+
+
+def scan_indexed(paths: str | os.PathLike | Iterable[str | os.PathLike],
+                 topics: Iterable[str], stats: ScanStats | None = None
+                 ) -> Iterator[tuple[str, str, int, Any]]:
+    """``scan`` of a few topics, whole files, decoded: in finished files through their
+    message indexes, so that only the wanted messages are sliced out of each chunk
+    instead of every record being walked (a tick log holds some seven records per
+    tick). Same messages in the same order as ``scan``. A file without a summary, whose
+    indexes do not account for every message its statistics count, or with records
+    outside chunks, is scanned the ordinary way. ``stats``: bad_json, chunks and
+    truncated are kept (the counts per topic only on the ordinary way)."""
+    if isinstance(paths, str | os.PathLike):
+        paths = [paths]
+    st = stats if stats is not None else ScanStats()
+    wanted = set(topics)
+    for p in paths:
+        path = Path(p)
+        plan = _index_plan(path, wanted)
+        if plan is None:
+            yield from _scan_file(path, wanted, None, None, st, True)
+        else:
+            yield from _indexed_messages(path, plan, st)
+
+
+_Plan = tuple[dict[int, tuple[str, str]], list[tuple[int, int, list[tuple[int, int]]]]]
+
+
+def _index_plan(path: Path, wanted: set[str]) -> _Plan | None:
+    """The wanted channels and, per chunk, where its body and the wanted channels'
+    message indexes are; None when the indexes cannot be trusted to find every message
+    (see scan_indexed)."""
+    if not check_mcap(path):
+        return None
+    with open(path, "rb") as f:
+        channels = read_summary_channels(f)
+        counts = _summary_message_counts(f)
+        if not channels or counts is None:
+            return None
+        want = {cid: (ch.topic, ch.schema) for cid, ch in channels.items()
+                if ch.topic in wanted}
+        found = dict.fromkeys(want, 0)
+        chunks: list[tuple[int, int, list[tuple[int, int]]]] = []
+        indexed = True  # every chunk followed by at least one message index
+        try:
+            f.seek(len(MAGIC))
+            while True:
+                op, n = _record_header(f)
+                pos = f.tell()
+                if op == _OP_CHUNK:
+                    if not indexed:
+                        return None
+                    chunks.append((pos, n, []))
+                    indexed = False
+                elif op == _OP_MESSAGE_INDEX:
+                    if not chunks:
+                        return None
+                    indexed = True
+                    cid, size = struct.unpack("<HI", _read(f, 6))
+                    if cid in want:
+                        chunks[-1][2].append((pos, n))
+                        found[cid] += size // _IDX.size
+                elif op == _OP_DATA_END:
+                    break
+                elif op not in (_OP_HEADER, _OP_METADATA):
+                    return None  # messages, schemas or channels outside chunks
+                f.seek(pos + n)
+        except (_Cut, struct.error):
+            return None
+    if not indexed or any(found[cid] != counts.get(cid, 0) for cid in want):
+        return None
+    return want, chunks
+
+
+def _summary_message_counts(f: IO[bytes]) -> dict[int, int] | None:
+    """Messages per channel id from a finished file's Statistics record, or None."""
+    try:
+        found = _footer(f)
+        if found is None:
+            return None
+        size, tail = found
+        (summary_start,) = _U64.unpack_from(tail, 9)
+        if summary_start == 0 or summary_start >= size:
+            return None
+        f.seek(summary_start)
+        body = f.read(size - len(MAGIC) - _FOOTER_LEN - summary_start)
+        off = 0
+        while off + 9 <= len(body):
+            op, n = _REC.unpack_from(body, off)
+            if op == _OP_STATISTICS:
+                # message count u64, schemas u16, channels u32, attachments u32,
+                # metadata u32, chunks u32, start u64, end u64, then the map
+                at = off + 9 + 8 + 2 + 4 + 4 + 4 + 4 + 8 + 8
+                (length,) = _U32.unpack_from(body, at)
+                entries = body[at + 4 : at + 4 + length]
+                if len(entries) != length or length % 10:
+                    return None
+                return {cid: k for cid, k in struct.iter_unpack("<HQ", entries)}
+            off += 9 + n
+        return None
+    except (OSError, struct.error):
+        return None
+    finally:
+        f.seek(0)
+
+
+def _indexed_messages(path: Path, plan: _Plan, st: ScanStats
+                      ) -> Iterator[tuple[str, str, int, Any]]:
+    """The wanted messages of one finished file, chunk by chunk, through the indexes."""
+    want, chunks = plan
+    rec, msg, dec = _REC.unpack_from, _MSG.unpack_from, loads
+    with open(path, "rb") as f:
+        try:
+            for pos, n, indexes in chunks:
+                if not indexes:
+                    continue  # nothing wanted in this chunk
+                f.seek(pos)
+                c_start, c_end, usize, crc, clen = _CHUNK.unpack(_read(f, _CHUNK.size))
+                rest = _read(f, n - _CHUNK.size)
+                compression = rest[:clen].decode("ascii", "replace")
+                (dlen,) = _U64.unpack_from(rest, clen)
+                try:
+                    data = _decompress(compression, rest[clen + 8 : clen + 8 + dlen], usize)
+                except _Cut:
+                    raise
+                except Exception as exc:  # noqa: BLE001 - any codec failure is damage
+                    raise _Cut(f"chunk does not decompress ({exc})") from None
+                if crc and zlib.crc32(data) != crc:
+                    raise _Cut("chunk CRC mismatch")
+                st.chunks += 1
+                offsets: list[tuple[int, int]] = []
+                for ipos, ilen in indexes:
+                    f.seek(ipos)
+                    body = _read(f, ilen)
+                    cid, size = struct.unpack_from("<HI", body, 0)
+                    offsets += [(o, cid) for _t, o in _IDX.iter_unpack(body[6 : 6 + size])]
+                offsets.sort()  # file order across the wanted channels
+                end = len(data)
+                for o, cid in offsets:
+                    op, length = rec(data, o)
+                    stop = o + 9 + length
+                    c, _seq, t, _pub = msg(data, o + 9)
+                    if op != _OP_MESSAGE or stop > end or c != cid:
+                        raise _Cut("a message index points at no message of its channel")
+                    try:
+                        value = dec(data[o + 31 : stop])
+                    except (ValueError, RecursionError):  # json: too deep
+                        st.bad_json += 1
+                        continue
+                    topic, schema = want[cid]
+                    yield topic, schema, t, value
+        except (_Cut, struct.error) as exc:
+            text = (f"{path}: log cut off or damaged ({exc}); read up to its last complete "
+                    "chunk, the rest is lost")
+            st.truncated.append(text)
+            warnings.warn(text, TruncatedLogWarning, stacklevel=2)
 
 
 def _chunk_messages(data: bytes, lookup: dict[int, tuple[str, str, bool]],

@@ -321,3 +321,44 @@ def test_write_many_writes_the_same_bytes_as_one_by_one(tmp_path, kw):
             log_time_order=False)]
     first = recs[: len(got)]  # the first segment
     assert got == [(r[0], round(r[2] * 1e9)) for r in first]
+
+
+@pytest.mark.parametrize("compression", ["zstd", "none"])
+def test_indexed_scan_finds_the_same_messages_as_the_full_scan(tmp_path, compression):
+    from tmrctl.host.log import scan as logscan
+
+    path = tmp_path / "run.mcap"
+    write_sample(path, compression=compression, chunk_size=4096)
+    plan = logscan._index_plan(path, {"/events", "/log"})
+    assert plan is not None and len(plan[1]) > 1  # through the indexes, several chunks
+    for topics in (["/events"], ["/log"], ["/log", "/pose"], ["/nothing"]):
+        full = list(logscan.scan(path, topics))
+        assert list(logscan.scan_indexed(path, topics)) == full, topics
+        assert ns(iter_messages(path, topics=topics)) == full
+
+
+def test_indexed_scan_without_indexes_or_summary_scans_the_ordinary_way(tmp_path):
+    from mcap.writer import IndexType, Writer
+
+    from tmrctl.host.log import scan as logscan
+
+    path = tmp_path / "noindex.mcap"
+    with open(path, "wb") as f:  # a writer that leaves the message indexes out
+        w = Writer(f, chunk_size=256, index_types=IndexType.NONE)
+        w.start()
+        sid = w.register_schema("tmrctl.Event", "jsonschema", b"{}")
+        cid = w.register_channel("/e", "json", sid)
+        for i in range(50):
+            w.add_message(cid, log_time=i * 1000, data=b'{"n": %d}' % i, publish_time=0)
+        w.finish()
+    assert logscan._index_plan(path, {"/e"}) is None
+    assert [m[3]["n"] for m in logscan.scan_indexed(path, ["/e"])] == list(range(50))
+    cut = tmp_path / "cut.mcap"  # no summary: cut after its data
+    write_sample(tmp_path / "whole.mcap", chunk_size=4096)
+    data = (tmp_path / "whole.mcap").read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    assert logscan._index_plan(cut, {"/events"}) is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TruncatedLogWarning)
+        assert list(logscan.scan_indexed(cut, ["/events"])) == list(
+            logscan.scan(cut, ["/events"]))
