@@ -86,14 +86,26 @@ def e2e(tmp: Path, runs: int, sets: list[str]) -> None:
         cmd = [sys.executable, "-m", "tmrctl.host.cli", "demo", "--lockstep", "--out", str(out),
                *sum((["--set", s] for s in sets), [])]
         t0 = time.perf_counter()
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+        # its lines as they come: the figures are drawn between "lap: ..." and "wrote ..."
+        with tempfile.TemporaryFile("w+") as err_file:
+            p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err_file, text=True)
+            lines: list[tuple[float, str]] = []
+            for line in p.stdout or ():
+                lines.append((time.perf_counter(), line))
+            p.wait(timeout=900)
+            err_file.seek(0)
+            err = err_file.read()
         wall = time.perf_counter() - t0
         if p.returncode != 0:
-            print(f"tmrctl demo --lockstep failed ({p.returncode}): {p.stderr[-500:]}")
+            print(f"tmrctl demo --lockstep failed ({p.returncode}): {err[-500:]}")
             return
+        stdout = "".join(ln for _t, ln in lines)
         m = json.loads((out / "metrics.json").read_text())
-        speed = float(re.search(r"the loop ran ([\d.]+) x", p.stdout).group(1))
-        run_wall = float(re.search(r"; ([\d.]+) s wall in all", p.stdout).group(1))
+        speed = float(re.search(r"the loop ran ([\d.]+) x", stdout).group(1))
+        run_wall = float(re.search(r"; ([\d.]+) s wall in all", stdout).group(1))
+        t_lap = next(t for t, ln in lines if ln.startswith("lap: "))
+        t_wrote = next(t for t, ln in lines if ln.startswith("wrote "))
+        figures, exiting = t_wrote - t_lap, t0 + wall - t_wrote
         lap = m["sim_s"]
         loop = m["lap_ticks"] / cfg_rate(sets) / speed  # the running ticks' share
         walls.append(wall)
@@ -104,7 +116,9 @@ def e2e(tmp: Path, runs: int, sets: list[str]) -> None:
               f"(target >= 5); the loop alone {speed:.1f} x; of the wall: the lap's ticks "
               f"{loop:.1f} s, the rest of the bench run, start-ups, shutdowns and the "
               f"evaluation {run_wall - loop:.1f} s, the command's imports and the figures "
-              f"{wall - run_wall:.1f} s", flush=True)
+              f"{wall - run_wall:.1f} s (imports and config "
+              f"{wall - run_wall - figures - exiting:.2f} s, metrics.json and figures "
+              f"{figures:.2f} s, exit {exiting:.2f} s)", flush=True)
     med = statistics.median(lap / w for lap, w in zip(laps, walls, strict=True))
     print(f"lockstep demo end to end: median {med:.2f} x real time over {runs} runs, loop "
           f"alone median {statistics.median(speeds):.1f} x", flush=True)

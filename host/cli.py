@@ -73,6 +73,8 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(preloaded, int):
             return preloaded
         argv = preloaded
+        if program:  # started by tmrctl demo, which waits for its exit
+            _exit_now(_delegate(DELEGATED[argv[0]], argv[1:]))
     # tools with their own argument parsers
     if argv[:2] == ["probe", "gnss"]:
         return _delegate("tmrctl.firmware.cli.probe_gnss", argv[2:])

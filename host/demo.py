@@ -190,7 +190,9 @@ def run_demo(cfg: Config, out: Path, lockstep: bool, faults: list[str],
         for p in (svc, bench):
             if p is not None and p.poll() is None and not (p is bench and bench_ending and ok):
                 _kill(p)
-    _Prewarm.hurry()  # the evaluation imports scipy: not behind an idle thread
+    _Prewarm.hurry()  # what the evaluation imports: not behind an idle thread
+    if _Prewarm.thread is not None:
+        _Prewarm.evaluation.wait()
     try:
         end = _last_json(bench_out)
         m = evaluate(cfg, out, truth, summary, end, work / "service_stderr.log")
@@ -523,16 +525,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 class _Prewarm:
-    """Imports what the evaluation and the figures need (matplotlib and scipy take
-    seconds) in a thread while the lap runs and the demo only waits. The thread runs
-    SCHED_IDLE: it takes only CPU time that the bench, the service and the recorder
-    leave, and is raised to normal priority once the lap is over (hurry)."""
+    """Imports what the evaluation and the figures need (numba's search of the metrics,
+    scipy, matplotlib: seconds of imports) in a thread while the lap runs and the demo
+    only waits. The thread runs SCHED_IDLE: it takes only CPU time that the bench, the
+    service and the recorder leave, and is raised to normal priority once the lap is
+    over (hurry)."""
 
     thread: threading.Thread | None = None
     tid = 0
+    evaluation = threading.Event()  # what the evaluation needs is in
 
     @classmethod
     def start(cls) -> None:
+        cls.evaluation.clear()
         cls.thread = threading.Thread(target=cls._run, name="demo-prewarm", daemon=True)
         cls.thread.start()
 
@@ -544,10 +549,22 @@ class _Prewarm:
         except (AttributeError, OSError):
             pass
         try:
+            import numpy as np
+
+            from tmrctl.firmware import metrics, nearest  # noqa: F401 - numba
+            from tmrctl.host.log import mcap_log  # noqa: F401
+
+            if nearest.ready():  # loaded from numba's cache now, not compiled
+                nearest.nearest_vertex(np.zeros(2), np.zeros(2), np.zeros(1), np.zeros(1))
+        except ImportError:  # reported where it is used
+            pass
+        finally:
+            cls.evaluation.set()
+        try:
             import scipy.spatial  # noqa: F401 - metrics.path_errors
 
             from tmrctl.host.analysis import figures  # noqa: F401 - matplotlib
-        except ImportError:  # reported where it is used
+        except ImportError:
             pass
 
     @classmethod

@@ -270,9 +270,7 @@ class Service:
         """SIGTERM: it finishes its log and exits (killed after 10 s)."""
         if self.recorder is not None:
             self.recorder.send_signal(signal.SIGTERM)
-            try:
-                self.recorder.wait(10)
-            except subprocess.TimeoutExpired:
+            if not _wait_exit(self.recorder, 10.0):
                 self.recorder.kill()
         self._remove_meta()
 
@@ -543,6 +541,28 @@ class Service:
         self._stop_recorder()
         if self.clock is not None:
             self.clock.close()
+
+
+def _wait_exit(p: subprocess.Popen[bytes], timeout: float) -> bool:
+    """Wait for a child's exit; False after ``timeout`` s. Woken by the exit itself (a
+    pidfd), not by Popen.wait's polling."""
+    try:
+        fd = os.pidfd_open(p.pid)
+    except (AttributeError, OSError):  # before Linux 5.3, or the child is gone
+        try:
+            p.wait(timeout)
+            return True
+        except subprocess.TimeoutExpired:
+            return False
+    try:
+        import select
+
+        if not select.select([fd], [], [], timeout)[0]:
+            return False
+    finally:
+        os.close(fd)
+    p.wait()
+    return True
 
 
 def preload() -> None:

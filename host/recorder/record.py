@@ -48,6 +48,7 @@ import argparse
 import json
 import math
 import os
+import select
 import signal
 import socket
 import stat
@@ -251,9 +252,12 @@ class Recorder:
         """Records the publisher(s) reported as dropped."""
         return self._dropped_before + self._sender_dropped
 
-    def run(self, duration: float | None = None, poll_s: float = 0.1) -> None:
+    def run(self, duration: float | None = None, poll_s: float = 0.1,
+            wake_fd: int | None = None) -> None:
         """Receive and record until stop() (or ``duration`` seconds), then record what is
-        still queued and close()."""
+        still queued and close(). ``wake_fd``: readable when a signal came (the
+        process's ``signal.set_wakeup_fd``), so that a SIGTERM's stop() is seen at once,
+        not after the poll."""
         if self.receiver is None:
             raise ValueError("recorder has no socket to receive from")
         deadline = None if duration is None else time.monotonic() + duration
@@ -275,7 +279,7 @@ class Recorder:
                     if self.stop_reason:
                         break
                     received, budget = 0, self.guard.check_budget()
-                got = self.receiver.recv_from(timeout=poll_s)
+                got = self._receive(poll_s, wake_fd)
                 if got is None:
                     self.log.maybe_flush()
                     continue
@@ -291,6 +295,18 @@ class Recorder:
                 self.say("stopped", reason=self.stop_reason, summary=self.summary_written)
             else:
                 self.say("done", summary=self.summary_written)
+
+    def _receive(self, timeout: float, wake_fd: int | None) -> tuple[bytes, Any] | None:
+        """The next datagram, or None after ``timeout`` s or when ``wake_fd`` is readable."""
+        if wake_fd is None or not hasattr(self.receiver, "fileno"):  # a subscription
+            return self.receiver.recv_from(timeout=timeout)
+        ready, _, _ = select.select([self.receiver, wake_fd], [], [], timeout)
+        if wake_fd in ready:
+            try:
+                os.read(wake_fd, 512)
+            except OSError:  # BlockingIOError: emptied already
+                pass
+        return self.receiver.recv_from(timeout=0.0) if self.receiver in ready else None
 
     def say(self, state: str, **fields: Any) -> None:
         """One JSON status line on ``status_fd`` (the service's monitor), if any."""
@@ -615,6 +631,10 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    wake_r, wake_w = os.pipe()  # readable when a signal came: the loop sees stop() at once
+    os.set_blocking(wake_r, False)
+    os.set_blocking(wake_w, False)
+    signal.set_wakeup_fd(wake_w, warn_on_full_buffer=False)
     addr = rec.receiver.address
     where = f"udp {addr[0]}:{addr[1]}" if isinstance(addr, tuple) else f"unix {addr}"
     if rec.subscribed:
@@ -624,7 +644,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"live: {rec.live.url} (Foxglove: Open connection, Foxglove WebSocket)",
               flush=True)
     try:
-        rec.run(duration=args.duration)
+        rec.run(duration=args.duration, wake_fd=wake_r)
     except OSError as exc:  # the socket went away: the log is closed, say so
         print(f"tmrctl record: stopped by {exc}", file=sys.stderr)
         return 1
