@@ -190,7 +190,7 @@ def run_demo(cfg: Config, out: Path, lockstep: bool, faults: list[str],
         for p in (svc, bench):
             if p is not None and p.poll() is None and not (p is bench and bench_ending and ok):
                 _kill(p)
-    _Prewarm.hurry()  # what the evaluation imports: not behind an idle thread
+    _Prewarm.hurry()  # what the evaluation imports is needed now
     if _Prewarm.thread is not None:
         _Prewarm.evaluation.wait()
     try:
@@ -527,27 +527,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 class _Prewarm:
     """Imports what the evaluation and the figures need (numba's search of the metrics,
     scipy, matplotlib: seconds of imports) in a thread while the lap runs and the demo
-    only waits. The thread runs SCHED_IDLE: it takes only CPU time that the bench, the
-    service and the recorder leave, and is raised to normal priority once the lap is
-    over (hurry)."""
+    only waits. In lockstep the thread keeps to the last CPU (the recorder's, on two)
+    until the lap is over (hurry): bench and service take turns on the first, where a
+    thread of the demo would delay their ticks while it runs; the recorder has about a
+    second of slack (its socket's queue)."""
 
     thread: threading.Thread | None = None
     tid = 0
+    cpus: set[int] = set()  # the demo's CPUs, given back by hurry()
     evaluation = threading.Event()  # what the evaluation needs is in
 
     @classmethod
-    def start(cls) -> None:
+    def start(cls, cpu: int | None = None) -> None:
         cls.evaluation.clear()
-        cls.thread = threading.Thread(target=cls._run, name="demo-prewarm", daemon=True)
+        cls.cpus = os.sched_getaffinity(0)
+        cls.thread = threading.Thread(target=cls._run, args=(cpu,), name="demo-prewarm",
+                                      daemon=True)
         cls.thread.start()
 
     @classmethod
-    def _run(cls) -> None:
+    def _run(cls, cpu: int | None) -> None:
         cls.tid = threading.get_native_id()
-        try:  # per thread (pid 0: the calling thread)
-            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-        except (AttributeError, OSError):
-            pass
+        if cpu is not None:
+            try:  # per thread (pid 0: the calling thread)
+                os.sched_setaffinity(0, {cpu})
+            except OSError:
+                pass
         try:
             import numpy as np
 
@@ -569,11 +574,11 @@ class _Prewarm:
 
     @classmethod
     def hurry(cls) -> None:
-        """Normal priority from now on (what it imports is needed now)."""
+        """Every CPU from now on (what it imports is needed now)."""
         if cls.thread is not None and cls.thread.is_alive() and cls.tid:
             try:
-                os.sched_setscheduler(cls.tid, os.SCHED_OTHER, os.sched_param(0))
-            except (AttributeError, OSError):
+                os.sched_setaffinity(cls.tid, cls.cpus)
+            except OSError:
                 pass
 
     @classmethod
@@ -646,7 +651,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"tmrctl demo: bench + service, {cfg.sim.trajectory} on "
           f"{cfg.sim.terrain}, {cfg.controller.type.upper()}, {mode}"
           + (f", faults {', '.join(a.fault)}" if a.fault else ""), flush=True)
-    _Prewarm.start()
+    cpus = sorted(os.sched_getaffinity(0))
+    _Prewarm.start(cpus[-1] if a.lockstep and len(cpus) >= 2 else None)  # run_demo's pins
     try:
         m = run_demo(cfg, out, a.lockstep, a.fault, sets)
     except DemoFindings as e:
