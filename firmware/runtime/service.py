@@ -219,29 +219,36 @@ class Service:
         """Start the MCAP recorder; ``wait``: until it has bound (else: await_recorder)."""
         svc = self.cfg.service
         if not svc.record or not svc.telemetry_socket:
+            _take_preloaded_recorder(drop=True)
             if svc.telemetry_udp:  # no local recorder: it records elsewhere
                 self.recmon.elsewhere(f"udp {svc.telemetry_udp}")
             return
         rec = self.cfg.record
-        status_r, status_w = os.pipe()
+        preloaded = _take_preloaded_recorder()
+        status_r, status_w = preloaded[1:] if preloaded else os.pipe()
         os.makedirs(svc.log_dir, exist_ok=True)
         meta = tempfile.NamedTemporaryFile("w", suffix=".json", delete=False)
         json.dump({f"config.{k}": {kk: json.dumps("***" if k == "gnss.ntrip" and kk == "user"
                                                   and vv else vv) for kk, vv in v.items()}
                    for k, v in config_mod.as_dict(self.cfg).items()}, meta)
         meta.close()
-        env = {k: v for k, v in os.environ.items()
-               if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
-        self.recorder = subprocess.Popen(
-            [sys.executable, "-m", "tmrctl.host.recorder.record",
-             "--socket", svc.telemetry_socket,
-             "--out", svc.log_dir, "--rotate-mb", str(svc.rotate_mb),
-             "--metadata", meta.name, "--min-free-mb", str(rec.min_free_mb),
-             "--keep-mb", str(rec.keep_mb), "--status-fd", str(status_w),
-             # telemetry_udp: the recorder forwards the stream (and the config) as well
-             *(["--forward", svc.telemetry_udp] if svc.telemetry_udp else [])],
-            env=env, stdin=subprocess.DEVNULL, pass_fds=(status_w,),
-            preexec_fn=die_with_parent(signal.SIGTERM))
+        args = ["--socket", svc.telemetry_socket,
+                "--out", svc.log_dir, "--rotate-mb", str(svc.rotate_mb),
+                "--metadata", meta.name, "--min-free-mb", str(rec.min_free_mb),
+                "--keep-mb", str(rec.keep_mb), "--status-fd", str(status_w),
+                # telemetry_udp: the recorder forwards the stream (and the config) as well
+                *(["--forward", svc.telemetry_udp] if svc.telemetry_udp else [])]
+        if preloaded:  # imported while the service waited for its arguments
+            self.recorder = preloaded[0]
+            try:
+                self.recorder.stdin.write(json.dumps(args).encode() + b"\n")  # type: ignore[union-attr]
+                self.recorder.stdin.close()  # type: ignore[union-attr]
+            except OSError:  # it died importing: the monitor reports it (EOF)
+                pass
+        else:
+            self.recorder = _spawn_recorder(
+                [sys.executable, "-m", "tmrctl.host.recorder.record", *args], status_w,
+                subprocess.DEVNULL)
         os.close(status_w)  # the recorder holds the only write end: EOF when it dies
         self.recmon.attach(self.recorder, status_r)
         log.info("recorder started (pid %d) -> %s; %s", self.recorder.pid, svc.log_dir,
@@ -565,10 +572,46 @@ def _wait_exit(p: subprocess.Popen[bytes], timeout: float) -> bool:
     return True
 
 
+_RECORDER: list[tuple[subprocess.Popen[bytes], int, int]] = []  # preload()'s, its pipe
+
+
+def _spawn_recorder(cmd: list[str], status_w: int, stdin: int) -> subprocess.Popen[bytes]:
+    """The recorder's process: not under systemd's notify socket, its status pipe passed,
+    SIGTERM when the service's main thread ends."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
+    return subprocess.Popen(cmd, env=env, stdin=stdin, pass_fds=(status_w,),
+                            preexec_fn=die_with_parent(signal.SIGTERM))
+
+
+def _take_preloaded_recorder(drop: bool = False
+                             ) -> tuple[subprocess.Popen[bytes], int, int] | None:
+    """The recorder preload() started (importing, its arguments to come on stdin) and
+    its status pipe; ``drop``: it is not needed (EOF: it ends by itself)."""
+    if not _RECORDER:
+        return None
+    proc, status_r, status_w = _RECORDER.pop()
+    if not drop:
+        return proc, status_r, status_w
+    for fd in (status_r, status_w):
+        os.close(fd)
+    try:
+        proc.stdin.close()  # type: ignore[union-attr]
+    except OSError:
+        pass
+    return None
+
+
 def preload() -> None:
     """``tmrctl --preload run``: import now what a start would import on first use (the
-    default PLC backend, the encoder card's, python-can's interfaces, the card's DBC)."""
+    default PLC backend, the encoder card's, python-can's interfaces, the card's DBC),
+    and start the recorder's imports (``tmrctl --preload record``)."""
     import importlib
+
+    status_r, status_w = os.pipe()
+    _RECORDER.append((_spawn_recorder(
+        [sys.executable, "-m", "tmrctl.host.cli", "--preload", "record"], status_w,
+        subprocess.PIPE), status_r, status_w))
 
     from tmrctl.firmware.devices.base import BUILTIN as DEVICES
     from tmrctl.firmware.devices.encoder import can_card
