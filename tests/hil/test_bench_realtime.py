@@ -80,7 +80,7 @@ def test_a_bench_stopped_for_a_moment_marks_the_run_invalid(tmp_path):
                              str(out), "--no-figures", "--duration", "4"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        bench = _pid_of(f"hil --workdir {out / 'hil'}")
+        bench = _pid_of(f"preload hil {out / 'hil'}")  # tmrctl demo's bench
         # wait for the lap to start (the service's log exists and grows), then freeze
         # the bench for 300 ms: its encoder frames and fixes stop coming
         deadline = time.monotonic() + 60
