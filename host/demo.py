@@ -23,20 +23,16 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from tmrctl.firmware import config, metrics, signals
+from tmrctl.firmware import config
 from tmrctl.firmware.cli import args as cliargs
 from tmrctl.firmware.config import Config
-from tmrctl.firmware.control import reference
-from tmrctl.firmware.io.telemetry import FLAG_RUNNING, FLAG_SATURATED
 from tmrctl.firmware.runtime.realtime import die_with_parent
-from tmrctl.hil import sim
-from tmrctl.hil.bench import (
+from tmrctl.hil.bench_api import (
     FAULTS,
     NTRIP_FAULTS,
     BenchError,
@@ -44,7 +40,14 @@ from tmrctl.hil.bench import (
     check_faults,
     service_overrides,
 )
-from tmrctl.host.log.mcap_log import iter_messages
+
+if TYPE_CHECKING:
+    import numpy as np
+
+# numpy (the trajectory, the scenario), the log reader and the metrics are imported where
+# they are used: the bench and the service start importing as soon as the config is
+# read, and those imports follow while they do (or during the lap, with the figures':
+# _Prewarm)
 
 FAULT_STATES = ("DEGRADED", "SAFE_STOP", "CONTROLLED_STOP", "FAULT")
 NORMAL_ENDS = ("shutdown", "trajectory done", "stop requested by operator")
@@ -97,6 +100,8 @@ def run_demo(cfg: Config, out: Path, lockstep: bool, faults: list[str],
         d.mkdir(parents=True, exist_ok=True)
     for old in logs.glob("*.mcap"):
         old.unlink()
+    from tmrctl.firmware.control import reference
+
     tr = cfg.trajectory
     try:
         # the service's run: its soft start (trajectory.ramp_s) included
@@ -135,15 +140,16 @@ def run_demo(cfg: Config, out: Path, lockstep: bool, faults: list[str],
             lockstep_sets = [f"service.cpu={cpus[0]}", f"service.recorder_cpu={cpus[1]}"]
         # the bench's PLC takes the COMMAND write and the STATUS read in one go
         lockstep_sets.append("plc.one_exchange=true")
-    # own sessions (a Ctrl-C reaches the demo, which stops them in order), but they
-    # end with the demo if it is killed
     bench_err = work / "bench_stderr.log"
-    with open(bench_err, "w") as err_file:  # passed on if the bench fails
-        bench = subprocess.Popen(bench_cmd, stdout=subprocess.PIPE, stderr=err_file, text=True,
-                                 start_new_session=True, preexec_fn=die_with_parent())
-    svc: subprocess.Popen[str] | None = None
+    bench = _READY.pop(("hil", str(work)), None) or _preload("hil", work)
+    svc: subprocess.Popen[str] | None = _READY.pop(("run", str(work)), None) or _preload(
+        "run", work)
+    _drop_ready()  # started for another run
     bench_out = ""
+    bench_ending = False  # lockstep: the bench has reported; it closes its devices
+    ok = False
     try:
+        _hand_over(bench, bench_cmd[len(_tmrctl("hil")):], check=False)  # it says so below
         line = bench.stdout.readline() if bench.stdout else ""
         if not line:
             raise _failed("the bench did not start", bench.wait(), bench_err)
@@ -161,11 +167,10 @@ def run_demo(cfg: Config, out: Path, lockstep: bool, faults: list[str],
             # service itself stalls 30-70 ms now and then on this VM: a loop stall cuts
             # the torque only just below the PLC's 50 ms watchdog, which would anyway
             svc_sets += ["safety.encoder_stale_ticks=10", "safety.loop_stall_limit=0.045"]
-        svc = subprocess.Popen(_tmrctl("run", "--config", os.devnull, *sum(
-            (["--set", s] for s in svc_sets), [])), stderr=subprocess.PIPE, text=True,
-            start_new_session=True, preexec_fn=die_with_parent())
+        _hand_over(svc, ["--config", os.devnull, *sum((["--set", s] for s in svc_sets), [])])
         if lockstep:
-            bench_out, _ = bench.communicate(timeout=bench_s * 20 + 120)
+            bench_out = _end_report(bench, bench_s * 20 + 120)
+            bench_ending = True
             _, err = svc.communicate(timeout=60)
         else:
             _wait_for_lap(work / "ctl.sock", lap, svc)
@@ -180,22 +185,110 @@ def run_demo(cfg: Config, out: Path, lockstep: bool, faults: list[str],
                   file=sys.stderr)
         if svc.returncode != 0:
             raise _failed("the service failed", svc.returncode, text=err or "")
+        ok = True
     finally:
         for p in (svc, bench):
-            if p is not None and p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGTERM)
-                    p.wait(10)
-                except (ProcessLookupError, subprocess.TimeoutExpired):
-                    os.killpg(p.pid, signal.SIGKILL)
-    end = _last_json(bench_out)
-    m = evaluate(cfg, out, truth, summary, end, work / "service_stderr.log")
+            if p is not None and p.poll() is None and not (p is bench and bench_ending and ok):
+                _kill(p)
+    _Prewarm.hurry()  # what the evaluation imports is needed now
+    if _Prewarm.thread is not None:
+        _Prewarm.evaluation.wait()
+    try:
+        end = _last_json(bench_out)
+        m = evaluate(cfg, out, truth, summary, end, work / "service_stderr.log")
+    finally:
+        if bench_ending:  # it has closed its devices while the log was read
+            try:
+                bench.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                _kill(bench)
     m["bench_gnss"] = end.get("gnss", {})
     if lockstep:
         wall, ticks = end.get("loop_wall_s", math.nan), end.get("ticks", 0)
         # simulated seconds per wall second of the lockstep loop (start-up excluded)
         m["lockstep_speed"] = ticks / cfg.controller.inner_rate / wall if wall > 0 else 0.0
     return m
+
+
+def _kill(p: subprocess.Popen[str]) -> None:
+    """Stop a child's session: SIGTERM, then SIGKILL after 10 s."""
+    try:
+        os.killpg(p.pid, signal.SIGTERM)
+        p.wait(10)
+    except (ProcessLookupError, subprocess.TimeoutExpired):
+        try:
+            os.killpg(p.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
+_READY: dict[tuple[str, str], subprocess.Popen[str]] = {}  # main(): preloaded, by workdir
+
+
+def _preload(command: str, work: Path) -> subprocess.Popen[str]:
+    """``tmrctl COMMAND`` (hil: the bench, run: the service) importing, its arguments
+    to follow on stdin (_hand_over). The bench's stderr goes to bench_stderr.log. Own
+    sessions (a Ctrl-C reaches the demo, which stops them in order), but they end with
+    the demo if it is killed."""
+    cmd = _tmrctl("--preload", command, str(work))
+    if command == "hil":
+        with open(work / "bench_stderr.log", "w") as err_file:  # passed on if it fails
+            return subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                    stderr=err_file, text=True, start_new_session=True,
+                                    preexec_fn=die_with_parent())
+    return subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, preexec_fn=die_with_parent())
+
+
+def _drop_ready() -> None:
+    """Preloaded processes that will not be used end (EOF on their stdin)."""
+    while _READY:
+        _, p = _READY.popitem()
+        try:
+            if p.stdin is not None:
+                p.stdin.close()
+        except OSError:
+            pass
+
+
+def _hand_over(p: subprocess.Popen[str], args: list[str], check: bool = True) -> None:
+    """Give a preloaded process its arguments; ``check``: BenchError if it is already
+    gone (the service: with what it said)."""
+    assert p.stdin is not None
+    try:
+        p.stdin.write(json.dumps(args) + "\n")
+        p.stdin.close()
+    except OSError:  # it died importing
+        pass
+    p.stdin = None  # closed: communicate() must not flush it
+    if check and p.poll() is not None:
+        _, err = p.communicate()
+        raise _failed("the service failed", p.returncode, text=err or "")
+
+
+def _end_report(bench: subprocess.Popen[str], timeout: float) -> str:
+    """Lockstep: the bench's stdout up to its end report (the lap is over then; the
+    bench still closes its devices). subprocess.TimeoutExpired after ``timeout`` s."""
+    late = threading.Event()
+
+    def overdue() -> None:
+        late.set()
+        _kill(bench)
+
+    timer = threading.Timer(timeout, overdue)
+    timer.daemon = True
+    timer.start()
+    lines = []
+    try:
+        for line in bench.stdout or ():
+            lines.append(line)
+            if '"stopped"' in line and _last_json(line):
+                break
+    finally:
+        timer.cancel()
+    if late.is_set():
+        raise subprocess.TimeoutExpired(bench.args, timeout)
+    return "".join(lines)
 
 
 def _failed(what: str, code: int, err_path: Path | None = None, text: str = ""
@@ -279,6 +372,8 @@ def _findings(summ: dict[str, Any] | None, bench_end: dict[str, Any],
 def _load_truth(path: Path, bench_end: dict[str, Any]) -> tuple[Any, str]:
     """The bench's truth: its .npz, else the stream it left (the .npz could not be
     written: a full disk), with t0 from the bench's end line; (None, why) if neither."""
+    import numpy as np
+
     from tmrctl.hil.truthlog import load_part
 
     try:
@@ -298,6 +393,12 @@ def evaluate(cfg: Config, out: Path, truth_path: Path,
              stderr_path: Path | None = None) -> dict[str, Any]:
     """Metrics of a bench run: the service's log against the bench's true plant state.
     DemoFindings if the run left nothing to evaluate."""
+    import numpy as np
+
+    from tmrctl.firmware import metrics, signals
+    from tmrctl.firmware.io.telemetry import FLAG_RUNNING, FLAG_SATURATED
+    from tmrctl.host.log.mcap_log import iter_messages
+
     bench_end = bench_end or {}
     summ, why_summ = _read_json(summary_path, "the service's summary")
     findings = _findings(summ, bench_end, stderr_path)
@@ -371,6 +472,8 @@ def outage_tracking(sig: dict[str, np.ndarray], t_svc: np.ndarray,
                     events: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Tracking error (true position against the reference) while corrections were
     lost: one entry per "corrections lost" DEGRADED spell (service time, s; error, m)."""
+    import numpy as np
+
     out = []
     for k, ev in enumerate(events):
         if not ev["reason"].startswith("corrections lost"):
@@ -422,20 +525,89 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-figures", action="store_true")
 
 
-def _prewarm() -> None:
-    """Import what the evaluation and the figures need while the lap runs (the demo
-    itself only waits then): matplotlib and scipy take seconds to import."""
-    try:
-        import scipy.spatial  # noqa: F401 - metrics.path_errors
+class _Prewarm:
+    """Imports what the evaluation and the figures need (numba's search of the metrics,
+    scipy, matplotlib: seconds of imports) in a thread while the lap runs and the demo
+    only waits. In lockstep the thread keeps to the last CPU (the recorder's, on two)
+    until the lap is over (hurry): bench and service take turns on the first, where a
+    thread of the demo would delay their ticks while it runs; the recorder has about a
+    second of slack (its socket's queue)."""
 
-        from tmrctl.host.analysis import figures  # noqa: F401 - matplotlib
-    except ImportError:  # reported where it is used
-        pass
+    thread: threading.Thread | None = None
+    tid = 0
+    cpus: set[int] = set()  # the demo's CPUs, given back by hurry()
+    evaluation = threading.Event()  # what the evaluation needs is in
+
+    @classmethod
+    def start(cls, cpu: int | None = None) -> None:
+        cls.evaluation.clear()
+        cls.cpus = os.sched_getaffinity(0)
+        cls.thread = threading.Thread(target=cls._run, args=(cpu,), name="demo-prewarm",
+                                      daemon=True)
+        cls.thread.start()
+
+    @classmethod
+    def _run(cls, cpu: int | None) -> None:
+        cls.tid = threading.get_native_id()
+        if cpu is not None:
+            try:  # per thread (pid 0: the calling thread)
+                os.sched_setaffinity(0, {cpu})
+            except OSError:
+                pass
+        try:
+            import numpy as np
+
+            from tmrctl.firmware import metrics, nearest  # noqa: F401 - numba
+            from tmrctl.host.log import mcap_log  # noqa: F401
+
+            if nearest.ready():  # loaded from numba's cache now, not compiled
+                nearest.nearest_vertex(np.zeros(2), np.zeros(2), np.zeros(1), np.zeros(1))
+        except ImportError:  # reported where it is used
+            pass
+        finally:
+            cls.evaluation.set()
+        try:
+            import scipy.spatial  # noqa: F401 - metrics.path_errors
+
+            from tmrctl.host.analysis import figures  # noqa: F401 - matplotlib
+        except ImportError:
+            pass
+
+    @classmethod
+    def hurry(cls) -> None:
+        """Every CPU from now on (what it imports is needed now)."""
+        if cls.thread is not None and cls.thread.is_alive() and cls.tid:
+            try:
+                os.sched_setaffinity(cls.tid, cls.cpus)
+            except OSError:
+                pass
+
+    @classmethod
+    def join(cls) -> None:
+        cls.hurry()
+        if cls.thread is not None:
+            cls.thread.join()
+
+
+def _start_early(out: Path) -> list[Path]:
+    """Start the bench's and the service's imports before the scenario is checked (the
+    check imports numpy, as do they); returns what it created (the workdir, its
+    bench_stderr.log), removed again if the run is refused. Nothing if ``out`` cannot
+    be made: run_demo then says why."""
+    work = out.resolve() / "hil"
+    made = [d for d in (out.resolve(), work) if not d.exists()]
+    try:
+        work.mkdir(parents=True, exist_ok=True)
+        if not (work / "bench_stderr.log").exists():
+            made.append(work / "bench_stderr.log")
+        for command in ("hil", "run"):
+            _READY[(command, str(work))] = _preload(command, work)
+    except OSError:
+        _drop_ready()
+    return made
 
 
 def main(argv: list[str] | None = None) -> int:
-    import threading
-
     from tmrctl.host.analysis.table import format_table
 
     ap = cliargs.ArgumentParser(prog="tmrctl demo", description=__doc__.splitlines()[0])
@@ -452,22 +624,36 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = config.load(a.config, overrides=sets)
         check_faults([Fault.parse(f) for f in a.fault], a.lockstep)
+    except (config.ConfigError, BenchError) as e:
+        for line in str(e).splitlines():
+            print(f"tmrctl demo: error: {line}", file=sys.stderr)
+        return 2
+    out = Path(a.out) if a.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    t0 = time.perf_counter()
+    made = _start_early(out)
+    from tmrctl.hil import sim
+
+    try:
         sim.build(cfg)  # trajectory, terrain, slip: refused here, not by the bench
     except (config.ConfigError, BenchError, sim.ScenarioError) as e:
+        _drop_ready()
+        for path in reversed(made):  # nothing left behind by a refused run
+            try:
+                path.unlink() if path.is_file() else path.rmdir()
+            except OSError:
+                pass
         for line in str(e).splitlines():
             print(f"tmrctl demo: error: {line}", file=sys.stderr)
         return 2
     if a.config:
         sets = [f"{sec}.{k}={json.dumps(v)}" for sec, body in config.as_dict(cfg).items()
                 for k, v in body.items() if sec not in ("service",)]
-    out = Path(a.out) if a.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     mode = "lockstep" if a.lockstep else "real time"
     print(f"tmrctl demo: bench + service, {cfg.sim.trajectory} on "
           f"{cfg.sim.terrain}, {cfg.controller.type.upper()}, {mode}"
           + (f", faults {', '.join(a.fault)}" if a.fault else ""), flush=True)
-    t0 = time.perf_counter()
-    warm = threading.Thread(target=_prewarm, name="demo-prewarm", daemon=True)
-    warm.start()
+    cpus = sorted(os.sched_getaffinity(0))
+    _Prewarm.start(cpus[-1] if a.lockstep and len(cpus) >= 2 else None)  # run_demo's pins
     try:
         m = run_demo(cfg, out, a.lockstep, a.fault, sets)
     except DemoFindings as e:
@@ -515,7 +701,7 @@ def main(argv: list[str] | None = None) -> int:
               + ", ".join(f"{x:.1f}" for x in m["safe_stop_latency_ms"]))
     print(f"lap: {m['sim_s']:.1f} s in {wall:.1f} s wall; log dropped {m['log_dropped']} "
           f"records")
-    warm.join()  # no import half done in another thread when the figures fork
+    _Prewarm.join()  # no import half done in another thread when the figures fork
     from tmrctl.host.analysis import figures
 
     try:

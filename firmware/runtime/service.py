@@ -216,36 +216,53 @@ class Service:
         if self._own_devices and self.gnss is not None:
             self.field.start()
 
-    def start_recorder(self) -> None:
+    def start_recorder(self, wait: bool = True) -> None:
+        """Start the MCAP recorder; ``wait``: until it has bound (else: await_recorder)."""
         svc = self.cfg.service
         if not svc.record or not svc.telemetry_socket:
+            _take_preloaded_recorder(drop=True)
             if svc.telemetry_udp:  # no local recorder: it records elsewhere
                 self.recmon.elsewhere(f"udp {svc.telemetry_udp}")
             return
         rec = self.cfg.record
-        status_r, status_w = os.pipe()
+        preloaded = _take_preloaded_recorder()
+        status_r, status_w = preloaded[1:] if preloaded else os.pipe()
         os.makedirs(svc.log_dir, exist_ok=True)
         meta = tempfile.NamedTemporaryFile("w", suffix=".json", delete=False)
         json.dump({f"config.{k}": {kk: json.dumps("***" if k == "gnss.ntrip" and kk == "user"
                                                   and vv else vv) for kk, vv in v.items()}
                    for k, v in config_mod.as_dict(self.cfg).items()}, meta)
         meta.close()
-        env = {k: v for k, v in os.environ.items()
-               if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
-        self.recorder = subprocess.Popen(
-            [sys.executable, "-m", "tmrctl.host.recorder.record",
-             "--socket", svc.telemetry_socket,
-             "--out", svc.log_dir, "--rotate-mb", str(svc.rotate_mb),
-             "--metadata", meta.name, "--min-free-mb", str(rec.min_free_mb),
-             "--keep-mb", str(rec.keep_mb), "--status-fd", str(status_w),
-             # telemetry_udp: the recorder forwards the stream (and the config) as well
-             *(["--forward", svc.telemetry_udp] if svc.telemetry_udp else [])],
-            env=env, stdin=subprocess.DEVNULL, pass_fds=(status_w,),
-            preexec_fn=die_with_parent(signal.SIGTERM))
+        args = ["--socket", svc.telemetry_socket,
+                "--out", svc.log_dir, "--rotate-mb", str(svc.rotate_mb),
+                "--metadata", meta.name, "--min-free-mb", str(rec.min_free_mb),
+                "--keep-mb", str(rec.keep_mb), "--status-fd", str(status_w),
+                # telemetry_udp: the recorder forwards the stream (and the config) as well
+                *(["--forward", svc.telemetry_udp] if svc.telemetry_udp else [])]
+        if preloaded:  # imported while the service waited for its arguments
+            self.recorder = preloaded[0]
+            try:
+                self.recorder.stdin.write(json.dumps(args).encode() + b"\n")  # type: ignore[union-attr]
+                self.recorder.stdin.close()  # type: ignore[union-attr]
+            except OSError:  # it died importing: the monitor reports it (EOF)
+                pass
+        else:
+            self.recorder = _spawn_recorder(
+                [sys.executable, "-m", "tmrctl.host.recorder.record", *args], status_w,
+                subprocess.DEVNULL)
         os.close(status_w)  # the recorder holds the only write end: EOF when it dies
         self.recmon.attach(self.recorder, status_r)
         log.info("recorder started (pid %d) -> %s; %s", self.recorder.pid, svc.log_dir,
                  pin_to_cpu(svc.recorder_cpu, self.recorder.pid, self._cpus))
+        self._meta_file = meta.name
+        if wait:
+            self.await_recorder()
+
+    def await_recorder(self) -> None:
+        """Wait (up to 5 s) for the recorder started to bind its socket."""
+        svc = self.cfg.service
+        if self.recorder is None:
+            return
         deadline = time.monotonic() + 5.0  # let it bind before the loop publishes
         while not os.path.exists(svc.telemetry_socket) and time.monotonic() < deadline:
             if self.recorder.poll() is not None:
@@ -254,9 +271,16 @@ class Service:
         self._check_recorder()
         # the recorder reads its metadata before it binds: no temp file is left behind
         # (a recorder still not bound has it removed at shutdown)
-        self._meta_file = meta.name
         if os.path.exists(svc.telemetry_socket) or self.recorder.poll() is not None:
             self._remove_meta()
+
+    def _stop_recorder(self) -> None:
+        """SIGTERM: it finishes its log and exits (killed after 10 s)."""
+        if self.recorder is not None:
+            self.recorder.send_signal(signal.SIGTERM)
+            if not _wait_exit(self.recorder, 10.0):
+                self.recorder.kill()
+        self._remove_meta()
 
     def _remove_meta(self) -> None:
         path, self._meta_file = getattr(self, "_meta_file", ""), ""
@@ -401,8 +425,13 @@ class Service:
                 op._preloaded[op.autostart] = op.loader.load_now(op.autostart)
             except LoadError as e:
                 raise DeviceError(f"service.autostart: {e}") from None
-        self.start_devices()
-        self.start_recorder()
+        self.start_recorder(wait=False)  # it starts up while the devices do
+        try:
+            self.start_devices()
+        except BaseException:
+            self._stop_recorder()
+            raise
+        self.await_recorder()
         if self.clock is None:  # bind only now: the bench starts stepping when we exist
             self.clock = SocketLockstepClock(self.cfg.service.lockstep_socket,
                                              self.period)
@@ -523,15 +552,88 @@ class Service:
             self.ctl.close()
         self.loader.close()
         self.telemetry.close()
-        if self.recorder is not None:
-            self.recorder.send_signal(signal.SIGTERM)
-            try:
-                self.recorder.wait(10)
-            except subprocess.TimeoutExpired:
-                self.recorder.kill()
-        self._remove_meta()
+        self._stop_recorder()
         if self.clock is not None:
             self.clock.close()
+
+
+def _wait_exit(p: subprocess.Popen[bytes], timeout: float) -> bool:
+    """Wait for a child's exit; False after ``timeout`` s. Woken by the exit itself (a
+    pidfd), not by Popen.wait's polling."""
+    try:
+        fd = os.pidfd_open(p.pid)
+    except (AttributeError, OSError):  # before Linux 5.3, or the child is gone
+        try:
+            p.wait(timeout)
+            return True
+        except subprocess.TimeoutExpired:
+            return False
+    try:
+        import select
+
+        if not select.select([fd], [], [], timeout)[0]:
+            return False
+    finally:
+        os.close(fd)
+    p.wait()
+    return True
+
+
+_RECORDER: list[tuple[subprocess.Popen[bytes], int, int]] = []  # preload()'s, its pipe
+
+
+def _spawn_recorder(cmd: list[str], status_w: int, stdin: int) -> subprocess.Popen[bytes]:
+    """The recorder's process: not under systemd's notify socket, its status pipe passed,
+    SIGTERM when the service's main thread ends."""
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
+    return subprocess.Popen(cmd, env=env, stdin=stdin, pass_fds=(status_w,),
+                            preexec_fn=die_with_parent(signal.SIGTERM))
+
+
+def _take_preloaded_recorder(drop: bool = False
+                             ) -> tuple[subprocess.Popen[bytes], int, int] | None:
+    """The recorder preload() started (importing, its arguments to come on stdin) and
+    its status pipe; ``drop``: it is not needed (EOF: it ends by itself)."""
+    if not _RECORDER:
+        return None
+    proc, status_r, status_w = _RECORDER.pop()
+    if not drop:
+        return proc, status_r, status_w
+    for fd in (status_r, status_w):
+        os.close(fd)
+    try:
+        proc.stdin.close()  # type: ignore[union-attr]
+    except OSError:
+        pass
+    return None
+
+
+def preload() -> None:
+    """``tmrctl --preload run``: import now what a start would import on first use (the
+    default PLC backend, the encoder card's, python-can's interfaces, the card's DBC),
+    and start the recorder's imports (``tmrctl --preload record``)."""
+    import importlib
+
+    status_r, status_w = os.pipe()
+    _RECORDER.append((_spawn_recorder(
+        [sys.executable, "-m", "tmrctl.host.cli", "--preload", "record"], status_w,
+        subprocess.PIPE), status_r, status_w))
+
+    from tmrctl.firmware.devices.base import BUILTIN as DEVICES
+    from tmrctl.firmware.devices.encoder import can_card
+
+    for key in (("plc", "s7"), ("encoder", "can_card"), ("gnss", "nmea_serial")):
+        importlib.import_module(DEVICES[key])
+    for name in ("can.interfaces.socketcan", "can.interfaces.udp_multicast"):
+        try:
+            importlib.import_module(name)
+        except ImportError:  # loaded (and reported) by the bus when it is used
+            pass
+    try:
+        can_card.dbc_ids()
+    except DeviceError:  # said again, in its place, when the card is configured
+        pass
 
 
 def main(argv: list[str] | None = None) -> int:
