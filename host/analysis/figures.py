@@ -89,11 +89,12 @@ def slip(runs: Mapping[str, Signals], path: Path) -> Path:
 
 
 def wheels(runs: Mapping[str, Signals], path: Path) -> Path:
-    """Fig 9f: sprocket speeds and their references."""
+    """Fig 9f: sprocket speeds (the true ones where known) and their references."""
     fig, ax = plt.subplots(figsize=(7, 3.8))
     for name, s in runs.items():
-        ax.plot(s["t"], s["w_l"], lw=1, label=f"left ({name})")
-        ax.plot(s["t"], s["w_r"], lw=1, label=f"right ({name})")
+        w_l, w_r = signals.actual_sprocket_speeds(s)
+        ax.plot(s["t"], w_l, lw=1, label=f"left ({name})")
+        ax.plot(s["t"], w_r, lw=1, label=f"right ({name})")
         ax.plot(s["t"], s["w_l_ref"], lw=0.7, ls="--", label=f"left ref ({name})")
         ax.plot(s["t"], s["w_r_ref"], lw=0.7, ls="--", label=f"right ref ({name})")
     ax.set_xlabel("t (s)")
