@@ -432,6 +432,8 @@ class Service:
             self._stop_recorder()
             raise
         self.await_recorder()
+        if self.lockstep:
+            self.field.await_first_state(5.0)
         if self.clock is None:  # bind only now: the bench starts stepping when we exist
             self.clock = SocketLockstepClock(self.cfg.service.lockstep_socket,
                                              self.period)

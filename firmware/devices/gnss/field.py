@@ -21,9 +21,11 @@ import json
 import logging
 import math
 import os
+import select
 import signal
 import subprocess
 import sys
+import time
 from collections import deque
 from dataclasses import asdict
 from typing import Any
@@ -124,6 +126,19 @@ class GnssField:
         os.set_blocking(self._fd, False)
         log.info("gnss: NTRIP client started (pid %d) for %s:%d/%s", self.proc.pid,
                  n.host, n.port, n.mountpoint)
+
+    def await_first_state(self, timeout: float) -> None:
+        """Wait, at most ``timeout`` s of wall time, until the companion says where it
+        stands (streaming, an error) or exits. For lockstep only: there the loop's time
+        runs several times faster than the wall clock the companion connects on, so
+        without this the first seconds of a lap pass before corrections can flow."""
+        deadline = time.monotonic() + timeout
+        while self.state == "starting" and self._fd >= 0:
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                return
+            if select.select([self._fd], [], [], left)[0]:
+                self.poll(0.0)
 
     def stop(self) -> None:
         p, self.proc = self.proc, None
