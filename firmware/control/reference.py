@@ -12,6 +12,7 @@ import itertools
 import math
 import os
 import stat
+import warnings
 from abc import ABC, abstractmethod
 from pathlib import Path
 
@@ -138,8 +139,14 @@ class SampledTrajectory(Trajectory):
         sd2 = q * q / 12.0 + self.FLOOR ** 2
         n = len(t)
         try:
-            sx = UnivariateSpline(t, x, k=5, s=n * sd2)
-            sy = UnivariateSpline(t, y, k=5, s=n * sd2)
+            with warnings.catch_warnings():
+                # FITPACK's "maximal number of iterations ... s too small" still returns a
+                # fit, whose residual misses the smoothing budget: the deviation bound
+                # below judges that fit; the warning would only be noise on the
+                # operator's terminal or in the service's journal
+                warnings.simplefilter("ignore", UserWarning)
+                sx = UnivariateSpline(t, x, k=5, s=n * sd2)
+                sy = UnivariateSpline(t, y, k=5, s=n * sd2)
         except ValueError as e:  # scipy's own check of the input
             raise TrajectoryError(f"{name}: cannot fit the path: {e}") from None
         dev = np.hypot(sx(t) - x, sy(t) - y)

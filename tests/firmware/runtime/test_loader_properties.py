@@ -121,6 +121,7 @@ ROWS = st.lists(st.tuples(st.integers(1, 50), st.floats(-0.8, 0.8), st.floats(-0
                 min_size=3, max_size=60)
 
 
+@pytest.mark.filterwarnings("error")  # a path loads with one line or none, no library's
 @FAST
 @given(ROWS, st.booleans(), st.sampled_from(["\n", "\r\n"]))
 def test_a_timed_path_reads_back_its_points_within_its_fit(tmp_path, rows, bom, eol):
