@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 
-from tmrctl.firmware.control.robot import G, wrap_angle
+from tmrctl.firmware.control.robot import icr_offset, wrap_angle
 
 
 class WheelSpeedTracker:
@@ -123,7 +123,7 @@ class PoseEstimator:
                  "side_rel", "_fix_var", "odo_acc", "_ve_f", "_acc_err", "force_rw",
                  "force_sd", "speed_force", "J", "mu_w", "force_lp", "_f_l", "_f_r",
                  "_w_l", "_w_r", "_dt_c", "_g_lp", "_jdt", "_fm", "force_lin", "slip_out",
-                 "_eps_d", "_eps_lim", "_blend_a")
+                 "_blend_a")
 
     HIST = 128  # the shortest pose history, ticks
     NOISE_KEYS = ("pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
@@ -146,8 +146,6 @@ class PoseEstimator:
                  history_s: float = 0.0, rate: float = 500.0) -> None:
         self.r, self.b, self.L, self.mu_t = r, b, L, mu_t
         # eq 2 (robot.icr_offset) per tick, inline: its denominator and limit
-        self._eps_d = 2.0 * mu_t * G
-        self._eps_lim = 0.5 * L * 0.999
         self.has_gyro = has_gyro
         self.pos_sigma, self.vel_sigma, self.heading_sigma = pos_sigma, vel_sigma, heading_sigma
         self._fix_var = pos_sigma * pos_sigma  # this fix's position variance, m^2
@@ -276,12 +274,7 @@ class PoseEstimator:
             dth = we * dt  # d phi / d u: the steering efficiency scales the encoder rate
         fw = abs(w)
         v = ve * (self.speed_scale + self.speed_turn * fw) + self.speed_force * pf
-        if self.mu_t <= 0.0:  # eqs 2 and 8, as robot.icr_offset
-            vym = -w * 0.0
-        else:
-            eps = self.L * v * fw / self._eps_d
-            lim = self._eps_lim
-            vym = -w * (lim if eps > lim else (-lim if eps < -lim else eps))
+        vym = -w * icr_offset(v, w, self.L, self.mu_t)  # eqs 2 and 8
         vy = vym
         c, s = math.cos(self.phi), math.sin(self.phi)
         dx = (v * c - vy * s) * dt
