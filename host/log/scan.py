@@ -259,17 +259,7 @@ def _scan_file(path: Path, wanted: set[str] | None, start_ns: int | None,
                         if st.log_first_ns is None or c_start < st.log_first_ns:
                             st.log_first_ns = c_start
                         continue
-                    rest = _read(f, n - _CHUNK.size)
-                    compression = rest[:clen].decode("ascii", "replace")
-                    (dlen,) = _U64.unpack_from(rest, clen)
-                    try:
-                        data = _decompress(compression, rest[clen + 8 : clen + 8 + dlen], usize)
-                    except _Cut:
-                        raise
-                    except Exception as exc:  # noqa: BLE001 - any codec failure is damage
-                        raise _Cut(f"chunk does not decompress ({exc})") from None
-                    if crc and zlib.crc32(data) != crc:
-                        raise _Cut("chunk CRC mismatch")
+                    data = _chunk_records(_read(f, n - _CHUNK.size), usize, crc, clen)
                     st.chunks += 1
                     yield from _chunk_messages(data, lookup, channels, schemas, register,
                                                lo, hi, st, decode)
@@ -408,6 +398,22 @@ def _summary_message_counts(f: IO[bytes]) -> dict[int, int] | None:
         f.seek(0)
 
 
+
+def _chunk_records(rest: bytes, usize: int, crc: int, clen: int) -> bytes:
+    """A chunk's records: its body after the fixed fields (compression name, records
+    length, records) decompressed and checked against the chunk's CRC; _Cut if damaged."""
+    compression = rest[:clen].decode("ascii", "replace")
+    (dlen,) = _U64.unpack_from(rest, clen)
+    try:
+        data = _decompress(compression, rest[clen + 8 : clen + 8 + dlen], usize)
+    except _Cut:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any codec failure is damage
+        raise _Cut(f"chunk does not decompress ({exc})") from None
+    if crc and zlib.crc32(data) != crc:
+        raise _Cut("chunk CRC mismatch")
+    return data
+
 def _indexed_messages(path: Path, plan: _Plan, st: ScanStats
                       ) -> Iterator[tuple[str, str, int, Any]]:
     """The wanted messages of one finished file, chunk by chunk, through the indexes."""
@@ -420,17 +426,7 @@ def _indexed_messages(path: Path, plan: _Plan, st: ScanStats
                     continue  # nothing wanted in this chunk
                 f.seek(pos)
                 c_start, c_end, usize, crc, clen = _CHUNK.unpack(_read(f, _CHUNK.size))
-                rest = _read(f, n - _CHUNK.size)
-                compression = rest[:clen].decode("ascii", "replace")
-                (dlen,) = _U64.unpack_from(rest, clen)
-                try:
-                    data = _decompress(compression, rest[clen + 8 : clen + 8 + dlen], usize)
-                except _Cut:
-                    raise
-                except Exception as exc:  # noqa: BLE001 - any codec failure is damage
-                    raise _Cut(f"chunk does not decompress ({exc})") from None
-                if crc and zlib.crc32(data) != crc:
-                    raise _Cut("chunk CRC mismatch")
+                data = _chunk_records(_read(f, n - _CHUNK.size), usize, crc, clen)
                 st.chunks += 1
                 offsets: list[tuple[int, int]] = []
                 for ipos, ilen in indexes:
