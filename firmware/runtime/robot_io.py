@@ -88,8 +88,7 @@ class RobotIO:
         inp.theta_l = enc.theta_l
         inp.theta_r = enc.theta_r
         inp.theta_dt = enc.take_sample()  # the card's clock, not the tick's (realtime.md)
-        # enc.gyro_fresh(now), inline (as the ages below: attribute arithmetic each tick)
-        inp.gyro = enc.yaw_rate if now - enc.gyro_arrival <= enc.stale_after_s else None
+        inp.gyro = enc.yaw_rate if enc.gyro_fresh(now) else None
         inp.fix = False
         self._fix_t_before = self.fix_t
         if gnss is not None:
@@ -99,8 +98,7 @@ class RobotIO:
         field = self.field
         if field.ntrip:
             sin.correction_age_s = field.age(t)
-        # encoder data age judged by arrival (see _encoder_age), inline: it runs every tick
-        age = now - enc.arrival  # enc.age(now)
+        age = enc.age(now)  # encoder data age judged by arrival (see _encoder_age)
         n = enc.samples
         if n == 0:
             sin.encoder_age_s = age  # nothing arrived yet (inf)
