@@ -22,8 +22,8 @@ from tmrctl.host.log.mcap_log import McapLog, encode_json
 
 POSE_EVERY_S = 0.02  # poses for the 3D panel at 50 Hz
 TICK_FIELDS = (*signals.ESTIMATE, "x_d", "y_d", "phi_d", "v_d", "w_d", "e_x", "e_y",
-               "e_phi", "w_l", "w_r", "w_l_ref", "w_r_ref", "T_l", "T_r", "s_l_hat",
-               "s_r_hat", "s_l", "s_r", *signals.TRUTH)
+               "e_phi", *signals.SPROCKET, "w_l_ref", "w_r_ref", "T_l", "T_r",
+               *signals.SLIP_ESTIMATE, *signals.SLIP_TRUE, *signals.TRUTH)
 """The signals a tmrctl.Tick carries, under the simulator's own names (the one vocabulary
 of tmrctl.firmware.signals: x, y, phi the estimate, *_true the truth)."""
 
