@@ -71,7 +71,12 @@ from tmrctl.firmware.cli import ctl as ctl_client
 from tmrctl.firmware.devices.base import create
 from tmrctl.firmware.devices.gnss.geodesy import LocalTangentPlane
 from tmrctl.firmware.devices.plc.blocks import PlcCommand
-from tmrctl.firmware.runtime.realtime import die_with_parent, freeze_gc, setup_realtime
+from tmrctl.firmware.runtime.realtime import (
+    die_with_parent,
+    freeze_gc,
+    release_cpu_latency,
+    setup_realtime,
+)
 from tmrctl.firmware.runtime.service import Service, build_devices
 from tmrctl.firmware.runtime.timing import FixedRateClock, TimingStats
 from tmrctl.hil.fakeclock import FakeClockService, robot_plant
@@ -246,7 +251,8 @@ class TimingPeers:
 
 def baseline_child(rate: float, seconds: float) -> None:
     """An empty FixedRateClock loop with the service's real-time set-up; JSON to stdout."""
-    rep = setup_realtime(priority=80)
+    lat = config_mod.load().service.cpu_latency_us
+    rep = setup_realtime(priority=80, cpu_latency_us=lat if lat >= 0 else None)
     freeze_gc()
     period = 1.0 / rate
     clock = FixedRateClock(period)
@@ -293,11 +299,14 @@ def _wait_state(ctl: str, want: str, proc: subprocess.Popen, timeout: float) -> 
 
 
 SERVICE_SETS: list[str] = []  # --service-set: config overrides of the timing runs' service
+# the baseline of the CPU latency request: the idle CPUs halt (the kernel's default)
+NO_LATENCY_REQUEST = ("service.cpu_latency_us=-1",)
 
 
 def service_run(peers: TimingPeers, rate: float, logging_on: bool, seconds: float,
-                run_dir: Path, radius: float) -> dict:
-    """Start ``tmrctl run``, arm, run the circle for ``seconds``, read its status, stop."""
+                run_dir: Path, radius: float, sets: tuple[str, ...] = ()) -> dict:
+    """Start ``tmrctl run``, arm, run the circle for ``seconds``, read its status, stop.
+    ``sets``: config overrides of this run, after ``SERVICE_SETS``."""
     run_dir.mkdir(parents=True, exist_ok=True)
     ctl = str(run_dir / "ctl.sock")
     tel = str(run_dir / "tel.sock") if logging_on else ""
@@ -336,7 +345,8 @@ log_level = "warning"
     time.sleep(0.3)
     err = open(run_dir / "service.stderr", "w")  # noqa: SIM115 - closed below
     proc = subprocess.Popen([sys.executable, "-m", "tmrctl.host.cli", "run", "--config",
-                             str(cfg_path), *(a for kv in SERVICE_SETS for a in ("--set", kv))],
+                             str(cfg_path),
+                             *(a for kv in (*SERVICE_SETS, *sets) for a in ("--set", kv))],
                             stdout=err, stderr=err,
                             stdin=subprocess.DEVNULL, start_new_session=True,
                             preexec_fn=die_with_parent())
@@ -398,14 +408,15 @@ def bench_timing(tmp: Path, seconds: float, rates: list[float], repeat: int,
     try:
         for rate in rates:
             peers.set_rate(rate)
-            runs: dict[str, list[dict]] = {"baseline": [], "on": [], "off": []}
+            runs: dict[str, list[dict]] = {"baseline": [], "on": [], "off": [], "halt": []}
             for i in range(repeat):
                 runs["baseline"].append(run_baseline(rate, seconds))
-                for key, on in (("on", True), ("off", False)):
+                for key, on, sets in (("on", True, ()), ("off", False, ()),
+                                      ("halt", True, NO_LATENCY_REQUEST)):
                     r = service_run(peers, rate, on, seconds,
-                                    tmp / f"run_{rate:.0f}_{key}_{i}", radius)
+                                    tmp / f"run_{rate:.0f}_{key}_{i}", radius, sets)
                     runs[key].append(r)
-                    print(f"  {rate:.0f} Hz logging {key:3}: ticks {r['ticks']}, overruns "
+                    print(f"  {rate:.0f} Hz logging {key:4}: ticks {r['ticks']}, overruns "
                           f"{r['overruns']} ({100 * r['overrun_share']:.2f} %), lateness p50 "
                           f"{r['lateness_p50_us']:.0f} us p99 {r['lateness_p99_us']:.0f} us, "
                           f"state {r['state']}"
@@ -853,6 +864,14 @@ def report_timing(timing: dict[float, dict[str, list[dict]]]) -> None:
         own_off = median([r["own_p50_us"] for r in off])
         row(f"{tag} tick own work p50, logging on", own_on, "us", TARGETS["tick_work_us"],
             True, own_off, "logging off")
+        halt = runs["halt"]
+        own_halt = median([r["own_p50_us"] for r in halt])
+        row(f"{tag} ... idle CPUs halting (no latency request)", own_halt, "us",
+            TARGETS["tick_work_us"], True, own_on, "with the request")
+        print(f"  {tag} without the request: overruns "
+              f"{100 * median([r['overrun_share'] for r in halt]):.3f} %, lateness p50 "
+              f"{median([r['lateness_p50_us'] for r in halt]):.0f} us; realtime: "
+              f"{halt[0].get('realtime', '?')}")
         print(f"  {tag} own work p99 {median([r['own_p99_us'] for r in on]):.0f} us; PLC "
               f"wire p50 {median([r['wire_p50_us'] for r in on]):.0f} us a tick (service "
               "status, whole run, 12 %-wide bins)")
@@ -869,11 +888,16 @@ def report_timing(timing: dict[float, dict[str, list[dict]]]) -> None:
                   f" us; /tick messages {on[-1].get('log_ticks')} for {on[-1]['ticks']} ticks")
 
 
-def report_tick(tick: dict, base: dict) -> None:
+def report_tick(tick: dict, base: dict, halt: dict, held: str) -> None:
     print("\nOne inner tick's own work, in-process at 500 Hz (S7 wire time subtracted)")
+    print(f"    the service's CPU latency request held ({held}) for all below but the "
+          "second line")
     run, idle = tick["RUNNING"], tick["ARMED"]
     row("tick own work p50, circle RUNNING", run["own"]["p50"], "us",
         TARGETS["tick_work_us"], True, idle["own"]["p50"], "ARMED idle tick")
+    h = halt["RUNNING"]["own"]["p50"]
+    row("... idle CPUs halting (no latency request)", h, "us", TARGETS["tick_work_us"],
+        True, run["own"]["p50"], "with the request")
     print(f"    frames read by: {tick['reader']}; baseline run with {base['reader']}: own "
           f"work p50 {base['RUNNING']['own']['p50']:.1f} us (x "
           f"{run['own']['p50'] / base['RUNNING']['own']['p50']:.2f}), CAN receive p50 "
@@ -972,10 +996,16 @@ def main() -> int:
                                   a.plc_rt_priority)
         if "tick" in parts:
             print("tick cost run ...", flush=True)
-            tick = bench_tick_cost(tmp, a.tick_seconds)
-            tick_base = bench_tick_cost(tmp, a.tick_seconds, direct=False)
-            warmth = bench_tick_warmth()
-            bare = bench_tick_bare()
+            tick_halt = bench_tick_cost(tmp, a.tick_seconds)  # the kernel's idle as it is
+            lat = cfg.service.cpu_latency_us  # then as the service runs (service.realtime)
+            held = setup_realtime(None, False, None, lat if lat >= 0 else None)
+            try:
+                tick = bench_tick_cost(tmp, a.tick_seconds)
+                tick_base = bench_tick_cost(tmp, a.tick_seconds, direct=False)
+                warmth = bench_tick_warmth()
+                bare = bench_tick_bare()
+            finally:
+                release_cpu_latency()
         if "reaction" in parts:
             print("reaction trials ...", flush=True)
             rx = bench_reaction(tmp, a.trials)
@@ -984,7 +1014,7 @@ def main() -> int:
         if timing:
             report_timing(timing)
         if tick:
-            report_tick(tick, tick_base)
+            report_tick(tick, tick_base, tick_halt, held.describe())
             report_bare(bare, tick)
             report_warmth(warmth)
         if rx:

@@ -336,6 +336,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "rotate_mb": K(512.0, 1.0, 100000.0, "rotate MCAP logs at this size, MiB"),
         "realtime": K(True, doc="try SCHED_FIFO + mlockall for the control thread"),
         "rt_priority": K(80, 1, 99, "SCHED_FIFO priority of the control thread"),
+        "cpu_latency_us": K(0, -1, 100000, "with realtime: hold this CPU wake-up latency "
+                            "request (/dev/cpu_dma_latency) while the loop runs, us; 0: "
+                            "idle CPUs poll, not halt (prompt, cache-warm ticks, more "
+                            "power); -1: no request"),
         "cpu": K(-1, -1, 1023, "pin the service process to this CPU (-1: no pinning)"),
         "recorder_cpu": K(-1, -1, 1023,
                           "pin the companion recorder to this CPU (-1: no pinning)"),

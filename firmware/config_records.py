@@ -507,6 +507,11 @@ class ServiceConfig:
     """try SCHED_FIFO + mlockall for the control thread; true or false"""
     rt_priority: int = 80
     """SCHED_FIFO priority of the control thread; a whole number in [1, 99]"""
+    cpu_latency_us: int = 0
+    """with realtime: hold this CPU wake-up latency request (/dev/cpu_dma_latency) while the
+    loop runs, us; 0: idle CPUs poll, not halt (prompt, cache-warm ticks, more power); -1:
+    no request; a whole number in [-1, 100000]
+    """
     cpu: int = -1
     """pin the service process to this CPU (-1: no pinning); a whole number in [-1, 1023]"""
     recorder_cpu: int = -1

@@ -1,10 +1,12 @@
-"""Real-time set-up of the control thread: SCHED_FIFO, locked memory, timer slack.
+"""Real-time set-up of the control thread: SCHED_FIFO, locked memory, timer slack, and
+the CPUs' wake-up latency.
 
 Everything here is *tried*, never required. On the robot the service runs with
 ``CAP_SYS_NICE`` and ``CAP_IPC_LOCK`` (or raised ``RLIMIT_RTPRIO`` / ``RLIMIT_MEMLOCK``)
-and gets all three; on a developer's machine or in CI it may get none, and the loop
-runs anyway. :func:`setup_realtime` reports what it obtained in an :class:`RtReport`
-whose :meth:`RtReport.describe` line belongs in the start-up log.
+and write access to ``/dev/cpu_dma_latency``, and gets all four; on a developer's
+machine or in CI it may get none, and the loop runs anyway. :func:`setup_realtime`
+reports what it obtained in an :class:`RtReport` whose :meth:`RtReport.describe` line
+belongs in the start-up log.
 
 Scope of each setting (Linux):
 
@@ -23,6 +25,13 @@ Scope of each setting (Linux):
   sleep-based 1 kHz loop on the reference VM. Recent kernels (6.x) give SCHED_FIFO
   threads no slack at all, so a FIFO thread reads back 0 ns: that is expected.
 
+- The CPU latency request (``/dev/cpu_dma_latency``, the kernel's PM QoS interface, as
+  cyclictest uses it) is *system-wide* and lasts while its file stays open: this process
+  holds it until :func:`release_cpu_latency` or its exit (a crash releases it too). At
+  0 us the idle CPUs poll instead of halting: a loop that sleeps most of its period wakes
+  promptly and finds its caches warm, where a halted CPU (a virtual one above all) comes
+  back with them cold. It costs power: the CPUs spin while idle.
+
 - CPU affinity (:func:`pin_to_cpu`) is per thread too, and inherited by the threads
   and processes started afterwards: pin first thing in a process, before any thread
   starts.
@@ -39,16 +48,20 @@ import gc
 import os
 import resource
 import signal
+import sys
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-__all__ = ["RtReport", "setup_realtime", "freeze_gc", "pin_to_cpu", "die_with_parent"]
+__all__ = ["RtReport", "setup_realtime", "freeze_gc", "pin_to_cpu", "die_with_parent",
+           "release_cpu_latency"]
 
 MCL_CURRENT = 1
 MCL_FUTURE = 2
 PR_SET_TIMERSLACK = 29
 PR_GET_TIMERSLACK = 30
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+_cpu_latency_fd: list[int] = []  # the open request (at most one), see the module doc
 
 
 @dataclass
@@ -70,6 +83,7 @@ class RtReport:
     lock_requested: bool = False
     timer_slack_ns: int | None = None
     requested_timer_slack_ns: int | None = None
+    cpu_latency_us: int | None = None  # the request held, us (None: none)
     reasons: list[str] = field(default_factory=list)
 
     @property
@@ -97,6 +111,8 @@ class RtReport:
             else "timer slack unknown"
         )
         line = f"rt: {sched} on tid {self.thread_id}; {mem}; {slack}"
+        if self.cpu_latency_us is not None:
+            line += f"; CPU wake-up latency <= {self.cpu_latency_us} us"
         if self.reasons:
             line += " | " + " | ".join(self.reasons)
         return line
@@ -248,15 +264,56 @@ def _try_timer_slack(libc: ctypes.CDLL | None, slack_ns: object, report: RtRepor
     report.timer_slack_ns = rc if rc >= 0 else None
 
 
+def _try_cpu_latency(latency_us: object, report: RtReport,
+                     device: str = CPU_LATENCY_DEVICE) -> None:
+    """Hold a CPU latency request of ``latency_us`` (replacing this process's earlier
+    one); record the outcome."""
+    if latency_us is None:
+        return
+    if not isinstance(latency_us, int) or isinstance(latency_us, bool) \
+            or not 0 <= latency_us <= 2_000_000_000:
+        report.reasons.append(f"CPU latency {latency_us!r} us invalid (need an integer >= 0)")
+        return
+    release_cpu_latency()
+    try:
+        fd = os.open(device, os.O_WRONLY | os.O_CLOEXEC)
+    except OSError as exc:
+        report.reasons.append(
+            f"CPU latency unchanged: {device} not writable ({_errname(exc.errno or 0)}); "
+            "needs write access to it (docs/install.md)")
+        return
+    try:
+        os.write(fd, latency_us.to_bytes(4, sys.byteorder, signed=True))  # an s32
+    except OSError as exc:
+        os.close(fd)
+        report.reasons.append(f"CPU latency {latency_us} us refused ({_errname(exc.errno or 0)})")
+        return
+    _cpu_latency_fd.append(fd)
+    report.cpu_latency_us = latency_us
+
+
+def release_cpu_latency() -> None:
+    """Drop this process's CPU latency request, if it holds one (the CPUs may halt when
+    idle again)."""
+    while _cpu_latency_fd:
+        try:
+            os.close(_cpu_latency_fd.pop())
+        except OSError:
+            pass
+
+
 def setup_realtime(
-    priority: int | None = 80, lock_memory: bool = True, timer_slack_ns: int | None = 1
+    priority: int | None = 80, lock_memory: bool = True, timer_slack_ns: int | None = 1,
+    cpu_latency_us: int | None = None,
 ) -> RtReport:
     """Try to make the calling thread real-time; report what was obtained, never raise.
 
     ``priority`` is the SCHED_FIFO priority for the calling thread (``None``: leave the
     policy alone). ``lock_memory`` asks for ``mlockall(MCL_CURRENT | MCL_FUTURE)``
     (process-wide). ``timer_slack_ns`` is set with ``prctl(PR_SET_TIMERSLACK)`` on the
-    calling thread (``None``: leave it). Failures such as EPERM (no CAP_SYS_NICE, or
+    calling thread (``None``: leave it). ``cpu_latency_us``: hold a CPU latency request
+    of that many microseconds while the process runs (``None``: none; see the module
+    doc). Failures such as EPERM (no CAP_SYS_NICE, or
     RLIMIT_RTPRIO too low) and ENOMEM (RLIMIT_MEMLOCK too low) are caught and
     described in :attr:`RtReport.reasons`.
     """
@@ -269,6 +326,7 @@ def setup_realtime(
         if lock_memory:
             _try_mlockall(libc, report)
         _try_timer_slack(libc, timer_slack_ns, report)
+        _try_cpu_latency(cpu_latency_us, report)
     except Exception as exc:  # the contract is "never raise"
         report.reasons.append(f"real-time set-up failed unexpectedly: {exc!r}")
     return report

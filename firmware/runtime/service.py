@@ -44,7 +44,13 @@ from tmrctl.firmware.io.telemetry import TelemetryPublisher
 from tmrctl.firmware.runtime.broadcaster import Broadcaster, shout
 from tmrctl.firmware.runtime.lockstep import SocketLockstepClock, stale_socket_problem
 from tmrctl.firmware.runtime.operator import Operator
-from tmrctl.firmware.runtime.realtime import die_with_parent, freeze_gc, pin_to_cpu, setup_realtime
+from tmrctl.firmware.runtime.realtime import (
+    die_with_parent,
+    freeze_gc,
+    pin_to_cpu,
+    release_cpu_latency,
+    setup_realtime,
+)
 from tmrctl.firmware.runtime.recorder_monitor import RecorderMonitor
 from tmrctl.firmware.runtime.robot_io import RobotIO
 from tmrctl.firmware.runtime.sdnotify import SdNotifier
@@ -454,7 +460,9 @@ class Service:
         svc = self.cfg.service
         try:
             if svc.realtime:
-                rep = setup_realtime(priority=svc.rt_priority)
+                lat = svc.cpu_latency_us
+                rep = setup_realtime(priority=svc.rt_priority,
+                                     cpu_latency_us=lat if lat >= 0 else None)
                 self.rt_report = rep.describe()
             else:
                 self.rt_report = "real-time set-up disabled in config"
@@ -557,6 +565,7 @@ class Service:
         self._stop_recorder()
         if self.clock is not None:
             self.clock.close()
+        release_cpu_latency()  # the loop no longer runs: the CPUs may halt again
 
 
 def _wait_exit(p: subprocess.Popen[bytes], timeout: float) -> bool:

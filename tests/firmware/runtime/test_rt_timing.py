@@ -433,10 +433,11 @@ if sys.argv[1] == "unprivileged":
     if os.geteuid() == 0:
         os.setgroups([]); os.setgid(65534); os.setuid(65534)
 out = []
-th = threading.Thread(target=lambda: out.append(setup_realtime(80, True, 1)))
+th = threading.Thread(target=lambda: out.append(setup_realtime(80, True, 1, 0)))
 th.start(); th.join()
 r = out[0]
 print(json.dumps({"fifo": r.fifo_priority, "locked": r.memory_locked, "reasons": r.reasons,
+                  "cpu_latency": r.cpu_latency_us,
                   "line": r.describe(), "root": os.geteuid() == 0}))
 """
 
@@ -456,16 +457,66 @@ def test_setup_realtime_without_privileges_reports_why():
     assert "EPERM" in text and "CAP_SYS_NICE" in text and "LimitRTPRIO" in text
     assert "CAP_IPC_LOCK" in text and "RLIMIT_MEMLOCK" in text
     assert "SCHED_OTHER" in r["line"] and "memory NOT locked" in r["line"]
+    if r["root"]:  # dropped to nobody: the PM QoS device is root's
+        assert r["cpu_latency"] is None
+        assert "/dev/cpu_dma_latency not writable (EACCES)" in text
 
 
 def test_setup_realtime_with_privileges_gets_everything():
     r = _child("as-is")
     if os.geteuid() == 0:  # CI and the robot service (capabilities) have the rights
         assert r["fifo"] == 80 and r["locked"] is True, r
+        assert r["cpu_latency"] == 0 and "CPU wake-up latency <= 0 us" in r["line"]
         assert r["reasons"] == []
     else:
         assert r["fifo"] is None or r["fifo"] == 80
         assert r["locked"] or any("memory not locked" in x for x in r["reasons"])
+
+
+_LATENCY_CHILD = r"""
+import json, os, sys
+from tmrctl.firmware.runtime.realtime import release_cpu_latency, setup_realtime
+
+def now():  # the kernel's effective request, over every holder (an s32)
+    fd = os.open("/dev/cpu_dma_latency", os.O_RDONLY)
+    try:
+        return int.from_bytes(os.read(fd, 4), sys.byteorder, signed=True)
+    finally:
+        os.close(fd)
+
+before = now()
+r = setup_realtime(None, False, None, 7)
+held = now()
+again = setup_realtime(None, False, None, 9)  # replaces this process's request
+held9 = now()
+release_cpu_latency()
+print(json.dumps({"before": before, "held": held, "held9": held9, "after": now(),
+                  "got": [r.cpu_latency_us, again.cpu_latency_us],
+                  "reasons": r.reasons + again.reasons}))
+"""
+
+
+def test_cpu_latency_request_is_held_and_released():
+    # the request is the kernel's (PM QoS): read back through the device, over every
+    # holder; this test's own is 7 us, then 9 us, then none
+    if not os.access("/dev/cpu_dma_latency", os.R_OK | os.W_OK):
+        r = setup_realtime(None, False, None, 0)
+        assert r.cpu_latency_us is None and any("cpu_dma_latency" in x for x in r.reasons)
+        return
+    proc = subprocess.run([sys.executable, "-c", _LATENCY_CHILD], capture_output=True,
+                          text=True, timeout=30)
+    assert proc.returncode == 0, proc.stderr
+    r = json.loads(proc.stdout)
+    assert r["got"] == [7, 9] and r["reasons"] == []
+    assert r["held"] == min(7, r["before"]) and r["held9"] == min(9, r["before"])
+    assert r["after"] == r["before"] and r["before"] > 9
+
+
+def test_cpu_latency_bad_values_reported_not_raised():
+    for bad in (-1, True, "0", 2.5):
+        r = setup_realtime(None, False, None, bad)  # type: ignore[arg-type]
+        assert r.cpu_latency_us is None
+        assert any("CPU latency" in x and "invalid" in x for x in r.reasons), bad
 
 
 def test_freeze_gc():
