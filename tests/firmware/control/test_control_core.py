@@ -8,6 +8,7 @@ import pytest
 
 from tmrctl.firmware import config, metrics
 from tmrctl.firmware.control import reference
+from tmrctl.firmware.control.observer import SlipObserver
 from tmrctl.hil import sim
 
 
@@ -302,26 +303,77 @@ def test_lawn_rtk_seeds_1_to_5_within_0_7_cm():
 
 
 
-def test_mud_rtk_the_observer_s_share():
-    # issue 13's acceptance: on mud with RTK the SMC with the observer beats the same SMC
-    # without slip compensation by >= 1.3 x in ss_rms. Asserted at what it reaches with
-    # the force-aware estimator (1.18 x: the uncompensated law gains more from it; with
-    # ideal sensing the compensation does not help at all), docs/model.md section 15
+class _TrueSlip(SlipObserver):
+    """An oracle for the test only: the plant's true per-track slip instead of the
+    estimate, passed (``lag``) through the observer's own low-pass and its freeze and
+    release, or fed straight through (``lag`` false)."""
+
+    __slots__ = ("plant", "lag")
+
+    def update(self, t, dt, w_l, w_r, v_x, w, saturated=False, vb_meas=math.nan):
+        a = 1.0 - math.exp(-self.kappa * dt)
+        p = self.plant
+        if not self.lag:
+            self.s_l, self.s_r = p.s_l, p.s_r
+        elif saturated and self.freeze_on_saturation:
+            self.s_l -= a * self.s_l
+            self.s_r -= a * self.s_r
+        else:
+            self.s_l += a * (p.s_l - self.s_l)
+            self.s_r += a * (p.s_r - self.s_r)
+        return self.s_l, self.s_r
+
+
+def _mud_ss(sensing, comp, seeds, oracle=None, speed_guard=True):
+    """Mean ss_rms on mud over ``seeds``: slip compensation on or off, with the
+    observer's estimate or (``oracle`` "lagged" / "raw") the true slip."""
     from tmrctl.hil import batch
 
-    def mean_ss(comp: bool) -> float:
-        ss = []
-        for seed in range(1, 6):
-            cfg = config.load(overrides=["sim.sensing=rtk", "sim.terrain=mud",
-                                         f"sim.seed={seed}",
-                                         f"controller.slip_compensation={str(comp).lower()}"])
-            res = batch.run(cfg)
-            assert not res.diverged
-            ss.append(metrics.compute(res.signals, 10.0)["ss_rms"])
-        return float(np.mean(ss))
+    ss = []
+    for seed in seeds:
+        cfg = config.load(overrides=[f"sim.sensing={sensing}", "sim.terrain=mud",
+                                     f"sim.seed={seed}",
+                                     f"controller.slip_compensation={str(comp).lower()}"])
+        sc = sim.build(cfg)
+        if not speed_guard:  # a diagnosis only: the speed-lag detection of 6.5 never fires
+            sc.stack.ctrl.upper.speed_tol = math.inf
+        if oracle is None:
+            res = batch.run_scenario(sc)
+        else:
+            o = sc.stack.ctrl.observer
+            true = _TrueSlip(o.kappa, o.r, o.b, o.hold_speed, o.s_min, o.s_max,
+                             o.freeze_on_saturation)
+            true.plant, true.lag = sc.plant, oracle == "lagged"
+            sc.stack.ctrl.observer = true
+            res = sim.run(sc)
+        assert not res.diverged
+        ss.append(metrics.compute(res.signals, 10.0)["ss_rms"])
+    return float(np.mean(ss))
 
-    with_obs, without = mean_ss(True), mean_ss(False)
+
+def test_mud_rtk_the_observer_s_share():
+    # issue 13 asked for >= 1.3 x (observer on against slip compensation off, mud, RTK).
+    # What the physics gives, docs/model.md section 15 (ss RMS, seeds 1-5): off 1.08 cm,
+    # observer 0.91 (1.18 x), the true slip through the observer's own filter 0.80
+    # (1.35 x), the true slip unfiltered 4.0; the lagged oracle's margin is the speed-lag
+    # guard's (without it off 0.86, oracle 0.85), and with ideal sensing every
+    # compensation loses (off 0.31, observer 0.80, oracle 0.88)
+    seeds = range(1, 6)
+    with_obs, without = _mud_ss("rtk", True, seeds), _mud_ss("rtk", False, seeds)
     assert with_obs <= 0.0095 and without / with_obs >= 1.15
+    oracle = _mud_ss("rtk", True, seeds, "lagged")
+    assert with_obs <= 1.2 * oracle  # the observer within 20 % of the true slip
+    assert oracle < without
+    # the true slip fed straight back is the positive loop of section 11
+    assert _mud_ss("rtk", True, [1], "raw") > 2.0 * without
+    # without the speed-lag guard even the lagged true slip is worth < 10 %
+    off_ng = _mud_ss("rtk", False, seeds, speed_guard=False)
+    assert off_ng / _mud_ss("rtk", True, seeds, "lagged", speed_guard=False) < 1.1
+    # ideal sensing (the seed draws only sensor noise): compensating does not help at all
+    off_ideal = _mud_ss("ideal", False, [1])
+    assert off_ideal < _mud_ss("ideal", True, [1]) and off_ideal < _mud_ss(
+        "ideal", True, [1], "lagged")
+
 
 def test_a_velocity_fused_while_accelerating_weighs_less():
     # while the encoders accelerate, the slip model is off (the tractive force): a GNSS
