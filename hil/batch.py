@@ -96,7 +96,7 @@ TWOPI = 2.0 * math.pi
  E_FLIN, E_SOUT, E_J, E_MUW, E_FL, E_FR, E_WLP, E_WRP, E_DTC, E_GLP, E_JDT, E_FM,
  E_N) = range(72)
 # the stack's outputs to the controller
-(C_X, C_Y, C_PHI, C_WL, C_WR, C_VMEAS, C_WMEAS, C_VENC, C_N) = range(9)
+(C_X, C_Y, C_PHI, C_WL, C_WR, C_VMEAS, C_WMEAS, C_VOBS, C_N) = range(9)
 # slip observer
 (O_KAPPA, O_R, O_B, O_HOLD, O_SMIN, O_SMAX, O_FREEZE, O_VF, O_WF, O_VBF, O_WBF, O_SL, O_SR,
  O_ZV, O_ZW, O_DT, O_ALPHA, O_STARTED, O_N) = range(19)
@@ -830,7 +830,7 @@ def estimate(st: np.ndarray, trl: np.ndarray, trr: np.ndarray, es: np.ndarray,
     st[C_WL], st[C_WR] = wl, wr
     fixes = es[E_FIXES] != 0.0
     st[C_VMEAS] = es[E_GVX] if fixes else es[E_VX]
-    st[C_VENC] = es[E_GVENC] if fixes else math.nan
+    st[C_VOBS] = es[E_VX]
     st[C_WMEAS] = gyro - es[E_GBIAS] if has_gyro else es[E_W]
 
 
@@ -838,9 +838,9 @@ def estimate(st: np.ndarray, trl: np.ndarray, trr: np.ndarray, es: np.ndarray,
 
 @njit(**JIT)
 def observer_update(o: np.ndarray, dt: float, w_l: float, w_r: float, v_x: float, w: float,
-                    saturated: bool, vb_meas: float) -> None:
+                    saturated: bool) -> None:
     r, b = o[O_R], o[O_B]
-    vb = 0.5 * r * (w_l + w_r) if vb_meas != vb_meas else vb_meas
+    vb = 0.5 * r * (w_l + w_r)
     wb = r * (w_r - w_l) / b
     if o[O_STARTED] == 0.0:
         o[O_VF], o[O_WF], o[O_VBF], o[O_WBF] = v_x, w, vb, wb
@@ -1118,12 +1118,12 @@ def chained_update(kc: np.ndarray, u: np.ndarray, ll: np.ndarray, lr: np.ndarray
                    ) -> None:
     """ChainedController.update (the reference ``ref`` is the trajectory sampled at t)."""
     x, y, phi, w_l, w_r = st[C_X], st[C_Y], st[C_PHI], st[C_WL], st[C_WR]
-    v_meas, w_meas, v_enc = st[C_VMEAS], st[C_WMEAS], st[C_VENC]
+    v_meas, w_meas, v_obs = st[C_VMEAS], st[C_WMEAS], st[C_VOBS]
     smc = kc[K_SMC] != 0.0
     if kc[K_HASOBS] != 0.0:
-        observer_update(o, dt, w_l, w_r, v_meas, w_meas,
+        observer_update(o, dt, w_l, w_r, v_meas if v_obs != v_obs else v_obs, w_meas,
                         ll[L_SAT] != 0.0 or lr[L_SAT] != 0.0 or u[U_LIMITED] != 0.0
-                        or u[U_LAGGING] != 0.0 or u[U_SPEEDLAG] != 0.0, v_enc)
+                        or u[U_LAGGING] != 0.0 or u[U_SPEEDLAG] != 0.0)
         s_l, s_r = o[O_SL], o[O_SR]
     else:
         s_l = s_r = 0.0
@@ -1439,8 +1439,8 @@ def _stack_arrays(sc: sim.Scenario) -> dict[str, np.ndarray]:
     stk = sc.stack
     ctrl = stk.ctrl
     st = np.zeros(C_N)
-    st[[C_X, C_Y, C_PHI, C_WL, C_WR, C_VMEAS, C_WMEAS, C_VENC]] = (
-        stk.x, stk.y, stk.phi, stk.w_l, stk.w_r, stk.v_meas, stk.w_meas, stk.v_enc)
+    st[[C_X, C_Y, C_PHI, C_WL, C_WR, C_VMEAS, C_WMEAS, C_VOBS]] = (
+        stk.x, stk.y, stk.phi, stk.w_l, stk.w_r, stk.v_meas, stk.w_meas, stk.v_obs)
     kc = np.zeros(K_N)
     kc[[K_SMC, K_HASOBS, K_OUTER, K_TICK, K_TOUTER, K_WLREF, K_WRREF, K_TL, K_TR,
         K_STARTED]] = (isinstance(ctrl.upper, IntegralSlidingModeKinematics),

@@ -53,16 +53,18 @@ class ChainedController:
             self.observer.reset()
 
     def update(self, t: float, dt: float, x: float, y: float, phi: float, w_l: float,
-               w_r: float, v_meas: float, w_meas: float, v_enc: float = math.nan
+               w_r: float, v_meas: float, w_meas: float, v_obs: float = math.nan
                ) -> tuple[float, float]:
         """One inner tick. Pose (m, rad), sprocket speeds (rad/s), encoder-independent
-        body speed and yaw rate for the observer. Returns torque commands (N m)."""
+        body speed and yaw rate (the upper law's lag detection; and the observer's, unless
+        ``v_obs`` gives the observer a forward speed of its own: with RTK the estimator's
+        speed of now, docs/model.md 5). Returns torque commands (N m)."""
         up, ll, lr = self.upper, self.lower_l, self.lower_r
         obs = self.observer
         if obs is not None:
-            s_l, s_r = obs.update(t, dt, w_l, w_r, v_meas, w_meas,
-                                  ll.saturated or lr.saturated or up.limited
-                                  or up.yaw_lagging or up.speed_lagging, v_enc)
+            s_l, s_r = obs.update(t, dt, w_l, w_r, v_meas if v_obs != v_obs else v_obs,
+                                  w_meas, ll.saturated or lr.saturated or up.limited
+                                  or up.yaw_lagging or up.speed_lagging)
         else:
             s_l = s_r = 0.0
         if self.tick % self.outer_every == 0:

@@ -47,17 +47,15 @@ class SlipObserver:
         self._started = False
 
     def update(self, t: float, dt: float, w_l: float, w_r: float, v_x: float, w: float,
-               saturated: bool = False, vb_meas: float = math.nan) -> tuple[float, float]:
+               saturated: bool = False) -> tuple[float, float]:
         """Advance one step; returns the slip estimates (s_l, s_r).
 
-        w_l, w_r: sprocket speeds from the encoders (rad/s); v_x, w: measured forward
-        speed (m/s) and yaw rate (rad/s) from encoder-independent sensors. vb_meas, when
-        given, is the encoders' zero-slip forward speed at the time v_x was measured (a
-        GNSS velocity is 50 ms old and held between fixes: compared with the encoders of
-        now, every speed change would read as slip).
+        w_l, w_r: sprocket speeds from the encoders (rad/s); v_x, w: the hull's forward
+        speed (m/s) and yaw rate (rad/s) of the same time, not read off the encoders alone
+        (with RTK: the estimator's GNSS-anchored speed and the gyro; docs/model.md 5).
         """
         r, b = self.r, self.b
-        vb = 0.5 * r * (w_l + w_r) if vb_meas != vb_meas else vb_meas  # eq 14, first row
+        vb = 0.5 * r * (w_l + w_r)  # eq 14, first row
         wb = r * (w_r - w_l) / b  # eq 14, third row (corrected)
         if not self._started:
             self.v_f, self.w_f, self.vb_f, self.wb_f = v_x, w, vb, wb

@@ -129,7 +129,7 @@ class ControlStack:
     """Estimator + (when a trajectory runs) slip observer + upper and lower controllers."""
 
     __slots__ = ("p", "cfg", "ctrl", "t0", "est", "trk_l", "trk_r", "x", "y", "phi", "w_l",
-                 "w_r", "v_meas", "w_meas", "T_l", "T_r", "v_enc", "out", "stopper",
+                 "w_r", "v_meas", "w_meas", "T_l", "T_r", "v_obs", "out", "stopper",
                  "torque_max", "_filled", "_r")
 
     def __init__(self, cfg: Config, x0: float, y0: float, phi0: float,
@@ -151,7 +151,7 @@ class ControlStack:
         self.trk_r = WheelSpeedTracker(e.speed_bandwidth)
         self.x, self.y, self.phi = x0, y0, phi0
         self.w_l = self.w_r = self.v_meas = self.w_meas = 0.0
-        self.v_enc = math.nan  # encoder speed at the GNSS velocity's time (observer)
+        self.v_obs = math.nan  # the observer's forward speed (RTK: the estimator's)
         self.T_l = self.T_r = 0.0
         self.torque_max = p.torque_max  # the clamp: the PLC's torque range
         self._r = p.r
@@ -226,7 +226,7 @@ class ControlStack:
             self.w_l, self.w_r = wl, wr
             fixes = est.fixes
             self.v_meas = est.gnss_v_x if fixes else est.v_x
-            self.v_enc = est.gnss_v_enc if fixes else math.nan
+            self.v_obs = est.v_x  # of now, GNSS-anchored, with its slip model
             self.w_meas = gy - est.gyro_bias if gy is not None else est.w
         out.est_x, out.est_y, out.est_phi = self.x, self.y, self.phi
         wl, wr = self.w_l, self.w_r
@@ -258,7 +258,7 @@ class ControlStack:
         if c is not None:
             if mode == RUN:
                 T_l, T_r = c.update(i.t - self.t0, i.dt, self.x, self.y, self.phi, self.w_l,
-                                    self.w_r, self.v_meas, self.w_meas, self.v_enc)
+                                    self.w_r, self.v_meas, self.w_meas, self.v_obs)
                 out.running = True
                 out.T_ctl_l, out.T_ctl_r = T_l, T_r
                 k = i.torque_scale

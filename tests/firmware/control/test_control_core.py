@@ -310,7 +310,7 @@ class _TrueSlip(SlipObserver):
 
     __slots__ = ("plant", "lag")
 
-    def update(self, t, dt, w_l, w_r, v_x, w, saturated=False, vb_meas=math.nan):
+    def update(self, t, dt, w_l, w_r, v_x, w, saturated=False):
         a = 1.0 - math.exp(-self.kappa * dt)
         p = self.plant
         if not self.lag:
@@ -352,17 +352,17 @@ def _mud_ss(sensing, comp, seeds, oracle=None, speed_guard=True):
 
 
 def test_mud_rtk_the_observer_s_share():
-    # issue 13 asked for >= 1.3 x (observer on against slip compensation off, mud, RTK).
-    # What the physics gives, docs/model.md section 15 (ss RMS, seeds 1-5): off 1.08 cm,
-    # observer 0.91 (1.18 x), the true slip through the observer's own filter 0.80
-    # (1.35 x), the true slip unfiltered 4.0; the lagged oracle's margin is the speed-lag
-    # guard's (without it off 0.86, oracle 0.85), and with ideal sensing every
-    # compensation loses (off 0.31, observer 0.80, oracle 0.88)
+    # issue 13: on mud with RTK the SMC with the observer beats the same SMC without slip
+    # compensation by >= 1.3 x in ss_rms. docs/model.md sections 5 and 15 (seeds 1-5):
+    # off 1.08 cm, observer 0.82 (1.32 x; 0.91 when it took the GNSS velocity), the true
+    # slip through the observer's own filter 0.80, unfiltered 4.2 (seed 1). The margin
+    # is the speed-lag guard's (without it off 0.86, true slip 0.85), and with ideal
+    # sensing every compensation loses (off 0.31, observer 0.80, true slip 0.88)
     seeds = range(1, 6)
     with_obs, without = _mud_ss("rtk", True, seeds), _mud_ss("rtk", False, seeds)
-    assert with_obs <= 0.0095 and without / with_obs >= 1.15
+    assert with_obs <= 0.009 and without / with_obs >= 1.3
     oracle = _mud_ss("rtk", True, seeds, "lagged")
-    assert with_obs <= 1.2 * oracle  # the observer within 20 % of the true slip
+    assert with_obs <= 1.1 * oracle  # the observer within 10 % of the true slip
     assert oracle < without
     # the true slip fed straight back is the positive loop of section 11
     assert _mud_ss("rtk", True, [1], "raw") > 2.0 * without
