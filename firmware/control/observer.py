@@ -1,8 +1,9 @@
 """Slip-factor disturbance observer (eqs 14-29 as corrected in docs/model.md).
 
 One tunable parameter, kappa, read as a filter bandwidth in 1/s (eq 18). The observer
-filters the measured body velocity X = (v_x, w) -- from sensors that do not depend on the
-encoders (GNSS velocity in the body frame, a gyro) -- and the zero-slip velocity
+filters the measured body velocity X = (v_x, w) -- not read off the encoders alone: a
+gyro, and the estimator's forward speed, whose slip model the EKF fits to the GNSS
+velocity (docs/model.md section 5) -- and the zero-slip velocity
 Xbar = (r (w_l + w_r)/2, r (w_r - w_l)/b) from the encoders (eq 14) through the same
 first-order filter, and reads the slip of each track from the filtered velocity deficit
 (eq 29 as corrected):
