@@ -1,8 +1,9 @@
 """Slip-factor disturbance observer (eqs 14-29 as corrected in docs/model.md).
 
 One tunable parameter, kappa, read as a filter bandwidth in 1/s (eq 18). The observer
-filters the measured body velocity X = (v_x, w) -- from sensors that do not depend on the
-encoders (GNSS velocity in the body frame, a gyro) -- and the zero-slip velocity
+filters the measured body velocity X = (v_x, w) -- not read off the encoders alone: a
+gyro, and the estimator's forward speed, whose slip model the EKF fits to the GNSS
+velocity (docs/model.md section 5) -- and the zero-slip velocity
 Xbar = (r (w_l + w_r)/2, r (w_r - w_l)/b) from the encoders (eq 14) through the same
 first-order filter, and reads the slip of each track from the filtered velocity deficit
 (eq 29 as corrected):
@@ -47,17 +48,15 @@ class SlipObserver:
         self._started = False
 
     def update(self, t: float, dt: float, w_l: float, w_r: float, v_x: float, w: float,
-               saturated: bool = False, vb_meas: float = math.nan) -> tuple[float, float]:
+               saturated: bool = False) -> tuple[float, float]:
         """Advance one step; returns the slip estimates (s_l, s_r).
 
-        w_l, w_r: sprocket speeds from the encoders (rad/s); v_x, w: measured forward
-        speed (m/s) and yaw rate (rad/s) from encoder-independent sensors. vb_meas, when
-        given, is the encoders' zero-slip forward speed at the time v_x was measured (a
-        GNSS velocity is 50 ms old and held between fixes: compared with the encoders of
-        now, every speed change would read as slip).
+        w_l, w_r: sprocket speeds from the encoders (rad/s); v_x, w: the hull's forward
+        speed (m/s) and yaw rate (rad/s) of the same time, not read off the encoders alone
+        (with RTK: the estimator's GNSS-anchored speed and the gyro; docs/model.md 5).
         """
         r, b = self.r, self.b
-        vb = 0.5 * r * (w_l + w_r) if vb_meas != vb_meas else vb_meas  # eq 14, first row
+        vb = 0.5 * r * (w_l + w_r)  # eq 14, first row
         wb = r * (w_r - w_l) / b  # eq 14, third row (corrected)
         if not self._started:
             self.v_f, self.w_f, self.vb_f, self.wb_f = v_x, w, vb, wb
