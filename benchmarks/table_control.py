@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     cells: dict[tuple[str, str, str, str], list[dict[str, float]]] = {}
     for (key, _), r in zip(jobs, results, strict=True):
         cells.setdefault(key, []).append(r)
-    ct = base["controller"]
+    ct = base.controller
     print(f"SMC / PID tuned (kp {ct.kp:g}, ki {ct.ki:g}) / PID paper (kp "
           f"{ct.paper_kp:g}, ki {ct.paper_ki:g}); RTK cells: mean [min-max] over "
           f"seeds 1-{a.seeds}; ideal: one run\n")
