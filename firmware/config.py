@@ -207,6 +207,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                             "later than this marks the run invalid (bench lost real time), s"),
         "bench_late_share": K(0.02, 0.0, 1.0, "HIL bench: share of plant steps more than an "
                               "inner period behind that marks the run invalid"),
+        "standstill_s": K(5.0, 0.0, 3600.0, "sensing rtk: the robot stands this long, "
+                          "ARMED with RTK, before the run's t = 0: the estimator runs on the "
+                          "standing robot's sensors (its own noise stream), as on the robot "
+                          "before a start, and learns the gyro bias at standstill; 0: the "
+                          "run starts with a cold estimator"),
         "soft_start": K(False, doc="start the simulated run with the trajectory.ramp_s "
                         "soft start (default: the paper's step start, as in Table 3)"),
         "brake_torque": K(20.0, 0.0, 1000.0, "bench plant: holding torque of each "

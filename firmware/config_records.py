@@ -263,6 +263,12 @@ class SimConfig:
     """HIL bench: share of plant steps more than an inner period behind that marks the run
     invalid; a number in [0, 1]
     """
+    standstill_s: float = 5.0
+    """sensing rtk: the robot stands this long, ARMED with RTK, before the run's t = 0: the
+    estimator runs on the standing robot's sensors (its own noise stream), as on the robot
+    before a start, and learns the gyro bias at standstill; 0: the run starts with a cold
+    estimator; a number in [0, 3600]
+    """
     soft_start: bool = False
     """start the simulated run with the trajectory.ramp_s soft start (default: the paper's step
     start, as in Table 3); true or false

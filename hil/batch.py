@@ -87,14 +87,15 @@ TWOPI = 2.0 * math.pi
 (R_INDEX, R_HASNEXT, R_NEXT, R_N) = range(4)
 # wheel-speed tracker
 (T_THETA, T_W, T_DT, T_L1, T_L2, T_STARTED, T_BW, T_RATE, T_N) = range(9)
-# pose estimator (the EKF): parameters and state
+# pose estimator (the EKF): parameters and state (E_CX, E_CY, E_CP: every correction so
+# far, applied or pending; less E_PX, E_PY, E_PP the part applied)
 (E_R, E_B, E_L, E_MUT, E_HASGYRO, E_LAT, E_MINCOURSE, E_BLEND, E_REINIT, E_HN, E_X, E_Y,
  E_PHI, E_VX, E_VY, E_W, E_SSCALE, E_YSCALE, E_GBIAS, E_STURN, E_GVX, E_GVENC, E_GOK, E_PX,
  E_PY, E_PP, E_CX, E_CY, E_CP, E_HI, E_NH, E_FIXES, E_REJ, E_REJROW, E_HKNOWN, E_LFT, E_LFE,
  E_LFN, E_TF, E_PSIG, E_VSIG, E_HSIG, E_ARW, E_BIASRW, E_SPEEDRW, E_TURNRW, E_ODOA, E_ODOC,
  E_YAWREL, E_ODOT, E_SIDE, E_G, E_TWO, E_ODOACC, E_VEF, E_ACCERR, E_SFORCE, E_FRW, E_FLP,
  E_FLIN, E_SOUT, E_J, E_MUW, E_FL, E_FR, E_WLP, E_WRP, E_DTC, E_GLP, E_JDT, E_FM,
- E_N) = range(72)
+ E_STILL2, E_N) = range(73)
 # the stack's outputs to the controller
 (C_X, C_Y, C_PHI, C_WL, C_WR, C_VMEAS, C_WMEAS, C_VENC, C_N) = range(9)
 # slip observer
@@ -116,8 +117,8 @@ TWOPI = 2.0 * math.pi
 # the EKF's error state (x, y, phi, u, k_v, k_w, k_f)
 (X_X, X_Y, X_P, X_U, X_K, X_KW, X_KF) = range(7)
 X_N = 7
-E_NACC = 14  # the odometry integrals
-E_HW = 26  # a history entry's values
+E_NACC = 16  # the odometry integrals
+E_HW = 28  # a history entry's values
 
 MT_N, MT_M = 624, 397
 RING = 64  # GNSS fixes in flight, at least (latency x rate + 2 is allocated)
@@ -462,9 +463,11 @@ def est_propagate(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, dt: 
     fm = es[E_FM]
     out = 1.0 if fl > fm or fl < -fm or fr > fm or fr < -fm else 0.0
     pf = 0.0 if out != 0.0 else -0.5 * (abs(w_l) * fl + abs(w_r) * fr)
+    A = ek[0]
     if has_gyro and es[E_HASGYRO] != 0.0:
         w = gyro - es[E_GBIAS]
         dth = -dt
+        A[14] += gyro * dt
     else:
         we = r * (w_r - w_l) / es[E_B]
         w = we * es[E_YSCALE]
@@ -479,19 +482,17 @@ def est_propagate(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, dt: 
     dy = (v * s + vy * c) * dt
     bt = es[E_BLEND]
     a = dt / bt if dt < bt else 1.0
-    ax, ay, ap = a * es[E_PX], a * es[E_PY], a * es[E_PP]
-    es[E_PX] -= ax
-    es[E_PY] -= ay
-    es[E_PP] -= ap
-    es[E_CX] += ax
-    es[E_CY] += ay
-    es[E_CP] += ap
+    px, py, pp = es[E_PX], es[E_PY], es[E_PP]
+    ax, ay, ap = a * px, a * py, a * pp
+    px -= ax
+    py -= ay
+    pp -= ap
+    es[E_PX], es[E_PY], es[E_PP] = px, py, pp
     es[E_X] += dx + ax
     es[E_Y] += dy + ay
     ph = phi + w * dt + ap
     es[E_PHI] = ph if -math.pi < ph <= math.pi else wrap_angle(ph)
     es[E_VX], es[E_VY], es[E_W] = v, vy, w
-    A = ek[0]
     th = A[2]
     A[0] += dx
     A[1] += dy
@@ -510,10 +511,11 @@ def est_propagate(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, dt: 
     A[12] += pf * s * dt
     if out != 0.0:
         A[13] += abs(ve) * dt
+    A[15] += (w_l * w_l + w_r * w_r) * dt
     i = int(es[E_HI])
     e = eh[i]
     e[0], e[1], e[2], e[3], e[4] = t, es[E_X], es[E_Y], es[E_PHI], ve
-    e[5], e[6], e[7], e[8], e[9] = vym, es[E_CX], es[E_CY], es[E_CP], fw
+    e[5], e[6], e[7], e[8], e[9] = vym, es[E_CX] - px, es[E_CY] - py, es[E_CP] - pp, fw
     e[10], e[11] = pf, out
     for k in range(E_NACC):
         e[12 + k] = A[k]
@@ -530,7 +532,8 @@ def est_at(es: np.ndarray, ek: np.ndarray, eh: np.ndarray, t: float, out: np.nda
     n, h, hi = int(es[E_NH]), int(es[E_HN]), int(es[E_HI])
     if n == 0:
         out[0], out[1], out[2], out[3], out[4] = t, es[E_X], es[E_Y], es[E_PHI], 0.0
-        out[5], out[6], out[7], out[8], out[9] = 0.0, es[E_CX], es[E_CY], es[E_CP], 0.0
+        out[5], out[6], out[7] = 0.0, es[E_CX] - es[E_PX], es[E_CY] - es[E_PY]
+        out[8], out[9] = es[E_CP] - es[E_PP], 0.0
         out[10], out[11] = 0.0, 0.0
         for k in range(E_NACC):
             out[12 + k] = ek[0, k]
@@ -688,8 +691,15 @@ def est_fuse(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndarray, t_f
              acc: np.ndarray, has_pos: bool, pdx: float, pdy: float, has_dpsi: bool,
              dpsi: float, hst: np.ndarray, has_vel: bool, v_e: float, v_n: float, c: float,
              s: float, pp: float) -> None:
+    a0 = ek[1].copy()
+    tau = t_fix - es[E_TF]
     est_predict_cov(es, ek, eP, t_fix, acc, hst[4])
     d = np.zeros(X_N)
+    if es[E_HASGYRO] != 0.0 and tau > 0.0 and acc[15] - a0[15] < es[E_STILL2] * tau:
+        h = np.zeros(X_N)
+        h[X_U] = 1.0
+        est_update(eP, d, h, (acc[14] - a0[14]) / tau - es[E_GBIAS], es[E_ARW] * es[E_ARW]
+                   / tau, 5.0)
     if es[E_HKNOWN] == 0.0:
         if has_dpsi:
             est_take_heading(es, eh, eP, dpsi, es[E_HSIG])
@@ -740,6 +750,9 @@ def est_fuse(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndarray, t_f
     es[E_PX] += dn[X_X]
     es[E_PY] += dn[X_Y]
     es[E_PP] += dn[X_P]
+    es[E_CX] += dn[X_X]
+    es[E_CY] += dn[X_Y]
+    es[E_CP] += dn[X_P]
     if es[E_HASGYRO] != 0.0:
         es[E_GBIAS] = min(0.5, max(-0.5, es[E_GBIAS] + dn[X_U]))
     else:
@@ -762,9 +775,9 @@ def est_correct_gnss(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndar
         return False
     hst = np.empty(E_HW)
     est_at(es, ek, eh, t_fix, hst)
-    px = hst[1] + es[E_CX] - hst[6] + es[E_PX]
-    py = hst[2] + es[E_CY] - hst[7] + es[E_PY]
-    pp = wrap_angle(hst[3] + es[E_CP] - hst[8] + es[E_PP])
+    px = hst[1] + es[E_CX] - hst[6]
+    py = hst[2] + es[E_CY] - hst[7]
+    pp = wrap_angle(hst[3] + es[E_CP] - hst[8])
     acc = hst[12:].copy()
     if t_fix == es[E_LFT] and e == es[E_LFE] and n == es[E_LFN]:
         if has_hd:
@@ -1360,7 +1373,7 @@ def _estimator_arrays(est: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
               (E_SSCALE, "speed_scale"), (E_YSCALE, "yaw_scale"), (E_GBIAS, "gyro_bias"),
               (E_STURN, "speed_turn"), (E_GVX, "gnss_v_x"), (E_GVENC, "gnss_v_enc"),
               (E_GOK, "gnss_ok"), (E_PX, "_pend_x"), (E_PY, "_pend_y"), (E_PP, "_pend_p"),
-              (E_CX, "_cum_x"), (E_CY, "_cum_y"), (E_CP, "_cum_p"), (E_HI, "_hi"),
+              (E_CX, "_tot_x"), (E_CY, "_tot_y"), (E_CP, "_tot_p"), (E_HI, "_hi"),
               (E_NH, "_n"), (E_FIXES, "fixes"), (E_REJ, "rejected"),
               (E_REJROW, "rejected_in_row"), (E_HKNOWN, "heading_known"), (E_TF, "_t_f"),
               (E_PSIG, "pos_sigma"), (E_VSIG, "vel_sigma"), (E_HSIG, "heading_sigma"),
@@ -1371,7 +1384,8 @@ def _estimator_arrays(est: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
               (E_SFORCE, "speed_force"), (E_FRW, "force_rw"), (E_FLP, "force_lp"),
               (E_FLIN, "force_lin"), (E_SOUT, "slip_out"), (E_J, "J"), (E_MUW, "mu_w"),
               (E_FL, "_f_l"), (E_FR, "_f_r"), (E_WLP, "_w_l"), (E_WRP, "_w_r"),
-              (E_DTC, "_dt_c"), (E_GLP, "_g_lp"), (E_JDT, "_jdt"), (E_FM, "_fm"))
+              (E_DTC, "_dt_c"), (E_GLP, "_g_lp"), (E_JDT, "_jdt"), (E_FM, "_fm"),
+              (E_STILL2, "STANDSTILL2"))
     for i, name in fields:
         es[i] = float(getattr(est, name))
     es[E_LFT], es[E_LFE], es[E_LFN] = est._last_fix

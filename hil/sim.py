@@ -141,9 +141,51 @@ def build(cfg: Config) -> Scenario:
     sensors = None
     if sim.sensing == "rtk":
         sensors = SimSensors(cfg.sensors, p.counts_per_rev, sim.seed)
+        stand(stack, cfg, x0, y0, phi0, p.counts_per_rev)
     return Scenario(cfg, p, traj, plant, stack, sensors, duration,
                     {"x0": x0, "y0": y0, "phi0": phi0, "kappa": stack.ctrl.observer.kappa
                      if stack.ctrl.observer is not None else None})
+
+
+class _Standing:
+    """A robot at rest at a pose: what the simulated sensors read of a plant."""
+
+    def __init__(self, x: float, y: float, phi: float) -> None:
+        self.x, self.y, self.phi = x, y, phi
+        self.theta_l = self.theta_r = self.v_x = self.v_y = self.w = 0.0
+
+
+def stand(stack: ControlStack, cfg: Config, x0: float, y0: float, phi0: float,
+          counts_per_rev: int) -> None:
+    """The robot standing ARMED at (x0, y0, phi0) for ``sim.standstill_s`` before the
+    run's t = 0: the stack's estimator is fed the standing robot's sensors (negative
+    times; a noise stream of its own, so the run's is the same with or without it). A
+    real robot stands with RTK before every start, and the estimator learns the gyro bias
+    there (docs/model.md section 9). Deterministic from the config and the pose, so a
+    re-run of the log repeats it."""
+    sim = cfg.sim
+    inner_rate = cfg.controller.inner_rate
+    dt = 1.0 / inner_rate
+    n = int(round(sim.standstill_s * inner_rate))
+    if n <= 0:
+        return
+    sens = SimSensors(cfg.sensors, counts_per_rev, sim.seed)
+    sens.rng.seed(f"{sim.seed}/standstill")
+    sens.next_fix = -n * dt
+    robot = _Standing(x0, y0, phi0)
+    inp = StepInput()
+    inp.dt = dt
+    for k in range(-n, 0):
+        t = k * dt
+        inp.t = t
+        inp.theta_l, inp.theta_r = sens.encoder_angles(robot)
+        inp.gyro = sens.gyro(robot)
+        fix = sens.gnss(t, robot)
+        inp.fix = fix is not None
+        if fix is not None:
+            inp.fix_t = t
+            _, _, inp.fix_e, inp.fix_n, inp.fix_ve, inp.fix_vn, inp.fix_heading = fix
+        stack.estimate(inp)
 
 
 def run(sc: Scenario, progress: Callable[[float], None] | None = None,

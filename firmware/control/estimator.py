@@ -115,7 +115,7 @@ class PoseEstimator:
                  "phi", "v_x", "v_y", "w", "speed_scale", "yaw_scale", "gyro_bias",
                  "speed_turn", "gnss_v_x", "gnss_ok",
                  "blend_time", "_pend_x", "_pend_y",
-                 "_pend_p", "_cum_x", "_cum_y", "_cum_p", "_ring", "_hi", "_n", "fixes",
+                 "_pend_p", "_tot_x", "_tot_y", "_tot_p", "_ring", "_hi", "_n", "fixes",
                  "rejected", "rejected_in_row", "reinit_after", "heading_known",
                  "gnss_v_enc", "_hn", "_last_fix", "P", "_t_f", "_a_f", "_acc",
                  "pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
@@ -126,6 +126,7 @@ class PoseEstimator:
                  "_blend_a")
 
     HIST = 128  # the shortest pose history, ticks
+    STANDSTILL2 = 0.01 ** 2  # (rad/s)^2: the sprockets' mean square speed of a standstill
     NOISE_KEYS = ("pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
                   "speed_rw", "turn_rw", "odo_along", "odo_across", "yaw_rel",
                   "odo_turn", "side_rel", "odo_acc", "force_rw", "force_sd", "force_lp",
@@ -179,19 +180,21 @@ class PoseEstimator:
         self.gnss_ok = False
         self.blend_time = blend_time
         self._pend_x = self._pend_y = self._pend_p = 0.0  # corrections not yet applied
-        self._cum_x = self._cum_y = self._cum_p = 0.0  # corrections applied so far
+        # every correction so far, applied or pending: tot - pend is the part applied
+        self._tot_x = self._tot_y = self._tot_p = 0.0
         # odometry integrals since the start, for the transition matrix (section 9):
         # D_x, D_y, Theta, int Theta dx, int Theta dy, E_x, E_y, W_x, W_y,
         # int (v w)^2 dt, int v_y^2 dt (for the process noise), F_x, F_y, the distance
-        # driven beyond the slip model's force range
-        self._acc = [0.0] * 14
+        # driven beyond the slip model's force range, the raw gyro's integral, and
+        # int (w_l^2 + w_r^2) dt (standstill: the zero-rate update)
+        self._acc = [0.0] * 16
         # the pose history must reach back past the largest latency a fix can have, at
         # the inner rate: at 4 kHz 128 ticks are 32 ms, less than the F9P's 50 ms
         n = max(self.HIST, int(math.ceil(rate * history_s)) + 1)
         self._hn = n
         # each entry: (t, x, y, phi, v_enc, vy_model, cum_x, cum_y, cum_p, abs(w), p_f,
         # out of the force range (1/0), *acc)
-        self._ring: list[tuple[float, ...]] = [(0.0,) * 26] * n
+        self._ring: list[tuple[float, ...]] = [(0.0,) * 28] * n
         self._hi = 0
         self._n = 0
         self.fixes = 0
@@ -265,9 +268,11 @@ class PoseEstimator:
             out, pf = 1.0, 0.0
         else:
             out, pf = 0.0, -0.5 * (abs(w_l) * fl + abs(w_r) * fr)
+        A = self._acc
         if gyro is not None and self.has_gyro:
             w = gyro - self.gyro_bias
             dth = -dt  # d phi / d u: the bias enters with -1
+            A[14] += gyro * dt  # the raw gyro, for the zero-rate update at standstill
         else:
             we = r * (w_r - w_l) / self.b
             w = we * self.yaw_scale
@@ -281,19 +286,19 @@ class PoseEstimator:
         dy = (v * s + vy * c) * dt
         # GNSS corrections are blended in over blend_time instead of applied as steps
         a = self._blend_a
-        ax, ay, ap = a * self._pend_x, a * self._pend_y, a * self._pend_p
-        self._pend_x -= ax
-        self._pend_y -= ay
-        self._pend_p -= ap
-        self._cum_x += ax
-        self._cum_y += ay
-        self._cum_p += ap
+        px, py, pp = self._pend_x, self._pend_y, self._pend_p
+        ax, ay, ap = a * px, a * py, a * pp
+        px -= ax
+        py -= ay
+        pp -= ap
+        self._pend_x = px
+        self._pend_y = py
+        self._pend_p = pp
         self.x += dx + ax
         self.y += dy + ay
         ph = self.phi + w * dt + ap
         self.phi = ph if -_PI < ph <= _PI else wrap_angle(ph)
         self.v_x, self.v_y, self.w = v, vy, w
-        A = self._acc
         th = A[2]
         A[0] += dx
         A[1] += dy
@@ -312,9 +317,10 @@ class PoseEstimator:
         A[12] += pf * s * dt
         if out:
             A[13] += abs(ve) * dt
+        A[15] += (w_l * w_l + w_r * w_r) * dt  # the sprockets' motion: standstill or not
         i = self._hi
-        self._ring[i] = (t, self.x, self.y, self.phi, ve, vym, self._cum_x, self._cum_y,
-                         self._cum_p, fw, pf, out, *A)
+        self._ring[i] = (t, self.x, self.y, self.phi, ve, vym, self._tot_x - px,
+                         self._tot_y - py, self._tot_p - pp, fw, pf, out, *A)
         self._hi = (i + 1) % self._hn
         if self._n < self._hn:
             self._n += 1
@@ -343,8 +349,9 @@ class PoseEstimator:
         without history, the present state."""
         n, h, ring = self._n, self._hn, self._ring
         if n == 0:
-            return (t, self.x, self.y, self.phi, 0.0, 0.0, self._cum_x, self._cum_y,
-                    self._cum_p, 0.0, 0.0, 0.0, *self._acc)
+            return (t, self.x, self.y, self.phi, 0.0, 0.0, self._tot_x - self._pend_x,
+                    self._tot_y - self._pend_y, self._tot_p - self._pend_p, 0.0, 0.0, 0.0,
+                    *self._acc)
         newer = ring[(self._hi - 1) % h]
         if newer[0] <= t:
             return newer
@@ -471,9 +478,9 @@ class PoseEstimator:
         hst = self._at(t_fix)
         # what we now believe the pose was at t_fix: the estimate then, plus every
         # correction applied or pending since
-        px = hst[1] + self._cum_x - hst[6] + self._pend_x
-        py = hst[2] + self._cum_y - hst[7] + self._pend_y
-        pp = wrap_angle(hst[3] + self._cum_p - hst[8] + self._pend_p)
+        px = hst[1] + self._tot_x - hst[6]
+        py = hst[2] + self._tot_y - hst[7]
+        pp = wrap_angle(hst[3] + self._tot_p - hst[8])
         acc = hst[12:]
         if (t_fix, e, n) == self._last_fix:
             # the same epoch again, now with its heading (a heading sentence or frame that
@@ -522,8 +529,15 @@ class PoseEstimator:
               pp: float = 0.0) -> None:
         """Predict P to t_fix, fuse position, velocity and heading innovations there, and
         carry the correction to the present."""
+        a0, tau = self._a_f, t_fix - self._t_f
         self._predict_cov(t_fix, acc, hst[4])
         d = [0.0] * _N
+        if self.has_gyro and tau > 0.0 and acc[15] - a0[15] < self.STANDSTILL2 * tau:
+            # standing still since the last fusion (the sprockets have not turned): the
+            # yaw rate is 0, so the gyro's mean is its bias (the zero-rate update)
+            self._update(d, [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+                         (acc[14] - a0[14]) / tau - self.gyro_bias,
+                         self.gyro_arw * self.gyro_arw / tau, 5.0)
         if not self.heading_known:
             placed = self.P[_P][_P] < 1.0  # a placement (set_heading) is a prior
             if dpsi is not None:  # the first heading: take it whole
@@ -576,6 +590,9 @@ class PoseEstimator:
         self._pend_x += dn[_X]
         self._pend_y += dn[_Y]
         self._pend_p += dn[_P]
+        self._tot_x += dn[_X]
+        self._tot_y += dn[_Y]
+        self._tot_p += dn[_P]
         if self.has_gyro:
             self.gyro_bias = min(0.5, max(-0.5, self.gyro_bias + dn[_U]))
         else:

@@ -140,8 +140,11 @@ def build_stack(run: LogRun, overrides: Iterable[str] = ()
         kappa = cfg.observer.kappa_prescribed if cfg.sim.plant == "prescribed" \
             else None
     traj = _trajectory(cfg, run.path.parent)
-    stack = ControlStack(cfg, float(rec["x0"]), float(rec["y0"]), float(rec["phi0"]),
-                         trajectory=traj, kappa=kappa)
+    x0, y0, phi0 = float(rec["x0"]), float(rec["y0"]), float(rec["phi0"])
+    stack = ControlStack(cfg, x0, y0, phi0, trajectory=traj, kappa=kappa)
+    if cfg.sim.sensing == "rtk":  # the robot stood before t = 0 (sim.standstill_s)
+        from tmrctl.hil import sim
+        sim.stand(stack, cfg, x0, y0, phi0, stack.p.counts_per_rev)
     return stack, cfg
 
 

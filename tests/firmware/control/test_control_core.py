@@ -283,9 +283,9 @@ def test_lockstep_demo_with_a_1_m_gnss_jump(tmp_path):
 
 def test_lawn_rtk_seeds_1_to_5_within_0_7_cm():
     # issue 13's acceptance: mean ss RMS over seeds 1-5 <= 0.7 cm (0.715 before
-    # estimator.odo_acc); the position estimate's RMS is asserted at what it reaches
-    # (0.417 cm with the tractive-force slip state, 0.535 before; the issue's 0.4 cm is
-    # not met, docs/model.md sections 9 and 15)
+    # estimator.odo_acc) and position-estimate RMS <= 0.4 cm (0.417 with the force state
+    # alone; met with the gyro bias learnt while the robot stands ARMED before the start,
+    # sim.standstill_s: docs/model.md sections 9 and 15)
     from tmrctl.hil import batch
     ss, pe = [], []
     for seed in range(1, 6):
@@ -298,7 +298,7 @@ def test_lawn_rtk_seeds_1_to_5_within_0_7_cm():
         pe.append(math.sqrt(np.mean((s["x"][k] - s["x_true"][k]) ** 2
                                     + (s["y"][k] - s["y_true"][k]) ** 2)))
     assert np.mean(ss) <= 0.007
-    assert np.mean(pe) <= 0.0043
+    assert np.mean(pe) <= 0.004
 
 
 
