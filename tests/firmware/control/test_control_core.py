@@ -373,3 +373,51 @@ def test_the_force_state_learns_the_slip_per_newton_within_force_lin_only():
     # F from 30 to 60 N: beyond force_lin p_f is 0 (but for the low-pass's first ticks)
     assert abs(k_f(5.0, 0.01)) < 2e-5
     assert k_f(5.0, 0.01, force_lin=100.0) > 0.005
+
+
+def test_the_gyro_bias_is_learnt_at_standstill_and_not_while_pivoting():
+    # a standing robot (sprockets still): the gyro's mean is its bias, learnt to about
+    # gyro_arw / sqrt(T), and the heading stays put. Pivoting on the spot (v_enc 0, the
+    # sprockets turning opposite ways) is no standstill: the bias is not taught the turn
+    import random
+
+    from tmrctl.firmware.control.estimator import PoseEstimator
+
+    def stand(w_sprocket: float, rate: float) -> PoseEstimator:
+        dt, rng = 0.002, random.Random(3)
+        est = PoseEstimator(0.1, 0.65, 0.681, rate=500.0, history_s=0.25)
+        est.reset(0.0, 0.0, 0.0)
+        for k in range(2500):  # 5 s
+            t = k * dt
+            est.propagate(t, dt, -w_sprocket, w_sprocket, rate + 0.01 + rng.gauss(0.0, 0.005))
+            if k % 50 == 25:
+                est.correct_gnss(t - 0.05, rng.gauss(0.0, 0.01), rng.gauss(0.0, 0.01),
+                                 rng.gauss(0.0, 0.02), rng.gauss(0.0, 0.02))
+        return est
+
+    est = stand(0.0, 0.0)
+    assert est.gyro_bias == pytest.approx(0.01, abs=3e-4)
+    assert math.sqrt(est.P[3][3]) < 2e-4  # the filter knows it
+    assert abs(est.phi) < 2e-3  # not the 50 mrad a 0.01 rad/s bias drifts in 5 s
+    pivot = stand(0.13, 0.13 * 0.1 * 2 / 0.65)  # at 0.04 rad/s: inside the update's gate
+    assert abs(pivot.gyro_bias) < 0.005
+
+
+def test_the_simulated_robot_stands_before_the_start_on_its_own_noise():
+    # sim.standstill_s: the estimator has run on the standing robot before t = 0 (bias
+    # learnt, fixes averaged); the run's own noise stream is the same without it
+    cfg = config.load(overrides=["sim.sensing=rtk", "sim.duration=1"])
+    sc = sim.build(cfg)
+    est = sc.stack.est
+    assert est.fixes == 50 and est.gyro_bias == pytest.approx(cfg.sensors.gyro_bias, abs=3e-4)
+    assert math.hypot(est.x - sc.start["x0"], est.y - sc.start["y0"]) < 0.005
+    cold = sim.build(config.replace(cfg, {"sim.standstill_s": 0.0}))
+    assert cold.stack.est.fixes == 0 and cold.stack.est.gyro_bias == 0.0
+    assert sc.sensors.rng.getstate() == cold.sensors.rng.getstate()
+    a, b = sim.run(sc), sim.run(cold)
+    assert np.array_equal(a.signals["t"], b.signals["t"])
+    k = a.signals["t"] >= 0.5  # the estimate: better for the standing start
+    err = [math.sqrt(np.mean((r.signals["x"][k] - r.signals["x_true"][k]) ** 2
+                             + (r.signals["y"][k] - r.signals["y_true"][k]) ** 2))
+           for r in (a, b)]
+    assert err[0] < err[1]
