@@ -424,12 +424,12 @@ class PoseEstimator:
         P[_KF][_KF] += self.force_rw ** 2 * tau
         self.P = P
 
-    def _update(self, d: list[float], h: list[float], nu: float, rr: float,
+    def _update(self, d: list[float], hs: list[tuple[int, float]], nu: float, rr: float,
                 gate: float = 0.0) -> bool:
-        """One scalar measurement: innovation nu (against the prior), row h, variance rr;
+        """One scalar measurement: innovation nu (against the prior), row h given by its
+        entries hs, [(column, value)] (a zero value adds exact zeros), variance rr;
         refused if gate > 0 and nu^2 > gate^2 S."""
         P = self.P
-        hs = [(j, hj) for j, hj in enumerate(h) if hj != 0.0]
         # the sums as sum() forms them, without a generator each (the fusion's cost)
         ph = []
         for Pi in P:
@@ -537,7 +537,7 @@ class PoseEstimator:
         if self.has_gyro and tau > 0.0 and acc[15] - a0[15] < self.STANDSTILL2 * tau:
             # standing still since the last fusion (the sprockets have not turned): the
             # yaw rate is 0, so the gyro's mean is its bias (the zero-rate update)
-            self._update(d, [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+            self._update(d, [(_U, 1.0)],
                          (acc[14] - a0[14]) / tau - self.gyro_bias,
                          self.gyro_arw * self.gyro_arw / tau, 5.0)
         if not self.heading_known:
@@ -565,8 +565,8 @@ class PoseEstimator:
         for dx, dy in pos:
             if dx is None:
                 continue
-            self._update(d, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dx, rp)
-            self._update(d, [0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0], dy, rp)
+            self._update(d, [(_X, 1.0)], dx, rp)
+            self._update(d, [(_Y, 1.0)], dy, rp)
         if vel is not None:
             v_e, v_n, c, s = vel
             ve, vym, fw, pf = hst[4], hst[5], hst[9], hst[10]
@@ -580,10 +580,11 @@ class PoseEstimator:
             rx = rv + (self.odo_turn * ve * fw) ** 2 + aq * aq + (self.slip_out * ve *
                                                                   hst[11]) ** 2
             ry = rv + (self.side_rel * vym) ** 2
-            self._update(d, [0.0, 0.0, -by, 0.0, ve, ve * fw, pf], zx - bx, rx, 5.0)
-            self._update(d, [0.0, 0.0, bx, 0.0, 0.0, 0.0, 0.0], zy - by, ry, 5.0)
+            self._update(d, [(_P, -by), (_K, ve), (_KW, ve * fw), (_KF, pf)], zx - bx, rx,
+                         5.0)
+            self._update(d, [(_P, bx)], zy - by, ry, 5.0)
         if dpsi is not None:
-            self._update(d, [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0], dpsi, self.heading_sigma ** 2,
+            self._update(d, [(_P, 1.0)], dpsi, self.heading_sigma ** 2,
                          5.0)
         # carry the correction from t_fix to now through the odometry since
         dn = d[:]
