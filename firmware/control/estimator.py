@@ -81,10 +81,10 @@ def _ftp(P: list[list[float]], G: list[tuple[int, list[tuple[int, float]]]]
     FP = [row[:] for row in P]
     for i, g in G:
         r = FP[i]
-        for k, v in g:  # the row by comprehension: the same sums, fewer index operations
+        for k, v in g:  # written out for the seven states: the fusion's cost
             pk = P[k]
-            for j in range(_N):
-                r[j] += v * pk[j]
+            r = [r[0] + v * pk[0], r[1] + v * pk[1], r[2] + v * pk[2], r[3] + v * pk[3],
+                 r[4] + v * pk[4], r[5] + v * pk[5], r[6] + v * pk[6]]
         FP[i] = r
     out = [row[:] for row in FP]
     for i in range(_N):
@@ -447,12 +447,13 @@ class PoseEstimator:
         nu -= acc  # what the corrections so far already explain
         if gate > 0.0 and nu * nu > gate * gate * S:
             return False
+        p0, p1, p2, p3, p4, p5, p6 = ph  # written out for the seven states, as in _ftp
         for i in range(_N):
             ki = ph[i] / S
             d[i] += ki * nu
             Pi = P[i]
-            for j in range(_N):
-                Pi[j] -= ki * ph[j]
+            P[i] = [Pi[0] - ki * p0, Pi[1] - ki * p1, Pi[2] - ki * p2, Pi[3] - ki * p3,
+                    Pi[4] - ki * p4, Pi[5] - ki * p5, Pi[6] - ki * p6]
         return True
 
     def correct_gnss(self, t_fix: float, e: float, n: float, v_e: float | None = None,
