@@ -62,12 +62,14 @@ import sys
 import tempfile
 import threading
 import time
+import tomllib
 from array import array
 from pathlib import Path
 from typing import Any
 
 from tmrctl.firmware import config as config_mod
 from tmrctl.firmware.cli import ctl as ctl_client
+from tmrctl.firmware.cli.config_check import example_text
 from tmrctl.firmware.devices.base import create
 from tmrctl.firmware.devices.gnss.geodesy import LocalTangentPlane
 from tmrctl.firmware.devices.plc.blocks import PlcCommand
@@ -299,8 +301,13 @@ def _wait_state(ctl: str, want: str, proc: subprocess.Popen, timeout: float) -> 
 
 
 SERVICE_SETS: list[str] = []  # --service-set: config overrides of the timing runs' service
-# the baseline of the CPU latency request: the idle CPUs halt (the kernel's default)
-NO_LATENCY_REQUEST = ("service.cpu_latency_us=-1",)
+# the timing runs place the service as the shipped example config does (the loop and the
+# recorder on CPUs of their own); baselines: the idle CPUs halting (no CPU latency
+# request, the kernel's default) and the package's default placement (no pinning)
+_SHIPPED = tomllib.loads(example_text())["service"]
+SHIPPED_SETS = tuple(f"service.{k}={_SHIPPED[k]}" for k in ("cpu", "recorder_cpu")
+                     if k in _SHIPPED and _SHIPPED[k] < (os.cpu_count() or 1))
+NO_LATENCY_REQUEST = (*SHIPPED_SETS, "service.cpu_latency_us=-1")
 
 
 def service_run(peers: TimingPeers, rate: float, logging_on: bool, seconds: float,
@@ -408,11 +415,12 @@ def bench_timing(tmp: Path, seconds: float, rates: list[float], repeat: int,
     try:
         for rate in rates:
             peers.set_rate(rate)
-            runs: dict[str, list[dict]] = {"baseline": [], "on": [], "off": [], "halt": []}
+            runs: dict[str, list[dict]] = {"baseline": [], "on": [], "off": [], "halt": [],
+                                           "free": []}
             for i in range(repeat):
                 runs["baseline"].append(run_baseline(rate, seconds))
-                for key, on, sets in (("on", True, ()), ("off", False, ()),
-                                      ("halt", True, NO_LATENCY_REQUEST)):
+                for key, on, sets in (("on", True, SHIPPED_SETS), ("off", False, SHIPPED_SETS),
+                                      ("halt", True, NO_LATENCY_REQUEST), ("free", True, ())):
                     r = service_run(peers, rate, on, seconds,
                                     tmp / f"run_{rate:.0f}_{key}_{i}", radius, sets)
                     runs[key].append(r)
@@ -872,6 +880,12 @@ def report_timing(timing: dict[float, dict[str, list[dict]]]) -> None:
               f"{100 * median([r['overrun_share'] for r in halt]):.3f} %, lateness p50 "
               f"{median([r['lateness_p50_us'] for r in halt]):.0f} us; realtime: "
               f"{halt[0].get('realtime', '?')}")
+        free = runs["free"]
+        row(f"{tag} ... not pinned (package defaults)",
+            median([r["own_p50_us"] for r in free]), "us", TARGETS["tick_work_us"], True,
+            own_on, "pinned")
+        print(f"  {tag} placement of the runs above: {' '.join(SHIPPED_SETS) or 'none'} "
+              "(the shipped example config's)")
         print(f"  {tag} own work p99 {median([r['own_p99_us'] for r in on]):.0f} us; PLC "
               f"wire p50 {median([r['wire_p50_us'] for r in on]):.0f} us a tick (service "
               "status, whole run, 12 %-wide bins)")

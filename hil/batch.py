@@ -90,12 +90,12 @@ TWOPI = 2.0 * math.pi
 # pose estimator (the EKF): parameters and state (E_CX, E_CY, E_CP: every correction so
 # far, applied or pending; less E_PX, E_PY, E_PP the part applied)
 (E_R, E_B, E_L, E_MUT, E_HASGYRO, E_LAT, E_MINCOURSE, E_BLEND, E_REINIT, E_HN, E_X, E_Y,
- E_PHI, E_VX, E_VY, E_W, E_SSCALE, E_YSCALE, E_GBIAS, E_STURN, E_GVX, E_GVENC, E_GOK, E_PX,
+ E_PHI, E_VX, E_VY, E_W, E_SSCALE, E_YSCALE, E_GBIAS, E_STURN, E_GVX, E_GOK, E_PX,
  E_PY, E_PP, E_CX, E_CY, E_CP, E_HI, E_NH, E_FIXES, E_REJ, E_REJROW, E_HKNOWN, E_LFT, E_LFE,
  E_LFN, E_TF, E_PSIG, E_VSIG, E_HSIG, E_ARW, E_BIASRW, E_SPEEDRW, E_TURNRW, E_ODOA, E_ODOC,
  E_YAWREL, E_ODOT, E_SIDE, E_G, E_TWO, E_ODOACC, E_VEF, E_ACCERR, E_SFORCE, E_FRW, E_FLP,
  E_FLIN, E_SOUT, E_J, E_MUW, E_FL, E_FR, E_WLP, E_WRP, E_DTC, E_GLP, E_JDT, E_FM,
- E_STILL2, E_N) = range(73)
+ E_STILL2, E_N) = range(72)
 # the stack's outputs to the controller
 (C_X, C_Y, C_PHI, C_WL, C_WR, C_VMEAS, C_WMEAS, C_VOBS, C_N) = range(9)
 # slip observer
@@ -813,12 +813,10 @@ def est_correct_gnss(es: np.ndarray, ek: np.ndarray, eP: np.ndarray, eh: np.ndar
                      wrap_angle(heading - pp), hst, False, 0.0, 0.0, 0.0, 0.0, 0.0)
         es[E_GOK] = 1.0
         return True
-    ve = hst[4]
     c = s = 0.0
     if has_v:
         c, s = math.cos(pp), math.sin(pp)
         es[E_GVX] = c * v_e + s * v_n
-        es[E_GVENC] = ve
     est_fuse(es, ek, eP, eh, t_fix, acc, True, dx, dy, has_hd,
              wrap_angle(heading - pp) if has_hd else 0.0, hst, has_v, v_e, v_n, c, s, pp)
     es[E_GOK] = 1.0
@@ -1371,7 +1369,7 @@ def _estimator_arrays(est: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
               (E_REINIT, "reinit_after"), (E_HN, "_hn"), (E_X, "x"), (E_Y, "y"),
               (E_PHI, "phi"), (E_VX, "v_x"), (E_VY, "v_y"), (E_W, "w"),
               (E_SSCALE, "speed_scale"), (E_YSCALE, "yaw_scale"), (E_GBIAS, "gyro_bias"),
-              (E_STURN, "speed_turn"), (E_GVX, "gnss_v_x"), (E_GVENC, "gnss_v_enc"),
+              (E_STURN, "speed_turn"), (E_GVX, "gnss_v_x"),
               (E_GOK, "gnss_ok"), (E_PX, "_pend_x"), (E_PY, "_pend_y"), (E_PP, "_pend_p"),
               (E_CX, "_tot_x"), (E_CY, "_tot_y"), (E_CP, "_tot_p"), (E_HI, "_hi"),
               (E_NH, "_n"), (E_FIXES, "fixes"), (E_REJ, "rejected"),

@@ -119,7 +119,7 @@ class PoseEstimator:
                  "blend_time", "_pend_x", "_pend_y",
                  "_pend_p", "_tot_x", "_tot_y", "_tot_p", "_ring", "_hi", "_n", "fixes",
                  "rejected", "rejected_in_row", "reinit_after", "heading_known",
-                 "gnss_v_enc", "_hn", "_last_fix", "P", "_t_f", "_a_f", "_acc",
+                 "_hn", "_last_fix", "P", "_t_f", "_a_f", "_acc",
                  "pos_sigma", "vel_sigma", "heading_sigma", "gyro_arw", "bias_rw",
                  "speed_rw", "turn_rw", "odo_along", "odo_across", "yaw_rel", "odo_turn",
                  "side_rel", "_fix_var", "odo_acc", "_ve_f", "_acc_err", "force_rw",
@@ -178,7 +178,6 @@ class PoseEstimator:
         self.gyro_bias = 0.0
         self.speed_turn = 0.0  # k_w, s/rad
         self.gnss_v_x = 0.0  # encoder-independent forward speed, for the slip observer
-        self.gnss_v_enc = 0.0  # the encoders' zero-slip forward speed at that fix's time
         self.gnss_ok = False
         self.blend_time = blend_time
         self._pend_x = self._pend_y = self._pend_p = 0.0  # corrections not yet applied
@@ -515,12 +514,10 @@ class PoseEstimator:
                 self._fuse(t_fix, acc, [], wrap_angle(heading - pp), hst)
             self.gnss_ok = True
             return True
-        ve = hst[4]
         vel = None
         if v_e is not None and v_n is not None:
             c, s = math.cos(pp), math.sin(pp)
             self.gnss_v_x = c * v_e + s * v_n
-            self.gnss_v_enc = ve
             vel = (v_e, v_n, c, s)
         self._fuse(t_fix, acc, [(dx, dy)], None if heading is None else
                    wrap_angle(heading - pp), hst, vel, pp)
