@@ -344,7 +344,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "cpu_latency_us": K(0, -1, 100000, "with realtime: hold this CPU wake-up latency "
                             "request (/dev/cpu_dma_latency) while the loop runs, us; 0: "
                             "idle CPUs poll, not halt (prompt, cache-warm ticks, more "
-                            "power); -1: no request"),
+                            "power); -1: no request (none in lockstep either)"),
         "cpu": K(-1, -1, 1023, "pin the service process to this CPU (-1: no pinning)"),
         "recorder_cpu": K(-1, -1, 1023,
                           "pin the companion recorder to this CPU (-1: no pinning)"),

@@ -516,7 +516,7 @@ class ServiceConfig:
     cpu_latency_us: int = 0
     """with realtime: hold this CPU wake-up latency request (/dev/cpu_dma_latency) while the
     loop runs, us; 0: idle CPUs poll, not halt (prompt, cache-warm ticks, more power); -1:
-    no request; a whole number in [-1, 100000]
+    no request (none in lockstep either); a whole number in [-1, 100000]
     """
     cpu: int = -1
     """pin the service process to this CPU (-1: no pinning); a whole number in [-1, 1023]"""

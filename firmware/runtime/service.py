@@ -460,9 +460,12 @@ class Service:
         svc = self.cfg.service
         try:
             if svc.realtime:
+                # in lockstep a tick waits for the bench, not for a deadline: no CPUs kept
+                # polling for it
                 lat = svc.cpu_latency_us
                 rep = setup_realtime(priority=svc.rt_priority,
-                                     cpu_latency_us=lat if lat >= 0 else None)
+                                     cpu_latency_us=lat if lat >= 0 and not self.lockstep
+                                     else None)
                 self.rt_report = rep.describe()
             else:
                 self.rt_report = "real-time set-up disabled in config"

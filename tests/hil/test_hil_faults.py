@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -333,6 +334,11 @@ def test_plc_killed_zero_torque_fault_reconnect_still_disarmed(bench, lockstep):
     late = tk[:, 0] >= first["t"]
     assert np.all(tk[late, 1] == 0.0) and np.all(tk[late, 2] == 0.0)
     assert_no_standing_torque_and_complete_log(run)
+    # the CPU latency request: held in real time, never in lockstep (no deadline there)
+    rt = run.summ["realtime"]
+    assert rt.startswith("rt: ")
+    held = "CPU wake-up latency <= 0 us" in rt
+    assert held == (not lockstep and os.access("/dev/cpu_dma_latency", os.W_OK)), rt
 
 
 def test_plc_answering_slowly_real_time_faults_and_the_watchdog_cuts_torque(bench):
