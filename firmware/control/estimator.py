@@ -148,7 +148,6 @@ class PoseEstimator:
                  min_course_speed: float = 0.1, blend_time: float = 0.1,
                  history_s: float = 0.0, rate: float = 500.0) -> None:
         self.r, self.b, self.L, self.mu_t = r, b, L, mu_t
-        # eq 2 (robot.icr_offset) per tick, inline: its denominator and limit
         self.has_gyro = has_gyro
         self.pos_sigma, self.vel_sigma, self.heading_sigma = pos_sigma, vel_sigma, heading_sigma
         self._fix_var = pos_sigma * pos_sigma  # this fix's position variance, m^2
