@@ -193,6 +193,7 @@ channel = "{CAN_GROUP}"
 port = {peers.can_port}
 [gnss]
 port = "{peers.pty.port}"
+configure = false  # a bare pty peer: it answers no UBX
 origin_lat = {ORIGIN[0]}
 origin_lon = {ORIGIN[1]}
 origin_h = {ORIGIN[2]}
@@ -218,7 +219,12 @@ log_level = "warning"
                             preexec_fn=die_with_parent())
     shares: dict[str, list[float]] = {"clean": [], "junk": []}
     try:
-        _wait_state(ctl, "DISARMED", proc, 20)
+        try:
+            _wait_state(ctl, "DISARMED", proc, 20)
+        except RuntimeError as e:
+            err.flush()
+            tail = (run_dir / "service.stderr").read_text(errors="replace").strip()
+            raise RuntimeError(f"{e}: {tail.splitlines()[-1] if tail else 'no output'}") from None
         assert _request(ctl, "arm").get("ok"), "arm refused"
         _wait_state(ctl, "ARMED", proc, 5)
         deadline = time.monotonic() + 10
