@@ -63,7 +63,7 @@ from itertools import accumulate
 from typing import Any, NamedTuple
 
 import serial
-from pynmeagps import VALCKSUM, VALNONE, NMEAMessage, NMEAReader
+from pynmeagps import VALNONE, NMEAMessage, NMEAReader
 from pynmeagps.nmeatypes_core import NMEA_MSGIDS
 from pyubx2.ubxtypes_core import UBX_CLASSES as UBX_CLASS_NAMES
 
@@ -599,9 +599,8 @@ class NmeaParser:
             if msg_id in self._plain_seen:
                 self._count_type("ignored", address[2:])
                 return
-            # parse as the plain type (checksum already verified above)
+            # parse as the plain type
             line = b"$" + address[:5].encode() + content[6:] + b"*00"
-            validate = VALNONE
         elif len(address) != 5:
             msg_id = address[2:]
             if msg_id in KNOWN_TYPES:  # Unicore HPR, HPD, THS2... : not used here
@@ -615,9 +614,8 @@ class NmeaParser:
                 self._count_type("ignored" if msg_id in KNOWN_TYPES else "unknown", msg_id)
                 return
             self._plain_seen.add(msg_id)
-            validate = VALCKSUM
-        try:
-            msg = NMEAReader.parse(line, validate=validate)
+        try:  # the checksum was verified above: pynmeagps need not compute it again
+            msg = NMEAReader.parse(line, validate=VALNONE)
             handled = getattr(self, "_on_" + msg_id.lower())(msg)
         except Exception:  # a bad field must never stop the stream
             self.counts["parse_errors"] += 1
