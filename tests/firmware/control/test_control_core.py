@@ -324,16 +324,23 @@ class _TrueSlip(SlipObserver):
         return self.s_l, self.s_r
 
 
-def _mud_ss(sensing, comp, seeds, oracle=None, speed_guard=True):
+def _mud_ss(sensing, comp, seeds, oracle=None, speed_guard=True, noise=1.0):
     """Mean ss_rms on mud over ``seeds``: slip compensation on or off, with the
-    observer's estimate or (``oracle`` "lagged" / "raw") the true slip."""
+    observer's estimate or (``oracle`` "lagged" / "raw") the true slip; ``noise`` scales
+    the GNSS position and velocity noise and the gyro's, and the estimator's assumed
+    GNSS sigmas with them."""
     from tmrctl.hil import batch
 
     ss = []
+    scaled = [] if noise == 1.0 else [
+        f"sensors.gnss_noise={0.01 * noise}", f"sensors.gnss_vel_noise={0.02 * noise}",
+        f"sensors.gyro_noise={0.005 * noise}", f"estimator.pos_sigma={0.01 * noise}",
+        f"estimator.vel_sigma={0.02 * noise}"]
     for seed in seeds:
         cfg = config.load(overrides=[f"sim.sensing={sensing}", "sim.terrain=mud",
                                      f"sim.seed={seed}",
-                                     f"controller.slip_compensation={str(comp).lower()}"])
+                                     f"controller.slip_compensation={str(comp).lower()}",
+                                     *scaled])
         sc = sim.build(cfg)
         if not speed_guard:  # a diagnosis only: the speed-lag detection of 6.5 never fires
             sc.stack.ctrl.upper.speed_tol = math.inf
@@ -373,6 +380,21 @@ def test_mud_rtk_the_observer_s_share():
     off_ideal = _mud_ss("ideal", False, [1])
     assert off_ideal < _mud_ss("ideal", True, [1]) and off_ideal < _mud_ss(
         "ideal", True, [1], "lagged")
+
+
+def test_mud_the_observer_s_share_shrinks_with_better_sensing():
+    # the 1.3 x of issue 13 measures the RTK noise, not the observer (docs/model.md 15):
+    # at half the GNSS and gyro noise every figure improves, but the share of the
+    # compensation falls, the observer's (1.25 -> 1.15 x) and the true slip's alike
+    # (1.36 -> 1.25 x: below 1.3 x with perfect knowledge of the slip)
+    seeds = range(1, 6)
+    full = _mud_ss("rtk", False, seeds) / _mud_ss("rtk", True, seeds)
+    off = _mud_ss("rtk", False, seeds, noise=0.5)
+    with_obs = _mud_ss("rtk", True, seeds, noise=0.5)
+    oracle = _mud_ss("rtk", True, seeds, "lagged", noise=0.5)
+    assert with_obs < 0.9 * _mud_ss("rtk", True, seeds)
+    assert off / with_obs < full - 0.05
+    assert 1.0 < off / oracle < 1.3
 
 
 def test_a_velocity_fused_while_accelerating_weighs_less():
