@@ -59,7 +59,7 @@ def numpy_plant(p: RobotParams, ter, runs: int, n: int) -> np.ndarray:
     a = 1.0 - math.exp(-DT / tau) if tau > 0 else 1.0
     N = 0.5 * p.m * G
     muN, jf, hb, r, sg = ter.mu * N, p.L / 0.1, 0.5 * p.b, p.r, 0.1
-    lim = 0.5 * p.L * 0.999
+    lim, ylim = 0.5 * p.L * 0.999, ter.mu_t * G
     for k in range(n):
         t = k * DT
         cl = np.clip(3.0 + 2.0 * np.sin(0.7 * t + jr), -tm, tm)
@@ -77,9 +77,10 @@ def numpy_plant(p: RobotParams, ter, runs: int, n: int) -> np.ndarray:
         eps = np.clip(p.L * vx * np.abs(w) / (2.0 * ter.mu_t * G), -lim, lim)
         c = (ter.mu_t * p.m * G * (p.L ** 2 - 4.0 * eps * eps) / (4.0 * p.L)
              / (0.925 * np.abs(w) + 0.15 * (np.abs(vx) + V_TURN) / p.b))
-        w = (w + DT * hb * (Fr - Fl) / p.Iz) / (1.0 + DT * c / p.Iz)
+        w = (w + DT * hb * (Fr - Fl + Rl - Rr) / p.Iz) / (1.0 + DT * c / p.Iz)
         eps = np.clip(p.L * vx * np.abs(w) / (2.0 * ter.mu_t * G), -lim, lim)
-        vy = -w * eps
+        dem = w * vx  # lateral friction limited to mu_t m g (plant.lateral_velocity)
+        vy = np.where(np.abs(dem) < ylim, -w * eps, vy + DT * (np.copysign(ylim, dem) - dem))
         vl, vr = vx - hb * w, vx + hb * w
         ul, ur = r * wl, r * wr
         zl = (zl + DT * (ul - vl)) / (1.0 + DT * np.maximum(np.abs(ul), np.abs(vl)) / sg)
@@ -107,7 +108,7 @@ def numba_plant_factory():
         a = 1.0 - math.exp(-DT / tau) if tau > 0 else 1.0
         N = 0.5 * m * G
         muN, jf, hb, sg = mu * N, L / 0.1, 0.5 * b, 0.1
-        lim = 0.5 * L * 0.999
+        lim, ylim = 0.5 * L * 0.999, mu_t * G
         out = np.empty((runs, 3))
         for j in range(runs):
             x = y = phi = vx = vy = w = wl = wr = Tl = Tr = zl = zr = 0.0
@@ -128,9 +129,13 @@ def numba_plant_factory():
                 eps = min(max(L * vx * abs(w) / (2.0 * mu_t * G), -lim), lim)
                 c = (mu_t * m * G * (L * L - 4.0 * eps * eps) / (4.0 * L)
                      / (0.925 * abs(w) + 0.15 * (abs(vx) + V_TURN) / b))
-                w = (w + DT * hb * (Fr - Fl) / Iz) / (1.0 + DT * c / Iz)
+                w = (w + DT * hb * (Fr - Fl + Rl - Rr) / Iz) / (1.0 + DT * c / Iz)
                 eps = min(max(L * vx * abs(w) / (2.0 * mu_t * G), -lim), lim)
-                vy = -w * eps
+                dem = w * vx
+                if -ylim < dem < ylim:
+                    vy = -w * eps
+                else:
+                    vy += DT * ((ylim if dem > 0.0 else -ylim) - dem)
                 vl, vr = vx - hb * w, vx + hb * w
                 ul, ur = r * wl, r * wr
                 zl = (zl + DT * (ul - vl)) / (1.0 + DT * max(abs(ul), abs(vl)) / sg)
