@@ -17,7 +17,6 @@ import argparse
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -35,7 +34,7 @@ PATHS = {
 CONTROLLERS = ("SMC", "PID tuned", "PID paper")
 
 
-def controller_sets(name: str, cfg: dict[str, Any]) -> list[str]:
+def controller_sets(name: str, cfg: config.Config) -> list[str]:
     ct = cfg.controller
     if name == "SMC":
         return ["controller.type=smc"]
