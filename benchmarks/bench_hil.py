@@ -3,7 +3,8 @@
 Prints:
 - a lockstep lap (bench and service as separate processes speaking S7, CAN and NMEA on
   loopback): simulated seconds per wall second, target >= 5 x real time; the baseline is
-  the same lap in `tmrctl sim` (one process, no protocols) measured in this run;
+  the same lap on `tmrctl sim`'s object path (one process, no protocols, the service's
+  ControlStack; `tmrctl sim` itself runs the batch engine where it can) in this run;
 - real-time laps at 500 Hz and 1 kHz inner rate: overrun share, lateness p50 / p99.
 
 Usage: python benchmarks/bench_hil.py [--duration S] [--skip-realtime]
@@ -33,7 +34,7 @@ def main() -> None:
     cfg = config.load(overrides=[*sets, "sim.sensing=rtk"])
     res = sim.run(sim.build(cfg))
     base = res.sim_s / res.wall_s
-    print(f"baseline tmrctl sim (one process): {base:.0f} x real time")
+    print(f"baseline tmrctl sim, object path (one process): {base:.0f} x real time")
     cfg = config.load(overrides=sets)
     t0 = time.perf_counter()
     m = run_demo(cfg, tmp / "lockstep", True, [], sets)
@@ -42,7 +43,7 @@ def main() -> None:
     speed = m["lockstep_speed"]
     print(f"lockstep lap: {bench_sim_s:.1f} s simulated (lap + 3 s); the lockstep loop ran "
           f"{speed:.2f} x real time (target >= 5), {base / speed:.0f} x slower than the "
-          f"one-process sim; with start-up and evaluation {wall:.1f} s wall = "
+          f"one-process object path; with start-up and evaluation {wall:.1f} s wall = "
           f"{bench_sim_s / wall:.2f} x; ss_rms {100 * m['ss_rms']:.2f} cm")
     if a.skip_realtime:
         return
