@@ -3,7 +3,7 @@
 One figure-8 lap on lawn with RTK sensing is simulated once and every tick's inputs
 recorded; the same inputs are then fed, tick by tick, to two ``ControlStack`` copies
 (estimator + slip observer + upper law + both lower loops) that differ only in the
-estimator: the EKF of ``firmware/estimator.py`` and, as the baseline measured in the same
+estimator: the EKF of ``firmware/control/estimator.py`` and, as the baseline measured in the same
 run, the fixed-gain estimator of commit 0d9f9c0 (loaded from git into a temporary module,
 not part of the package). Prints the mean and median cost per tick (whole lap, so the
 fix ticks' fusion is included) and the mean cost of the fix ticks alone, and the ratio.
