@@ -201,6 +201,13 @@ class McapLog:
             raise ValueError(f"{topic}: message is not valid JSON: {exc}") from None
         self.write_json_bytes(topic, schema, t, data, publish_t)
 
+    def write_nulled(self, topic: str, schema: str, t: float, msg: dict) -> None:
+        """Write ``msg`` whose non-finite numbers are already None (the recorder's records,
+        built from decoded telemetry), encoded by ``encode_json``: orjson, about 15 x
+        faster than write()'s json.dumps on a tick record, the same values. A NaN left in
+        it is written as null, not refused; a value JSON cannot hold raises TypeError."""
+        self.write_json_bytes(topic, schema, t, encode_json(msg))
+
     def write_json_bytes(
         self,
         topic: str,

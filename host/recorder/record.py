@@ -139,6 +139,10 @@ class _TeeLog:
         self._log.write(topic, schema, t, msg, publish_t)
         self._live.publish(topic, schema, t, msg)
 
+    def write_nulled(self, topic: str, schema: str, t: float, msg: dict) -> None:
+        self._log.write_nulled(topic, schema, t, msg)
+        self._live.publish(topic, schema, t, msg)
+
     def close(self) -> None:
         try:
             self._log.close()
@@ -448,19 +452,19 @@ class Recorder:
         if not (math.isfinite(t) and t >= 0.0):
             raise ValueError(f"time {t!r} is not a finite non-negative number")
         self._last_t = max(self._last_t, t)
-        log = self.log
+        put = self.log.write_nulled  # its numbers are decoded telemetry, NaN already null
         if rtype == tm.TICK:
-            log.write("/tick", "tmrctl.Tick", t, _tick_message(seq, f))
+            put("/tick", "tmrctl.Tick", t, _tick_message(seq, f))
             if math.isfinite(f["x"]) and math.isfinite(f["y"]) and math.isfinite(f["phi"]):
                 pose = schemas.pose_in_frame(t, f["x"], f["y"], f["phi"], self.frame_id)
-                log.write("/pose", "foxglove.PoseInFrame", t, pose)
+                put("/pose", "foxglove.PoseInFrame", t, pose)
             if math.isfinite(f["x_d"]) and math.isfinite(f["y_d"]) and math.isfinite(f["phi_d"]):
                 ref = schemas.pose_in_frame(t, f["x_d"], f["y_d"], f["phi_d"], self.frame_id)
-                log.write("/reference_pose", "foxglove.PoseInFrame", t, ref)
+                put("/reference_pose", "foxglove.PoseInFrame", t, ref)
             xt, yt, pt = f["x_true"], f["y_true"], f["phi_true"]
             if math.isfinite(xt) and math.isfinite(yt) and math.isfinite(pt):
                 true = schemas.pose_in_frame(t, xt, yt, pt, self.frame_id)
-                log.write("/true_pose", "foxglove.PoseInFrame", t, true)
+                put("/true_pose", "foxglove.PoseInFrame", t, true)
         elif rtype == tm.INPUT:
             msg = {k: _json_number(f[k]) for k in tm.INPUT_FIELDS}
             for k in ("fix", "running", "start"):
@@ -468,20 +472,20 @@ class Recorder:
             msg["ideal"] = False
             for k in ("x", "y", "phi", "w_l", "w_r", "v_x", "w"):
                 msg[k] = 0.0
-            log.write("/input", "tmrctl.StepInput", t, msg)
+            put("/input", "tmrctl.StepInput", t, msg)
         elif rtype == tm.TIMING:
             msg = {k: _json_number(f[k]) for k in tm.TIMING_FIELDS}
             msg["t"] = t
-            log.write("/timing", "tmrctl.Timing", t, msg)
+            put("/timing", "tmrctl.Timing", t, msg)
         elif rtype == tm.EVENT:
             msg = {k: f[k] for k in tm.EVENT_FIELDS}
-            log.write("/events", "tmrctl.Event", t, msg)
+            put("/events", "tmrctl.Event", t, msg)
             text = f["kind"]
             if f["from"] or f["to"]:
                 text += f" {f['from']} -> {f['to']}"
             if f["reason"]:
                 text += f": {f['reason']}"
-            log.write("/log", "foxglove.Log", t, schemas.log_message(t, f["level"], text))
+            put("/log", "foxglove.Log", t, schemas.log_message(t, f["level"], text))
         elif rtype == tm.RAW:
             self._write_raw(t, f)
 
@@ -492,14 +496,14 @@ class Recorder:
         if channel == tm.RAW_PLC:
             msg = {"t": t, "direction": direction, "address": f["aux"], "data": data.hex(),
                    "truncated": bool(f["flags"] & tm.RAW_TRUNCATED)}  # fmt: skip
-            self.log.write("/raw/plc", "tmrctl.RawPlc", t, msg)
+            self.log.write_nulled("/raw/plc", "tmrctl.RawPlc", t, msg)
         elif channel == tm.RAW_CAN:
             msg = {"t": t, "direction": direction, "id": f["aux"], "data": data.hex()}
-            self.log.write("/raw/can", "tmrctl.RawCan", t, msg)
+            self.log.write_nulled("/raw/can", "tmrctl.RawCan", t, msg)
         elif channel == tm.RAW_NMEA:
             sentence = data.decode("ascii", "replace").rstrip("\r\n")
             msg = {"t": t, "direction": direction, "sentence": sentence}
-            self.log.write("/raw/nmea", "tmrctl.RawNmea", t, msg)
+            self.log.write_nulled("/raw/nmea", "tmrctl.RawNmea", t, msg)
         else:
             raise ValueError(f"unknown raw channel {channel}")
 
