@@ -148,6 +148,23 @@ def test_unknown_schema_and_bad_messages_raise_valueerror(tmp_path):
         log.write("/e", "tmrctl.Event", 3.0, event(4, 3.0))
 
 
+def test_write_nulled_reads_back_as_write_and_nulls_a_nan(tmp_path):
+    # the recorder's path (orjson): the same values as write(), a NaN as null, not refused
+    msg = {**event(0, 1.0), "t": 0.1 + 0.2, "x": 1e-05, "y": -2.5e16, "name": "Grüße"}
+    with McapLog(tmp_path / "a.mcap") as log:
+        log.write("/e", "tmrctl.Event", 1.0, msg)
+    with McapLog(tmp_path / "b.mcap") as log:
+        log.write_nulled("/e", "tmrctl.Event", 1.0, msg)
+        log.write_nulled("/e", "tmrctl.Event", 2.0, {**msg, "t": math.nan})
+        with pytest.raises(TypeError):
+            log.write_nulled("/e", "tmrctl.Event", 3.0, {**msg, "t": object()})
+        with pytest.raises(ValueError, match="carries"):
+            log.write_nulled("/e", "foxglove.Log", 4.0, msg)
+    (a,) = [m[3] for m in iter_messages(tmp_path / "a.mcap")]
+    b = [m[3] for m in iter_messages(tmp_path / "b.mcap")]
+    assert len(b) == 2 and b[0] == a == msg and b[1]["t"] is None
+
+
 def test_truncated_file_reads_up_to_the_damage(tmp_path):
     path = tmp_path / "run.mcap"
     written = write_sample(path, chunk_size=2048)
