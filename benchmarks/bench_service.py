@@ -74,6 +74,7 @@ from tmrctl.firmware.devices.base import create
 from tmrctl.firmware.devices.gnss.geodesy import LocalTangentPlane
 from tmrctl.firmware.devices.plc.blocks import PlcCommand
 from tmrctl.firmware.runtime.realtime import (
+    configured_cpu_latency,
     die_with_parent,
     freeze_gc,
     release_cpu_latency,
@@ -253,8 +254,8 @@ class TimingPeers:
 
 def baseline_child(rate: float, seconds: float) -> None:
     """An empty FixedRateClock loop with the service's real-time set-up; JSON to stdout."""
-    lat = config_mod.load().service.cpu_latency_us
-    rep = setup_realtime(priority=80, cpu_latency_us=lat if lat >= 0 else None)
+    rep = setup_realtime(priority=80, cpu_latency_us=configured_cpu_latency(
+        config_mod.load().service.cpu_latency_us))
     freeze_gc()
     period = 1.0 / rate
     clock = FixedRateClock(period)
@@ -1011,8 +1012,9 @@ def main() -> int:
         if "tick" in parts:
             print("tick cost run ...", flush=True)
             tick_halt = bench_tick_cost(tmp, a.tick_seconds)  # the kernel's idle as it is
-            lat = cfg.service.cpu_latency_us  # then as the service runs (service.realtime)
-            held = setup_realtime(None, False, None, lat if lat >= 0 else None)
+            # then as the service runs (service.realtime)
+            held = setup_realtime(None, False, None,
+                                  configured_cpu_latency(cfg.service.cpu_latency_us))
             try:
                 tick = bench_tick_cost(tmp, a.tick_seconds)
                 tick_base = bench_tick_cost(tmp, a.tick_seconds, direct=False)

@@ -141,7 +141,7 @@ def build(cfg: Config) -> Scenario:
     sensors = None
     if sim.sensing == "rtk":
         sensors = SimSensors(cfg.sensors, p.counts_per_rev, sim.seed)
-        stand(stack, cfg, x0, y0, phi0, p.counts_per_rev)
+    stand(stack, cfg, x0, y0, phi0)
     return Scenario(cfg, p, traj, plant, stack, sensors, duration,
                     {"x0": x0, "y0": y0, "phi0": phi0, "kappa": stack.ctrl.observer.kappa
                      if stack.ctrl.observer is not None else None})
@@ -155,21 +155,22 @@ class _Standing:
         self.theta_l = self.theta_r = self.v_x = self.v_y = self.w = 0.0
 
 
-def stand(stack: ControlStack, cfg: Config, x0: float, y0: float, phi0: float,
-          counts_per_rev: int) -> None:
-    """The robot standing ARMED at (x0, y0, phi0) for ``sim.standstill_s`` before the
-    run's t = 0: the stack's estimator is fed the standing robot's sensors (negative
-    times; a noise stream of its own, so the run's is the same with or without it). A
-    real robot stands with RTK before every start, and the estimator learns the gyro bias
-    there (docs/model.md section 9). Deterministic from the config and the pose, so a
-    re-run of the log repeats it."""
+def stand(stack: ControlStack, cfg: Config, x0: float, y0: float, phi0: float) -> None:
+    """With ``sim.sensing = rtk``, the robot standing ARMED at (x0, y0, phi0) for
+    ``sim.standstill_s`` before the run's t = 0: the stack's estimator is fed the standing
+    robot's sensors (negative times; a noise stream of its own, so the run's is the same
+    with or without it). A real robot stands with RTK before every start, and the
+    estimator learns the gyro bias there (docs/model.md section 9). Deterministic from the
+    config and the pose, so a re-run of the log repeats it. Ideal sensing: nothing."""
     sim = cfg.sim
+    if sim.sensing != "rtk":
+        return
     inner_rate = cfg.controller.inner_rate
     dt = 1.0 / inner_rate
     n = int(round(sim.standstill_s * inner_rate))
     if n <= 0:
         return
-    sens = SimSensors(cfg.sensors, counts_per_rev, sim.seed)
+    sens = SimSensors(cfg.sensors, stack.p.counts_per_rev, sim.seed)
     sens.rng.seed(f"{sim.seed}/standstill")
     sens.next_fix = -n * dt
     robot = _Standing(x0, y0, phi0)

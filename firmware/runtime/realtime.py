@@ -54,7 +54,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 __all__ = ["RtReport", "setup_realtime", "freeze_gc", "pin_to_cpu", "die_with_parent",
-           "release_cpu_latency"]
+           "configured_cpu_latency", "release_cpu_latency"]
 
 MCL_CURRENT = 1
 MCL_FUTURE = 2
@@ -290,6 +290,12 @@ def _try_cpu_latency(latency_us: object, report: RtReport,
         return
     _cpu_latency_fd.append(fd)
     report.cpu_latency_us = latency_us
+
+
+def configured_cpu_latency(latency_us: int) -> int | None:
+    """``service.cpu_latency_us`` as :func:`setup_realtime`'s request: -1 (make none) is
+    None."""
+    return latency_us if latency_us >= 0 else None
 
 
 def release_cpu_latency() -> None:

@@ -45,6 +45,7 @@ from tmrctl.firmware.runtime.broadcaster import Broadcaster, shout
 from tmrctl.firmware.runtime.lockstep import SocketLockstepClock, stale_socket_problem
 from tmrctl.firmware.runtime.operator import Operator
 from tmrctl.firmware.runtime.realtime import (
+    configured_cpu_latency,
     die_with_parent,
     freeze_gc,
     pin_to_cpu,
@@ -462,10 +463,9 @@ class Service:
             if svc.realtime:
                 # in lockstep a tick waits for the bench, not for a deadline: no CPUs kept
                 # polling for it
-                lat = svc.cpu_latency_us
-                rep = setup_realtime(priority=svc.rt_priority,
-                                     cpu_latency_us=lat if lat >= 0 and not self.lockstep
-                                     else None)
+                rep = setup_realtime(priority=svc.rt_priority, cpu_latency_us=None
+                                     if self.lockstep
+                                     else configured_cpu_latency(svc.cpu_latency_us))
                 self.rt_report = rep.describe()
             else:
                 self.rt_report = "real-time set-up disabled in config"

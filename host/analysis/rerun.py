@@ -142,9 +142,9 @@ def build_stack(run: LogRun, overrides: Iterable[str] = ()
     traj = _trajectory(cfg, run.path.parent)
     x0, y0, phi0 = float(rec["x0"]), float(rec["y0"]), float(rec["phi0"])
     stack = ControlStack(cfg, x0, y0, phi0, trajectory=traj, kappa=kappa)
-    if cfg.sim.sensing == "rtk":  # the robot stood before t = 0 (sim.standstill_s)
-        from tmrctl.hil import sim
-        sim.stand(stack, cfg, x0, y0, phi0, stack.p.counts_per_rev)
+    from tmrctl.hil import sim
+
+    sim.stand(stack, cfg, x0, y0, phi0)  # as sim.build: the robot stood before t = 0
     return stack, cfg
 
 
